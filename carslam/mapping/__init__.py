@@ -1,0 +1,1 @@
+"""carslam.mapping"""
