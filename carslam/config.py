@@ -40,8 +40,8 @@ SECTIONS: dict[str, str] = {
 def setting(
     default: Any,
     *,
-    min: float | None = None,  # noqa: A002 - reads naturally at the call site
-    max: float | None = None,  # noqa: A002
+    min: float | None = None,
+    max: float | None = None,
     choices: tuple[Any, ...] | None = None,
     doc: str = "",
 ) -> Any:
@@ -72,7 +72,7 @@ def _check_value(where: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> An
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where}: expected an array, got {type(value).__name__}")
         item_tp = args[0] if args else Any
-        if len(args) == 2 and args[1] is Ellipsis or len(args) == 1:
+        if (len(args) == 2 and args[1] is Ellipsis) or len(args) == 1:
             return tuple(_check_value(f"{where}[{i}]", v, item_tp, {}) for i, v in enumerate(value))
         if args and len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
@@ -137,7 +137,7 @@ def build(cls: type[T], mapping: Mapping[str, Any] | None = None, where: str = "
 
 def section_class(name: str) -> type[Any]:
     module, _, cls = SECTIONS[name].partition(":")
-    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return,unused-ignore]
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ class ConfigError(CarslamError, ValueError):
 
 
 class InputError(CarslamError, ValueError):
-    """An input file (log, recording, world, model) is malformed; the message names file and line."""
+    """An input file (log, recording, world, model) is malformed; the message says where."""
 
 
 class DatasetMissingError(CarslamError, FileNotFoundError):

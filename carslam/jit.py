@@ -23,4 +23,4 @@ JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "num
 
 def kernel(func: F) -> F:
     """Compile ``func`` with carslam's numba flags."""
-    return numba.njit(**JIT_OPTIONS)(func)  # type: ignore[no-any-return]
+    return numba.njit(**JIT_OPTIONS)(func)  # type: ignore[no-any-return,unused-ignore]

@@ -51,7 +51,9 @@ class LaserScan:
         return int(self.ranges_m.shape[0])
 
     def angles_rad(self) -> npt.NDArray[np.float64]:
-        return self.angle_min_rad + self.angle_increment_rad * np.arange(self.n_bins)
+        return self.angle_min_rad + self.angle_increment_rad * np.arange(
+            self.n_bins, dtype=np.float64
+        )
 
 
 @dataclass(frozen=True)
