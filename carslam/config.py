@@ -65,6 +65,8 @@ def _check_value(where: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> An
         non_none = [a for a in args if a is not type(None)]
         return _check_value(where, value, non_none[0], meta)
     if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        if isinstance(value, tp):
+            return value
         if not isinstance(value, Mapping):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
         return build(tp, value, where)
@@ -77,7 +79,7 @@ def _check_value(where: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> An
         if args and len(args) != len(value):
             raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
         return tuple(
-            _check_value(f"{where}[{i}]", v, a, {}) for i, (v, a) in enumerate(zip(args, value))
+            _check_value(f"{where}[{i}]", v, a, {}) for i, (a, v) in enumerate(zip(args, value))
         )
     if tp is bool:
         if not isinstance(value, bool):

@@ -1,0 +1,68 @@
+"""The TOML loader: frozen per-component configs, unknown keys and bad values refused by name."""
+
+from __future__ import annotations
+
+from dataclasses import FrozenInstanceError, dataclass
+from pathlib import Path
+
+import pytest
+
+from carslam.config import build, setting
+from carslam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Inner:
+    gain: float = setting(1.0, min=0.0, max=10.0, doc="a gain")
+
+
+@dataclass(frozen=True)
+class Example:
+    rate_hz: float = setting(5.5, min=0.1, max=100.0, doc="a rate")
+    count: int = setting(30, min=1, max=256, doc="a count")
+    mode: str = setting("fast", choices=("fast", "slow"), doc="a mode")
+    enabled: bool = setting(True, doc="a switch")
+    mount: tuple[float, float, float] = setting((0.1, 0.0, 0.0), doc="a pose")
+    keys: tuple[str, ...] = setting((), doc="a list")
+    path: Path | None = setting(None, doc="an optional path")
+    inner: Inner = setting(Inner, doc="a nested table")
+
+
+def test_defaults_are_frozen() -> None:
+    cfg = build(Example, {}, "ex")
+    assert cfg.count == 30 and cfg.inner.gain == 1.0
+    with pytest.raises(FrozenInstanceError):
+        cfg.count = 3  # type: ignore[misc]
+
+
+def test_values_are_converted_and_checked() -> None:
+    cfg = build(
+        Example,
+        {"rate_hz": 10, "mount": [0.2, 0.0, 0.5], "keys": ["a", "b"], "path": "/x", "inner": {}},
+        "ex",
+    )
+    assert cfg.rate_hz == 10.0 and isinstance(cfg.rate_hz, float)
+    assert cfg.mount == (0.2, 0.0, 0.5)
+    assert cfg.keys == ("a", "b")
+    assert cfg.path == Path("/x")
+
+
+@pytest.mark.parametrize(
+    ("mapping", "message"),
+    [
+        ({"rate_hzz": 1.0}, "unknown key ex.rate_hzz"),
+        ({"count": 0}, "ex.count = 0 is below the minimum 1"),
+        ({"count": 1000}, "ex.count = 1000 is above the maximum 256"),
+        ({"count": 2.5}, "ex.count: expected an integer"),
+        ({"count": True}, "ex.count: expected an integer"),
+        ({"enabled": 1}, "ex.enabled: expected true or false"),
+        ({"mode": "medium"}, "ex.mode = 'medium' is not one of"),
+        ({"mount": [1.0, 2.0]}, "ex.mount: expected 3 values"),
+        ({"inner": {"gain": -1.0}}, "ex.inner.gain = -1.0 is below the minimum"),
+        ({"inner": {"gian": 1.0}}, "unknown key ex.inner.gian"),
+        ({"rate_hz": float("nan")}, "ex.rate_hz: NaN"),
+    ],
+)
+def test_bad_values_name_the_key(mapping: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace(".", r"\.").replace("[", r"\[")):
+        build(Example, mapping, "ex")
