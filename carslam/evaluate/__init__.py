@@ -1,0 +1,1 @@
+"""Accuracy metrics of SLAM trajectories: Kümmerle relations and ground-truth errors."""
