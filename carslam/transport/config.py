@@ -1,0 +1,68 @@
+"""Configuration of the ZeroMQ transport: the ``[transport]`` section.
+
+    [transport]
+    pub_endpoint = "tcp://0.0.0.0:7700"          # PUB: pose, scan, map, diag
+    router_endpoint = "tcp://0.0.0.0:7701"       # ROUTER: map snapshots and teleop
+    curve_server_secret_key_file = "/etc/carslam/keys/server.key_secret"
+    curve_allowed_clients_dir = "/etc/carslam/keys/clients"   # *.key files (zmq.auth)
+    curve_allowed_client_keys = ["rq:rM>}U?@Lns47E1%kR.o@n%FcmmsL/@{H8]yf7"]
+    teleop_enabled = true
+
+Paths are used as given (absolute paths are recommended; a relative path is taken relative to the
+daemon's working directory).  With teleop enabled on a non-loopback address, CURVE is required:
+:func:`carslam.transport.curve.check_security` refuses to start otherwise.  The port convention
+(ROUTER = PUB port + 1) is what ``carslam viewer --connect`` assumes; see docs/transport.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from carslam.config import setting
+
+
+@dataclass(frozen=True)
+class TransportConfig:
+    """ZeroMQ endpoints, limits, rates and CURVE keys of the daemon's streams."""
+
+    pub_endpoint: str = setting(
+        "tcp://127.0.0.1:7700", doc="PUB socket (pose, scan, map, diag); bind address"
+    )
+    router_endpoint: str = setting(
+        "tcp://127.0.0.1:7701", doc="ROUTER socket (map snapshots, teleop); bind address"
+    )
+    curve_server_secret_key_file: str = setting(
+        "", doc="zmq.auth secret key file (.key_secret) of the server; empty = CURVE off"
+    )
+    curve_allowed_client_keys: tuple[str, ...] = setting(
+        [], doc="Z85 public keys (40 characters) of the clients allowed to connect"
+    )
+    curve_allowed_clients_dir: str = setting(
+        "", doc="directory of client public key files (*.key, as zmq.auth writes them)"
+    )
+    max_message_bytes: int = setting(
+        1 << 20,
+        min=1024,
+        max=1 << 28,
+        doc="largest message accepted from a peer; map deltas are split to stay under it",
+    )
+    send_hwm: int = setting(
+        100, min=1, max=100_000, doc="PUB high-water mark per subscriber, messages"
+    )
+    map_keyframe_period_s: float = setting(
+        5.0, min=0.1, max=3600.0, doc="a full map keyframe at least this often"
+    )
+    map_tile_cells: int = setting(32, min=4, max=1024, doc="side of a map delta tile, cells")
+    map_compression: str = setting(
+        "zlib", choices=("zlib", "none"), doc="compression of map cells on the wire"
+    )
+    pose_rate_hz: float = setting(
+        50.0, min=0.1, max=1000.0, doc="pose messages per second at most (extra calls dropped)"
+    )
+    teleop_enabled: bool = setting(False, doc="accept teleop commands on the ROUTER socket")
+    teleop_lease_s: float = setting(
+        0.5,
+        min=0.05,
+        max=10.0,
+        doc="a client driving holds control until silent this long (estop is always accepted)",
+    )
