@@ -1,0 +1,232 @@
+"""Teleop commands from clients -> the frames the host sends to the STM32 (pure, time-injected).
+
+The daemon calls :meth:`TeleopController.command` for every validated client command and
+:meth:`TeleopController.due` from its own loop (never python-can's kernel-side periodic send,
+which would keep repeating the last throttle if the daemon stalled).  ``due(now_s)`` returns the
+frames whose time has come (docs/protocol.md):
+
+- ``DRIVE_CMD`` every ``drive_period_s`` (20 ms).  **Deadman**: no fresh client command for
+  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0.  **Estop latch**: a command with
+  ``estop`` latches; DRIVE_CMD then carries estop = 1, enable = 0, throttle 0 until a client
+  releases it with a command that has ``estop = false`` *and* ``enable = false`` (the same
+  "enable goes 0 then 1" rule the firmware applies).
+- ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
+- ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
+  CPU use and the particle count, from a provider the daemon sets.
+
+Commands older than the newest one seen (sequence number not increasing) are refused and
+counted, as are commands while teleop is disabled in the config.  Nothing here reads a clock or
+touches the bus: tests drive it with explicit times.  Frames come out with ``counter = 0``; the
+daemon's sender numbers them when it actually transmits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from carslam.config import setting
+from firmware_protocol.frames import AuxCmd, Buzzer, DriveCmd, HostHeartbeat, HostState
+
+
+@dataclass(frozen=True)
+class TeleopConfig:
+    """``[teleop]``: driving the car from a client."""
+
+    enabled: bool = setting(True, doc="accept teleop commands from clients at all")
+    drive_period_s: float = setting(
+        0.02, min=0.005, max=0.1, doc="DRIVE_CMD period (the firmware's deadman is 200 ms)"
+    )
+    deadman_s: float = setting(
+        0.25,
+        min=0.02,
+        max=2.0,
+        doc="no fresh client command for this long -> throttle 0, enable 0",
+    )
+    aux_period_s: float = setting(
+        0.5, min=0.05, max=5.0, doc="AUX_CMD is repeated at least this often"
+    )
+    heartbeat_period_s: float = setting(
+        0.1, min=0.02, max=1.0, doc="HOST_HEARTBEAT period (10 Hz in the contract)"
+    )
+    max_throttle_pct: int = setting(
+        60, min=0, max=100, doc="client throttle is clamped to +- this (percent)"
+    )
+    max_steering_pct: int = setting(
+        100, min=0, max=100, doc="client steering is clamped to +- this (percent)"
+    )
+
+
+@dataclass(frozen=True)
+class TeleopCommand:
+    """What a client asks for (the transport's validated command has the same fields)."""
+
+    seq: int
+    throttle_pct: float = 0.0
+    steering_pct: float = 0.0
+    enable: bool = False
+    estop: bool = False
+    headlights: bool = False
+    brake_light: bool = False
+    indicator_left: bool = False
+    indicator_right: bool = False
+    hazard: bool = False
+    buzzer: int = 0
+    client: str = ""  #: who sent it (for the per-client sequence check)
+
+
+@dataclass
+class TeleopCounters:
+    commands: int = 0
+    refused_stale: int = 0  #: sequence number not newer than the last one from that client
+    refused_disabled: int = 0
+    estops: int = 0
+    deadman_trips: int = 0  #: transitions from driving to deadman-stopped
+    drive_frames: int = 0
+    aux_frames: int = 0
+    heartbeat_frames: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class HeartbeatInfo:
+    host_state: int = HostState.STARTING
+    cpu_load_pct: float = 0.0
+    particles: int = 0
+
+
+def _clamp(v: float, limit: int) -> int:
+    return int(max(-limit, min(limit, round(v))))
+
+
+@dataclass
+class TeleopController:
+    """See the module docstring.  ``heartbeat`` supplies the HOST_HEARTBEAT values."""
+
+    config: TeleopConfig
+    heartbeat: Callable[[], HeartbeatInfo] = field(default=lambda: HeartbeatInfo())
+    counters: TeleopCounters = field(default_factory=TeleopCounters)
+
+    def __post_init__(self) -> None:
+        self._last: TeleopCommand | None = None
+        self._last_cmd_s: float | None = None
+        self._seq: dict[str, int] = {}
+        self.estop_latched = False
+        self._next_drive_s: float | None = None
+        self._next_aux_s: float | None = None
+        self._next_hb_s: float | None = None
+        self._aux_sent: AuxCmd | None = None
+        self._was_live = False
+
+    # -- input ------------------------------------------------------------------------------
+    def command(self, cmd: TeleopCommand, now_s: float) -> bool:
+        """Take a client command; return False when it is refused (and counted)."""
+        c = self.counters
+        if not self.config.enabled:
+            c.refused_disabled += 1
+            return False
+        last_seq = self._seq.get(cmd.client)
+        if last_seq is not None and cmd.seq <= last_seq:
+            c.refused_stale += 1
+            return False
+        self._seq[cmd.client] = cmd.seq
+        c.commands += 1
+        if cmd.estop:
+            if not self.estop_latched:
+                c.estops += 1
+            self.estop_latched = True
+        elif self.estop_latched and not cmd.enable:
+            self.estop_latched = False
+        self._last = cmd
+        self._last_cmd_s = now_s
+        return True
+
+    def forget_client(self, client: str) -> None:
+        """A client disconnected: its sequence numbers may restart."""
+        self._seq.pop(client, None)
+
+    # -- state ------------------------------------------------------------------------------
+    def live(self, now_s: float) -> bool:
+        """A fresh command is in force (the deadman has not tripped)."""
+        return self._last_cmd_s is not None and now_s - self._last_cmd_s < self.config.deadman_s
+
+    def drive_frame(self, now_s: float) -> DriveCmd:
+        """The DRIVE_CMD the car should get right now."""
+        cfg = self.config
+        live = self.live(now_s)
+        if self._was_live and not live:
+            self.counters.deadman_trips += 1
+        self._was_live = live
+        if self.estop_latched:
+            return DriveCmd(throttle=0, steering=0, enable=0, estop=1)
+        cmd = self._last
+        if not live or cmd is None or not cmd.enable:
+            return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+        return DriveCmd(
+            throttle=_clamp(cmd.throttle_pct, cfg.max_throttle_pct),
+            steering=_clamp(cmd.steering_pct, cfg.max_steering_pct),
+            enable=1,
+            estop=0,
+        )
+
+    def aux_frame(self) -> AuxCmd:
+        """Lights/buzzer as last commanded (they keep their state without fresh commands)."""
+        cmd = self._last
+        if cmd is None:
+            return AuxCmd()
+        buzzer = cmd.buzzer if cmd.buzzer in (0, 1, 2) else 0
+        return AuxCmd(
+            headlights=int(cmd.headlights),
+            brake_light=int(cmd.brake_light),
+            indicator_left=int(cmd.indicator_left),
+            indicator_right=int(cmd.indicator_right),
+            hazard=int(cmd.hazard),
+            buzzer=Buzzer(buzzer),
+        )
+
+    def heartbeat_frame(self) -> HostHeartbeat:
+        info = self.heartbeat()
+        return HostHeartbeat(
+            host_state=HostState(int(info.host_state)),
+            cpu_load=max(0, min(65535, round(info.cpu_load_pct * 10))),
+            particles=max(0, min(255, int(info.particles))),
+        )
+
+    # -- output -----------------------------------------------------------------------------
+    def due(self, now_s: float) -> list[DriveCmd | AuxCmd | HostHeartbeat]:
+        """Every frame due at ``now_s`` (call at least every ``drive_period_s``)."""
+        cfg = self.config
+        c = self.counters
+        out: list[DriveCmd | AuxCmd | HostHeartbeat] = []
+        if self._next_drive_s is None or now_s >= self._next_drive_s:
+            out.append(self.drive_frame(now_s))
+            c.drive_frames += 1
+            self._next_drive_s = _next(self._next_drive_s, now_s, cfg.drive_period_s)
+        aux = self.aux_frame()
+        if aux != self._aux_sent or self._next_aux_s is None or now_s >= self._next_aux_s:
+            out.append(aux)
+            c.aux_frames += 1
+            self._aux_sent = aux
+            self._next_aux_s = now_s + cfg.aux_period_s
+        if self._next_hb_s is None or now_s >= self._next_hb_s:
+            out.append(self.heartbeat_frame())
+            c.heartbeat_frames += 1
+            self._next_hb_s = _next(self._next_hb_s, now_s, cfg.heartbeat_period_s)
+        return out
+
+    def next_due_s(self) -> float:
+        """The earliest time :meth:`due` has something to send (the loop sleeps until then)."""
+        times = [
+            t for t in (self._next_drive_s, self._next_aux_s, self._next_hb_s) if t is not None
+        ]
+        return min(times) if times else 0.0
+
+
+def _next(prev_s: float | None, now_s: float, period_s: float) -> float:
+    """Next deadline on a fixed grid; if the loop fell behind, restart the grid from now."""
+    if prev_s is None:
+        return now_s + period_s
+    nxt = prev_s + period_s
+    return nxt if nxt > now_s else now_s + period_s

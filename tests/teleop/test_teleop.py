@@ -1,0 +1,121 @@
+"""TeleopController: 20 ms DRIVE_CMD grid, 250 ms deadman, estop latch, AUX_CMD, heartbeat."""
+
+from __future__ import annotations
+
+import pytest
+
+from carslam.config import build
+from carslam.errors import ConfigError
+from carslam.teleop import HeartbeatInfo, TeleopCommand, TeleopConfig, TeleopController
+from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat, HostState
+
+
+def _ctl(**over: object) -> TeleopController:
+    return TeleopController(build(TeleopConfig, dict(over)))
+
+
+def _run(ctl: TeleopController, t0: float, t1: float, step: float = 0.001):
+    """Call due() every ``step`` like the daemon loop; return (t, frame) sent."""
+    out = []
+    n = round((t1 - t0) / step)
+    for i in range(n + 1):
+        t = t0 + i * step
+        out += [(t, f) for f in ctl.due(t)]
+    return out
+
+
+def test_drive_every_20_ms_and_heartbeat_every_100_ms() -> None:
+    ctl = _ctl()
+    frames = _run(ctl, 0.0, 1.001)
+    drive_t = [t for t, f in frames if isinstance(f, DriveCmd)]
+    hb_t = [t for t, f in frames if isinstance(f, HostHeartbeat)]
+    aux_t = [t for t, f in frames if isinstance(f, AuxCmd)]
+    assert len(drive_t) == 51 and drive_t[1] - drive_t[0] == pytest.approx(0.02)
+    assert len(hb_t) == 11
+    assert len(aux_t) == 3  # at 0, 0.5, 1.0: no change, only the 500 ms repeat
+
+
+def test_deadman_zeroes_throttle_within_250_ms() -> None:
+    ctl = _ctl()
+    for i in range(10):  # a client at 20 Hz, then it vanishes at t = 0.45
+        ctl.command(TeleopCommand(seq=i, throttle_pct=30, steering_pct=-20, enable=True), i * 0.05)
+    frames = _run(ctl, 0.45, 1.0)
+    drives = [(t, f) for t, f in frames if isinstance(f, DriveCmd)]
+    assert drives[0][1] == DriveCmd(throttle=30, steering=-20, enable=1, estop=0)
+    last_cmd = 0.45
+    for t, f in drives:
+        if t - last_cmd >= 0.25 - 1e-9:
+            assert f.throttle == 0 and f.enable == 0
+    assert any(f.throttle == 30 for t, f in drives if t < 0.69)
+    assert ctl.counters.deadman_trips == 1
+
+
+def test_estop_latches_until_enable_goes_zero() -> None:
+    ctl = _ctl()
+    ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
+    assert ctl.drive_frame(0.01).throttle == 20
+    ctl.command(TeleopCommand(seq=2, estop=True, enable=True, throttle_pct=20), 0.02)
+    f = ctl.drive_frame(0.03)
+    assert (f.estop, f.enable, f.throttle) == (1, 0, 0)
+    ctl.command(TeleopCommand(seq=3, enable=True, throttle_pct=20), 0.04)  # still latched
+    assert ctl.drive_frame(0.05).estop == 1
+    ctl.command(TeleopCommand(seq=4, enable=False), 0.06)  # release
+    assert ctl.drive_frame(0.07) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+    ctl.command(TeleopCommand(seq=5, enable=True, throttle_pct=20), 0.08)
+    assert ctl.drive_frame(0.09).throttle == 20
+    assert ctl.counters.estops == 1
+
+
+def test_stale_sequence_refused_per_client() -> None:
+    ctl = _ctl()
+    assert ctl.command(TeleopCommand(seq=5, client="a"), 0.0)
+    assert not ctl.command(TeleopCommand(seq=5, client="a"), 0.01)
+    assert not ctl.command(TeleopCommand(seq=4, client="a"), 0.02)
+    assert ctl.command(TeleopCommand(seq=1, client="b"), 0.03)
+    ctl.forget_client("a")
+    assert ctl.command(TeleopCommand(seq=0, client="a"), 0.04)
+    assert ctl.counters.refused_stale == 2
+
+
+def test_disabled_teleop_never_drives() -> None:
+    ctl = _ctl(enabled=False)
+    assert not ctl.command(TeleopCommand(seq=1, throttle_pct=50, enable=True), 0.0)
+    assert ctl.drive_frame(0.01).enable == 0
+    assert ctl.counters.refused_disabled == 1
+
+
+def test_clamping_to_configured_limits() -> None:
+    ctl = _ctl(max_throttle_pct=40, max_steering_pct=80)
+    ctl.command(TeleopCommand(seq=1, throttle_pct=-300, steering_pct=95.4, enable=True), 0.0)
+    f = ctl.drive_frame(0.0)
+    assert (f.throttle, f.steering) == (-40, 80)
+
+
+def test_aux_sent_on_change_and_heartbeat_values() -> None:
+    ctl = _ctl()
+    ctl.heartbeat = lambda: HeartbeatInfo(HostState.RUNNING, 47.34, 300)
+    first = ctl.due(0.0)
+    hb = next(f for f in first if isinstance(f, HostHeartbeat))
+    assert (hb.host_state, hb.cpu_load, hb.particles) == (HostState.RUNNING, 473, 255)
+    ctl.command(TeleopCommand(seq=1, headlights=True, buzzer=2), 0.1)
+    out = ctl.due(0.1)
+    aux = [f for f in out if isinstance(f, AuxCmd)]
+    assert len(aux) == 1 and aux[0].headlights == 1 and aux[0].buzzer == 2
+    assert not any(isinstance(f, AuxCmd) for f in ctl.due(0.12))
+    # lights stay on without fresh commands (only driving has a deadman)
+    later = [f for t, f in _run(ctl, 0.2, 0.7) if isinstance(f, AuxCmd)]
+    assert later and all(f.headlights == 1 for f in later)
+
+
+def test_next_due_and_fallen_behind_loop() -> None:
+    ctl = _ctl()
+    ctl.due(0.0)
+    assert ctl.next_due_s() == pytest.approx(0.02)
+    out = ctl.due(0.5)  # the loop stalled 0.5 s: one DRIVE_CMD, not a burst of 25
+    assert sum(isinstance(f, DriveCmd) for f in out) == 1
+    assert ctl.next_due_s() == pytest.approx(0.52)
+
+
+def test_config_ranges() -> None:
+    with pytest.raises(ConfigError, match=r"teleop\.deadman_s"):
+        build(TeleopConfig, {"deadman_s": 10.0}, "teleop")
