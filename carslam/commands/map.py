@@ -1,0 +1,330 @@
+"""``carslam map INPUT --out DIR``: build a map offline from a CARMEN log or a recorded drive.
+
+Every scan of the input goes through :class:`carslam.mapping.filter.SlamFilter` with the
+odometry pose the input gives for it.  Written into ``DIR``:
+
+``trajectory.csv``
+    ``t,x,y,yaw`` for *every* input scan, in input order: the final best particle's pose for
+    processed scans (its ancestry, ``SlamFilter.best_trajectory()``); a scan the filter did
+    not process gets the pose of the nearest processed scan before it (the first processed
+    scan for leading ones) moved by the odometry between the two,
+    ``x_i = x_k (+) (o_k^-1 (+) o_i)``.  ``t`` is the scan time (CARMEN ``ipc_timestamp``,
+    the header tick on the host clock for drives), written so it reads back exactly.
+``online.csv``
+    ``t,x,y,yaw``: the pose the filter reported live after each scan (what the viewer saw).
+``map.pgm``, ``map.yaml``
+    The best particle's map for ROS ``map_server`` (trinary, see :mod:`carslam.io.mapfiles`).
+``map.png``
+    The map with the trajectory drawn in colour.
+``stats.json``
+    ``scans``, ``processed_scans``, ``particles``, ``cpu_s_total`` (sum of the filter's
+    per-scan CPU time), ``cpu_ms_per_processed_scan``, ``peak_rss_mb`` (``ru_maxrss`` of this
+    process), ``resamplings``, and: ``wall_s``, ``seed``, ``input``, ``input_stats`` (lines
+    read, malformed lines, ...), ``neff_min``/``neff_mean``, ``filter_stats``, ``slam_config``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import resource
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.config import build, load_config, section_class
+from carslam.errors import ConfigError, InputError
+from carslam.evaluate.relations import relative_poses
+from carslam.evaluate.truth import compose
+from carslam.io.carmen import CarmenOptions
+from carslam.io.inputs import MapInput, open_input, with_index
+from carslam.io.mapfiles import write_map, write_map_png
+from carslam.io.trajectory import write_trajectory_csv
+from carslam.progress import Progress
+from carslam.sensor.types import LaserScan, OdometryPose
+
+log = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class _Update(Protocol):
+    processed: bool
+    pose: Any
+    n_particles: int
+    neff: float
+    resampled: bool
+    cpu_s: float
+
+
+class _Grid(Protocol):
+    origin_xy_m: Any
+    resolution_m: float
+
+    def to_occupancy_int8(self) -> npt.NDArray[np.int8]: ...
+
+
+class FilterLike(Protocol):
+    """The part of ``SlamFilter`` that ``carslam map`` uses (docs/architecture.md)."""
+
+    def process(self, scan: LaserScan, odom: OdometryPose) -> Any: ...
+
+    def best_trajectory(self) -> Sequence[tuple[int, Any]]: ...
+
+    def best_map(self) -> Any: ...
+
+    def stats(self) -> Any: ...
+
+
+FilterFactory = Callable[[Any, int], FilterLike]
+
+
+def default_filter_factory(config: Any, seed: int) -> FilterLike:
+    from carslam.mapping.filter import SlamFilter
+
+    return SlamFilter(config, seed=seed)  # type: ignore[no-any-return,unused-ignore]
+
+
+def slam_config_with(config: Any, *, particles: int | None = None) -> Any:
+    """``config`` with ``particles`` replaced (widening particles_min/max if needed), validated."""
+    if particles is None:
+        return config
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    values["particles"] = particles
+    if "particles_max" in values:
+        values["particles_max"] = max(values["particles_max"], particles)
+    if "particles_min" in values:
+        values["particles_min"] = min(values["particles_min"], particles)
+    return build(type(config), values, "slam")
+
+
+@dataclass
+class MapRun:
+    """Everything one ``carslam map`` run produced (the files are in ``out_dir``)."""
+
+    out_dir: Path
+    t_s: FloatArray
+    trajectory: FloatArray  #: (n, 3) final best-particle trajectory, every scan
+    online: FloatArray  #: (n, 3) live poses
+    processed: npt.NDArray[np.bool_]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def fill_trajectory(
+    odom: FloatArray, best: Sequence[tuple[int, Any]], n: int
+) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    """Full (n, 3) trajectory from the processed scans' poses, odometry carried between them.
+
+    ``best`` is ``[(source_index, pose)]``; returns ``(poses, is_processed)``.  Without any
+    processed scan the odometry itself (relative to the first scan) is returned.
+    """
+    odom = np.asarray(odom, dtype=np.float64).reshape(-1, 3)
+    known = np.zeros(n, dtype=bool)
+    poses = np.zeros((n, 3))
+    for idx, pose in best:
+        i = int(idx)
+        if not 0 <= i < n:
+            raise InputError(f"the filter reported a pose for scan {i}, but there are {n} scans")
+        poses[i] = np.asarray(pose, dtype=np.float64).reshape(3)
+        known[i] = True
+    rows = np.flatnonzero(known)
+    if rows.size == 0:
+        return relative_poses(np.repeat(odom[:1], n, axis=0), odom), known
+    k = np.searchsorted(rows, np.arange(n), side="right") - 1
+    anchor = rows[np.maximum(k, 0)]
+    out = compose(poses[anchor], relative_poses(odom[anchor], odom))
+    out[known] = poses[known]
+    return out, known
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process, MiB (ru_maxrss is KiB on Linux)."""
+    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if sys.platform == "darwin":  # bytes there
+        kib //= 1024
+    return float(kib) / 1024.0
+
+
+def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if hasattr(value, "as_dict"):
+        return _jsonable(value.as_dict())
+    return str(value)
+
+
+def run_map(
+    source: MapInput,
+    out_dir: str | Path,
+    slam_config: Any,
+    *,
+    seed: int = 0,
+    max_scans: int | None = None,
+    progress: bool | None = None,
+    filter_factory: FilterFactory | None = None,
+) -> MapRun:
+    """Map ``source`` into ``out_dir`` (see the module docstring for the files)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    factory = filter_factory or default_filter_factory
+    wall0 = time.perf_counter()
+    slam = factory(slam_config, seed)
+    total = source.count()
+    if max_scans is not None:
+        total = min(total, max_scans)
+    t_list: list[float] = []
+    odom_list: list[tuple[float, float, float]] = []
+    online_list: list[tuple[float, float, float]] = []
+    cpu_s_total = 0.0
+    processed = resamplings = 0
+    neffs: list[float] = []
+    particles = 0
+    with Progress(total, "mapping", enabled=progress) as bar:
+        for i, (scan, odom) in enumerate(source):
+            if max_scans is not None and i >= max_scans:
+                break
+            upd = slam.process(with_index(scan, i), odom)
+            t_list.append(scan.t_s)
+            odom_list.append((odom.x_m, odom.y_m, odom.yaw_rad))
+            x, y, yaw = (float(v) for v in upd.pose)
+            online_list.append((x, y, yaw))
+            cpu_s_total += float(upd.cpu_s)
+            particles = int(upd.n_particles)
+            if upd.processed:
+                processed += 1
+                neffs.append(float(upd.neff))
+            resamplings += int(bool(getattr(upd, "resampled", False)))
+            bar.update()
+    n = len(t_list)
+    if n == 0:
+        raise InputError(f"{source.path}: no laser scans found")
+    t_s = np.array(t_list)
+    odom_arr = np.array(odom_list)
+    online = np.array(online_list)
+    trajectory, is_processed = fill_trajectory(odom_arr, slam.best_trajectory(), n)
+    write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
+    write_trajectory_csv(out / "online.csv", t_s, online)
+    grid = slam.best_map()
+    occ = grid.to_occupancy_int8()
+    origin = tuple(float(v) for v in grid.origin_xy_m)
+    write_map(out, occ, float(grid.resolution_m), origin)
+    write_map_png(out / "map.png", occ, float(grid.resolution_m), origin, trajectory[:, :2])
+    wall_s = time.perf_counter() - wall0
+    stats: dict[str, Any] = {
+        "scans": n,
+        "processed_scans": processed,
+        "particles": particles,
+        "cpu_s_total": cpu_s_total,
+        "cpu_ms_per_processed_scan": 1000.0 * cpu_s_total / processed if processed else None,
+        "peak_rss_mb": peak_rss_mb(),
+        "resamplings": resamplings,
+        "wall_s": wall_s,
+        "seed": seed,
+        "input": str(source.path),
+        "input_kind": source.kind,
+        "input_stats": source.stats(),
+        "neff_min": min(neffs) if neffs else None,
+        "neff_mean": float(np.mean(neffs)) if neffs else None,
+        "map_cells": [int(occ.shape[1]), int(occ.shape[0])],
+        "map_resolution_m": float(grid.resolution_m),
+        "map_origin_xy_m": list(origin),
+        "filter_stats": _jsonable(slam.stats()),
+        "slam_config": _jsonable(slam_config),
+    }
+    (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
+    return MapRun(out, t_s, trajectory, online, is_processed, stats)
+
+
+def summary(run: MapRun) -> str:
+    s = run.stats
+    cpu = s["cpu_ms_per_processed_scan"]
+    cpu_text = f"{cpu:.2f} ms" if cpu is not None else "n/a"
+    malformed = s["input_stats"].get("malformed_lines", 0)
+    return "\n".join(
+        [
+            f"mapped {s['scans']} scans ({s['processed_scans']} processed, {malformed} malformed"
+            f" lines skipped) with {s['particles']} particles in {s['wall_s']:.1f} s",
+            f"  CPU {s['cpu_s_total']:.2f} s = {cpu_text} per processed scan,"
+            f" {s['resamplings']} resamplings, peak RSS {s['peak_rss_mb']:.0f} MB",
+            f"  wrote {run.out_dir}/trajectory.csv online.csv map.pgm map.yaml map.png stats.json",
+        ]
+    )
+
+
+def add_subparser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "map",
+        help="build a map offline from a CARMEN log or a recorded drive",
+        description=(
+            "Run the SLAM filter over every scan of INPUT (a CARMEN .clf log, a recorded drive"
+            " folder, or the data-set names 'intel' / 'aces') and write trajectory.csv,"
+            " online.csv, map.pgm + map.yaml (ROS map_server), map.png and stats.json."
+        ),
+    )
+    p.add_argument("input", metavar="INPUT", help="CARMEN log, drive folder or data-set name")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR", help="output folder")
+    p.add_argument("--config", type=Path, metavar="FILE", help="carslam TOML ([slam] section)")
+    p.add_argument("--particles", type=int, metavar="N", help="particle count (overrides config)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument(
+        "--max-scans", type=int, metavar="N", help="stop after the first N scans of INPUT"
+    )
+    p.add_argument(
+        "--max-usable-range",
+        type=float,
+        default=CarmenOptions().max_usable_range_m,
+        metavar="M",
+        help="CARMEN: readings >= M metres are 'no return' (default %(default)s)",
+    )
+    p.add_argument(
+        "--strict", action="store_true", help="CARMEN: stop at a malformed line instead of skip"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_do_map)
+
+
+def _do_map(args: argparse.Namespace) -> int:
+    if args.particles is not None and args.particles < 1:
+        raise ConfigError(f"--particles must be >= 1, got {args.particles}")
+    if args.max_scans is not None and args.max_scans < 1:
+        raise ConfigError(f"--max-scans must be >= 1, got {args.max_scans}")
+    # without --config only the [slam] defaults are needed (a drive builds its own defaults)
+    config = load_config(args.config) if args.config is not None else None
+    slam_defaults = config.slam if config is not None else build(section_class("slam"), {}, "slam")
+    slam_config = slam_config_with(slam_defaults, particles=args.particles)
+    carmen = build(
+        CarmenOptions,
+        {"max_usable_range_m": args.max_usable_range, "strict": bool(args.strict)},
+        "--max-usable-range",
+    )
+    source = open_input(args.input, carmen=carmen, drive_config=config)
+    run = run_map(
+        source,
+        args.out,
+        slam_config,
+        seed=args.seed,
+        max_scans=args.max_scans,
+        progress=False if args.no_progress else None,
+    )
+    print(summary(run))
+    return 0
