@@ -116,6 +116,7 @@ class GuestResult:
     reported: bool = True  # False: the guest never reported an exit status
     output: list[str] = field(default_factory=list)  # command console lines (when captured)
     boot_log: list[str] = field(default_factory=list)  # everything linux.uml printed
+    work_dir: str = ""  # the run's (already removed) work directory
 
 
 def find_linux_uml(explicit: Path | None = None) -> Path | None:
@@ -284,7 +285,7 @@ def _boot(
     capture: bool,
 ) -> GuestResult:
     t0 = time.monotonic()
-    result = GuestResult(returncode=EXIT_NO_STATUS, elapsed_s=0.0)
+    result = GuestResult(returncode=EXIT_NO_STATUS, elapsed_s=0.0, work_dir=str(work))
     proc = subprocess.Popen(
         cmd,
         stdin=subprocess.DEVNULL,

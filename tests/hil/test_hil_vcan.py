@@ -1,0 +1,185 @@
+"""Hardware-in-the-loop tests on a real SocketCAN ``vcan0`` inside a User-Mode Linux guest.
+
+One guest is booted for the whole module (tools/uml/umlcan.py); inside it one pytest session runs
+every guest-side module -- ``tests/hil/guest_*.py`` and the fake STM32's bus-level tests
+``tests/stm32/test_bus_*.py`` with ``CARSLAM_TEST_INTERFACE=socketcan
+CARSLAM_TEST_CHANNEL=vcan0``, the same test bodies that run on python-can's virtual bus
+otherwise (python-can's back2back pattern).  The host tests below read that session's JUnit XML
+and fail with the guest's own failure messages.  A few more tests boot their own short guests to
+check the harness itself (exit status, cwd/environment, timeout, boot failure, cleanup).
+
+Without linux.uml the module is skipped with the reason; under CI=true it fails instead.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import sys
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+import psutil
+import pytest
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+IN_CI = os.environ.get("CI", "") == "true"
+pytestmark = pytest.mark.hil
+
+
+def _load_umlcan() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("umlcan", REPO / "tools" / "uml" / "umlcan.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("umlcan", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+umlcan = _load_umlcan()
+
+
+def require_guest() -> None:
+    reason = umlcan.unavailable_reason()
+    if reason is None:
+        return
+    if IN_CI:
+        pytest.fail(f"CI=true but no UML guest can boot: {reason}")
+    pytest.skip(f"no UML guest: {reason}")
+
+
+@dataclass
+class Case:
+    module: str
+    name: str
+    outcome: str  # passed / failed / error / skipped
+    message: str
+
+
+@dataclass
+class GuestSession:
+    result: object
+    cases: list[Case]
+    log: str
+
+    def of(self, module: str) -> list[Case]:
+        return [c for c in self.cases if c.module == module]
+
+
+def _parse_junit(path: Path) -> list[Case]:
+    cases = []
+    for tc in ET.parse(path).getroot().iter("testcase"):
+        module = tc.get("classname", "").rsplit(".", 1)[-1]
+        outcome, message = "passed", ""
+        for kind in ("failure", "error", "skipped"):
+            node = tc.find(kind)
+            if node is not None:
+                outcome = "failed" if kind == "failure" else kind
+                message = (node.get("message") or "") + "\n" + (node.text or "")
+                break
+        cases.append(Case(module, tc.get("name", "?"), outcome, message.strip()))
+    return cases
+
+
+def stm32_bus_modules() -> list[Path]:
+    return sorted((REPO / "tests" / "stm32").glob("test_bus_*.py"))
+
+
+@pytest.fixture(scope="module")
+def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
+    require_guest()
+    out = tmp_path_factory.mktemp("hil")
+    junit, log = out / "guest.xml", out / "guest.log"
+    modules = [*sorted(HERE.glob("guest_*.py")), *stm32_bus_modules()]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    env.update(CARSLAM_TEST_INTERFACE="socketcan", CARSLAM_TEST_CHANNEL="vcan0")
+    argv = [sys.executable, "-m", "pytest", "-q", "--color=no", "-p", "no:cacheprovider"]
+    argv += ["-o", "junit_family=xunit2", f"--junitxml={junit}", f"--rootdir={REPO}"]
+    argv += [str(m) for m in modules]
+    with log.open("w", encoding="utf-8") as fh:
+        result = umlcan.run(argv, cwd=REPO, env=env, output=fh, options=umlcan.GuestOptions())
+    text = log.read_text(encoding="utf-8")
+    print(f"HIL guest session: {result.elapsed_s:.1f} s, exit {result.returncode}")
+    if not result.reported or not junit.is_file():
+        tail = "\n".join(result.boot_log[-40:])
+        pytest.fail(f"guest session gave no result (exit {result.returncode}):\n{tail}")
+    return GuestSession(result, _parse_junit(junit), text)
+
+
+def assert_all_passed(session: GuestSession, module: str, at_least: int) -> None:
+    cases = session.of(module)
+    assert len(cases) >= at_least, f"{module}: {len(cases)} tests ran in the guest\n{session.log}"
+    bad = [c for c in cases if c.outcome in ("failed", "error")]
+    assert not bad, "\n\n".join(f"{c.module}::{c.name} {c.outcome}:\n{c.message}" for c in bad)
+    skipped = [c for c in cases if c.outcome == "skipped"]
+    if skipped and len(skipped) == len(cases):
+        pytest.skip(f"{module} skipped in the guest: {skipped[0].message}")
+    assert not skipped, f"{module}: skipped in the guest: {[c.name for c in skipped]}"
+
+
+def test_python_can_socketcan_on_vcan0(guest: GuestSession) -> None:
+    assert_all_passed(guest, "guest_socketcan", at_least=6)
+
+
+def test_receive_buffer_decides_burst_loss(guest: GuestSession) -> None:
+    assert_all_passed(guest, "guest_rcvbuf", at_least=4)
+
+
+def test_fake_stm32_captured_with_candump_and_cantools(guest: GuestSession) -> None:
+    assert_all_passed(guest, "guest_capture", at_least=8)
+
+
+@pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])
+def test_stm32_bus_tests_on_socketcan(guest: GuestSession, module: str) -> None:
+    if module == "(none)":
+        pytest.skip("no tests/stm32/test_bus_*.py yet: nothing to run on socketcan")
+    assert_all_passed(guest, module, at_least=1)
+
+
+# --- the harness itself: short guests of their own --------------------------------------
+
+
+def test_exit_status_cwd_environment_and_hostfs(tmp_path: Path) -> None:
+    require_guest()
+    script = (
+        'test "$PWD" = "$EXPECT_CWD" || exit 10; '
+        'test "$CARSLAM_HIL_PROBE" = "a b;c" || exit 11; '
+        'test "$CARSLAM_UML_GUEST" = 1 || exit 12; '
+        'test -z "${LD_PRELOAD:-}" || exit 13; '
+        "ip link show vcan0 >/dev/null || exit 14; "
+        "uname -r > from-guest.txt; echo guest-says-hello; exit 7"
+    )
+    env = dict(os.environ, EXPECT_CWD=str(tmp_path), CARSLAM_HIL_PROBE="a b;c")
+    result = umlcan.run(["bash", "-c", script], cwd=tmp_path, env=env, capture=True)
+    assert result.reported and result.returncode == 7, result.boot_log[-20:]
+    assert result.output == ["guest-says-hello"]
+    # the guest's root is the host's /: what it wrote is here, and it is the UML kernel
+    assert (tmp_path / "from-guest.txt").read_text().strip() != os.uname().release
+    assert not Path(result.work_dir).exists()
+
+
+def test_timeout_stops_the_guest_and_leaves_nothing(tmp_path: Path) -> None:
+    require_guest()
+    options = umlcan.GuestOptions(timeout_s=4.0)
+    result = umlcan.run(["sleep", "120"], options=options, cwd=tmp_path, capture=True)
+    assert result.timed_out and result.returncode == umlcan.EXIT_TIMEOUT
+    assert result.elapsed_s < 4.0 + options.term_grace_s + 5
+    assert not Path(result.work_dir).exists()
+    leftovers = [
+        p.pid
+        for p in psutil.process_iter(["cmdline"])
+        if any(result.work_dir in arg for arg in (p.info["cmdline"] or []))
+    ]
+    assert leftovers == []
+
+
+def test_guest_setup_failure_is_reported_not_hidden(tmp_path: Path) -> None:
+    require_guest()
+    options = umlcan.GuestOptions(vcan=("vcan0", "x" * 20), timeout_s=60)  # IFNAMSIZ is 16
+    result = umlcan.run(["true"], options=options, cwd=tmp_path, capture=True)
+    assert not result.reported and result.returncode == umlcan.EXIT_NO_STATUS
+    assert any("creating " + "x" * 20 + " failed" in line for line in result.boot_log)
+    assert result.output == []  # the command never started
