@@ -1,0 +1,214 @@
+"""numba kernels of the simulator: lidar ray casting and the vehicle's fine-step integrator.
+
+Every kernel is compiled by :func:`carslam.jit.kernel` and has a pure-Python twin (``*_py``)
+that does the same arithmetic in the same order; tests compare the two on random inputs and
+edge cases.  Kernels stay within numba 0.56 (no newer features, no random numbers inside).
+
+Ray casting
+    Ray ``o + t d`` (``d = (cos a, sin a)``) against wall ``p + u e`` (``e = q - p``): with
+    ``w = p - o`` and ``den = d x e`` (2-D cross product ``a x b = a_x b_y - a_y b_x``),
+    ``t = (w x e) / den`` and ``u = (w x d) / den``; the wall is hit when ``den != 0``,
+    ``t > 0`` and ``0 <= u <= 1``.  The nearest hit gives the range and the index of the wall
+    (for the incidence angle); ``inf`` / ``-1`` when no wall is hit.
+
+Vehicle integration (docs/reference-car.md, "Motion")
+    Kinematic bicycle at the rear-axle centre, ``x' = v cos yaw``, ``y' = v sin yaw``,
+    ``yaw' = v tan(delta) / l``.  Speed and wheel angle follow their targets through
+    first-order lags, discretised exactly for a step ``dt``:
+    ``v += (v_target - v) (1 - exp(-dt / tau))``.  Over each step the pose moves along the
+    exact arc of the step's mean speed and mean wheel angle (trapezoid), so a constant command
+    gives an exact circle of radius ``l / tan(delta)`` whatever ``dt``.  Each rear wheel rolls
+    at ``v -+ yaw_rate * track / 2``; its path integrates ``|v_wheel| + slip_s |a|``
+    (``wheel_slip`` effect; ``a = dv/dt`` of the step).  Collisions: the car body is a capsule
+    (a segment along the car's axis from ``-rear_m`` to ``front_m`` with radius
+    ``half_width_m``); a step whose end pose puts a wall closer than the radius to that segment
+    is refused: the pose stays, the speed drops to 0, and the step is counted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.jit import kernel
+
+#: indices into the vehicle state vector
+X, Y, YAW, V, DELTA, PATH_L, PATH_R, ACCEL = range(8)
+N_STATE = 8
+#: column meaning of the pose history ring: x_m, y_m, yaw_rad (unwrapped), v_m_s
+N_HIST = 4
+
+
+def cast_rays_py(
+    ox: npt.NDArray[np.float64],
+    oy: npt.NDArray[np.float64],
+    angles: npt.NDArray[np.float64],
+    walls: npt.NDArray[np.float64],
+    ranges: npt.NDArray[np.float64],
+    wall_index: npt.NDArray[np.int64],
+) -> None:
+    """Twin of :func:`cast_rays`: fills ``ranges`` (inf: no hit) and ``wall_index`` (-1)."""
+    n, m = angles.shape[0], walls.shape[0]
+    for i in range(n):
+        dx, dy = math.cos(angles[i]), math.sin(angles[i])
+        best, best_j = math.inf, -1
+        for j in range(m):
+            ex = walls[j, 2] - walls[j, 0]
+            ey = walls[j, 3] - walls[j, 1]
+            den = dx * ey - dy * ex
+            if abs(den) < 1e-12:
+                continue
+            wx = walls[j, 0] - ox[i]
+            wy = walls[j, 1] - oy[i]
+            t = (wx * ey - wy * ex) / den
+            u = (wx * dy - wy * dx) / den
+            if t > 1e-9 and 0.0 <= u <= 1.0 and t < best:
+                best, best_j = t, j
+        ranges[i] = best
+        wall_index[i] = best_j
+
+
+cast_rays = kernel(cast_rays_py)
+
+
+def _point_segment_distance_py(
+    px: float, py: float, ax: float, ay: float, bx: float, by: float
+) -> float:
+    ex, ey = bx - ax, by - ay
+    den = ex * ex + ey * ey
+    s = 0.0
+    if den > 0.0:
+        s = ((px - ax) * ex + (py - ay) * ey) / den
+        s = min(1.0, max(0.0, s))
+    dx, dy = ax + s * ex - px, ay + s * ey - py
+    return math.sqrt(dx * dx + dy * dy)
+
+
+_point_segment_distance = kernel(_point_segment_distance_py)
+
+
+def _make_segment_distance(point_distance: Callable[..., float]) -> Callable[..., Any]:
+    def segment_distance(
+        ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float
+    ) -> float:
+        """Shortest distance between segments AB and CD (0 when they cross)."""
+        r_x, r_y = bx - ax, by - ay
+        s_x, s_y = dx - cx, dy - cy
+        den = r_x * s_y - r_y * s_x
+        if den != 0.0:
+            qx, qy = cx - ax, cy - ay
+            t = (qx * s_y - qy * s_x) / den
+            u = (qx * r_y - qy * r_x) / den
+            if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
+                return 0.0
+        d1 = point_distance(ax, ay, cx, cy, dx, dy)
+        d2 = point_distance(bx, by, cx, cy, dx, dy)
+        d3 = point_distance(cx, cy, ax, ay, bx, by)
+        d4 = point_distance(dx, dy, ax, ay, bx, by)
+        return min(min(d1, d2), min(d3, d4))
+
+    return segment_distance
+
+
+segment_distance_py = _make_segment_distance(_point_segment_distance_py)
+_segment_distance = kernel(_make_segment_distance(_point_segment_distance))
+
+
+def _make_body_clearance(seg_distance: Callable[..., float]) -> Callable[..., Any]:
+    def body_clearance(
+        x: float,
+        y: float,
+        yaw: float,
+        walls: npt.NDArray[np.float64],
+        rear_m: float,
+        front_m: float,
+    ) -> float:
+        """Distance from the car's axis segment (-rear_m .. front_m) to the nearest wall."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        ax, ay = x - rear_m * c, y - rear_m * s
+        bx, by = x + front_m * c, y + front_m * s
+        best = math.inf
+        for j in range(walls.shape[0]):
+            d = seg_distance(ax, ay, bx, by, walls[j, 0], walls[j, 1], walls[j, 2], walls[j, 3])
+            if d < best:
+                best = d
+        return best
+
+    return body_clearance
+
+
+body_clearance_py = _make_body_clearance(segment_distance_py)
+body_clearance = kernel(_make_body_clearance(_segment_distance))
+
+
+def _make_integrate(clearance: Callable[..., float]) -> Callable[..., Any]:
+    def integrate(
+        state: npt.NDArray[np.float64],
+        v_target: float,
+        delta_target: float,
+        tau_v_s: float,
+        tau_delta_s: float,
+        n_steps: int,
+        dt_s: float,
+        wheelbase_m: float,
+        half_track_m: float,
+        slip_s: float,
+        walls: npt.NDArray[np.float64],
+        body: npt.NDArray[np.float64],
+        hist: npt.NDArray[np.float64],
+        hist_row: int,
+    ) -> int:
+        """Advance ``state`` by ``n_steps`` steps of ``dt_s``; return refused (collision) steps.
+
+        ``body`` = (rear_m, front_m, half_width_m); rows ``hist_row + 1 .. hist_row + n_steps``
+        (mod len(hist)) of the ring ``hist`` receive the pose after each step.
+        """
+        alpha_v = 1.0 if tau_v_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_v_s)
+        alpha_d = 1.0 if tau_delta_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_delta_s)
+        n_hist = hist.shape[0]
+        refused = 0
+        for k in range(n_steps):
+            v0, d0 = state[3], state[4]
+            v1 = v0 + (v_target - v0) * alpha_v
+            d1 = d0 + (delta_target - d0) * alpha_d
+            v_mid = 0.5 * (v0 + v1)
+            w = v_mid * math.tan(0.5 * (d0 + d1)) / wheelbase_m
+            yaw0 = state[2]
+            dyaw = w * dt_s
+            if abs(dyaw) < 1e-9:
+                nx = state[0] + v_mid * dt_s * math.cos(yaw0 + 0.5 * dyaw)
+                ny = state[1] + v_mid * dt_s * math.sin(yaw0 + 0.5 * dyaw)
+            else:
+                r = v_mid / w
+                nx = state[0] + r * (math.sin(yaw0 + dyaw) - math.sin(yaw0))
+                ny = state[1] - r * (math.cos(yaw0 + dyaw) - math.cos(yaw0))
+            state[4] = d1
+            moved = v_mid != 0.0
+            if moved and clearance(nx, ny, yaw0 + dyaw, walls, body[0], body[1]) < body[2]:
+                refused += 1
+                state[3] = 0.0
+                state[7] = 0.0
+            else:
+                a = (v1 - v0) / dt_s
+                state[0], state[1], state[2] = nx, ny, yaw0 + dyaw
+                state[3] = v1
+                state[7] = a
+                extra = slip_s * abs(a)
+                state[5] += (abs(v_mid - w * half_track_m) + extra) * dt_s
+                state[6] += (abs(v_mid + w * half_track_m) + extra) * dt_s
+            row = (hist_row + 1 + k) % n_hist
+            hist[row, 0] = state[0]
+            hist[row, 1] = state[1]
+            hist[row, 2] = state[2]
+            hist[row, 3] = state[3]
+        return refused
+
+    return integrate
+
+
+integrate_py = _make_integrate(body_clearance_py)
+integrate = kernel(_make_integrate(body_clearance))

@@ -1,0 +1,311 @@
+"""Offline simulation: the fake STM32 on a :class:`SimSource`, in simulated time, to a recording.
+
+The loop plays both sides of the bus as fast as it can.  The STM32 side is
+:class:`firmware_protocol.stm32.Stm32Emulator` sampling the simulator; the host side is what
+carslam's daemon would put on the bus: DRIVE_CMD every 20 ms (from the drive: a command script
+or the pure-pursuit driver), HOST_HEARTBEAT at 10 Hz and AUX_CMD on change and every 500 ms
+(brake light on while the commanded throttle is 0).  Host frames are handled by the emulator
+*and* written to the recording, so ``can.log`` holds every frame both sides put on the bus.
+Host events run at fixed phases (DRIVE_CMD at 2.5 ms + k 20 ms, HOST_HEARTBEAT at 7.5 ms +
+k 100 ms, AUX_CMD at 12.5 ms + k 500 ms), never at the same instant as an STM32 frame.
+
+Clock: message timestamps are seconds of simulation time (the emulator's ``t0`` = 0), the
+truth (``truth.csv``, 100 Hz at k 10 ms) is on the same clock.  ``meta.json`` describes the car
+(``wheelbase_m``, ``lidar_mount``), the model (``profile``, ``car`` overrides, ``effects``),
+``seed``, ``world``, ``drive`` and what happened (duration, frames, collisions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from carslam import __version__
+from carslam.progress import Progress
+from carslam.sim.drives import CommandScript, DriveCommand, RouteDriver
+from carslam.sim.model import CarModel
+from carslam.sim.source import SimSource
+from carslam.sim.world import World
+from firmware_protocol.codec import encode
+from firmware_protocol.faults import FaultInjector
+from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat, HostState
+from firmware_protocol.recording import RecordingWriter
+from firmware_protocol.stm32 import Stm32Emulator
+
+DRIVE_PERIOD_S, DRIVE_PHASE_S = 0.020, 0.0025
+HEARTBEAT_PERIOD_S, HEARTBEAT_PHASE_S = 0.100, 0.0075
+AUX_PERIOD_S, AUX_PHASE_S = 0.500, 0.0125
+TRUTH_PERIOD_S = 0.010
+#: a route that has not finished by this factor of its estimated duration is stopped
+ROUTE_TIMEOUT_FACTOR = 1.6
+
+_TRUTH, _DRIVE, _HEARTBEAT, _AUX = range(4)
+
+
+@dataclass
+class OfflineResult:
+    """What :func:`run_offline` did."""
+
+    duration_s: float
+    wall_s: float
+    frames: int
+    host_frames: int
+    truth_rows: int
+    collisions: list[dict[str, float]]
+    emulator: dict[str, Any]
+    out_dir: Path | None
+    source: SimSource
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "duration_s": round(self.duration_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "frames": self.frames,
+            "host_frames": self.host_frames,
+            "truth_rows": self.truth_rows,
+            "collisions": len(self.collisions),
+            "final_pose": [round(v, 4) for v in self.source.pose()],
+            "out_dir": str(self.out_dir) if self.out_dir else None,
+        }
+
+
+class HostSide:
+    """The host's frames, with their E2E counters."""
+
+    def __init__(self) -> None:
+        self._counters = {DriveCmd.FRAME_ID: 0, HostHeartbeat.FRAME_ID: 0, AuxCmd.FRAME_ID: 0}
+        self._last_aux: tuple[int, ...] | None = None
+        self._last_aux_s = -1e9
+        self.last_command = DriveCommand(0, 0, False)
+
+    def _counter(self, frame_id: int) -> int:
+        c = self._counters[frame_id]
+        self._counters[frame_id] = (c + 1) & 0xF
+        return c
+
+    def drive(self, cmd: DriveCommand, t_s: float) -> can.Message:
+        self.last_command = cmd
+        frame = DriveCmd(
+            throttle=cmd.throttle_pct,
+            steering=cmd.steering_pct,
+            enable=int(cmd.enable),
+            estop=0,
+            counter=self._counter(DriveCmd.FRAME_ID),
+        )
+        return _host_message(frame, t_s)
+
+    def heartbeat(self, t_s: float) -> can.Message:
+        frame = HostHeartbeat(
+            host_state=HostState.RUNNING,
+            cpu_load=0,
+            particles=0,
+            counter=self._counter(HostHeartbeat.FRAME_ID),
+        )
+        return _host_message(frame, t_s)
+
+    def aux(self, t_s: float, periodic: bool) -> can.Message | None:
+        cmd = self.last_command
+        brake = int(cmd.throttle_pct == 0)
+        left, right = int(cmd.steering_pct > 50), int(cmd.steering_pct < -50)
+        state = (0, brake, left, right, 0, 0)
+        if not periodic and state == self._last_aux:
+            return None
+        self._last_aux, self._last_aux_s = state, t_s
+        frame = AuxCmd(
+            headlights=0,
+            brake_light=brake,
+            indicator_left=left,
+            indicator_right=right,
+            hazard=0,
+            buzzer=0,
+            counter=self._counter(AuxCmd.FRAME_ID),
+        )
+        return _host_message(frame, t_s)
+
+
+def _host_message(frame: Any, t_s: float) -> can.Message:
+    msg = encode(frame, timestamp=t_s)
+    msg.is_rx = False
+    msg.channel = "can0"
+    return msg
+
+
+def _schedule(duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def times(period: float, phase: float) -> np.ndarray:
+        n = int(np.floor((duration_s - phase) / period + 1e-9)) + 1
+        return phase + period * np.arange(max(n, 0))
+
+    parts = [
+        (times(TRUTH_PERIOD_S, 0.0), _TRUTH),
+        (times(DRIVE_PERIOD_S, DRIVE_PHASE_S), _DRIVE),
+        (times(HEARTBEAT_PERIOD_S, HEARTBEAT_PHASE_S), _HEARTBEAT),
+        (times(AUX_PERIOD_S, AUX_PHASE_S), _AUX),
+    ]
+    t = np.concatenate([p[0] for p in parts])
+    kind = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
+    order = np.lexsort((kind, t))
+    return t[order], kind[order]
+
+
+def recording_meta(
+    source: SimSource, drive_name: str, n_bins: int, period_10us: int
+) -> dict[str, Any]:
+    car, model = source.car, source.model
+    desc = model.describe()
+    return {
+        "generator": f"carslam {__version__} sim",
+        "firmware_version": "carslam-sim",
+        "wheelbase_m": car.wheelbase_m,
+        "rear_track_m": car.rear_track_m,
+        "pulse_m": car.pulse_m,
+        "lidar_mount": list(car.lidar_mount),
+        "lidar_n_bins": n_bins,
+        "lidar_period_10us": period_10us,
+        "profile": desc["profile"],
+        "car": desc["car"],
+        "effects": desc["effects"],
+        "model_toml": model.to_toml(),
+        "seed": source.seed,
+        "world": source.world.name,
+        "drive": drive_name,
+        "clock": "seconds of simulation time since the STM32 booted (t0 = 0)",
+    }
+
+
+def run_offline(
+    world: World,
+    model: CarModel,
+    drive: CommandScript | RouteDriver,
+    *,
+    seed: int = 0,
+    duration_s: float | None = None,
+    out_dir: str | Path | None = None,
+    faults: str | None = None,
+    n_bins: int = 360,
+    progress: bool | None = None,
+    on_message: Callable[[can.Message], None] | None = None,
+) -> OfflineResult:
+    """Simulate a drive in simulated time; with ``out_dir`` write the recording there.
+
+    ``duration_s`` None runs until the drive is over (a route: until its end is reached and
+    the car has stood, at most 1.6 x its estimated time).  ``progress`` None draws a bar on a
+    terminal.  ``on_message`` sees every frame of both sides in bus order.
+    """
+    wall0 = time.perf_counter()
+    source = SimSource(world, model, drive, seed)
+    injector = FaultInjector(faults, seed=seed) if faults else None
+    emulator = Stm32Emulator(source, faults=injector, n_bins=n_bins)
+    source.lidar.period_s = emulator.period_s
+    until_done = duration_s is None
+    limit_s = drive.duration_s * (ROUTE_TIMEOUT_FACTOR if until_done else 1.0)
+    end_s = float(duration_s) if duration_s is not None else limit_s
+    times, kinds = _schedule(end_s)
+    host = HostSide()
+    meta = recording_meta(source, drive.name, n_bins, emulator.period_10us)
+    writer = (
+        RecordingWriter(Path(out_dir), world=world.to_json_dict(), meta=meta)
+        if out_dir is not None
+        else None
+    )
+    frames = host_frames = truth_rows = 0
+
+    def put(msg: can.Message) -> None:
+        nonlocal frames
+        frames += 1
+        if writer is not None:
+            writer.on_message_received(msg)
+        if on_message is not None:
+            on_message(msg)
+
+    t_end = end_s
+    try:
+        with Progress(int(end_s * 10), f"sim {world.name}", enabled=progress) as bar:
+            shown = 0
+            for t, kind in zip(times.tolist(), kinds.tolist()):
+                for msg in emulator.advance(t):
+                    put(msg)
+                source.step(t)
+                if kind == _TRUTH:
+                    x, y, yaw = source.pose()
+                    truth_rows += 1
+                    if writer is not None:
+                        writer.write_truth(t, x, y, yaw)
+                    if until_done and drive.finished(t):
+                        t_end = t
+                        break
+                    tenth = int(t * 10)
+                    if tenth > shown:
+                        bar.update(tenth - shown)
+                        shown = tenth
+                    continue
+                if kind == _DRIVE:
+                    cmd = source.host_command(t)
+                    assert cmd is not None
+                    msg = host.drive(cmd, t)
+                elif kind == _HEARTBEAT:
+                    msg = host.heartbeat(t)
+                else:
+                    aux = host.aux(t, periodic=True)
+                    if aux is None:
+                        continue
+                    msg = aux
+                host_frames += 1
+                put(msg)
+                emulator.handle(msg, t_s=t)
+                if kind == _DRIVE:
+                    aux = host.aux(t, periodic=False)
+                    if aux is not None:
+                        host_frames += 1
+                        put(aux)
+                        emulator.handle(aux, t_s=t)
+            for msg in emulator.advance(t_end):
+                put(msg)
+            for msg in emulator.flush():
+                put(msg)
+            bar.update(max(0, int(end_s * 10) - bar.done))
+    finally:
+        collisions = [dataclasses.asdict(c) for c in source.collisions]
+        meta.update(
+            {
+                "duration_s": round(t_end, 6),
+                "collisions": collisions,
+                "emulator": emulator.stats(),
+            }
+        )
+        if injector is not None:
+            meta["faults"] = {"spec": faults, "report": _jsonable(injector.report())}
+        if writer is not None:
+            writer.meta = meta
+            writer.stop()
+    return OfflineResult(
+        duration_s=t_end,
+        wall_s=time.perf_counter() - wall0,
+        frames=frames,
+        host_frames=host_frames,
+        truth_rows=truth_rows,
+        collisions=collisions,
+        emulator=emulator.stats(),
+        out_dir=Path(out_dir) if out_dir is not None else None,
+        source=source,
+        meta=meta,
+    )
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(dataclasses.asdict(obj))
+    if hasattr(obj, "as_dict"):
+        return _jsonable(obj.as_dict())
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    return obj

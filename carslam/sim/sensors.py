@@ -1,0 +1,190 @@
+"""The reference car's sensors (docs/reference-car.md, "Sensors"), each with its own noise stream.
+
+Every sensor draws from its own seeded ``np.random.Generator`` and draws the same numbers per
+sample whatever the effects, so switching an effect on changes its own signal and leaves every
+other signal bit-identical.
+
+Gyro z
+    ``gyro_dps = prod(scale) * w + sum(offsets(t)) + N(0, 0.1)``; clamped to +-250 deg/s,
+    times 131 LSB per deg/s, rounded to int16.
+Wheel speed
+    ``trunc(abs(scale * 100 * v_seen + N(0, 1.0)))`` cm/s, at most 255, with
+    ``v_seen = |v| + slip_s |a|``.
+Hall pulses
+    ``floor(wheel path / 0.0204 m)`` of each rear wheel since the last reset (never scaled).
+Lidar (RPLIDAR A1)
+    360 bins at 5.5 Hz; bin k's beam at ``yaw + mount_yaw + offset + k 2 pi / n`` from the
+    lidar mount, measured at ``T - latency`` (all bins; ``motion_skew``: plus ``k period / n``).
+    The true range ``r`` (ray cast to the walls) becomes ``r + bias + 0.01 r N(0, 1)``; outside
+    0.15..12 m it reads 0; the bin misses (reads 0) with probability
+    ``min(1, 0.01 + dropout terms)``; rounded to 1 mm.  Per revolution ``n`` normals and ``n``
+    uniforms are drawn at once, so the noise does not depend on when a bin is filled in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.sim import kernels
+from carslam.sim.effects import Terms
+from carslam.sim.model import CarParams
+from carslam.sim.vehicle import Vehicle
+from carslam.sim.world import World
+from firmware_protocol.source import LidarReading
+
+#: order of the noise streams spawned from the seed (never reorder: recordings depend on it)
+STREAMS = ("gyro", "wheel_speed", "lidar_range", "lidar_miss", "status")
+
+
+def noise_streams(seed: int) -> dict[str, np.random.Generator]:
+    """One independent generator per sensor, all derived from ``seed``."""
+    children = np.random.SeedSequence(seed).spawn(len(STREAMS))
+    return {name: np.random.Generator(np.random.PCG64(s)) for name, s in zip(STREAMS, children)}
+
+
+class Gyro:
+    def __init__(self, car: CarParams, terms: Terms, rng: np.random.Generator) -> None:
+        self.car, self.terms, self.rng = car, terms, rng
+
+    def sample_lsb(self, yaw_rate_rad_s: float, t_s: float) -> int:
+        z = float(self.rng.standard_normal())
+        dps = self.terms.gyro_scale * math.degrees(yaw_rate_rad_s)
+        dps += self.terms.gyro_offset_dps(t_s) + self.car.gyro_noise_dps * z
+        limit = self.car.gyro_range_dps
+        lsb = round(min(limit, max(-limit, dps)) * self.car.gyro_lsb_per_dps)
+        return max(-32768, min(32767, lsb))
+
+
+class WheelEncoders:
+    """Firmware speed estimate and the two Hall pulse counters."""
+
+    def __init__(self, car: CarParams, terms: Terms, rng: np.random.Generator) -> None:
+        self.car, self.terms, self.rng = car, terms, rng
+        self.path_at_reset_m = (0.0, 0.0)
+
+    def speed_cm_s(self, v_m_s: float, accel_m_s2: float) -> int:
+        z = float(self.rng.standard_normal())
+        v_seen = abs(v_m_s) + self.terms.slip_s * abs(accel_m_s2)
+        cm = abs(
+            self.terms.wheel_speed_scale * 100.0 * v_seen + self.car.wheel_speed_noise_cm_s * z
+        )
+        return min(255, int(cm))
+
+    def pulses(self, paths_m: tuple[float, float]) -> tuple[int, int]:
+        pulse = self.car.pulse_m
+        left = math.floor((paths_m[0] - self.path_at_reset_m[0]) / pulse + 1e-9)
+        right = math.floor((paths_m[1] - self.path_at_reset_m[1]) / pulse + 1e-9)
+        return max(0, left), max(0, right)
+
+    def reset(self, paths_m: tuple[float, float]) -> None:
+        self.path_at_reset_m = paths_m
+
+
+@dataclass(eq=False)
+class Revolution:
+    """A revolution being measured: bins are filled in as the simulation reaches their times."""
+
+    reading: LidarReading
+    tick_t_s: float
+    bin_t_s: npt.NDArray[np.float64]  #: (n,) when each bin is measured
+    z: npt.NDArray[np.float64]  #: (n,) standard normals (range noise)
+    u: npt.NDArray[np.float64]  #: (n,) uniforms (misses)
+    filled: npt.NDArray[np.bool_]
+    true_range_m: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    poses: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.filled.all())
+
+
+class Lidar:
+    """The RPLIDAR A1 model; see the module docstring."""
+
+    def __init__(
+        self,
+        car: CarParams,
+        terms: Terms,
+        world: World,
+        rng_range: np.random.Generator,
+        rng_miss: np.random.Generator,
+    ) -> None:
+        self.car, self.terms, self.world = car, terms, world
+        self.rng_range, self.rng_miss = rng_range, rng_miss
+        #: revolution period as the header carries it (10 us units: 0.18182 s at 5.5 Hz)
+        self.period_s = round(1e5 / car.lidar_rate_hz) * 1e-5
+        self.pending: list[Revolution] = []
+        self.last_complete: Revolution | None = None
+        # direction and length of every wall, for the incidence angle
+        e = world.walls[:, 2:4] - world.walls[:, 0:2]
+        self._wall_dir = e / np.hypot(e[:, 0], e[:, 1])[:, None]
+
+    def start(self, tick_t_s: float, n_bins: int) -> Revolution:
+        if n_bins <= 0:
+            raise ValueError(f"n_bins must be positive, got {n_bins}")
+        k = np.arange(n_bins, dtype=np.float64)
+        t = np.full(n_bins, tick_t_s - self.terms.lidar_latency_s)
+        if self.terms.lidar_motion_skew:
+            t = t + k * self.period_s / n_bins
+        rev = Revolution(
+            reading=LidarReading(ranges_mm=np.zeros(n_bins, dtype=np.uint16), invalid_samples=0),
+            tick_t_s=tick_t_s,
+            bin_t_s=t,
+            z=self.rng_range.standard_normal(n_bins),
+            u=self.rng_miss.random(n_bins),
+            filled=np.zeros(n_bins, dtype=bool),
+            true_range_m=np.full(n_bins, np.inf),
+            poses=np.zeros((n_bins, 3)),
+        )
+        self.pending.append(rev)
+        return rev
+
+    def fill(self, vehicle: Vehicle) -> None:
+        """Measure every pending bin whose time the vehicle has reached."""
+        now = vehicle.t_s + 1e-9
+        still: list[Revolution] = []
+        for rev in self.pending:
+            todo = np.flatnonzero(~rev.filled & (rev.bin_t_s <= now))
+            if todo.size:
+                self._measure(rev, todo, vehicle)
+            if rev.complete:
+                self.last_complete = rev
+            else:
+                still.append(rev)
+        self.pending = still
+
+    def _measure(self, rev: Revolution, bins: npt.NDArray[np.int64], vehicle: Vehicle) -> None:
+        car, terms = self.car, self.terms
+        n = rev.filled.size
+        poses = vehicle.poses_at(rev.bin_t_s[bins])
+        mx, my, myaw = car.lidar_mount
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        ox = poses[:, 0] + c * mx - s * my
+        oy = poses[:, 1] + s * mx + c * my
+        angles = poses[:, 2] + myaw + terms.lidar_yaw_offset_rad + 2.0 * np.pi * bins / n
+        r_true = np.empty(bins.size)
+        wall = np.empty(bins.size, dtype=np.int64)
+        kernels.cast_rays(ox, oy, angles, self.world.walls, r_true, wall)
+        hit = np.isfinite(r_true)
+        r = np.where(hit, r_true, 0.0)
+        r = r + terms.lidar_range_bias_m + car.lidar_range_noise * r * rev.z[bins]
+        valid = hit & (r >= car.lidar_range_min_m) & (r <= car.lidar_range_max_m)
+        p_miss = np.full(bins.size, car.lidar_miss_probability)
+        if terms.has_dropout:
+            d = self._wall_dir[np.maximum(wall, 0)]
+            cross = np.abs(np.cos(angles) * d[:, 1] - np.sin(angles) * d[:, 0])
+            incidence_deg = np.degrees(np.arccos(np.clip(cross, 0.0, 1.0)))
+            p_miss = p_miss + terms.extra_miss_probability(
+                np.where(hit, r_true, np.inf), np.where(hit, incidence_deg, 0.0)
+            )
+        missed = rev.u[bins] < np.minimum(1.0, p_miss)
+        ok = valid & ~missed
+        rev.reading.ranges_mm[bins] = np.where(ok, np.round(np.where(ok, r, 0.0) * 1000.0), 0.0)
+        rev.reading.invalid_samples += int(np.count_nonzero(missed & valid))
+        rev.true_range_m[bins] = r_true
+        rev.poses[bins] = poses
+        rev.filled[bins] = True

@@ -1,0 +1,147 @@
+"""``SimSource``: the full simulator of the reference car as a fake-STM32 sensor source.
+
+It implements :class:`firmware_protocol.source.SensorSource` (docs/architecture.md) on top of
+:class:`~carslam.sim.vehicle.Vehicle` (the car's true motion on a 1 ms grid) and the sensor
+models of :mod:`carslam.sim.sensors`, with the profile, reference-parameter overrides and
+effect terms of a :class:`~carslam.sim.model.CarModel`.  The STM32 clock is the simulation
+clock: ``step(t_s)`` with t = seconds since boot.
+
+Lidar revolutions are filled in bin by bin as the simulation reaches each bin's measuring time
+(the protocol allows it: the emulator reads bin k only after ``step(t)`` with t past it), so
+``motion_skew`` (and a negative ``lidar_latency``) are exact, not predicted.
+
+With a ``drive`` the source also plays the host: :meth:`host_command` gives the DRIVE_CMD the
+simulated host sends at ``t`` (from a command script or the pure-pursuit driver on the true
+pose).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.errors import SimulationError
+from carslam.sim.drives import CommandScript, DriveCommand, RouteDriver
+from carslam.sim.model import CarModel
+from carslam.sim.sensors import Gyro, Lidar, Revolution, WheelEncoders, noise_streams
+from carslam.sim.vehicle import Collision, Vehicle
+from carslam.sim.world import World
+from firmware_protocol.source import LidarReading, OdometryReading, StatusReading
+
+
+@dataclass(frozen=True)
+class ScanSnapshot:
+    """A finished revolution with its truth, for plots and tests."""
+
+    tick_t_s: float
+    ranges_mm: npt.NDArray[np.uint16]
+    true_range_m: npt.NDArray[np.float64]
+    poses: npt.NDArray[np.float64]  #: (n, 3) true pose of the car when each bin was measured
+
+
+class SimSource:
+    """The simulated car (see the module docstring)."""
+
+    def __init__(
+        self,
+        world: World,
+        model: CarModel | None = None,
+        drive: CommandScript | RouteDriver | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.world = world
+        self.model = model or CarModel()
+        self.drive = drive
+        self.seed = int(seed)
+        self.car = self.model.car
+        self.terms = self.model.terms()
+        self.vehicle = Vehicle(self.car, self.terms, world)
+        if self.vehicle.start_clearance_m < self.car.body_half_width_m:
+            x, y, yaw = world.start_pose
+            raise SimulationError(
+                f"world {world.name}: the start pose ({x:.2f}, {y:.2f}, {yaw:.2f}) puts the car "
+                f"into a wall (clearance {self.vehicle.start_clearance_m:.3f} m)"
+            )
+        rng = noise_streams(self.seed)
+        self.gyro = Gyro(self.car, self.terms, rng["gyro"])
+        self.encoders = WheelEncoders(self.car, self.terms, rng["wheel_speed"])
+        self.lidar = Lidar(self.car, self.terms, world, rng["lidar_range"], rng["lidar_miss"])
+        self._t_s = 0.0
+        self.resets = 0
+
+    # -- SensorSource -------------------------------------------------------------------------
+    def step(self, t_s: float) -> None:
+        if t_s < self._t_s - 1e-9:
+            raise SimulationError(f"step({t_s}) goes back in time (simulation is at {self._t_s})")
+        self._t_s = max(self._t_s, float(t_s))
+        self.vehicle.advance_to(self._t_s)
+        if self.lidar.pending:
+            self.lidar.fill(self.vehicle)
+
+    def apply_command(self, throttle_pct: float, steering_pct: float, enabled: bool) -> None:
+        self.vehicle.apply_command(throttle_pct, steering_pct, enabled)
+
+    def odometry(self) -> OdometryReading:
+        v = self.vehicle
+        left, right = self.encoders.pulses(v.wheel_paths_m())
+        return OdometryReading(
+            gyro_z_lsb=self.gyro.sample_lsb(v.yaw_rate_rad_s, self._t_s),
+            wheel_speed_cm_s=self.encoders.speed_cm_s(v.v_m_s, v.accel_m_s2),
+            pulses_left=left,
+            pulses_right=right,
+            reverse=v.reverse,
+        )
+
+    def lidar_revolution(self, tick_t_s: float, n_bins: int) -> LidarReading:
+        if tick_t_s > self.vehicle.t_s + 1e-9:
+            self.step(tick_t_s)
+        rev = self.lidar.start(tick_t_s, n_bins)
+        self.lidar.fill(self.vehicle)
+        return rev.reading
+
+    def status(self) -> StatusReading:
+        battery = self.car.battery_mv - self.car.battery_drain_mv_per_s * self._t_s
+        return StatusReading(
+            battery_mv=max(0, min(0xFFFF, int(battery))),
+            imu_temp_degc=round(self.car.imu_temp_degc),
+            fault_flags=0,
+        )
+
+    def reset(self) -> None:
+        self.resets += 1
+        self.encoders.reset(self.vehicle.wheel_paths_m())
+
+    # -- truth and host -----------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        return self._t_s
+
+    def pose(self) -> tuple[float, float, float]:
+        """True pose of the rear-axle centre now: (x_m, y_m, yaw_rad)."""
+        return self.vehicle.pose()
+
+    def pose_at(self, t_s: float) -> tuple[float, float, float]:
+        """True pose at a past time (up to 8 s back)."""
+        x, y, yaw = self.vehicle.poses_at(np.array([t_s]))[0]
+        return float(x), float(y), math.atan2(math.sin(yaw), math.cos(yaw))
+
+    @property
+    def collisions(self) -> list[Collision]:
+        return self.vehicle.collisions
+
+    def last_scan(self) -> ScanSnapshot | None:
+        rev: Revolution | None = self.lidar.last_complete
+        if rev is None:
+            return None
+        return ScanSnapshot(
+            rev.tick_t_s, rev.reading.ranges_mm.copy(), rev.true_range_m.copy(), rev.poses.copy()
+        )
+
+    def host_command(self, t_s: float) -> DriveCommand | None:
+        """The command the simulated host sends at ``t_s`` (None without a drive)."""
+        if self.drive is None:
+            return None
+        return self.drive.command(t_s, self.pose())
