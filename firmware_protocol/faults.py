@@ -60,7 +60,9 @@ that into the receiver's counters (names of :class:`firmware_protocol.stats.Rece
   ``counter_values_missing_mod16``): the receiver resolves those from the timestamps of
   cyclic frames, so assert them only with that in mind.
 - gaps still open when a reset happens are not visible (the counters restart:
-  ``gaps_hidden_by_reset``), nor are gaps at the end of the run (``gaps_open``).
+  ``gaps_hidden_by_reset``), nor are gaps at the end of the run (``gaps_open``), nor frames
+  lost before the first good frame of their identifier since the start or the last reset
+  (``unseen_losses``: the receiver has no counter to compare with yet).
 
 Per revolution it also keeps what happened to its frames (``scans``: how many revolutions lost
 segments, were corrupted, lost their header or trailer), for the reassembler's counts.
@@ -295,6 +297,9 @@ class FaultInjector:
         self._gaps: dict[int, _Gap] = defaultdict(_Gap)
         self._closed_gaps: list[tuple[int, _Gap]] = []
         self.gaps_hidden_by_reset = 0
+        #: E2E ids with a good frame since the start / the last reset (only they can show gaps)
+        self._synced: set[int] = set()
+        self.unseen_losses = 0
         self._scan_serial = 0
         self._scan_id: int | None = None
         self._scans: dict[int, _ScanFate] = {}
@@ -312,6 +317,7 @@ class FaultInjector:
             self.watchdog_resets += 1
         self.gaps_hidden_by_reset += sum(1 for g in self._gaps.values() if g.size)
         self._gaps.clear()
+        self._synced.clear()
         self._scan_id = None
 
     # -- the stream ---------------------------------------------------------------------------
@@ -459,7 +465,9 @@ class FaultInjector:
         return self._scans[self._scan_serial]
 
     def _lost(self, cid: int, how: str, fate: _ScanFate | None) -> None:
-        if cid in _E2E_IDS:
+        if cid in _E2E_IDS and cid not in self._synced:
+            self.unseen_losses += 1  # before the first good frame: no counter to compare with
+        elif cid in _E2E_IDS:
             gap = self._gaps[cid]
             setattr(gap, how, getattr(gap, how) + 1)
         if fate is not None:
@@ -472,6 +480,7 @@ class FaultInjector:
 
     def _good(self, cid: int) -> None:
         if cid in _E2E_IDS:
+            self._synced.add(cid)
             gap = self._gaps.get(cid)
             if gap is not None and gap.size:
                 self._closed_gaps.append((cid, gap))
@@ -520,6 +529,7 @@ class FaultInjector:
             "counter_gaps": gaps_by_name,
             "gaps_hidden_by_reset": self.gaps_hidden_by_reset,
             "gaps_open": sum(1 for g in self._gaps.values() if g.size),
+            "unseen_losses": self.unseen_losses,
             "ambiguous_gaps": ambiguous,
             "scans": {
                 "revolutions": len(scans),

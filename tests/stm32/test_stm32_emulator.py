@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from conftest import Host, run
+from stm32_helpers import Host, run
 
 from firmware_protocol.codec import decode, encode
 from firmware_protocol.e2e import crc16_ccitt_false, e2e_crc
@@ -344,11 +344,13 @@ def test_reset_restarts_counters_tick_scan_id_and_pulses(watchdog: bool) -> None
     hdr = [f for _t, f in after if isinstance(f, LidarScanHeader)]
     assert hdr[0].scan_id == 0 and hdr[0].tick_ms == 0 and hdr[0].counter == 0
     # the revolution in progress was abandoned: no trailer for it after the reset
-    before_ids = {
-        f.scan_id for t, f in decoded(msgs) if t < 3.005 and isinstance(f, LidarScanHeader)
-    }
-    trailers_after = [f.scan_id for _t, f in after if isinstance(f, LidarScanTrailer)]
-    assert not set(trailers_after[:1]) & before_ids - {0}
+    lidar_after = [
+        (t, f) for t, f in after if isinstance(f, LidarSegment | LidarScanTrailer | LidarScanHeader)
+    ]
+    assert isinstance(lidar_after[0][1], LidarScanHeader)  # nothing of the old revolution
+    first_trailer = next((t, f) for t, f in after if isinstance(f, LidarScanTrailer))
+    assert first_trailer[1].scan_id == 0
+    assert first_trailer[0] == pytest.approx(3.005 + 359 / 360 * 0.18182)
     # BOOT again: the host must send enable=0 first
     assert last_state(emu) == Stm32State.BOOT
 

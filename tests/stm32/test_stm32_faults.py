@@ -1,0 +1,219 @@
+"""The fault injector: SPEC parsing, determinism, and an exact account of what it injected."""
+
+from __future__ import annotations
+
+import itertools
+from collections import Counter, defaultdict
+
+import can
+import pytest
+from stm32_helpers import run
+
+from firmware_protocol.codec import decode, layout
+from firmware_protocol.e2e import E2EChecker, E2EVerdict, crc16_ccitt_false
+from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
+from firmware_protocol.frames import (
+    FRAME_CLASS_BY_ID,
+    LidarScanHeader,
+    LidarScanTrailer,
+    LidarSegment,
+    Odometry,
+    Stm32State,
+    Stm32Status,
+)
+from firmware_protocol.source import CircleSource
+from firmware_protocol.stm32 import Stm32Emulator
+
+STM32_E2E = [fid for fid, cls in FRAME_CLASS_BY_ID.items() if cls.E2E and fid >= 0x0A0]
+EXAMPLE = (
+    "drop=0.05,crc=0.01,dup=0.01,reorder=0.02,dlc=0.01,unknown=0.01,silence=2.0@10.0,reset@20.0"
+)
+
+
+def drive(
+    spec: str, until_s: float, seed: int = 1
+) -> tuple[list[can.Message], dict, Stm32Emulator]:
+    emu = Stm32Emulator(CircleSource(seed=seed), faults=FaultInjector(spec, seed=seed))
+    msgs = run(emu, until_s, lambda t: {"throttle": 15, "steering": 32, "enable": int(t > 0.2)})
+    msgs += emu.flush()
+    assert emu.faults is not None
+    return msgs, emu.faults.report(), emu
+
+
+class MiniReceiver:
+    """The E2E part of a receiver (the protocol's E2EChecker) plus a resync on STATUS BOOT."""
+
+    def __init__(self) -> None:
+        self.checker = E2EChecker(
+            {fid: layout(fid).counter_shift for fid in STM32_E2E},  # type: ignore[misc]
+            {fid: c for fid in STM32_E2E if (c := layout(fid).cycle_s)},
+        )
+        self.unknown = 0
+        self.segment_dlc = 0
+        self.booted = 0
+        self._state: int | None = None
+
+    def feed(self, msg: can.Message) -> None:
+        cid = msg.arbitration_id
+        if cid not in FRAME_CLASS_BY_ID:
+            self.unknown += 1
+            return
+        if cid == LidarSegment.FRAME_ID:
+            self.segment_dlc += len(msg.data) != 8
+            return
+        if cid == Stm32Status.FRAME_ID and len(msg.data) == 8 and msg.data[0] & 0xF == 0:
+            # a BOOT status after running: the board reset, its counters restart
+            if self._state not in (None, Stm32State.BOOT):
+                self.booted += 1
+                self.checker.resync()
+            self._state = Stm32State.BOOT
+        verdict = self.checker.check(cid, bytes(msg.data), msg.timestamp)
+        if verdict is E2EVerdict.OK and cid == Stm32Status.FRAME_ID:
+            self._state = msg.data[0] & 0xF
+
+
+def test_example_spec_parses_and_prints_back() -> None:
+    spec = FaultSpec.parse(EXAMPLE)
+    assert str(spec) == EXAMPLE
+    assert {k for k, _p, _t in spec.rates} == {"drop", "crc", "dup", "reorder", "dlc", "unknown"}
+    assert spec.silences[0][:2] == (10.0, 2.0) and spec.resets == ((20.0, False),)
+    assert FaultSpec.parse("").empty and FaultSpec.parse(None).empty
+    s = FaultSpec.parse(" drop@1.5/odometry , wdreset@3, silence=0.5@2/0x200 ")
+    assert s.exact[0][:2] == ("drop", 1.5) and s.exact[0][2].ids == {0x100}
+    assert s.resets == ((3.0, True),) and s.silences[0][2].ids == {0x200}
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("drop=2", "probability must be <= 1"),
+        ("drop=0.6,crc=0.6", "add up to 1.2 > 1"),
+        ("melt=0.1", "unknown kind 'melt'"),
+        ("drop=0.1/wheels", "unknown target 'wheels'"),
+        ("silence=2.0", "silence=DURATION@TIME"),
+        ("drop", "KIND=PROBABILITY"),
+        ("drop=x", "probability 'x' is not a number"),
+        ("reset@-1", "must be a finite number >= 0"),
+        ("drop=0.1,drop=0.2", "given twice"),
+        ("drop=0.1/0x900", "not an 11-bit id"),
+    ],
+)
+def test_bad_specs_name_the_item(spec: str, message: str) -> None:
+    with pytest.raises(FaultSpecError, match=message):
+        FaultSpec.parse(spec)
+
+
+def test_same_seed_same_faults_other_seed_other_faults() -> None:
+    a, ra, _ = drive("drop=0.05,crc=0.02,dup=0.02,reorder=0.05,unknown=0.01", 3.0, seed=4)
+    b, rb, _ = drive("drop=0.05,crc=0.02,dup=0.02,reorder=0.05,unknown=0.01", 3.0, seed=4)
+    _c, rc, _ = drive("drop=0.05,crc=0.02,dup=0.02,reorder=0.05,unknown=0.01", 3.0, seed=5)
+    key = [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in a]
+    assert key == [(m.timestamp, m.arbitration_id, bytes(m.data)) for m in b]
+    assert ra == rb and ra["injected"] != rc["injected"]
+
+
+def test_receiver_counts_equal_injected_counts() -> None:
+    msgs, rep, emu = drive("drop=0.04,crc=0.02,dlc=0.02,dup=0.02,reorder=0.03,unknown=0.01", 30.0)
+    rx = MiniReceiver()
+    for m in msgs:
+        rx.feed(m)
+    st = rx.checker.stats
+    exp = rep["expected"]
+    assert exp["crc_errors"] > 5 and exp["lost_frames"] > 5  # the test exercises something
+    assert st.crc_errors == exp["crc_errors"]
+    assert st.dlc_errors == exp["dlc_errors"]
+    assert rx.segment_dlc == exp["dlc_errors_segment"]
+    assert st.duplicates == exp["duplicates"]
+    assert st.counter_values_missing == exp["counter_values_missing"]
+    assert st.lost_frames == exp["lost_frames"]
+    assert rx.unknown == exp["unknown_ids"]
+    assert rep["ambiguous_gaps"] == 0
+    # the frame account balances: in = out + removed - added
+    n_in, n_out = sum(rep["frames_in"].values()), sum(rep["frames_out"].values())
+    t = rep["totals"]
+    assert n_out == len(msgs) == sum(emu.frames_sent.values())
+    assert n_out == n_in - t.get("drop", 0) + t.get("dup", 0) + t.get("unknown", 0)
+
+
+def test_dropped_segments_and_e2e_frames_are_counted_apart() -> None:
+    msgs, rep, _ = drive("drop=0.05", 10.0)
+    per_id = rep["injected"]["drop"]
+    assert rep["dropped_segments"] == per_id["LIDAR_SEGMENT"] > 0
+    assert rep["dropped_e2e"] == sum(n for k, n in per_id.items() if k != "LIDAR_SEGMENT")
+    got = Counter(m.arbitration_id for m in msgs)
+    assert got[LidarSegment.FRAME_ID] == rep["frames_in"]["LIDAR_SEGMENT"] - per_id["LIDAR_SEGMENT"]
+    # per revolution: segments that arrived + segments_lost = 120 for every closed revolution
+    seen: dict[int, int] = defaultdict(int)
+    for m in msgs:
+        if m.arbitration_id == LidarSegment.FRAME_ID:
+            seen[m.data[0]] += 1
+    assert rep["scans"]["segments_lost"] == per_id["LIDAR_SEGMENT"]
+
+
+def test_exact_schedule_hits_the_first_eligible_frame() -> None:
+    msgs, rep, _ = drive("drop@1.0/odometry,dup@2.0/status,crc@3.0/trailer,unknown@4.0", 5.0)
+    odo_t = [round(m.timestamp, 6) for m in msgs if m.arbitration_id == Odometry.FRAME_ID]
+    assert 1.0 not in odo_t and 0.99 in odo_t and 1.01 in odo_t
+    status_t = [round(m.timestamp, 6) for m in msgs if m.arbitration_id == Stm32Status.FRAME_ID]
+    assert status_t.count(2.0) == 2 and status_t.count(1.9) == 1
+    assert rep["totals"] == {"crc": 1, "drop": 1, "dup": 1, "unknown": 1}
+    assert rep["injected"]["crc"] == {"LIDAR_SCAN_TRAILER": 1}
+    assert rep["expected"]["counter_values_missing"] == 2  # the odometry drop and the bad CRC
+    assert rep["expected"]["lost_frames"] == 1
+
+
+def test_silence_of_a_target_and_of_the_whole_board() -> None:
+    msgs, rep, _ = drive("silence=0.5@1.0/lidar,silence=0.3@3.0", 4.0)
+    lidar_ids = (LidarScanHeader.FRAME_ID, LidarSegment.FRAME_ID, LidarScanTrailer.FRAME_ID)
+    in_lidar_gap = [m for m in msgs if 1.0 <= m.timestamp < 1.5 and m.arbitration_id in lidar_ids]
+    assert not in_lidar_gap
+    assert any(1.0 <= m.timestamp < 1.5 and m.arbitration_id == Odometry.FRAME_ID for m in msgs)
+    assert not [m for m in msgs if 3.0 <= m.timestamp < 3.3]
+    sil = rep["injected"]["silence"]
+    assert sil["ODOMETRY"] == 30 and sil["STM32_STATUS"] == 3
+    # 30 odometry frames silenced: a gap >= 16 is ambiguous for a 4-bit counter
+    assert rep["ambiguous_gaps"] >= 1
+    assert rep["counter_gaps"]["ODOMETRY"]["lost"] == 30
+
+
+def test_reset_from_the_spec_is_performed_and_hides_open_gaps() -> None:
+    msgs, rep, emu = drive("reset@2.0,wdreset@3.0,drop@1.985/odometry,drop@3.0/status", 4.0)
+    assert emu.resets == 2 and emu.watchdog_resets == 1
+    assert rep["resets"] == 2 and rep["watchdog_resets"] == 1
+    boots = [
+        m.timestamp
+        for m in msgs
+        if m.arbitration_id == Stm32Status.FRAME_ID and decode(m).state == Stm32State.BOOT
+    ]
+    assert pytest.approx(2.0) in boots and pytest.approx(3.1) in boots
+    # the odometry frame dropped at 1.99 s is the last before the reset: its gap is never seen;
+    # the BOOT status at 3.0 s is the first after a reset: nothing to compare its counter with
+    assert rep["gaps_hidden_by_reset"] == 1 and rep["unseen_losses"] == 1
+    assert rep["expected"]["counter_values_missing"] == 0
+
+
+def test_reorder_sends_a_segment_after_its_successor() -> None:
+    msgs, rep, _ = drive("reorder=0.1", 3.0)
+    n = rep["injected"]["reorder"]["LIDAR_SEGMENT"]
+    assert n > 10
+    order = [(m.data[0], m.data[1]) for m in msgs if m.arbitration_id == LidarSegment.FRAME_ID]
+    swaps = sum(1 for a, b in itertools.pairwise(order) if a[0] == b[0] and b[1] < a[1])
+    assert swaps == n
+    assert len(order) == len(set(order))  # nothing lost or doubled
+
+
+def test_corrupt_segment_breaks_the_trailer_checksum() -> None:
+    msgs, rep, _ = drive("corrupt@1.0", 2.0)
+    assert rep["scans"]["corrupted_intact"] == 1
+    scans: dict[int, dict[int, bytes]] = defaultdict(dict)
+    bad = 0
+    for m in msgs:
+        if m.arbitration_id == LidarScanHeader.FRAME_ID:
+            scans[m.data[0]] = {}
+        elif m.arbitration_id == LidarSegment.FRAME_ID:
+            scans[m.data[0]][m.data[1]] = bytes(m.data[2:8])
+        elif m.arbitration_id == LidarScanTrailer.FRAME_ID:
+            f = decode(m)
+            got = b"".join(scans[f.scan_id][i] for i in range(120))
+            bad += crc16_ccitt_false(got) != f.checksum
+    assert bad == 1
