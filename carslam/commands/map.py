@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import logging
 import resource
@@ -199,33 +200,38 @@ def run_map(
     processed = resamplings = 0
     neffs: list[float] = []
     particles = 0
-    with Progress(total, "mapping", enabled=progress) as bar:
-        for i, (scan, odom) in enumerate(source):
-            if max_scans is not None and i >= max_scans:
-                break
-            upd = slam.process(with_index(scan, i), odom)
-            t_list.append(scan.t_s)
-            odom_list.append((odom.x_m, odom.y_m, odom.yaw_rad))
-            x, y, yaw = (float(v) for v in upd.pose)
-            online_list.append((x, y, yaw))
-            cpu_s_total += float(upd.cpu_s)
-            particles = int(upd.n_particles)
-            if upd.processed:
-                processed += 1
-                neffs.append(float(upd.neff))
-            resamplings += int(bool(getattr(upd, "resampled", False)))
-            bar.update()
-    n = len(t_list)
-    if n == 0:
-        raise InputError(f"{source.path}: no laser scans found")
+    try:
+        with Progress(total, "mapping", enabled=progress) as bar:
+            for i, (scan, odom) in enumerate(itertools.islice(source, max_scans)):
+                upd = slam.process(with_index(scan, i), odom)
+                t_list.append(scan.t_s)
+                odom_list.append((odom.x_m, odom.y_m, odom.yaw_rad))
+                x, y, yaw = (float(v) for v in upd.pose)
+                online_list.append((x, y, yaw))
+                cpu_s_total += float(upd.cpu_s)
+                particles = int(upd.n_particles)
+                if upd.processed:
+                    processed += 1
+                    neffs.append(float(upd.neff))
+                resamplings += int(bool(getattr(upd, "resampled", False)))
+                bar.update()
+        n = len(t_list)
+        if n == 0:
+            raise InputError(f"{source.path}: no laser scans found")
+        best = slam.best_trajectory()
+        grid = slam.best_map()
+        occ = grid.to_occupancy_int8()
+        filter_stats = _jsonable(slam.stats())
+    finally:
+        close = getattr(slam, "close", None)
+        if callable(close):
+            close()
     t_s = np.array(t_list)
     odom_arr = np.array(odom_list)
     online = np.array(online_list)
-    trajectory, is_processed = fill_trajectory(odom_arr, slam.best_trajectory(), n)
+    trajectory, is_processed = fill_trajectory(odom_arr, best, n)
     write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
     write_trajectory_csv(out / "online.csv", t_s, online)
-    grid = slam.best_map()
-    occ = grid.to_occupancy_int8()
     origin = tuple(float(v) for v in grid.origin_xy_m)
     write_map(out, occ, float(grid.resolution_m), origin)
     write_map_png(out / "map.png", occ, float(grid.resolution_m), origin, trajectory[:, :2])
@@ -248,7 +254,7 @@ def run_map(
         "map_cells": [int(occ.shape[1]), int(occ.shape[0])],
         "map_resolution_m": float(grid.resolution_m),
         "map_origin_xy_m": list(origin),
-        "filter_stats": _jsonable(slam.stats()),
+        "filter_stats": filter_stats,
         "slam_config": _jsonable(slam_config),
     }
     (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")

@@ -249,19 +249,21 @@ def test_intel_stretch_end_to_end(tmp_path: Path, intel_dataset: tuple[Path, Pat
     pytest.importorskip("carslam.mapping.filter")
     log_path, rel_path = intel_dataset
     out = tmp_path / "intel"
-    rc = cli.main(["map", str(log_path), "--out", str(out), "--max-scans", "300", "--no-progress"])
+    argv = ["map", str(log_path), "--out", str(out), "--max-scans", "500", "--particles", "15"]
+    rc = cli.main([*argv, "--no-progress"])
     assert rc == 0
     t_s, traj = read_trajectory_csv(out / "trajectory.csv")
-    assert t_s.size == 300
+    assert t_s.size == 500
     assert np.all(np.isfinite(traj))
     steps = np.hypot(*np.diff(traj[:, :2], axis=0).T)
     assert steps.max() < 0.5  # no jumps between consecutive scans
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["scans"] == 300 and 0 < stats["processed_scans"] <= 300
+    assert stats["scans"] == 500 and 0 < stats["processed_scans"] <= 500
+    assert stats["input_stats"]["flaser"] == 500  # reading stopped at the limit
     result, _ = run_eval(out, relations=rel_path)
-    assert result["relations_used"] > 20
-    # a short stretch at the start of Intel: the filter should be well within 0.2 m / 5 deg
-    assert result["trans_error_m_mean"] < 0.2
-    assert result["rot_error_deg_mean"] < 5.0
+    assert result["relations_used"] >= 30  # 34 relations lie within the first 500 scans
+    # a short stretch at the start of Intel: well within 0.1 m / 2 deg
+    assert result["trans_error_m_mean"] < 0.1
+    assert result["rot_error_deg_mean"] < 2.0
     occ, _ = load_map(out / "map.yaml")
     assert (occ == 100).sum() > 100 and (occ == 0).sum() > 1000
