@@ -1,0 +1,338 @@
+"""Recorded drives: folder round trip, candump lines, other log formats, bad files, replay."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from firmware_protocol.recording import (
+    CAN_LOG,
+    ReadErrors,
+    Recording,
+    RecordingError,
+    RecordingWriter,
+    format_candump_line,
+    is_host_frame,
+    iter_messages,
+    parse_candump_line,
+    replay,
+    write_messages,
+)
+from firmware_protocol.source import CircleSource
+from firmware_protocol.stm32 import Stm32Emulator
+
+_unique = itertools.count()
+
+
+def key(m: can.Message) -> tuple:
+    return (
+        round(m.timestamp, 6),
+        m.arbitration_id,
+        m.is_extended_id,
+        m.is_error_frame,
+        m.is_remote_frame,
+        bytes(m.data) if not m.is_error_frame else b"",
+    )
+
+
+def sample_messages(t0: float = 1_700_000_000.0) -> list[can.Message]:
+    emu = Stm32Emulator(CircleSource(seed=2), t0=t0)
+    msgs = emu.advance(0.5)
+    msgs.append(
+        can.Message(
+            timestamp=t0 + 0.5,
+            arbitration_id=0x080,
+            data=bytes(8),
+            is_rx=False,
+            is_extended_id=False,
+        )
+    )
+    msgs.append(can.Message(timestamp=t0 + 0.5, is_error_frame=True))
+    msgs.append(
+        can.Message(
+            timestamp=t0 + 0.6, arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\x01\x02"
+        )
+    )
+    msgs.append(
+        can.Message(
+            timestamp=t0 + 0.7,
+            arbitration_id=0x123,
+            is_remote_frame=True,
+            dlc=4,
+            is_extended_id=False,
+        )
+    )
+    return msgs
+
+
+def test_folder_round_trip(tmp_path: Path) -> None:
+    msgs = sample_messages()
+    world = CircleSource().world()
+    with RecordingWriter(tmp_path / "drive", world=world, meta={"wheelbase_m": 0.26}) as rec:
+        for m in msgs:
+            rec.on_message_received(m)
+        for k in range(5):
+            rec.write_truth(k * 0.01, 1.0 + k, 2.0, 0.1 * k)
+        rec.meta["notes"] = "written after the start"
+    r = Recording.open(tmp_path / "drive")
+    assert [key(m) for m in r.messages()] == [key(m) for m in msgs]
+    assert r.world == json.loads(json.dumps(world))
+    assert r.meta == {"wheelbase_m": 0.26, "notes": "written after the start"}
+    assert r.truth is not None and r.truth.dtype.names == ("t", "x", "y", "yaw")
+    assert np.allclose(r.truth["x"], [1, 2, 3, 4, 5]) and r.errors.count == 0
+
+
+def test_can_log_is_exactly_candump_l(tmp_path: Path) -> None:
+    with RecordingWriter(tmp_path) as rec:
+        for m in sample_messages():
+            rec(m)
+    lines = (tmp_path / CAN_LOG).read_text().splitlines()
+    assert lines[0].startswith("(1700000000.000000) can0 0A0#")
+    assert "(1700000000.500000) can0 080#0000000000000000" in lines
+    assert "(1700000000.500000) can0 20000080#0000000000000000" in lines
+    assert "(1700000000.600000) can0 1ABCDEF0#0102" in lines
+    assert lines[-1] == "(1700000000.700000) can0 123#R4"
+    assert not any(line.endswith((" R", " T")) for line in lines)
+
+
+def test_python_can_reads_our_log_and_we_read_its_log(tmp_path: Path) -> None:
+    msgs = [m for m in sample_messages() if not m.is_remote_frame]
+    write_messages(tmp_path / "ours.log", msgs)
+    with can.CanutilsLogReader(str(tmp_path / "ours.log")) as reader:
+        theirs = list(reader)
+    assert [key(m) for m in theirs] == [key(m) for m in msgs]
+    # python-can's own writer (which may add " R"/" T")
+    with can.CanutilsLogWriter(str(tmp_path / "pc.log"), channel="can0") as writer:
+        for m in msgs:
+            writer.on_message_received(m)
+    assert [key(m) for m in iter_messages(tmp_path / "pc.log")] == [key(m) for m in msgs]
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".csv"])
+def test_other_python_can_formats_round_trip(tmp_path: Path, suffix: str) -> None:
+    msgs = [m for m in sample_messages() if not (m.is_error_frame or m.is_remote_frame)]
+    path = tmp_path / f"drive{suffix}"
+    assert write_messages(path, msgs) == len(msgs)
+    got = list(iter_messages(path))
+    assert len(got) == len(msgs)
+    for a, b in zip(got, msgs, strict=True):
+        assert (a.arbitration_id, bytes(a.data), a.is_extended_id) == (
+            b.arbitration_id,
+            bytes(b.data),
+            b.is_extended_id,
+        )
+    # relative timing survives (.asc stores times relative to its start)
+    dt_got = np.diff([m.timestamp for m in got])
+    assert np.allclose(dt_got, np.diff([m.timestamp for m in msgs]), atol=1e-5)
+
+
+def test_recording_folder_with_only_an_asc_log(tmp_path: Path) -> None:
+    msgs = [m for m in sample_messages() if not (m.is_error_frame or m.is_remote_frame)]
+    write_messages(tmp_path / "bus.asc", msgs)
+    r = Recording.open(tmp_path)
+    assert r.log_path.name == "bus.asc" and len(list(r)) == len(msgs)
+
+
+BAD_LINES = [
+    ("(1700000000.1) can0 100#0102", None),
+    ("garbage", r"expected '\(TIMESTAMP\) CHANNEL ID#DATA'"),
+    ("(abc) can0 100#01", "is not a number"),
+    ("1700000000.1 can0 100#01", "not in parentheses"),
+    ("(1.0) can0 100-01", "has no '#'"),
+    ("(1.0) can0 1000#01", "3 or 8 hex digits"),
+    ("(1.0) can0 ZZZ#01", "not hexadecimal"),
+    ("(1.0) can0 800#01", "does not fit 11 bits"),
+    ("(1.0) can0 100#012", "odd number"),
+    ("(1.0) can0 100#0G", "not hexadecimal"),
+    ("(1.0) can0 100#010203040506070809", "too long"),
+    ("(nan) can0 100#01", "not finite"),
+]
+
+
+@pytest.mark.parametrize(("line", "reason"), BAD_LINES)
+def test_candump_line_parser(line: str, reason: str | None) -> None:
+    if reason is None:
+        m = parse_candump_line(line)
+        assert m is not None and m.arbitration_id == 0x100 and bytes(m.data) == b"\x01\x02"
+    else:
+        with pytest.raises(ValueError, match=reason):
+            parse_candump_line(line)
+
+
+def test_malformed_log_names_file_and_line(tmp_path: Path) -> None:
+    log = tmp_path / CAN_LOG
+    log.write_text(
+        "(1.000000) can0 100#0102030405060708\n"
+        "\n"
+        "(1.010000) can0 100#01020304050607\n"
+        "(1.020000) can0 10#\x00\xff\n"
+        "(1.030000) can0 100#0102030405060708 X Y\n"
+        "(1.040000) can0 0A0#0000000000000000\n",
+        encoding="latin-1",
+    )
+    with pytest.raises(RecordingError, match=r"can\.log:4: identifier '10' must have 3 or 8"):
+        list(Recording.open(tmp_path, strict=True).messages())
+    r = Recording.open(tmp_path)
+    got = list(r.messages())
+    assert [m.timestamp for m in got] == [1.0, 1.01, 1.04]
+    assert r.errors.count == 2
+    assert r.errors.first[0].endswith(f"{log}:4: identifier '10' must have 3 or 8 hex digits")
+    assert f"{log}:5:" in r.errors.first[1]
+
+
+def test_broken_blf_and_asc_are_recording_errors(tmp_path: Path) -> None:
+    blf = tmp_path / "drive.blf"
+    blf.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(RecordingError, match=r"drive\.blf: cannot read as a CAN log"):
+        list(iter_messages(blf))
+    asc = tmp_path / "drive.asc"
+    asc.write_text(
+        "date Sat Dec 12 03:33:05.000 pm 2026\nbase hex  timestamps absolute\n"
+        "   0.000 1  100             Rx   d 8 01 02 03 04 05 06 07 08\n"
+        "   0.010 1  1zz             Rx   d 8 01 02 03 04 05 06 07 08\n"
+    )
+    with pytest.raises(RecordingError, match=r"drive\.asc: bad record after message \d+"):
+        list(iter_messages(asc))
+    errors = ReadErrors()
+    assert len(list(iter_messages(asc, strict=False, errors=errors))) <= 1
+    assert errors.count == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "reason"),
+    [
+        ("world.json", "{not json", r"world\.json:1: not valid JSON"),
+        ("world.json", "[1, 2]", "expected a JSON object"),
+        ("world.json", '{"walls": [[0, 0, 1]]}', r"walls\[0\] must be \[x1, y1, x2, y2\]"),
+        ("world.json", '{"walls": [], "start_pose": [0, "a", 0]}', "'start_pose' must be"),
+        ("meta.json", '{"a": }', r"meta\.json:1: not valid JSON"),
+        ("truth.csv", "t,x,y\n", r"truth\.csv:1: header must be t,x,y,yaw"),
+        ("truth.csv", "t,x,y,yaw\n0,1,2,3\n0.01,1,2\n", r"truth\.csv:3: expected 4 values"),
+        ("truth.csv", "t,x,y,yaw\n0,1,2,3\n0.01,1,two,3\n", r"truth\.csv:3: not a number"),
+        ("truth.csv", "t,x,y,yaw\n1,1,2,3\n0.5,1,2,3\n", r"truth\.csv:3: time 0.5 goes back"),
+    ],
+)
+def test_malformed_side_files_name_file_and_line(
+    tmp_path: Path, name: str, content: str, reason: str
+) -> None:
+    (tmp_path / CAN_LOG).write_text("")
+    (tmp_path / name).write_text(content)
+    with pytest.raises(RecordingError, match=reason):
+        Recording.open(tmp_path)
+
+
+def test_missing_recording_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match="no such recording folder"):
+        Recording.open(tmp_path / "nope")
+    with pytest.raises(RecordingError, match=r"a recording needs can\.log"):
+        Recording.open(tmp_path)
+
+
+def test_writer_keeps_time_order_and_refuses_after_close(tmp_path: Path) -> None:
+    rec = RecordingWriter(tmp_path)
+    rec(can.Message(timestamp=2.0, arbitration_id=0x100, data=b"\x01"))
+    rec(can.Message(timestamp=1.5, arbitration_id=0x100, data=b"\x02"))
+    rec.stop()
+    assert [m.timestamp for m in Recording.open(tmp_path)] == [2.0, 2.0]
+    with pytest.raises(ValueError, match="closed"):
+        rec(can.Message(timestamp=3.0, arbitration_id=0x100))
+
+
+def test_is_host_frame() -> None:
+    def std(cid: int) -> can.Message:
+        return can.Message(arbitration_id=cid, is_extended_id=False)
+
+    assert is_host_frame(std(0x080)) and is_host_frame(std(0x090))
+    assert not is_host_frame(std(0x0A0)) and not is_host_frame(std(0x100))
+    assert not is_host_frame(can.Message(arbitration_id=0x080, is_extended_id=True))
+
+
+# -- replay -----------------------------------------------------------------------------------
+
+
+def _bus_pair() -> tuple[can.BusABC, can.BusABC]:
+    channel = f"t-rec-{os.getpid()}-{next(_unique)}"
+    return (
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+        can.Bus(interface="virtual", channel=channel, ignore_config=True),
+    )
+
+
+def _collect(bus: can.BusABC, out: list[tuple[float, can.Message]], stop: threading.Event) -> None:
+    while not stop.is_set():
+        m = bus.recv(timeout=0.01)
+        if m is not None:
+            out.append((time.monotonic(), m))
+
+
+@pytest.mark.parametrize("speed", [1.0, 4.0])
+def test_replay_keeps_scaled_timing(tmp_path: Path, speed: float) -> None:
+    msgs = [
+        can.Message(timestamp=100.0 + 0.1 * k, arbitration_id=0x100, data=bytes([k]))
+        for k in range(8)
+    ]
+    tx, rx = _bus_pair()
+    got: list[tuple[float, can.Message]] = []
+    stop = threading.Event()
+    th = threading.Thread(target=_collect, args=(rx, got, stop))
+    th.start()
+    try:
+        sent = replay(msgs, tx, speed=speed)
+        time.sleep(0.05)
+    finally:
+        stop.set()
+        th.join()
+        tx.shutdown()
+        rx.shutdown()
+    assert sent == 8 and [m.data[0] for _t, m in got] == list(range(8))
+    arrival = np.array([t for t, _m in got]) - got[0][0]
+    expected = 0.1 * np.arange(8) / speed
+    assert np.all(np.abs(arrival - expected) < 0.03), arrival
+
+
+def test_replay_fast_filter_and_stop(tmp_path: Path) -> None:
+    with RecordingWriter(tmp_path) as rec:
+        for m in sample_messages():
+            rec(m)
+    tx, rx = _bus_pair()
+    try:
+        t0 = time.monotonic()
+        sent = replay(Recording.open(tmp_path), tx, speed=None, only=lambda m: not is_host_frame(m))
+        assert time.monotonic() - t0 < 2.0
+        got = []
+        while (m := rx.recv(timeout=0.1)) is not None:
+            got.append(m)
+        stop = threading.Event()
+        stop.set()
+        assert replay(Recording.open(tmp_path), tx, speed=1.0, stop=stop) == 0
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    expected = [m for m in sample_messages() if not m.is_error_frame and not is_host_frame(m)]
+    assert sent == len(got) == len(expected)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in expected
+    ]
+
+
+def test_replay_rejects_bad_speed() -> None:
+    tx, rx = _bus_pair()
+    try:
+        with pytest.raises(ValueError, match="speed must be a positive number"):
+            replay([], tx, speed=0.0)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def test_format_rejects_negative_timestamp() -> None:
+    with pytest.raises(ValueError, match="cannot write timestamp"):
+        format_candump_line(can.Message(timestamp=-1.0, arbitration_id=1))
