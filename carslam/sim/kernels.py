@@ -212,3 +212,14 @@ def _make_integrate(clearance: Callable[..., float]) -> Callable[..., Any]:
 
 integrate_py = _make_integrate(body_clearance_py)
 integrate = kernel(_make_integrate(body_clearance))
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, not in the middle of a real-time run."""
+    walls = np.array([[0.0, 0.0, 1.0, 0.0]])
+    one = np.zeros(1)
+    cast_rays(one, one + 0.5, one, walls, np.empty(1), np.empty(1, dtype=np.int64))
+    integrate(
+        np.zeros(N_STATE), 0.0, 0.0, 0.1, 0.1, 1, 0.001, 0.26, 0.08, 0.0, walls,
+        np.array([0.05, 0.3, 0.1]), np.zeros((2, N_HIST)), 0,
+    )  # fmt: skip

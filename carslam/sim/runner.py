@@ -62,6 +62,7 @@ class OfflineResult:
     emulator: dict[str, Any]
     out_dir: Path | None
     source: SimSource
+    truth: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  #: (n, 4) t, x, y, yaw
     meta: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
@@ -216,6 +217,7 @@ def run_offline(
         else None
     )
     frames = host_frames = truth_rows = 0
+    truth: list[tuple[float, float, float, float]] = []
 
     def put(msg: can.Message) -> None:
         nonlocal frames
@@ -236,6 +238,7 @@ def run_offline(
                 if kind == _TRUTH:
                     x, y, yaw = source.pose()
                     truth_rows += 1
+                    truth.append((t, x, y, yaw))
                     if writer is not None:
                         writer.write_truth(t, x, y, yaw)
                     if until_done and drive.finished(t):
@@ -295,6 +298,7 @@ def run_offline(
         emulator=emulator.stats(),
         out_dir=Path(out_dir) if out_dir is not None else None,
         source=source,
+        truth=np.array(truth, dtype=np.float64).reshape(-1, 4),
         meta=meta,
     )
 

@@ -18,18 +18,22 @@ pose).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from carslam.errors import SimulationError
+from carslam.sim import kernels
 from carslam.sim.drives import CommandScript, DriveCommand, RouteDriver
 from carslam.sim.model import CarModel
 from carslam.sim.sensors import Gyro, Lidar, Revolution, WheelEncoders, noise_streams
 from carslam.sim.vehicle import Collision, Vehicle
 from carslam.sim.world import World
 from firmware_protocol.source import LidarReading, OdometryReading, StatusReading
+
+TRUTH_PERIOD_S = 0.010  #: truth rate of recordings: 100 Hz
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,7 @@ class SimSource:
         self.drive = drive
         self.seed = int(seed)
         self.car = self.model.car
+        kernels.warm_up()
         self.terms = self.model.terms()
         self.vehicle = Vehicle(self.car, self.terms, world)
         if self.vehicle.start_clearance_m < self.car.body_half_width_m:
@@ -71,6 +76,9 @@ class SimSource:
         self.lidar = Lidar(self.car, self.terms, world, rng["lidar_range"], rng["lidar_miss"])
         self._t_s = 0.0
         self.resets = 0
+        #: called with (t_s, x_m, y_m, yaw_rad) at every 10 ms of simulation time reached
+        self.truth_listener: Callable[[float, float, float, float], None] | None = None
+        self._truth_k = 0
 
     # -- SensorSource -------------------------------------------------------------------------
     def step(self, t_s: float) -> None:
@@ -80,6 +88,19 @@ class SimSource:
         self.vehicle.advance_to(self._t_s)
         if self.lidar.pending:
             self.lidar.fill(self.vehicle)
+        if self.truth_listener is not None:
+            self._emit_truth()
+
+    def _emit_truth(self) -> None:
+        last = math.floor(self._t_s / TRUTH_PERIOD_S + 1e-6)
+        if last < self._truth_k:
+            return
+        ks = np.arange(self._truth_k, last + 1)
+        poses = self.vehicle.poses_at(ks * TRUTH_PERIOD_S)
+        self._truth_k = last + 1
+        assert self.truth_listener is not None
+        for k, (x, y, yaw) in zip(ks.tolist(), poses.tolist()):
+            self.truth_listener(k * TRUTH_PERIOD_S, x, y, math.atan2(math.sin(yaw), math.cos(yaw)))
 
     def apply_command(self, throttle_pct: float, steering_pct: float, enabled: bool) -> None:
         self.vehicle.apply_command(throttle_pct, steering_pct, enabled)
