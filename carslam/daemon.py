@@ -1,0 +1,1057 @@
+"""The carslam daemon: CAN in, SLAM on a worker thread, ZeroMQ out, teleop back to the car.
+
+One asyncio event loop owns everything but the particle filter::
+
+    bus --can.Notifier(loop)--> FrameReceiver --> CanSource --> OdometryFusion --+--> pose (PUB)
+                                 (decode, E2E,     (tick clock,   (100 Hz)        |
+                                  reassembly,       resets)                       v
+                                  stats)                     OrderedMultiQueue: scan waits for
+                                                             odometry up to its time
+                                                                     |
+                            SLAM worker thread <--DropOldestQueue----+
+                            (SlamFilter.process, nogil kernels) --> pose/scan/map (PUB)
+
+    ROUTER (teleop, snapshots) --> TeleopController --> DRIVE_CMD 50 Hz / AUX_CMD / HEARTBEAT
+
+Design (python-can, aiohttp and Cartographer idioms, docs/daemon.md):
+
+- **No reader thread on SocketCAN**: ``can.Notifier(bus, ..., loop=loop)`` uses
+  ``loop.add_reader(bus.fileno())``; buses without a file descriptor (``virtual``) get
+  python-can's thread, which hands each message to the loop.  A receive error that kills the
+  notifier is counted and the notifier re-created.
+- **Everything bad is counted, nothing crashes**: receive statistics are
+  :class:`firmware_protocol.stats.ReceiveStats`; sends that fail (no ACK, buffer full, bus
+  off) are counted in ``send_failures``; error frames by class (``bus_off`` ...).
+- **SLAM never blocks the loop**: scans go through a bounded queue that drops the *oldest*
+  scan when full (counted) to a single worker thread; kernels are ``nogil``.
+- **DRIVE_CMD from the daemon's own loop** every 20 ms (never the kernel's periodic send: a
+  stalled daemon must stop commanding the car).  The deadman and the estop latch live in
+  :class:`carslam.teleop.TeleopController`.
+- **Health**: RUNNING / DEGRADED (lidar, odometry or STATUS stalled, STM32 not heard, bus
+  off) / STOPPING go to the STM32 in HOST_HEARTBEAT and to clients in ``diag``.  sd_notify
+  ``READY=1`` after the kernels are loaded and the bus is open; ``WATCHDOG=1`` only while the
+  loop runs *and* the SLAM worker is not stuck on a scan.
+- **One graceful-exit path**: SIGTERM/SIGINT (when :meth:`Daemon.run` installs handlers) and
+  :meth:`Daemon.request_stop` set the same event; the tasks of one ``TaskGroup`` end, the map
+  and trajectory are saved (atomically: temp file, fsync, rename, fsync dir), and the
+  resources are closed in reverse order of opening, collecting errors instead of losing them.
+
+Time is injected: ``clock`` (default ``time.time``, the clock SocketCAN stamps frames with), or
+``data_clock=True`` (replay): "now" is the newest received frame's timestamp, so a replay
+gives the same result however fast it runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import functools
+import logging
+import math
+import os
+import signal
+import socket
+import tempfile
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from carslam.config import CarslamConfig
+from carslam.errors import CarslamError
+from carslam.odometry.fusion import OdometryFusion, wrap_angle
+from carslam.sensor.can_source import CanSource
+from carslam.sensor.collate import OrderedMultiQueue, Released
+from carslam.sensor.types import LaserScan, OdometryPose
+from carslam.teleop import HeartbeatInfo, TeleopCommand, TeleopController
+from firmware_protocol import codec
+from firmware_protocol.frames import (
+    AuxCmd,
+    DriveCmd,
+    HostHeartbeat,
+    HostState,
+    Odometry,
+    Stm32Status,
+)
+from firmware_protocol.receiver import FrameEvent, FrameReceiver
+from firmware_protocol.scan import ReassembledScan
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: SocketCAN error-frame classes (linux/can/error.h), by bit of the arbitration id
+ERROR_CLASSES: dict[int, str] = {
+    0x001: "tx_timeout",
+    0x002: "lost_arbitration",
+    0x004: "controller",
+    0x008: "protocol_violation",
+    0x010: "transceiver",
+    0x020: "no_ack",
+    0x040: "bus_off",
+    0x080: "bus_error",
+    0x100: "restarted",
+}
+
+
+class DaemonError(CarslamError):
+    """The daemon cannot start or run (the message says what and where)."""
+
+
+# ---------------------------------------------------------------------------- small parts
+
+
+class DropOldestQueue(Generic[T]):
+    """A bounded asyncio queue for one consumer; a full queue drops its *oldest* item."""
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError("maxsize must be >= 1")
+        self.maxsize = maxsize
+        self._items: deque[T] = deque()
+        self._event = asyncio.Event()
+        self.dropped = 0
+        self.put_count = 0
+
+    def put_nowait(self, item: T) -> T | None:
+        """Queue ``item``; return the dropped oldest item, if any."""
+        dropped = None
+        if len(self._items) >= self.maxsize:
+            dropped = self._items.popleft()
+            self.dropped += 1
+        self._items.append(item)
+        self.put_count += 1
+        self._event.set()
+        return dropped
+
+    async def get(self) -> T:
+        while not self._items:
+            self._event.clear()
+            await self._event.wait()
+        return self._items.popleft()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def drain(self) -> list[T]:
+        items = list(self._items)
+        self._items.clear()
+        return items
+
+
+def fsync_dir(path: Path) -> None:
+    """fsync a directory so a rename inside it is durable (no-op where unsupported)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    """Create ``path`` atomically: ``write(tmp)`` in the same folder, fsync, rename, fsync dir.
+
+    A crash or SIGTERM at any moment leaves either the old file or the new one, never half.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    fsync_dir(path.parent)
+
+
+@dataclass
+class Snapshot:
+    """What a save writes (taken on the SLAM thread, written on an I/O thread)."""
+
+    occupancy: npt.NDArray[np.int8] | None
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+    t_s: npt.NDArray[np.float64]
+    trajectory: npt.NDArray[np.float64]  #: (n, 3)
+    online: npt.NDArray[np.float64]  #: (n, 3)
+
+
+def save_snapshot(state_dir: Path, snap: Snapshot) -> list[Path]:
+    """Write map.pgm/map.yaml/map.png, trajectory.csv and online.csv atomically."""
+    from carslam.io.mapfiles import write_map, write_map_png
+    from carslam.io.trajectory import write_trajectory_csv
+
+    written: list[Path] = []
+
+    def put(name: str, writer: Callable[[Path], Any]) -> None:
+        atomic_write(state_dir / name, writer)
+        written.append(state_dir / name)
+
+    put("trajectory.csv", lambda p: write_trajectory_csv(p, snap.t_s, snap.trajectory))
+    put("online.csv", lambda p: write_trajectory_csv(p, snap.t_s, snap.online))
+    if snap.occupancy is not None:
+        occ, res, origin = snap.occupancy, snap.resolution_m, snap.origin_xy_m
+        with tempfile.TemporaryDirectory(dir=state_dir, prefix=".map-") as tmp:
+            files = write_map(Path(tmp), occ, res, origin)
+            del files
+            # the image first, then the yaml that names it: a reader never sees a yaml
+            # pointing at a missing or older image of another size
+            for name in ("map.pgm", "map.yaml"):
+                data = (Path(tmp) / name).read_bytes()
+                put(name, functools.partial(_write_bytes, data=data))
+        path_xy = snap.trajectory[:, :2] if len(snap.trajectory) else None
+        put("map.png", lambda p: write_map_png(p, occ, res, origin, path_xy))
+    return written
+
+
+def _write_bytes(path: Path, *, data: bytes) -> None:
+    path.write_bytes(data)
+
+
+def compose(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, ...]:
+    """a (+) b for 2-D poses (x, y, yaw)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2]))
+
+
+def relative(a: OdometryPose, b: OdometryPose) -> tuple[float, float, float]:
+    """a^-1 (+) b: pose b in the frame of pose a."""
+    dx, dy = b.x_m - a.x_m, b.y_m - a.y_m
+    c, s = math.cos(a.yaw_rad), math.sin(a.yaw_rad)
+    return (c * dx + s * dy, -s * dx + c * dy, wrap_angle(b.yaw_rad - a.yaw_rad))
+
+
+class _Listener(can.Listener):
+    """python-can listener handing every message to the daemon (on the event loop)."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.daemon = daemon
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.daemon._on_message(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.daemon._on_receive_error(exc)
+
+
+@dataclass
+class DaemonCounters:
+    """The daemon's own counters (the receiver's are in ReceiveStats)."""
+
+    frames_received: int = 0
+    host_frames_seen: int = 0  #: frames of another host on the bus (a recording's DRIVE_CMD ...)
+    frames_sent: int = 0
+    send_failures: int = 0
+    receive_errors: int = 0
+    notifier_restarts: int = 0
+    scans_to_slam: int = 0
+    scans_dropped_queue: int = 0  #: the SLAM queue was full: oldest scan dropped
+    scans_processed: int = 0  #: SLAM updates with processed = True
+    scans_degraded_skipped: int = 0
+    slam_errors: int = 0
+    saves: int = 0
+    save_errors: int = 0
+    teleop_commands: int = 0
+    error_classes: Counter[str] = field(default_factory=Counter)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in self.__dict__.items() if k != "error_classes"}
+        d["error_classes"] = dict(self.error_classes)
+        d["bus_off"] = self.error_classes.get("bus_off", 0)
+        return d
+
+
+@dataclass
+class ScanRecord:
+    """One scan the SLAM filter saw (for trajectory.csv / online.csv)."""
+
+    index: int
+    t_s: float
+    odom: tuple[float, float, float]
+    online: tuple[float, float, float]
+    processed: bool
+
+
+SlamFactory = Callable[[Any, int], Any]
+
+
+def default_slam_factory(config: Any, seed: int) -> Any:
+    from carslam.mapping.filter import SlamFilter
+
+    return SlamFilter(config, seed=seed)
+
+
+def _load_notify() -> Callable[..., Any]:
+    try:
+        from carslam import sdnotify
+    except ImportError:  # pragma: no cover - the platform module is optional
+        return lambda *a, **k: False
+    return sdnotify.notify
+
+
+def open_bus(can_cfg: Any, *, channel: str | None = None, interface: str | None = None) -> Any:
+    """Open the configured python-can bus (``ignore_config=True``), set SO_RCVBUF."""
+    kwargs: dict[str, Any] = {
+        "interface": interface or can_cfg.interface,
+        "channel": channel or can_cfg.channel,
+        "ignore_config": True,
+    }
+    if kwargs["interface"] not in ("socketcan", "virtual"):
+        kwargs["bitrate"] = can_cfg.bitrate
+    try:
+        bus = can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise DaemonError(
+            f"can.interface = {kwargs['interface']!r}, can.channel = {kwargs['channel']!r}: "
+            f"cannot open the bus: {exc}"
+        ) from None
+    set_receive_buffer(bus, can_cfg.receive_buffer_bytes)
+    return bus
+
+
+def set_receive_buffer(bus: Any, nbytes: int) -> int | None:
+    """Set SO_RCVBUF on a SocketCAN bus; return the size the kernel granted (None: n/a)."""
+    sock = getattr(bus, "socket", None)
+    if nbytes <= 0 or not isinstance(sock, socket.socket):
+        return None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+        granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError as exc:
+        log.warning("can.receive_buffer_bytes = %d: setsockopt failed: %s", nbytes, exc)
+        return None
+    if granted < nbytes:  # Linux reports double the value it uses; less means capped
+        log.warning(
+            "can.receive_buffer_bytes = %d but the kernel granted %d (raise net.core.rmem_max)",
+            nbytes,
+            granted,
+        )
+    return int(granted)
+
+
+# ---------------------------------------------------------------------------------- daemon
+
+
+class Daemon:
+    """``carslam run`` as an object: embed it in tests with a virtual bus and a fake clock.
+
+    ``bus``: an open python-can bus (the daemon does not shut it down) or None to open the
+    configured one.  ``serve``: bind the ZeroMQ PUB/ROUTER sockets.  ``slam_factory(config,
+    seed)``: builds the filter (tests may pass a small one).  ``notify``: the sd_notify
+    function (default :func:`carslam.sdnotify.notify`).  ``read_only``: never transmit
+    (replay; also ``can.listen_only``).  ``data_clock``: "now" = newest frame timestamp.
+    """
+
+    def __init__(
+        self,
+        config: CarslamConfig,
+        *,
+        bus: Any = None,
+        clock: Callable[[], float] = time.time,
+        data_clock: bool = False,
+        serve: bool = True,
+        zmq_context: Any = None,
+        slam_factory: SlamFactory | None = None,
+        notify: Callable[..., Any] | None = None,
+        state_dir: Path | None = None,
+        read_only: bool = False,
+        save_on_exit: bool = True,
+    ) -> None:
+        self.config = config
+        self.dcfg = config.daemon
+        self._external_bus = bus
+        self.bus: Any = bus
+        self._wall_clock = clock
+        self.data_clock = data_clock
+        self._data_now_s = -math.inf
+        self.serve = serve
+        self._zmq_context = zmq_context
+        self._slam_factory = slam_factory or default_slam_factory
+        self._notify = notify if notify is not None else _load_notify()
+        self.state_dir = state_dir if state_dir is not None else self.dcfg.resolve_state_dir()
+        self.read_only = read_only or bool(config.can.listen_only)
+        self.save_on_exit = save_on_exit
+
+        self.receiver = FrameReceiver(min_scan_fraction=config.can.min_scan_fraction)
+        self.source = CanSource(config.can)
+        self.fusion = OdometryFusion(config.odometry)
+        self.collator = OrderedMultiQueue(timeout_s=self.dcfg.odometry_timeout_s)
+        self.collator.add_stream("odometry")
+        self.collator.add_stream(
+            "scan", waits_for=("odometry",), capacity=self.dcfg.scan_queue_size
+        )
+        self.teleop = TeleopController(config.teleop, heartbeat=self._heartbeat_info)
+        self.counters = DaemonCounters()
+        self.host_state = HostState.STARTING
+        self.degraded_reasons: tuple[str, ...] = ()
+        self.ready = asyncio.Event()
+        self.stopped = asyncio.Event()
+        self._stop: asyncio.Event | None = None
+        self._slam_q: DropOldestQueue[tuple[LaserScan, OdometryPose]] | None = None
+        self._slam: Any = None
+        self._slam_exec: ThreadPoolExecutor | None = None
+        self._io_exec: ThreadPoolExecutor | None = None
+        self._slam_busy_since: float | None = None  # monotonic
+        self._slam_lock = threading.Lock()
+        self._notifier: can.Notifier | None = None
+        self._recorder: Any = None
+        self.publisher: Any = None
+        self.server: Any = None
+        self._tx_counter: Counter[int] = Counter()
+        self._records: list[ScanRecord] = []
+        self._last_update: Any = None
+        self._anchor_map: tuple[float, float, float] | None = None
+        self._anchor_odom: OdometryPose | None = None
+        self.last_pose_map: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._last_scan_rx: float | None = None
+        self._last_odom_rx: float | None = None
+        self._last_status_rx: float | None = None
+        self._started_s = 0.0
+        self._map_due = True
+        self._last_map_pub = -math.inf
+        self._cpu_pct = 0.0
+        self._loop_ticks = 0
+        self._slam_done = 0
+        self.errors: list[BaseException] = []
+        #: hooks for tests and the replay/bench: called on the loop
+        self.on_scan_update: list[Callable[[LaserScan, Any, float], None]] = []
+        self.on_pose: list[Callable[[float, tuple[float, float, float]], None]] = []
+
+    # ------------------------------------------------------------------ clocks and state
+
+    def now(self) -> float:
+        if self.data_clock:
+            return self._data_now_s if self._data_now_s > -math.inf else 0.0
+        return self._wall_clock()
+
+    def request_stop(self) -> None:
+        """Ask the daemon to exit gracefully (the one exit path; signal handlers call it)."""
+        if self._stop is not None:
+            self._stop.set()
+
+    def slam_backlog(self) -> int:
+        """Scans waiting for or inside the SLAM worker, plus scans waiting in collation."""
+        q = self._slam_q.qsize() if self._slam_q is not None else 0
+        busy = 1 if self._slam_busy_since is not None else 0
+        return q + busy + self.collator.depth("scan")
+
+    # ------------------------------------------------------------------ receive path
+
+    def _on_receive_error(self, exc: Exception) -> None:
+        self.counters.receive_errors += 1
+        log.error("CAN receive failed: %s", exc)
+
+    def _on_message(self, msg: can.Message) -> None:
+        """Every CAN frame, on the event loop."""
+        self.counters.frames_received += 1
+        rx_s = float(msg.timestamp) if msg.timestamp else self._wall_clock()
+        if rx_s > self._data_now_s:
+            self._data_now_s = rx_s
+        if msg.is_error_frame:
+            self._count_error_frame(msg)
+        try:
+            events = self.receiver.feed(msg)
+        except Exception:  # the receiver must never raise for bus input; be safe anyway
+            log.exception("receiver failed on %s", msg)
+            self.counters.receive_errors += 1
+            return
+        for ev in events:
+            self._on_event(ev, rx_s)
+        self._release(self.collator.pop_ready(self.now()))
+
+    def _count_error_frame(self, msg: can.Message) -> None:
+        cls = msg.arbitration_id & 0x1FFFFFFF
+        named = False
+        for bit, name in ERROR_CLASSES.items():
+            if cls & bit:
+                self.counters.error_classes[name] += 1
+                named = True
+        if not named:
+            self.counters.error_classes["unspecified"] += 1
+
+    def _on_event(self, ev: Any, rx_s: float) -> None:
+        if isinstance(ev, ReassembledScan):
+            self._on_scan(ev)
+            return
+        if not isinstance(ev, FrameEvent):
+            return
+        frame, t_rx = ev.frame, ev.timestamp
+        if isinstance(frame, Odometry):
+            sample = self.source.odometry(
+                tick_ms=frame.tick_ms,
+                gyro_z_lsb=frame.gyro_z,
+                wheel_speed_cm_s=frame.wheel_speed,
+                pulses_left=frame.pulses_left,
+                pulses_right=frame.pulses_right,
+                reverse=bool(frame.reverse),
+                host_rx_s=t_rx,
+            )
+            self._last_odom_rx = self.now()
+            if sample is None:
+                return
+            pose = self.fusion.update(sample)
+            self._release(self.collator.push("odometry", pose.t_s, pose, self.now()))
+            self._publish_pose(pose)
+        elif isinstance(frame, Stm32Status):
+            self._last_status_rx = self.now()
+            restarted = self.source.status(
+                state=int(frame.state),
+                fault_flags=int(frame.fault_flags),
+                battery_mv=frame.battery_mv,
+                imu_temp_degc=frame.imu_temp,
+                protocol_version=frame.protocol_version,
+                host_rx_s=t_rx,
+            )
+            if restarted and self.source.stm32.resets > 1:
+                log.warning("STM32 restarted: tick clock and pulse counters resynchronised")
+        elif isinstance(frame, DriveCmd | AuxCmd | HostHeartbeat):
+            self.counters.host_frames_seen += 1
+
+    def _on_scan(self, rs: ReassembledScan) -> None:
+        self._last_scan_rx = self.now()
+        scan = self.source.scan(
+            scan_id=rs.scan_id,
+            tick_ms=rs.tick_ms,
+            period_s=rs.period_s,
+            ranges_mm=rs.ranges_mm,
+            missing=rs.missing,
+            complete=rs.complete,
+            host_rx_s=rs.timestamp,  # the header's receive time
+        )
+        self._release(self.collator.push("scan", scan.t_s, scan, self.now()))
+
+    def _release(self, items: list[Released]) -> None:
+        for r in items:
+            if r.stream != "scan":
+                continue
+            scan: LaserScan = r.item
+            odom = self.fusion.pose_at(scan.t_s)
+            q = self._slam_q
+            if q is None:
+                continue
+            self.counters.scans_to_slam += 1
+            if q.put_nowait((scan, odom)) is not None:
+                self.counters.scans_dropped_queue += 1
+
+    def _publish_pose(self, pose: OdometryPose) -> None:
+        if self._anchor_map is not None and self._anchor_odom is not None:
+            p = compose(self._anchor_map, relative(self._anchor_odom, pose))
+            self.last_pose_map = (p[0], p[1], p[2])
+        else:
+            self.last_pose_map = (pose.x_m, pose.y_m, pose.yaw_rad)
+        x, y, yaw = self.last_pose_map
+        for hook in self.on_pose:
+            hook(pose.t_s, self.last_pose_map)
+        if self.publisher is not None:
+            try:
+                self.publisher.publish_pose(
+                    pose.t_s, x, y, yaw, v_m_s=pose.v_m_s, yaw_rate_rad_s=pose.yaw_rate_rad_s
+                )
+            except CarslamError as exc:
+                log.debug("pose not published: %s", exc)
+
+    # ------------------------------------------------------------------ SLAM worker
+
+    def _slam_step(self, scan: LaserScan, odom: OdometryPose, want_map: bool) -> tuple[Any, Any]:
+        """On the SLAM thread: one filter update (+ the map when one is due)."""
+        with self._slam_lock:
+            upd = self._slam.process(scan, odom)
+            grid = None
+            if want_map:
+                g = self._slam.best_map()
+                grid = (
+                    g.to_occupancy_int8(),
+                    tuple(float(v) for v in g.origin_xy_m),
+                    float(g.resolution_m),
+                )
+        return upd, grid
+
+    async def _slam_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        assert self._slam_q is not None
+        while True:
+            scan, odom = await self._slam_q.get()
+            want_map = self.publisher is not None and (
+                time.monotonic() - self._last_map_pub >= self.dcfg.map_publish_period_s
+            )
+            self._slam_busy_since = time.monotonic()
+            try:
+                upd, grid = await loop.run_in_executor(
+                    self._slam_exec, self._slam_step, scan, odom, want_map
+                )
+            except Exception:
+                self.counters.slam_errors += 1
+                log.exception("SLAM update failed on scan %d", scan.source_index)
+                continue
+            finally:
+                self._slam_busy_since = None
+            self._slam_done += 1
+            self._on_slam_update(scan, odom, upd, grid)
+
+    def _on_slam_update(self, scan: LaserScan, odom: OdometryPose, upd: Any, grid: Any) -> None:
+        pose = tuple(float(v) for v in upd.pose)
+        self._last_update = upd
+        if upd.processed:
+            self.counters.scans_processed += 1
+        self._anchor_map = (pose[0], pose[1], pose[2])
+        self._anchor_odom = odom
+        self._records.append(
+            ScanRecord(
+                scan.source_index,
+                scan.t_s,
+                (odom.x_m, odom.y_m, odom.yaw_rad),
+                (pose[0], pose[1], pose[2]),
+                bool(upd.processed),
+            )
+        )
+        latest = self.fusion.latest
+        if latest is not None:
+            self._publish_pose(latest)
+        for hook in self.on_scan_update:
+            hook(scan, upd, self.now())
+        if self.publisher is None:
+            return
+        try:
+            self.publisher.publish_scan(scan, pose)
+            if grid is not None:
+                occ, origin, res = grid
+                self.publisher.publish_map(occ, origin, res)
+                self._last_map_pub = time.monotonic()
+        except CarslamError as exc:
+            log.debug("scan/map not published: %s", exc)
+
+    # ------------------------------------------------------------------ transmit path
+
+    def _send(self, frame: Any) -> bool:
+        if self.read_only or self.bus is None:
+            return False
+        fid = type(frame).FRAME_ID
+        numbered = dataclasses.replace(frame, counter=self._tx_counter[fid] % 16)
+        try:
+            msg = codec.encode(numbered, timestamp=self._wall_clock())
+            self.bus.send(msg, timeout=self.config.can.send_timeout_s)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.counters.send_failures += 1
+            n = self.counters.send_failures
+            if n & (n - 1) == 0:
+                log.warning("CAN send of %s failed (%d so far): %s", type(frame).__name__, n, exc)
+            return False
+        self._tx_counter[fid] += 1
+        self.counters.frames_sent += 1
+        return True
+
+    async def _teleop_loop(self) -> None:
+        while True:
+            self._loop_ticks += 1
+            now = self._wall_clock()
+            for frame in self.teleop.due(now):
+                self._send(frame)
+            delay = self.teleop.next_due_s() - self._wall_clock()
+            await asyncio.sleep(min(max(delay, 0.001), self.config.teleop.drive_period_s))
+
+    def take_command(self, cmd: Any) -> bool:
+        """A validated client command (transport TeleopCommand or carslam.teleop's)."""
+        self.counters.teleop_commands += 1
+        own = TeleopCommand(
+            seq=int(cmd.seq),
+            throttle_pct=float(cmd.throttle_pct),
+            steering_pct=float(cmd.steering_pct),
+            enable=bool(cmd.enable),
+            estop=bool(cmd.estop),
+            headlights=bool(cmd.headlights),
+            brake_light=bool(cmd.brake_light),
+            indicator_left=bool(cmd.indicator_left),
+            indicator_right=bool(cmd.indicator_right),
+            hazard=bool(cmd.hazard),
+            buzzer=int(cmd.buzzer),
+            client=str(getattr(cmd, "client", "")),
+        )
+        return self.teleop.command(own, self._wall_clock())
+
+    async def _command_loop(self) -> None:
+        server = self.server
+        while True:
+            cmd = await server.recv()
+            if cmd is None:
+                continue
+            self.take_command(cmd)
+
+    def _heartbeat_info(self) -> HeartbeatInfo:
+        upd = self._last_update
+        particles = int(getattr(upd, "n_particles", 0)) if upd is not None else 0
+        return HeartbeatInfo(self.host_state, self._cpu_pct, particles)
+
+    # ------------------------------------------------------------------ health, diag, saving
+
+    def _update_health(self) -> None:
+        if self.host_state in (HostState.STARTING, HostState.STOPPING):
+            return
+        now = self.now()
+        since = now - self._started_s
+        reasons = []
+        d = self.dcfg
+
+        def stale(last: float | None, limit: float) -> bool:
+            return (now - last > limit) if last is not None else since > limit
+
+        if stale(self._last_scan_rx, d.lidar_stall_s):
+            reasons.append("lidar_stalled")
+        if stale(self._last_odom_rx, d.odometry_stall_s):
+            reasons.append("odometry_stalled")
+        if stale(self._last_status_rx, d.status_stall_s):
+            reasons.append("stm32_silent")
+        if self._notifier_dead():
+            reasons.append("can_receive_failed")
+        self.degraded_reasons = tuple(reasons)
+        new = HostState.DEGRADED if reasons else HostState.RUNNING
+        if new != self.host_state:
+            log.warning("host state %s -> %s %s", self.host_state.name, new.name, reasons or "")
+            self.host_state = new
+            self._notify(STATUS=self._status_line())
+
+    def _notifier_dead(self) -> bool:
+        n = self._notifier
+        return n is not None and getattr(n, "exception", None) is not None
+
+    def _status_line(self) -> str:
+        st = self.receiver.stats
+        return (
+            f"{self.host_state.name.lower()} {' '.join(self.degraded_reasons)}".strip()
+            + f"; scans {st.scans_complete}+{st.scans_partial} partial,"
+            f" {self.counters.scans_processed} processed; STM32 {self.source.stm32.state_name}"
+        )
+
+    def stats(self) -> dict[str, Any]:
+        """Everything counted, JSON-ready (diag and stats.json use it)."""
+        upd = self._last_update
+        can_stats = dict(self.receiver.stats.as_dict())
+        return {
+            "host_state": self.host_state.name,
+            "degraded": list(self.degraded_reasons),
+            "can": can_stats,
+            "stm32": self.source.stm32.as_dict(),
+            "daemon": self.counters.as_dict(),
+            "source": self.source.counters.as_dict(),
+            "tick_clock": {
+                "offset_s": self.source.clock.offset_s,
+                "resyncs": self.source.clock.resyncs,
+                "resets": self.source.clock.resets,
+                "late_frames": self.source.clock.late_frames,
+                "epoch": self.source.clock.epoch,
+            },
+            "odometry": {
+                **self.fusion.counters.as_dict(),
+                "gyro_bias_dps": math.degrees(self.fusion.bias_rad_s),
+                "standstill": self.fusion.standstill,
+            },
+            "collate": self.collator.stats(),
+            "teleop": {
+                **self.teleop.counters.as_dict(),
+                "estop_latched": self.teleop.estop_latched,
+            },
+            "queues": {
+                "slam": self._slam_q.qsize() if self._slam_q is not None else 0,
+                "slam_dropped": self._slam_q.dropped if self._slam_q is not None else 0,
+                "collate_scan": self.collator.depth("scan"),
+            },
+            "slam": {
+                "particles": int(getattr(upd, "n_particles", 0)) if upd is not None else 0,
+                "neff": float(getattr(upd, "neff", 0.0)) if upd is not None else 0.0,
+                "scans": len(self._records),
+                "processed": self.counters.scans_processed,
+            },
+            "cpu_pct": self._cpu_pct,
+        }
+
+    async def _housekeeping_loop(self) -> None:
+        """1 Hz-ish: health, CPU, diag, watchdog, notifier supervision."""
+        import psutil
+
+        proc = psutil.Process()
+        proc.cpu_percent(None)
+        wd_period = self._watchdog_period()
+        next_diag = next_wd = time.monotonic()
+        last_ticks = -1
+        last_slam_done = -1
+        while True:
+            await asyncio.sleep(0.05)
+            mono = time.monotonic()
+            self._update_health()
+            if self._notifier_dead():
+                self._restart_notifier()
+            if mono >= next_diag:
+                next_diag = mono + self.dcfg.diag_period_s
+                self._cpu_pct = float(proc.cpu_percent(None))
+                if self.publisher is not None:
+                    try:
+                        self.publisher.publish_diag(self.stats())
+                    except CarslamError as exc:
+                        log.debug("diag not published: %s", exc)
+            if wd_period and mono >= next_wd:
+                next_wd = mono + wd_period
+                loop_alive = self.read_only or self._loop_ticks != last_ticks
+                slam_ok = self._slam_ok(mono, last_slam_done)
+                if loop_alive and slam_ok:
+                    self._notify(WATCHDOG=1)
+                last_ticks = self._loop_ticks
+                last_slam_done = self._slam_done
+
+    def _slam_ok(self, mono: float, last_done: int) -> bool:
+        busy = self._slam_busy_since
+        if busy is None:
+            return True
+        return mono - busy < self.dcfg.slam_stuck_s or self._slam_done != last_done
+
+    def _watchdog_period(self) -> float:
+        if self.dcfg.watchdog_period_s > 0:
+            return self.dcfg.watchdog_period_s
+        usec = os.environ.get("WATCHDOG_USEC")
+        pid = os.environ.get("WATCHDOG_PID")
+        if not usec or (pid and pid.isdigit() and int(pid) != os.getpid()):
+            return 0.0
+        try:
+            return max(0.05, int(usec) / 2e6)
+        except ValueError:
+            return 0.0
+
+    def _restart_notifier(self) -> None:
+        old = self._notifier
+        if old is None:
+            return
+        self.counters.notifier_restarts += 1
+        with contextlib.suppress(Exception):
+            old.stop(timeout=0.1)
+        self._notifier = None
+        try:
+            self._notifier = self._make_notifier()
+        except Exception as exc:
+            log.error("cannot restart the CAN notifier: %s", exc)
+
+    def _stop_notifier(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop(0.5)
+
+    def _make_notifier(self) -> can.Notifier:
+        listeners: list[Any] = [_Listener(self)]
+        if self._recorder is not None:
+            listeners.append(self._recorder)
+        return can.Notifier(self.bus, listeners, timeout=0.1, loop=asyncio.get_running_loop())
+
+    def snapshot(self) -> Snapshot:
+        """Map + trajectory as they stand (call on the SLAM thread or with it idle)."""
+        from carslam.commands.map import fill_trajectory
+
+        with self._slam_lock:
+            recs = list(self._records)
+            best = list(self._slam.best_trajectory()) if self._slam is not None and recs else []
+            grid = self._slam.best_map() if self._slam is not None and recs else None
+            occ = grid.to_occupancy_int8() if grid is not None else None
+            origin = tuple(float(v) for v in grid.origin_xy_m) if grid is not None else (0.0, 0.0)
+            res = float(grid.resolution_m) if grid is not None else 0.05
+        n = len(recs)
+        t_s = np.array([r.t_s for r in recs], dtype=np.float64)
+        online = np.array([r.online for r in recs], dtype=np.float64).reshape(n, 3)
+        if n:
+            index_of = {r.index: i for i, r in enumerate(recs)}
+            best_rows = [(index_of[int(k)], p) for k, p in best if int(k) in index_of]
+            odom = np.array([r.odom for r in recs], dtype=np.float64)
+            traj, _ = fill_trajectory(odom, best_rows, n)
+        else:
+            traj = np.zeros((0, 3))
+        return Snapshot(occ, res, (float(origin[0]), float(origin[1])), t_s, traj, online)
+
+    @property
+    def records(self) -> list[ScanRecord]:
+        return self._records
+
+    async def save(self) -> list[Path]:
+        """Save map + trajectory into the state directory (snapshot on the SLAM thread)."""
+        loop = asyncio.get_running_loop()
+        try:
+            snap = await loop.run_in_executor(self._slam_exec, self.snapshot)
+            written = await loop.run_in_executor(self._io_exec, save_snapshot, self.state_dir, snap)
+        except Exception as exc:
+            self.counters.save_errors += 1
+            log.error("saving into %s failed: %s", self.state_dir, exc)
+            return []
+        self.counters.saves += 1
+        return written
+
+    async def _save_loop(self) -> None:
+        period = self.dcfg.save_period_s
+        if period <= 0:
+            await asyncio.Event().wait()
+        while True:
+            await asyncio.sleep(period)
+            if self._records:
+                await self.save()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def run(self, *, install_signal_handlers: bool = False) -> int:
+        """Run until :meth:`request_stop` (or SIGTERM/SIGINT with handlers); return 0."""
+        loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        cleanup: list[tuple[str, Callable[[], Any]]] = []
+        if install_signal_handlers:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.add_signal_handler(sig, self.request_stop)
+                cleanup.append(
+                    (f"signal {sig.name}", functools.partial(loop.remove_signal_handler, sig))
+                )
+        try:
+            await self._start(cleanup)
+            self._notify(READY=1, STATUS="running")
+            self.ready.set()
+            await self._serve_until_stopped()
+        finally:
+            self.host_state = HostState.STOPPING
+            self._notify(STOPPING=1, STATUS="stopping")
+            await self._shutdown(cleanup)
+            self.stopped.set()
+        if self.errors:
+            log.error("shutdown finished with %d error(s)", len(self.errors))
+        return 0
+
+    async def _start(self, cleanup: list[tuple[str, Callable[[], Any]]]) -> None:
+        self._started_s = self.now()
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self._slam_exec = ThreadPoolExecutor(1, thread_name_prefix="carslam-slam")
+        cleanup.append(("SLAM worker", lambda: self._slam_exec.shutdown(wait=True)))  # type: ignore[union-attr]
+        self._io_exec = ThreadPoolExecutor(1, thread_name_prefix="carslam-io")
+        cleanup.append(("I/O worker", lambda: self._io_exec.shutdown(wait=True)))  # type: ignore[union-attr]
+        self._slam_q = DropOldestQueue(self.dcfg.slam_queue_size)
+        loop = asyncio.get_running_loop()
+        self._notify(STATUS="loading SLAM kernels")
+        self._slam = await loop.run_in_executor(self._slam_exec, self._build_filter)
+        if self.bus is None:
+            self.bus = await loop.run_in_executor(self._io_exec, open_bus, self.config.can)
+            cleanup.append(("CAN bus", self.bus.shutdown))
+        rec_path = self.config.can.record_file(self.state_dir)
+        if rec_path is not None:
+            rec_path.parent.mkdir(parents=True, exist_ok=True)
+            self._recorder = can.SizedRotatingLogger(
+                str(rec_path), max_bytes=self.config.can.record_max_bytes
+            )
+            cleanup.append(("bus recording", self._recorder.stop))
+        if self.serve:
+            self._open_transport(cleanup)
+        self._notifier = self._make_notifier()
+        cleanup.append(("CAN notifier", self._stop_notifier))
+        self.host_state = HostState.RUNNING
+
+    def _build_filter(self) -> Any:
+        slam = self._slam_factory(self.config.slam, self.dcfg.seed)
+        if self.dcfg.warm_up_kernels:
+            warm = self._slam_factory(self.config.slam, self.dcfg.seed)
+            n = 360
+            ang = np.arange(n) * 2 * math.pi / n
+            ranges = np.full(n, 3.0)
+            scan = LaserScan(
+                t_s=0.0,
+                ranges_m=ranges,
+                status=np.zeros(n, dtype=np.uint8),
+                angle_min_rad=0.0,
+                angle_increment_rad=2 * math.pi / n,
+                mount=self.config.can.lidar_mount,
+            )
+            del ang
+            warm.process(scan, OdometryPose(0.0, 0.0, 0.0, 0.0))
+            warm.process(dataclasses.replace(scan, t_s=1.0), OdometryPose(1.0, 0.3, 0.0, 0.2))
+            warm.best_map().to_occupancy_int8()
+        return slam
+
+    def _open_transport(self, cleanup: list[tuple[str, Callable[[], Any]]]) -> None:
+        import zmq
+        import zmq.asyncio
+
+        from carslam.transport.publisher import StreamPublisher
+
+        ctx = self._zmq_context
+        if ctx is None:
+            ctx = zmq.asyncio.Context()
+            cleanup.append(("ZeroMQ context", lambda: ctx.term()))
+        tcfg = self.config.transport
+        self.publisher = StreamPublisher(ctx, tcfg)
+        cleanup.append(("PUB socket", self.publisher.close))
+        try:
+            from carslam.transport.server import CommandServer
+        except ImportError:
+            log.warning("carslam.transport.server is not available: no ROUTER socket")
+            return
+        self.server = CommandServer(ctx, tcfg, self.publisher.map_snapshot)
+        cleanup.append(("ROUTER socket", self.server.close))
+
+    async def _serve_until_stopped(self) -> None:
+        assert self._stop is not None
+
+        async def stopper() -> None:
+            assert self._stop is not None
+            await self._stop.wait()
+            raise _StopRequestedError
+
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(stopper(), name="stop")
+                tg.create_task(self._slam_loop(), name="slam")
+                tg.create_task(self._housekeeping_loop(), name="housekeeping")
+                tg.create_task(self._save_loop(), name="save")
+                if not self.read_only:
+                    tg.create_task(self._teleop_loop(), name="teleop")
+                if self.server is not None:
+                    tg.create_task(self._command_loop(), name="commands")
+        except* _StopRequestedError:
+            pass
+
+    async def drain(self, timeout_s: float = 30.0) -> None:
+        """Wait until every queued scan went through SLAM (replay end, tests)."""
+        self._release(self.collator.flush())
+        deadline = time.monotonic() + timeout_s
+        while self.slam_backlog() > 0 and time.monotonic() < deadline:
+            await asyncio.sleep(0.005)
+
+    async def _shutdown(self, cleanup: list[tuple[str, Callable[[], Any]]]) -> None:
+        # stop commanding the car first: one neutral DRIVE_CMD, a STOPPING heartbeat
+        if not self.read_only and self.bus is not None:
+            self._send(DriveCmd(throttle=0, steering=0, enable=0, estop=0))
+            self._send(self.teleop.heartbeat_frame())
+        if self._notifier is not None:
+            with contextlib.suppress(Exception):
+                self._notifier.stop(0.5)
+        if self.save_on_exit and self._records and self._slam_exec is not None:
+            try:
+                await asyncio.wait_for(self.save(), self.dcfg.shutdown_timeout_s)
+            except TimeoutError as exc:
+                self.errors.append(exc)
+                log.error("final save did not finish in %.1f s", self.dcfg.shutdown_timeout_s)
+        for what, close in reversed(cleanup):
+            try:
+                res = close()
+                if asyncio.iscoroutine(res):
+                    await res
+            except Exception as exc:
+                self.errors.append(exc)
+                log.error("closing %s failed: %s", what, exc)
+
+
+class _StopRequestedError(Exception):
+    """Raised inside the task group to end it (the graceful-exit path)."""

@@ -1,0 +1,97 @@
+"""The daemon embedded on a virtual bus with the fake STM32 in real time."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from harness import Harness, make_config
+
+from carslam.io.mapfiles import load_map
+from carslam.io.trajectory import read_trajectory_csv
+from carslam.teleop import TeleopCommand
+from firmware_protocol.frames import DriveCmd, HostHeartbeat, HostState
+
+pytestmark = pytest.mark.slow
+
+
+def test_live_run_ready_stats_drive_and_save(tmp_path: Path) -> None:
+    async def main() -> None:
+        async with Harness(tmp_path) as h:
+            await h.run_for(2.5)
+            d = h.daemon
+            st = d.stats()
+            assert d.host_state == HostState.RUNNING, st["degraded"]
+            assert st["can"]["scans_complete"] >= 10
+            assert st["source"]["odometry_samples"] >= 200
+            assert st["daemon"]["scans_to_slam"] >= 10
+            assert st["can"]["crc_errors"] == 0 and st["can"]["lost_frames"] == 0
+            assert st["stm32"]["state"] == "IDLE"  # the daemon's enable=0 commands woke it
+        assert h.notes[0].get("STATUS") == "loading SLAM kernels"
+        assert any(n.get("READY") == 1 for n in h.notes)
+        assert any(n.get("STOPPING") == 1 for n in h.notes)
+        drives = h.drive_frames()
+        span = drives[-1].t_mono - drives[0].t_mono
+        assert len(drives) / span == pytest.approx(50, rel=0.15)
+        assert all(r.frame.enable == 0 and r.frame.throttle == 0 for r in drives)
+        hbs = [r.frame for r in h.host_frames if isinstance(r.frame, HostHeartbeat)]
+        assert len(hbs) >= 20 and hbs[-1].host_state in (HostState.RUNNING, HostState.STOPPING)
+        assert h.emulator.rx_valid["DRIVE_CMD"] == len(drives)  # E2E counters/CRC right
+        state = tmp_path / "state"
+        occ, meta = load_map(state / "map.yaml")
+        assert occ.size > 0 and meta.resolution_m == pytest.approx(0.05)
+        t, poses = read_trajectory_csv(state / "trajectory.csv")
+        assert len(t) >= 10 and poses.shape[1] == 3
+        assert not list(state.glob(".*tmp")) and not list(state.glob(".map-*"))
+
+    asyncio.run(main())
+
+
+def test_teleop_drives_and_deadman_stops_within_250_ms(tmp_path: Path) -> None:
+    async def main() -> None:
+        src_kw = {}
+        from firmware_protocol.source import CircleSource
+
+        src = CircleSource(mode="circle", seed=1)
+        throttle, steering = src.circle_command()
+        async with Harness(tmp_path, source=src, **src_kw) as h:
+            loop = asyncio.get_running_loop()
+            await h.run_for(0.3)
+            for seq in range(40):  # a client at 20 Hz for 2 s
+                h.daemon.take_command(
+                    TeleopCommand(
+                        seq=seq, throttle_pct=throttle, steering_pct=steering, enable=True
+                    )
+                )
+                await asyncio.sleep(0.05)
+            vanished = loop.time()
+            await h.run_for(0.6)
+            d = h.daemon
+            assert d.fusion.distance_m > 0.3  # the car drove
+            assert d.teleop.counters.deadman_trips == 1
+        drives = h.drive_frames()
+        # the fake STM32 stamps arrivals on the same monotonic clock as loop.time()
+        moving = [r for r in drives if r.frame.throttle != 0]
+        assert moving and moving[-1].frame == DriveCmd(
+            throttle=throttle,
+            steering=steering,
+            enable=1,
+            estop=0,
+            counter=moving[-1].frame.counter,
+        )
+        last_moving = moving[-1].t_mono
+        assert last_moving - vanished < 0.25 + 0.03  # 30 ms scheduling slack for a busy CI
+        after = [r for r in drives if r.t_mono > vanished + 0.28]
+        assert after and all(r.frame.throttle == 0 and r.frame.enable == 0 for r in after)
+
+    asyncio.run(main())
+
+
+def test_config_for_tests_is_valid() -> None:
+    cfg = make_config(daemon={"save_period_s": 0.0})
+    assert cfg.daemon.save_period_s == 0.0 and cfg.can.interface == "virtual"
