@@ -1,0 +1,190 @@
+"""The fake STM32 on a real python-can bus (virtual; socketcan with CARSLAM_TEST_INTERFACE).
+
+Each test runs :func:`run_on_bus` in a thread on one bus of ``bus_pair`` and plays the host on
+the other.  The same bodies run on ``virtual`` and on SocketCAN ``vcan0`` (see conftest.py).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
+import can
+import pytest
+
+from firmware_protocol.codec import decode, encode
+from firmware_protocol.e2e import e2e_crc
+from firmware_protocol.faults import FaultInjector
+from firmware_protocol.frames import (
+    DriveCmd,
+    LidarScanHeader,
+    LidarSegment,
+    Odometry,
+    Stm32State,
+    Stm32Status,
+)
+from firmware_protocol.recording import Recording, RecordingWriter, replay
+from firmware_protocol.source import CircleSource
+from firmware_protocol.stm32 import BusRunSummary, Stm32Emulator, run_on_bus
+
+
+@contextmanager
+def running(
+    bus: can.BusABC, emu: Stm32Emulator, duration_s: float, **kw: object
+) -> Iterator[dict[str, BusRunSummary]]:
+    stop = threading.Event()
+    result: dict[str, BusRunSummary] = {}
+
+    def target() -> None:
+        result["summary"] = run_on_bus(bus, emu, stop, duration_s=duration_s, **kw)  # type: ignore[arg-type]
+
+    th = threading.Thread(target=target, daemon=True)
+    th.start()
+    try:
+        yield result
+    finally:
+        th.join(timeout=duration_s + 5)
+        stop.set()
+        th.join(timeout=5)
+        assert not th.is_alive()
+
+
+def host_loop(
+    bus: can.BusABC, until_s: float, command: Callable[[float], dict[str, int] | None]
+) -> list[can.Message]:
+    """Receive everything until ``until_s``; send ``command(t)`` every 20 ms."""
+    got: list[can.Message] = []
+    t_start = time.monotonic()
+    next_cmd = 0.0
+    counter = 0
+    while (t := time.monotonic() - t_start) < until_s:
+        if t >= next_cmd:
+            fields = command(t)
+            if fields is not None:
+                bus.send(encode(DriveCmd(counter=counter, **fields)))
+                counter = (counter + 1) % 16
+            next_cmd += 0.02
+        m = bus.recv(timeout=max(0.0, min(0.005, next_cmd - t)))
+        if m is not None:
+            got.append(m)
+    while (m := bus.recv(timeout=0.05)) is not None:
+        got.append(m)
+    return got
+
+
+def statuses(msgs: list[can.Message]) -> list[Stm32Status]:
+    return [
+        f
+        for m in msgs
+        if m.arbitration_id == Stm32Status.FRAME_ID and isinstance(f := decode(m), Stm32Status)
+    ]
+
+
+def test_real_time_rates_counters_and_commands(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
+    stm32, host = bus_pair
+    src = CircleSource(seed=1)
+    emu = Stm32Emulator(src)
+    with running(stm32, emu, 2.0) as result:
+        got = host_loop(
+            host, 2.2, lambda t: {"throttle": 15, "steering": 32, "enable": int(t > 0.3)}
+        )
+    summary = result["summary"]
+    ids = Counter(m.arbitration_id for m in got)
+    assert summary.frames_sent == len(got) and summary.send_errors == 0
+    assert ids[Odometry.FRAME_ID] == pytest.approx(200, abs=3)
+    assert ids[Stm32Status.FRAME_ID] == pytest.approx(20, abs=1)
+    assert ids[LidarScanHeader.FRAME_ID] == pytest.approx(11, abs=1)
+    assert ids[LidarSegment.FRAME_ID] == pytest.approx(11 * 120, abs=130)
+    # alive counters of every E2E frame continue without a gap, CRCs are right
+    last: dict[int, int] = {}
+    for m in got:
+        if m.arbitration_id == LidarSegment.FRAME_ID:
+            continue
+        assert m.data[7] == e2e_crc(m.arbitration_id, m.data)
+        f = decode(m)
+        if m.arbitration_id in last:
+            assert f.counter == (last[m.arbitration_id] + 1) % 16
+        last[m.arbitration_id] = f.counter
+    # the schedule does not drift: odometry tick vs arrival time
+    odo = [(m.timestamp, decode(m)) for m in got if m.arbitration_id == Odometry.FRAME_ID]
+    span_ticks = (odo[-1][1].tick_ms - odo[0][1].tick_ms) % 2048
+    assert abs((odo[-1][0] - odo[0][0]) * 1000 - span_ticks) < 60
+    st = statuses(got)
+    assert st[0].state == Stm32State.BOOT and st[-1].state == Stm32State.DRIVING
+    assert emu.rx_valid["DRIVE_CMD"] == pytest.approx(100, abs=6)  # 2 s at 50 Hz
+    assert src.v_m_s > 0.3  # the car drives the circle
+
+
+def test_deadman_over_the_bus(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
+    stm32, host = bus_pair
+    emu = Stm32Emulator(CircleSource(), lidar=False)
+    with running(stm32, emu, 1.5):
+        # commands for 0.6 s, then silence
+        got = host_loop(
+            host, 1.6, lambda t: {"throttle": 10, "enable": int(t > 0.1)} if t < 0.6 else None
+        )
+    st = [(m.timestamp, decode(m)) for m in got if m.arbitration_id == Stm32Status.FRAME_ID]
+    t0 = got[0].timestamp
+    driving = [t - t0 for t, f in st if f.state == Stm32State.DRIVING]
+    failsafe = [t - t0 for t, f in st if f.state == Stm32State.FAILSAFE]
+    assert driving and failsafe
+    assert 0.6 + 0.2 - 0.05 <= failsafe[0] <= 0.6 + 0.2 + 0.15
+    assert emu.deadman_trips == 1
+    assert all(f.fault_flags & 0x08 for _t, f in st if f.state == Stm32State.FAILSAFE)
+
+
+def test_bad_host_frames_on_the_bus_are_dropped(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
+    stm32, host = bus_pair
+    emu = Stm32Emulator(CircleSource(), lidar=False)
+    with running(stm32, emu, 0.6):
+        time.sleep(0.1)
+        good = encode(DriveCmd(enable=0, counter=0))
+        bad = encode(DriveCmd(enable=0, counter=1))
+        bad.data[7] ^= 0xFF
+        short = can.Message(arbitration_id=DriveCmd.FRAME_ID, is_extended_id=False, data=b"\x00")
+        ext = can.Message(arbitration_id=DriveCmd.FRAME_ID, is_extended_id=True, data=bytes(8))
+        for m in (good, bad, short, ext):
+            host.send(m)
+            time.sleep(0.01)
+        got = host_loop(host, 0.4, lambda t: None)
+    assert emu.rx_valid == {"DRIVE_CMD": 1}
+    assert emu.rx["bad_crc"] == 1 and emu.rx["bad_dlc"] == 1 and emu.rx["ignored"] == 1
+    # the one good command made it IDLE; 200 ms without another one tripped the deadman
+    assert [f.state for f in statuses(got)][-1] == Stm32State.FAILSAFE and emu.deadman_trips == 1
+
+
+def test_faults_on_the_bus_are_what_the_report_says(
+    bus_pair: tuple[can.BusABC, can.BusABC],
+) -> None:
+    stm32, host = bus_pair
+    faults = FaultInjector("drop=0.05,dup=0.02,unknown=0.02,reset@0.8", seed=3)
+    emu = Stm32Emulator(CircleSource(), faults=faults)
+    with running(stm32, emu, 1.5):
+        got = host_loop(host, 1.6, lambda t: None)
+    rep = faults.report()
+    out = sum(rep["frames_out"].values())
+    assert len(got) == out
+    assert sum(1 for m in got if m.arbitration_id >= 0x300) == rep["totals"]["unknown"]
+    assert rep["resets"] == 1 and emu.resets == 1
+    boots = [f for f in statuses(got) if f.state == Stm32State.BOOT]
+    assert boots and boots[-1].counter < 8  # counters restarted at the reset
+
+
+def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) -> None:
+    emu = Stm32Emulator(CircleSource(), t0=50.0)
+    with RecordingWriter(tmp_path) as rec:
+        for m in emu.advance(0.5):
+            rec(m)
+    tx, rx = bus_pair
+    t0 = time.monotonic()
+    sent = replay(Recording.open(tmp_path), tx, speed=2.0)
+    elapsed = time.monotonic() - t0
+    got = []
+    while (m := rx.recv(timeout=0.2)) is not None:
+        got.append(m)
+    assert sent == len(got) == rec.count
+    assert 0.2 <= elapsed < 0.6
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in Recording.open(tmp_path)]
