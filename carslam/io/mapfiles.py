@@ -344,10 +344,18 @@ def render_map(
     resolution_m: float,
     origin_xy_m: Sequence[float],
     path_xy_m: npt.ArrayLike | None = None,
+    *,
+    scale: int = 1,
 ) -> U8:
     """(h, w, 3) RGB picture: occupancy in grey (white free, black occupied, unknown grey),
-    ``path_xy_m`` (n, 2) drawn as a red line with a green start and a blue end mark."""
+    ``path_xy_m`` (n, 2) drawn as a red line with a green start and a blue end mark.  Each
+    cell becomes ``scale`` x ``scale`` pixels."""
+    if scale < 1:
+        raise ValueError(f"scale must be >= 1, got {scale}")
     grid = _check_grid(occ)[::-1]
+    if scale > 1:
+        grid = np.repeat(np.repeat(grid, scale, axis=0), scale, axis=1)
+        resolution_m = resolution_m / scale
     known = grid >= 0
     grey = np.full(grid.shape, PGM_UNKNOWN, dtype=np.uint8)
     grey[known] = np.round(255.0 - 2.55 * np.clip(grid[known], 0, 100)).astype(np.uint8)
@@ -377,12 +385,22 @@ def render_map(
     return img
 
 
+def auto_scale(shape: tuple[int, ...], min_pixels: int = 600, max_scale: int = 4) -> int:
+    """Integer upscaling that makes a small map at least ``min_pixels`` on its longer side."""
+    longest = max(int(shape[0]), int(shape[1]), 1)
+    return int(min(max_scale, max(1, min_pixels // longest)))
+
+
 def write_map_png(
     path: str | Path,
     occ: npt.ArrayLike,
     resolution_m: float,
     origin_xy_m: Sequence[float],
     path_xy_m: npt.ArrayLike | None = None,
+    *,
+    scale: int | None = None,
 ) -> Path:
-    """:func:`render_map` written as PNG."""
-    return write_png(path, render_map(occ, resolution_m, origin_xy_m, path_xy_m))
+    """:func:`render_map` as PNG; ``scale`` None upscales small maps (:func:`auto_scale`)."""
+    grid = np.asarray(occ)
+    s = auto_scale(grid.shape) if scale is None else scale
+    return write_png(path, render_map(grid, resolution_m, origin_xy_m, path_xy_m, scale=s))

@@ -189,7 +189,7 @@ def test_map_then_eval_with_stand_in(tmp_path: Path, log_setup: dict[str, Any]) 
     occ, meta = load_map(out / "map.yaml")
     assert occ.shape == (60, 80) and meta.resolution_m == 0.1
     assert set(np.unique(occ).tolist()) == {-1, 0, 100}
-    assert read_png(out / "map.png").shape == (60, 80, 3)
+    assert read_png(out / "map.png").shape == (240, 320, 3)  # small maps are upscaled x4
     assert run.processed.sum() == 20
 
     result, report = run_eval(out, relations=log_setup["rel"], truth=log_setup["truth"])

@@ -13,6 +13,7 @@ from carslam.io.mapfiles import (
     END_RGB,
     PATH_RGB,
     START_RGB,
+    auto_scale,
     encode_png,
     load_map,
     occupancy_to_pgm,
@@ -133,3 +134,21 @@ def test_render_map_draws_path(tmp_path: Path) -> None:
     assert tuple(img[r0, mid]) == PATH_RGB  # the first segment is a straight row
     out = read_png(write_png(tmp_path / "map.png", img))
     assert out.tolist() == img.tolist()
+
+
+def test_render_scale() -> None:
+    occ = np.zeros((10, 20), dtype=np.int8)
+    occ[0, 0] = 100
+    path = np.array([[0.05, 0.05], [1.5, 0.05]])
+    plain1 = render_map(occ, 0.1, (0.0, 0.0))
+    plain3 = render_map(occ, 0.1, (0.0, 0.0), scale=3)
+    assert plain3.shape == (30, 60, 3)
+    assert np.array_equal(plain3, np.repeat(np.repeat(plain1, 3, axis=0), 3, axis=1))
+    img3 = render_map(occ, 0.1, (0.0, 0.0), path, scale=3)
+    # the path is drawn at the finer resolution: y = 0.05 m is pixel row 30 - 1.5 -> 28
+    assert tuple(img3[28, 12]) == PATH_RGB
+    assert tuple(img3[26, 12]) == (255, 255, 255)
+    assert auto_scale((60, 80)) == 4 and auto_scale((2000, 100)) == 1
+    assert auto_scale((200, 250)) == 2
+    with pytest.raises(ValueError, match="scale"):
+        render_map(occ, 0.1, (0.0, 0.0), scale=0)
