@@ -107,9 +107,12 @@ class FaultSpecError(ValueError):
     """A fault SPEC string is malformed; the message names the item."""
 
 
-def frame_name(arbitration_id: int) -> str:
+def frame_name(arbitration_id: int, unknown: str | None = None) -> str:
+    """The protocol name of an identifier; for others ``unknown`` or ``0xNNN``."""
     cls = FRAME_CLASS_BY_ID.get(arbitration_id)
-    return cls.NAME if cls is not None else f"0x{arbitration_id:03X}"
+    if cls is not None:
+        return cls.NAME
+    return unknown if unknown is not None else f"0x{arbitration_id:03X}"
 
 
 def _eligible(kind: str, arbitration_id: int) -> bool:
@@ -391,7 +394,7 @@ class FaultInjector:
                 )
             )
         for m in out:
-            self.frames_out[frame_name(m.arbitration_id)] += 1
+            self.frames_out[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return out
 
     def flush(self) -> list[can.Message]:
@@ -400,7 +403,7 @@ class FaultInjector:
             return []
         self.reorders_cancelled += 1
         m = self._release()
-        self.frames_out[frame_name(m.arbitration_id)] += 1
+        self.frames_out[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return [m]
 
     def _release(self, timestamp: float | None = None) -> can.Message:

@@ -153,6 +153,9 @@ class Stm32Emulator:
         self.aux: AuxCmd | None = None
         self.host_heartbeat: HostHeartbeat | None = None
         self.watchdog_flag = False
+        #: called as ``on_odometry(t_s)`` each time ODOMETRY is sampled (before any fault):
+        #: the hook for ground truth at 100 Hz on the emulator's clock
+        self.on_odometry: Callable[[float], None] | None = None
         self._boot(0.0)
 
     # -- state --------------------------------------------------------------------------------
@@ -386,6 +389,8 @@ class Stm32Emulator:
         if kind == _ODOMETRY:
             self._n_odometry += 1
             od = self.source.odometry()
+            if self.on_odometry is not None:
+                self.on_odometry(t_s)
             return Odometry(
                 gyro_z=max(-32768, min(32767, int(od.gyro_z_lsb))),
                 wheel_speed=max(0, min(255, int(od.wheel_speed_cm_s))),
@@ -442,7 +447,7 @@ class Stm32Emulator:
             return
         for m in self.faults.process(t_s, msg):
             out.append(m)
-            self.frames_sent[frame_name(m.arbitration_id)] += 1
+            self.frames_sent[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
 
     def flush(self) -> list[can.Message]:
         """Frames the fault injector still holds back (call once at the end of a run)."""
@@ -450,7 +455,7 @@ class Stm32Emulator:
             return []
         held = self.faults.flush()
         for m in held:
-            self.frames_sent[frame_name(m.arbitration_id)] += 1
+            self.frames_sent[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return held
 
     # -- report -------------------------------------------------------------------------------
@@ -514,6 +519,7 @@ def run_on_bus(
     duration_s: float | None = None,
     on_sent: Callable[[can.Message], None] | None = None,
     on_received: Callable[[can.Message], None] | None = None,
+    on_tick: Callable[[], None] | None = None,
     send_timeout_s: float = 0.005,
     max_wait_s: float = 0.02,
 ) -> BusRunSummary:
@@ -527,7 +533,8 @@ def run_on_bus(
     (transmit buffer full: ENOBUFS on SocketCAN) is dropped after ``send_timeout_s`` and
     counted in ``send_errors``, as the firmware's full mailbox would.  ``on_sent`` and
     ``on_received`` see every frame (e.g. a :class:`~firmware_protocol.recording.
-    RecordingWriter`).
+    RecordingWriter`).  ``on_tick()`` is called once per loop turn in this thread: the
+    place to act on the emulator from outside (e.g. a reset a signal handler asked for).
     """
     clock0 = time.monotonic() - emulator.t_s
     emulator.t0 = time.time() - emulator.t_s
@@ -554,6 +561,8 @@ def run_on_bus(
                 on_sent(m)
 
     while not stop.is_set():
+        if on_tick is not None:
+            on_tick()
         t = min(now_s(), end_s)
         send_all(emulator.advance(t))
         if t >= end_s:

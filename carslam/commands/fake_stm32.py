@@ -1,0 +1,225 @@
+"""``carslam fake-stm32``: the fake STM32 in real time on a CAN bus.
+
+::
+
+    carslam fake-stm32 --interface socketcan --channel vcan0 \\
+        [--faults SPEC] [--source circle|stand] [--duration S] [--seed N] [--record DIR]
+
+Runs :class:`firmware_protocol.stm32.Stm32Emulator` with a built-in
+:class:`~firmware_protocol.source.CircleSource` until Ctrl-C / SIGTERM or ``--duration``; it
+obeys DRIVE_CMD from the bus exactly like the firmware (BOOT until the first enable=0
+command, 200 ms deadman, estop latch).  SIGUSR1 resets the STM32, SIGUSR2 makes it a watchdog
+reset.  ``--faults`` takes the SPEC of :mod:`firmware_protocol.faults` (docs/fake-stm32.md).
+At the end it prints what it sent, received and injected; ``--report FILE`` also writes that
+as JSON (keys ``emulator``, ``bus``, ``faults``), the ground truth for reliability tests.
+``--record DIR`` writes a recorded drive of everything it sent and received (can.log,
+world.json, truth.csv at 100 Hz, meta.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import can
+
+from carslam import __version__
+from carslam.errors import CarslamError, ConfigError
+from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
+from firmware_protocol.recording import RecordingWriter
+from firmware_protocol.source import LIDAR_MOUNT_X_M, WHEELBASE_M, CircleSource
+from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
+
+log = logging.getLogger(__name__)
+
+INTERFACES = ("virtual", "socketcan")
+
+
+class BusOpenError(CarslamError):
+    """A CAN interface could not be opened; the message names interface and channel."""
+
+
+def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
+    """A python-can bus that ignores python-can's configuration files (``ignore_config``)."""
+    kwargs: dict[str, Any] = {}
+    if bitrate is not None:
+        kwargs["bitrate"] = bitrate
+    try:
+        return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        hint = ""
+        if interface == "socketcan":
+            hint = (
+                f" (is {channel} up? e.g. `sudo ip link add dev {channel} type vcan && "
+                f"sudo ip link set up {channel}`)"
+            )
+        raise BusOpenError(f"cannot open {interface} channel {channel!r}: {exc}{hint}") from exc
+
+
+def parse_faults(text: str | None) -> FaultSpec | None:
+    if not text:
+        return None
+    try:
+        return FaultSpec.parse(text)
+    except FaultSpecError as exc:
+        raise ConfigError(f"--faults: {exc}") from None
+
+
+def add_subparser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "fake-stm32",
+        help="the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=(
+            "fault SPEC example: drop=0.05,crc=0.01,dup=0.01,reorder=0.02,dlc=0.01,"
+            "unknown=0.01,silence=2.0@10.0,reset@20.0 (see docs/fake-stm32.md)"
+        ),
+    )
+    p.add_argument("--interface", choices=INTERFACES, default="socketcan")
+    p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
+    p.add_argument("--bitrate", type=int, default=None, help="bit rate, if the interface sets it")
+    p.add_argument("--faults", metavar="SPEC", default=None, help="faults to inject")
+    p.add_argument("--source", choices=("circle", "stand"), default="circle")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
+    p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
+    p.add_argument("--n-bins", type=int, default=360, help="lidar bins per revolution")
+    p.add_argument("--no-noise", action="store_true", help="exact sensor values")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR", help="record the drive")
+    p.add_argument("--report", type=Path, default=None, metavar="FILE", help="summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no summary on stdout")
+    p.set_defaults(func=_do_fake_stm32)
+
+
+@contextmanager
+def _signals(stop: threading.Event, resets: list[bool]) -> Iterator[None]:
+    """SIGINT/SIGTERM stop, SIGUSR1/SIGUSR2 request a (watchdog) reset.  Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handlers: dict[int, Callable[[int, Any], None]] = {
+        signal.SIGINT: lambda _s, _f: stop.set(),
+        signal.SIGTERM: lambda _s, _f: stop.set(),
+        signal.SIGUSR1: lambda _s, _f: resets.append(False),
+        signal.SIGUSR2: lambda _s, _f: resets.append(True),
+    }
+    old = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def make_source(kind: str, seed: int, noise: bool) -> CircleSource:
+    return CircleSource(mode=kind, seed=seed, noise=noise)
+
+
+def recording_meta(args: argparse.Namespace, spec: FaultSpec | None) -> dict[str, Any]:
+    return {
+        "source": f"carslam fake-stm32 {__version__}",
+        "firmware": "fake-stm32 (firmware_protocol.stm32)",
+        "protocol_version": 1,
+        "sensor_source": args.source,
+        "seed": args.seed,
+        "faults": str(spec) if spec else "",
+        "wheelbase_m": WHEELBASE_M,
+        "lidar_mount": [LIDAR_MOUNT_X_M, 0.0, 0.0],
+        "n_bins": args.n_bins,
+    }
+
+
+def _do_fake_stm32(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be positive, got {args.duration}")
+    if not 3 <= args.n_bins <= 765:
+        raise ConfigError(f"--n-bins must be 3..765, got {args.n_bins}")
+    spec = parse_faults(args.faults)
+    source = make_source(args.source, args.seed, not args.no_noise)
+    faults = FaultInjector(spec, seed=args.seed) if spec else None
+    emulator = Stm32Emulator(source, faults=faults, n_bins=args.n_bins)
+    stop = threading.Event()
+    resets: list[bool] = []
+    writer = (
+        RecordingWriter(args.record, world=source.world(), meta=recording_meta(args, spec))
+        if args.record
+        else None
+    )
+
+    if writer is not None:
+        truth = writer
+
+        def on_odometry(t_s: float) -> None:
+            truth.write_truth(emulator.t0 + t_s, *source.pose())
+
+        emulator.on_odometry = on_odometry
+
+    def on_tick() -> None:
+        while resets:
+            emulator.reset(watchdog=resets.pop(0))
+
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    try:
+        with _signals(stop, resets):
+            summary = run_on_bus(
+                bus,
+                emulator,
+                stop,
+                duration_s=args.duration,
+                on_sent=writer,
+                on_received=writer,
+                on_tick=on_tick,
+            )
+    finally:
+        bus.shutdown()
+        if writer is not None:
+            writer.stop()
+    report = {
+        "interface": args.interface,
+        "channel": args.channel,
+        "bus": summary.as_dict(),
+        "emulator": emulator.stats(),
+        "faults": faults.report() if faults else None,
+    }
+    if args.report:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if not args.quiet:
+        print_summary(report, sys.stdout)
+    return 0
+
+
+def print_summary(report: dict[str, Any], out: Any) -> None:
+    emu, bus = report["emulator"], report["bus"]
+    w = out.write
+    w(
+        f"fake-stm32 on {report['interface']}:{report['channel']}: {bus['duration_s']:.1f} s, "
+        f"state {emu['state']}, {bus['frames_sent']} frames sent "
+        f"({bus['send_errors']} refused by the bus), {bus['frames_received']} received\n"
+    )
+    for name, n in emu["frames_sent"].items():
+        w(f"  sent {name:<20} {n}\n")
+    for name, n in emu["rx_valid"].items():
+        w(f"  received {name:<16} {n}\n")
+    for name, n in emu["rx_dropped"].items():
+        w(f"  dropped host frames ({name}) {n}\n")
+    w(
+        f"  deadman trips {emu['deadman_trips']}, estops {emu['estops']}, resets {emu['resets']} "
+        f"(watchdog {emu['watchdog_resets']}), clamped commands {emu['commands_clamped']}\n"
+    )
+    faults = report.get("faults")
+    if faults:
+        w(f"  faults {faults['spec']} (seed {faults['seed']}):\n")
+        for kind, per in faults["injected"].items():
+            detail = ", ".join(f"{k} {v}" for k, v in per.items())
+            w(f"    {kind:<8} {sum(per.values()):>6}  ({detail})\n")
+        exp = faults["expected"]
+        w("    a receiver should count: " + ", ".join(f"{k} {v}" for k, v in exp.items()) + "\n")

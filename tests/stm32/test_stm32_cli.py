@@ -1,0 +1,110 @@
+"""``carslam fake-stm32``: options, summary, report, recording, signals, clear errors."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from stm32_helpers import unique_channel
+
+from carslam.cli import main
+from firmware_protocol.receiver import FrameReceiver
+from firmware_protocol.recording import Recording
+
+
+def test_runs_for_its_duration_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    report = tmp_path / "report.json"
+    rec = tmp_path / "drive"
+    t0 = time.monotonic()
+    rc = main(
+        [
+            "fake-stm32",
+            "--interface", "virtual",
+            "--channel", unique_channel(),
+            "--duration", "1.0",
+            "--faults", "drop=0.05,dup=0.02,unknown=0.01",
+            "--seed", "7",
+            "--report", str(report),
+            "--record", str(rec),
+        ]
+    )  # fmt: skip
+    elapsed = time.monotonic() - t0
+    assert rc == 0 and 0.95 <= elapsed < 3.0
+    out = capsys.readouterr().out
+    assert (
+        "fake-stm32 on virtual:" in out
+        and "sent ODOMETRY" in out
+        and "a receiver should count" in out
+    )
+    doc = json.loads(report.read_text())
+    assert set(doc) >= {"bus", "emulator", "faults"}
+    assert doc["faults"]["seed"] == 7 and doc["emulator"]["state"] == "BOOT"
+    sent = doc["bus"]["frames_sent"]
+    assert sent == doc["emulator"]["frames_sent_total"] == sum(doc["faults"]["frames_out"].values())
+    # the recording holds exactly what was sent, and decodes with the receiver's counts
+    recording = Recording.open(rec)
+    msgs = list(recording.messages())
+    assert len(msgs) == sent and recording.errors.count == 0
+    assert recording.meta["faults"] == "drop=0.05,dup=0.02,unknown=0.01"
+    assert recording.world is not None and len(recording.world["walls"]) == 8
+    assert recording.truth is not None
+    assert len(recording.truth) == doc["faults"]["frames_in"]["ODOMETRY"]
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    stats = rx.stats.as_dict()
+    assert stats["unknown_ids"] == doc["faults"]["expected"]["unknown_ids"]
+    assert stats["duplicates"] == doc["faults"]["expected"]["duplicates"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--faults", "drop=7"], "--faults: fault item 'drop=7': probability must be <= 1"),
+        (["--duration", "-1"], "--duration must be positive"),
+        (["--n-bins", "2"], "--n-bins must be 3..765"),
+    ],
+)
+def test_bad_options_are_clear_errors(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = main(["fake-stm32", "--interface", "virtual", "--channel", unique_channel(), *argv])
+    assert rc == 2 and message in capsys.readouterr().err
+
+
+def test_unavailable_interface_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(
+        ["fake-stm32", "--interface", "socketcan", "--channel", "nosuchcan9", "--duration", "0.2"]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot open socketcan channel 'nosuchcan9'" in err
+
+
+@pytest.mark.slow
+def test_sigusr1_resets_and_sigterm_stops(tmp_path: Path) -> None:
+    report = tmp_path / "r.json"
+    carslam = Path(sys.executable).with_name("carslam")
+    proc = subprocess.Popen(
+        [str(carslam), "fake-stm32", "--interface", "virtual", "--channel", "x",
+         "--report", str(report), "--quiet"],
+    )  # fmt: skip
+    try:
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGUSR2)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    doc = json.loads(report.read_text())
+    assert doc["emulator"]["resets"] == 2 and doc["emulator"]["watchdog_resets"] == 1
