@@ -9,7 +9,10 @@ alone.  Main names:
 * codec (:mod:`.codec`): ``encode(frame, timestamp=0.0)``, ``decode(msg)``;
 * E2E (:mod:`.e2e`): ``crc8_sae_j1850``, ``crc16_ccitt_false``, ``e2e_crc``, ``E2EChecker``;
 * errors (:mod:`.errors`): ``ProtocolError`` and its subclasses;
-* statistics (:mod:`.stats`): ``ReceiveStats``.
+* scan transport (:mod:`.scan`): ``ScanSegmenter``, ``ScanReassembler``, ``ReassembledScan``;
+* statistics (:mod:`.stats`): ``ReceiveStats``;
+* the receive pipeline (:mod:`.receiver`): ``FrameReceiver`` -> ``FrameEvent`` /
+  ``ReassembledScan`` (/ ``Stm32ResetEvent``).
 """
 
 from firmware_protocol.codec import DBC_PATH, decode, decode_data, encode, encode_data
@@ -39,6 +42,14 @@ from firmware_protocol.frames import (
     Stm32State,
     Stm32Status,
 )
+from firmware_protocol.receiver import Event, FrameEvent, FrameReceiver, Stm32ResetEvent
+from firmware_protocol.scan import (
+    ReassembledScan,
+    ScanReassembler,
+    ScanSegmenter,
+    SegmentedScan,
+    scan_checksum,
+)
 from firmware_protocol.stats import ReceiveStats
 
 __all__ = [
@@ -53,8 +64,11 @@ __all__ = [
     "E2EError",
     "E2EVerdict",
     "EncodeRangeError",
+    "Event",
     "FaultFlag",
     "Frame",
+    "FrameEvent",
+    "FrameReceiver",
     "HostHeartbeat",
     "HostState",
     "LidarScanHeader",
@@ -63,7 +77,12 @@ __all__ = [
     "MalformedFrameError",
     "Odometry",
     "ProtocolError",
+    "ReassembledScan",
     "ReceiveStats",
+    "ScanReassembler",
+    "ScanSegmenter",
+    "SegmentedScan",
+    "Stm32ResetEvent",
     "Stm32State",
     "Stm32Status",
     "UnknownFrameError",
@@ -74,4 +93,5 @@ __all__ = [
     "e2e_crc",
     "encode",
     "encode_data",
+    "scan_checksum",
 ]

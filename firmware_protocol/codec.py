@@ -120,6 +120,7 @@ class MessageLayout:
     signals: tuple[SignalLayout, ...]
     counter_shift: int | None  # bit position of the E2E counter, None without E2E
     cycle_s: float | None  # DBC GenMsgCycleTime for cyclic messages
+    senders: tuple[str, ...]  # DBC transmitting nodes (STM32 or HOST)
     decode_int: Callable[[int], Frame]
     encode_int: Callable[[Frame], int]  # strict ranges; includes the CRC byte
     encode_int_loose: Callable[[Frame], int]
@@ -253,7 +254,17 @@ def _build_layouts() -> dict[int, MessageLayout]:
         if msg.cycle_time and getattr(msg, "send_type", None) in (None, "Cyclic"):
             cycle = msg.cycle_time / 1000.0
         layouts[frame_id] = MessageLayout(
-            frame_id, msg.name, cls, ordered, counter_shift, cycle, dec, enc, enc_loose, source
+            frame_id,
+            msg.name,
+            cls,
+            ordered,
+            counter_shift,
+            cycle,
+            tuple(msg.senders),
+            dec,
+            enc,
+            enc_loose,
+            source,
         )
     extra = set(by_id) - set(FRAME_CLASS_BY_ID)
     if extra:

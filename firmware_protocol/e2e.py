@@ -17,9 +17,9 @@ once.  CRC-16 uses :func:`binascii.crc_hqx`, the C implementation of exactly thi
 counter and classifies each frame:
 
 * DLC != 8 -> ``BAD_DLC`` (dropped), wrong CRC -> ``BAD_CRC`` (dropped);
-* counter repeats the last accepted one -> ``DUPLICATE`` (dropped); a counter a few values
-  *behind* the last one arriving within about one cycle is a stale frame and is treated the
-  same way;
+* counter repeats the last accepted one -> ``DUPLICATE`` (dropped).  (A counter that jumps
+  *back* is counted as a skip, not as stale: after an STM32 reset the counters restart and
+  the BOOT status must get through to the receiver's reset detection.)
 * counter skips values -> accepted, and the skipped values are counted in
   ``counter_values_missing``.  Skips explained by frames of the same identifier dropped for
   CRC/DLC since the last good frame are *not* lost; the rest are ``lost_frames``.
@@ -125,15 +125,14 @@ class E2EVerdict(enum.IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class CounterGap:
-    """One counter skip: when, how many counter values were skipped, how many were lost."""
+    """One counter skip: when, the counter that ended it, values skipped, frames lost."""
 
     timestamp: float
+    counter: int
     values_missing: int
     lost: int
 
 
-# A counter "behind" the last accepted one by at most this much, within ~1 cycle, is stale.
-_STALE_BEHIND_MAX = 4
 # Above this many cycles of silence, the counter wrap is resolved with the timestamps.
 _WRAP_CHECK_CYCLES = 8.0
 
@@ -143,7 +142,7 @@ class E2EChecker:
 
     ``counter_shift`` maps each E2E identifier to the bit position of its 4-bit counter (48
     or 52, from the DBC); ``cycle_s`` maps cyclic identifiers to their period in seconds
-    (optional; enables wrap resolution and stale-frame detection).  Counts go into
+    (optional; enables resolving counter wraps over long gaps).  Counts go into
     ``stats`` (a :class:`ReceiveStats`, created when not given).
     """
 
@@ -212,8 +211,7 @@ class E2EChecker:
         dt = timestamp - last[1]
         cycles = dt / cycle if cycle else None
         long_gap = cycles is not None and cycles > _WRAP_CHECK_CYCLES
-        stale = delta >= 16 - _STALE_BEHIND_MAX and cycles is not None and cycles < 1.5 and dt >= 0
-        if (delta == 0 and not long_gap) or stale:
+        if delta == 0 and not long_gap:
             stats.duplicates += 1
             self._last[frame_id] = last  # a repeat does not move the counter on
             return E2EVerdict.DUPLICATE
@@ -226,17 +224,22 @@ class E2EChecker:
         lost = max(0, skipped - explained)
         stats.counter_values_missing += skipped
         stats.lost_frames += lost
-        self.last_gap[frame_id] = CounterGap(timestamp, skipped, lost)
+        self.last_gap[frame_id] = CounterGap(timestamp, counter, skipped, lost)
         return E2EVerdict.OK
 
-    def retract_last_gap(self, frame_id: int, since: float) -> CounterGap | None:
-        """Take back the last counter skip of ``frame_id`` if it happened at/after ``since``.
+    def retract_last_gap(
+        self, frame_id: int, since: float, counter: int | None = None
+    ) -> CounterGap | None:
+        """Take back the last counter skip of ``frame_id`` if it happened at/after ``since``
+        (and, when ``counter`` is given, was ended by a frame with that counter value).
 
-        Used when an STM32 reset explains the skip (its counters restarted).  Returns the
-        retracted gap, or None.
+        Used when an STM32 reset explains the skip (its counters restarted at 0).  Returns
+        the retracted gap, or None.
         """
         gap = self.last_gap.get(frame_id)
         if gap is None or gap.timestamp < since:
+            return None
+        if counter is not None and gap.counter != counter:
             return None
         del self.last_gap[frame_id]
         self.stats.counter_values_missing -= gap.values_missing

@@ -8,7 +8,8 @@ stats.json.  Names (stable, part of the external interface):
 ``frames``
     every message fed to the receiver (including error frames and unknown identifiers)
 ``crc_errors`` / ``dlc_errors``
-    frames dropped for a wrong E2E CRC / a DLC other than 8
+    E2E frames dropped for a wrong E2E CRC / a DLC other than 8 (these explain counter skips;
+    a LIDAR_SEGMENT with a wrong DLC is counted in ``dlc_errors_segment``)
 ``duplicates``
     frames dropped because their alive counter repeated (or was a few values behind: stale)
 ``counter_values_missing``
@@ -29,8 +30,9 @@ stats.json.  Names (stable, part of the external interface):
     revolutions with every segment whose trailer checksum did not match (also in
     ``scans_dropped``)
 
-More counters (also in ``as_dict()``): ``remote_frames``, ``malformed_frames`` (known id,
-DLC 8, CRC fine, but a value outside its contract range, e.g. state 9),
+More counters (also in ``as_dict()``): ``dlc_errors_segment``, ``remote_frames``,
+``malformed_frames`` (known id, DLC 8, CRC fine, but a value outside its contract range,
+e.g. state 9),
 ``protocol_version_mismatches``, ``orphan_segments`` (segments/trailers of no open scan),
 ``duplicate_segments``, ``bad_segments`` (index beyond n_bins), ``trailers_missing``
 (revolution closed by the next header), ``scans_sparse`` (dropped: fewer bins than the
@@ -63,6 +65,7 @@ class ReceiveStats:
     scans_partial: int = 0
     scans_dropped: int = 0
     checksum_mismatches: int = 0
+    dlc_errors_segment: int = 0
     remote_frames: int = 0
     malformed_frames: int = 0
     protocol_version_mismatches: int = 0
@@ -91,6 +94,7 @@ class ReceiveStats:
         return (
             self.crc_errors
             + self.dlc_errors
+            + self.dlc_errors_segment
             + self.duplicates
             + self.unknown_ids
             + self.error_frames

@@ -101,15 +101,14 @@ def test_repeated_counter_is_duplicate() -> None:
     assert chk.stats.counter_values_missing == 0
 
 
-def test_stale_frame_behind_is_dropped_not_mass_loss() -> None:
+def test_counter_jumping_back_is_a_skip() -> None:
+    """After a reset the counters restart: a jump back must pass (the BOOT status)."""
     chk = _checker()
     for i in range(5):
         chk.check(0x100, _odo(i), i * 0.01)
-    # counter 2 arrives again right after 4: a stale frame, not 13 lost frames
-    assert chk.check(0x100, _odo(2), 0.041) is E2EVerdict.DUPLICATE
-    assert chk.check(0x100, _odo(5), 0.05) is E2EVerdict.OK
-    assert chk.stats.lost_frames == 0
-    assert chk.stats.duplicates == 1
+    assert chk.check(0x100, _odo(0), 0.045) is E2EVerdict.OK
+    assert chk.stats.counter_values_missing == 11
+    assert chk.stats.duplicates == 0
 
 
 @pytest.mark.parametrize("n_lost", [1, 7, 14, 15, 17, 31, 40, 199, 200])
@@ -150,7 +149,8 @@ def test_retract_and_resync() -> None:
     chk.check(0x100, _odo(5), 0.0)
     chk.check(0x100, _odo(0), 0.01)  # counter restarted: 10 values "missing"
     assert chk.stats.counter_values_missing == 10
-    gap = chk.retract_last_gap(0x100, since=0.005)
+    assert chk.retract_last_gap(0x100, since=0.005, counter=3) is None
+    gap = chk.retract_last_gap(0x100, since=0.005, counter=0)
     assert gap is not None and gap.values_missing == 10
     assert chk.stats.counter_values_missing == 0 and chk.stats.lost_frames == 0
     assert chk.retract_last_gap(0x100, since=0.0) is None
