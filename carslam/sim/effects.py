@@ -293,7 +293,7 @@ def parse_effect(text: str) -> Effect:
             raise SimulationError(
                 f"effect {text!r}: {key.strip()} must be a number, got {value!r}"
             ) from None
-    return make_effect(name.strip(), params, where=f"effect {name.strip()}")
+    return make_effect(name.strip(), params)
 
 
 class Terms:

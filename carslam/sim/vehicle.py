@@ -28,11 +28,12 @@ from carslam.sim.world import World
 DT_S = 0.001  #: integration step, s (the grid)
 HISTORY_STEPS = 8192  #: ring of past poses (8.192 s)
 _EPS_STEPS = 1e-6  #: float tolerance when mapping a time to the grid
+CONTACT_RELEASE_M = 0.02  #: a contact ends when the car is this much clear of the wall again
 
 
 @dataclass(frozen=True)
 class Collision:
-    """A wall stopped the car (the first refused step of a contact)."""
+    """A wall stopped the car (the first refused step of a contact; pushing on is the same one)."""
 
     t_s: float
     x_m: float
@@ -101,8 +102,20 @@ class Vehicle:
                 x, y, yaw = self.pose()
                 self.collisions.append(Collision(self.t_s, x, y, yaw))
             self._in_contact = True
-        elif self.state[kernels.V] != 0.0:
-            self._in_contact = False
+        elif (
+            self._in_contact and self.clearance_m() > self.car.body_half_width_m + CONTACT_RELEASE_M
+        ):
+            self._in_contact = False  # the car has moved away from the wall: a new contact counts
+
+    def clearance_m(self) -> float:
+        """Distance from the car's body axis to the nearest wall."""
+        s, car = self.state, self.car
+        return float(
+            kernels.body_clearance(
+                s[kernels.X], s[kernels.Y], s[kernels.YAW], self.world.walls,
+                car.body_rear_m, car.body_front_m,
+            )
+        )  # fmt: skip
 
     # -- commands -----------------------------------------------------------------------------
     def apply_command(self, throttle_pct: float, steering_pct: float, enabled: bool) -> None:

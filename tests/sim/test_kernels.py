@@ -1,0 +1,126 @@
+"""numba kernels against their pure-Python twins, on random inputs and edge cases."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from carslam.sim import kernels
+
+
+def _cast(fn: Any, ox: Any, oy: Any, ang: Any, walls: Any) -> tuple[np.ndarray, np.ndarray]:
+    r = np.empty(ang.size)
+    w = np.empty(ang.size, dtype=np.int64)
+    fn(ox, oy, ang, walls, r, w)
+    return r, w
+
+
+def test_cast_rays_matches_twin_on_random_scenes() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        walls = rng.uniform(-5, 5, (rng.integers(1, 30), 4))
+        n = int(rng.integers(1, 50))
+        ox, oy = rng.uniform(-5, 5, n), rng.uniform(-5, 5, n)
+        ang = rng.uniform(-10, 10, n)
+        r1, w1 = _cast(kernels.cast_rays, ox, oy, ang, walls)
+        r2, w2 = _cast(kernels.cast_rays_py, ox, oy, ang, walls)
+        np.testing.assert_array_equal(w1, w2)
+        np.testing.assert_allclose(r1, r2, rtol=1e-12, atol=0)
+
+
+def test_cast_rays_box_is_analytic() -> None:
+    walls = np.array([[0, 0, 4, 0], [4, 0, 4, 3], [4, 3, 0, 3], [0, 3, 0, 0]], dtype=float)
+    ang = np.linspace(0, 2 * math.pi, 360, endpoint=False)
+    ox, oy = np.full(360, 1.0), np.full(360, 1.0)
+    r, w = _cast(kernels.cast_rays, ox, oy, ang, walls)
+    c, s = np.cos(ang), np.sin(ang)
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (4 - 1) / c, np.where(c < 0, -1 / c, np.inf))
+        ty = np.where(s > 0, (3 - 1) / s, np.where(s < 0, -1 / s, np.inf))
+    np.testing.assert_allclose(r, np.minimum(tx, ty), rtol=1e-12)
+    assert w[0] == 1 and w[90] == 2 and w[180] == 3 and w[270] == 0
+
+
+def test_cast_rays_edge_cases() -> None:
+    walls = np.array([[1.0, -1.0, 1.0, 1.0]])
+    one = np.zeros(1)
+    # parallel to the wall: no hit
+    r, w = _cast(kernels.cast_rays, one, one, np.array([math.pi / 2]), walls)
+    assert math.isinf(r[0]) and w[0] == -1
+    # pointing away: no hit
+    r, w = _cast(kernels.cast_rays, one, one, np.array([math.pi]), walls)
+    assert math.isinf(r[0]) and w[0] == -1
+    # exactly at the wall's end point: a hit
+    r, w = _cast(kernels.cast_rays, one, one, np.array([math.pi / 4]), walls)
+    assert r[0] == pytest.approx(math.sqrt(2)) and w[0] == 0
+    # no rays, no walls
+    r, w = _cast(kernels.cast_rays, np.zeros(0), np.zeros(0), np.zeros(0), walls)
+    assert r.size == 0
+    r, w = _cast(kernels.cast_rays, one, one, one, np.zeros((0, 4)))
+    assert math.isinf(r[0]) and w[0] == -1
+
+
+def _brute_segment_distance(a: Any, b: Any, c: Any, d: Any) -> float:
+    s = np.linspace(0, 1, 301)
+    p = a[None, :] + s[:, None] * (b - a)[None, :]
+    q = c[None, :] + s[:, None] * (d - c)[None, :]
+    return float(np.min(np.hypot(*(p[:, None, :] - q[None, :, :]).transpose(2, 0, 1))))
+
+
+def test_segment_distance_against_brute_force() -> None:
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        a, b, c, d = (rng.uniform(-2, 2, 2) for _ in range(4))
+        exact = kernels.segment_distance_py(*a, *b, *c, *d)
+        jit = kernels._segment_distance(*a, *b, *c, *d)
+        assert jit == pytest.approx(exact, abs=1e-12)
+        assert exact <= _brute_segment_distance(a, b, c, d) + 1e-12
+        assert exact == pytest.approx(_brute_segment_distance(a, b, c, d), abs=0.02)
+
+
+def test_body_clearance_matches_twin() -> None:
+    rng = np.random.default_rng(3)
+    walls = rng.uniform(0, 5, (25, 4))
+    for _ in range(30):
+        x, y, yaw = rng.uniform(0, 5), rng.uniform(0, 5), rng.uniform(-4, 4)
+        a = kernels.body_clearance(x, y, yaw, walls, 0.06, 0.34)
+        b = kernels.body_clearance_py(x, y, yaw, walls, 0.06, 0.34)
+        assert a == pytest.approx(b, abs=1e-12)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.12, 0.35])
+def test_integrate_matches_twin(tau: float) -> None:
+    rng = np.random.default_rng(4)
+    walls = np.array([[0, 0, 10, 0], [10, 0, 10, 10], [10, 10, 0, 10], [0, 10, 0, 0]], float)
+    body = np.array([0.06, 0.34, 0.095])
+    for _ in range(10):
+        s1 = np.array([rng.uniform(3, 7), rng.uniform(3, 7), rng.uniform(-3, 3), 0, 0, 0, 0, 0])
+        s2 = s1.copy()
+        h1, h2 = np.zeros((64, kernels.N_HIST)), np.zeros((64, kernels.N_HIST))
+        v, d = rng.uniform(-2, 2), rng.uniform(-0.7, 0.7)
+        n = int(rng.integers(1, 800))
+        slip = rng.uniform(0, 0.2)
+        args = (v, d, tau, tau, n, 0.001, 0.26, 0.08, slip, walls, body)
+        r1 = kernels.integrate(s1, *args, h1, 5)
+        r2 = kernels.integrate_py(s2, *args, h2, 5)
+        assert r1 == r2
+        np.testing.assert_allclose(s1, s2, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(h1, h2, rtol=1e-10, atol=1e-12)
+
+
+def test_integrate_refuses_steps_into_a_wall() -> None:
+    walls = np.array([[2.0, -5.0, 2.0, 5.0]])
+    body = np.array([0.06, 0.34, 0.095])
+    state = np.zeros(kernels.N_STATE)
+    hist = np.zeros((16, kernels.N_HIST))
+    refused = kernels.integrate(
+        state, 1.0, 0.0, 0.0, 0.0, 5000, 0.001, 0.26, 0.08, 0.0, walls, body, hist, 0
+    )
+    assert refused > 0
+    # the nose stops short of the wall by at most one step
+    front = state[kernels.X] + 0.34
+    assert 2.0 - 0.095 - 0.002 <= front < 2.0 - 0.095 + 1e-9
+    assert state[kernels.V] == 0.0
