@@ -58,7 +58,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -68,39 +68,19 @@ import numpy.typing as npt
 
 from carslam.config import CarslamConfig
 from carslam.errors import CarslamError
-from carslam.odometry.fusion import OdometryFusion, wrap_angle
-from carslam.sensor.can_source import CanSource
-from carslam.sensor.collate import OrderedMultiQueue, Released
+from carslam.odometry.fusion import wrap_angle
+from carslam.odometry.gateway import Gateway
 from carslam.sensor.types import LaserScan, OdometryPose
 from carslam.teleop import HeartbeatInfo, TeleopCommand, TeleopController
 from firmware_protocol import codec
 from firmware_protocol.frames import (
-    AuxCmd,
     DriveCmd,
-    HostHeartbeat,
     HostState,
-    Odometry,
-    Stm32Status,
 )
-from firmware_protocol.receiver import FrameEvent, FrameReceiver
-from firmware_protocol.scan import ReassembledScan
 
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
-
-#: SocketCAN error-frame classes (linux/can/error.h), by bit of the arbitration id
-ERROR_CLASSES: dict[int, str] = {
-    0x001: "tx_timeout",
-    0x002: "lost_arbitration",
-    0x004: "controller",
-    0x008: "protocol_violation",
-    0x010: "transceiver",
-    0x020: "no_ack",
-    0x040: "bus_off",
-    0x080: "bus_error",
-    0x100: "restarted",
-}
 
 
 class DaemonError(CarslamError):
@@ -258,7 +238,6 @@ class DaemonCounters:
     """The daemon's own counters (the receiver's are in ReceiveStats)."""
 
     frames_received: int = 0
-    host_frames_seen: int = 0  #: frames of another host on the bus (a recording's DRIVE_CMD ...)
     frames_sent: int = 0
     send_failures: int = 0
     receive_errors: int = 0
@@ -271,24 +250,24 @@ class DaemonCounters:
     saves: int = 0
     save_errors: int = 0
     teleop_commands: int = 0
-    error_classes: Counter[str] = field(default_factory=Counter)
 
-    def as_dict(self) -> dict[str, Any]:
-        d = {k: v for k, v in self.__dict__.items() if k != "error_classes"}
-        d["error_classes"] = dict(self.error_classes)
-        d["bus_off"] = self.error_classes.get("bus_off", 0)
-        return d
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
 
 
 @dataclass
 class ScanRecord:
-    """One scan the SLAM filter saw (for trajectory.csv / online.csv)."""
+    """One scan the SLAM filter saw (for trajectory.csv / online.csv / stats.json)."""
 
     index: int
     t_s: float
     odom: tuple[float, float, float]
     online: tuple[float, float, float]
     processed: bool
+    n_particles: int = 0
+    neff: float = 0.0
+    resampled: bool = False
+    cpu_s: float = 0.0
 
 
 SlamFactory = Callable[[Any, int], Any]
@@ -391,14 +370,15 @@ class Daemon:
         self.read_only = read_only or bool(config.can.listen_only)
         self.save_on_exit = save_on_exit
 
-        self.receiver = FrameReceiver(min_scan_fraction=config.can.min_scan_fraction)
-        self.source = CanSource(config.can)
-        self.fusion = OdometryFusion(config.odometry)
-        self.collator = OrderedMultiQueue(timeout_s=self.dcfg.odometry_timeout_s)
-        self.collator.add_stream("odometry")
-        self.collator.add_stream(
-            "scan", waits_for=("odometry",), capacity=self.dcfg.scan_queue_size
+        self.gateway = Gateway(
+            config.can,
+            config.odometry,
+            scan_queue_size=self.dcfg.scan_queue_size,
+            odometry_timeout_s=self.dcfg.odometry_timeout_s,
         )
+        self.receiver = self.gateway.receiver
+        self.source = self.gateway.source
+        self.fusion = self.gateway.fusion
         self.teleop = TeleopController(config.teleop, heartbeat=self._heartbeat_info)
         self.counters = DaemonCounters()
         self.host_state = HostState.STARTING
@@ -417,14 +397,12 @@ class Daemon:
         self.publisher: Any = None
         self.server: Any = None
         self._tx_counter: Counter[int] = Counter()
+        self._stm32_resets_seen = 0
         self._records: list[ScanRecord] = []
         self._last_update: Any = None
         self._anchor_map: tuple[float, float, float] | None = None
         self._anchor_odom: OdometryPose | None = None
         self.last_pose_map: tuple[float, float, float] = (0.0, 0.0, 0.0)
-        self._last_scan_rx: float | None = None
-        self._last_odom_rx: float | None = None
-        self._last_status_rx: float | None = None
         self._started_s = 0.0
         self._map_due = True
         self._last_map_pub = -math.inf
@@ -450,9 +428,12 @@ class Daemon:
 
     def slam_backlog(self) -> int:
         """Scans waiting for or inside the SLAM worker, plus scans waiting in collation."""
+        return self.slam_pending() + self.gateway.scans_waiting()
+
+    def slam_pending(self) -> int:
+        """Scans queued for or inside the SLAM worker."""
         q = self._slam_q.qsize() if self._slam_q is not None else 0
-        busy = 1 if self._slam_busy_since is not None else 0
-        return q + busy + self.collator.depth("scan")
+        return q + (1 if self._slam_busy_since is not None else 0)
 
     # ------------------------------------------------------------------ receive path
 
@@ -463,93 +444,26 @@ class Daemon:
     def _on_message(self, msg: can.Message) -> None:
         """Every CAN frame, on the event loop."""
         self.counters.frames_received += 1
-        rx_s = float(msg.timestamp) if msg.timestamp else self._wall_clock()
-        if rx_s > self._data_now_s:
-            self._data_now_s = rx_s
-        if msg.is_error_frame:
-            self._count_error_frame(msg)
-        try:
-            events = self.receiver.feed(msg)
-        except Exception:  # the receiver must never raise for bus input; be safe anyway
-            log.exception("receiver failed on %s", msg)
-            self.counters.receive_errors += 1
-            return
-        for ev in events:
-            self._on_event(ev, rx_s)
-        self._release(self.collator.pop_ready(self.now()))
-
-    def _count_error_frame(self, msg: can.Message) -> None:
-        cls = msg.arbitration_id & 0x1FFFFFFF
-        named = False
-        for bit, name in ERROR_CLASSES.items():
-            if cls & bit:
-                self.counters.error_classes[name] += 1
-                named = True
-        if not named:
-            self.counters.error_classes["unspecified"] += 1
-
-    def _on_event(self, ev: Any, rx_s: float) -> None:
-        if isinstance(ev, ReassembledScan):
-            self._on_scan(ev)
-            return
-        if not isinstance(ev, FrameEvent):
-            return
-        frame, t_rx = ev.frame, ev.timestamp
-        if isinstance(frame, Odometry):
-            sample = self.source.odometry(
-                tick_ms=frame.tick_ms,
-                gyro_z_lsb=frame.gyro_z,
-                wheel_speed_cm_s=frame.wheel_speed,
-                pulses_left=frame.pulses_left,
-                pulses_right=frame.pulses_right,
-                reverse=bool(frame.reverse),
-                host_rx_s=t_rx,
-            )
-            self._last_odom_rx = self.now()
-            if sample is None:
-                return
-            pose = self.fusion.update(sample)
-            self._release(self.collator.push("odometry", pose.t_s, pose, self.now()))
+        if msg.timestamp and msg.timestamp > self._data_now_s:
+            self._data_now_s = float(msg.timestamp)
+        poses, pairs = self.gateway.feed(msg, self.now())
+        resets = self.source.stm32.resets
+        if resets != self._stm32_resets_seen:
+            self._stm32_resets_seen = resets
+            if resets > 1 or self.source.stm32.state_name == "BOOT":
+                log.warning("STM32 restarted: resynchronised; teleop needs enable 0 -> 1")
+            self.teleop.stm32_restarted()
+        for pose in poses:
             self._publish_pose(pose)
-        elif isinstance(frame, Stm32Status):
-            self._last_status_rx = self.now()
-            restarted = self.source.status(
-                state=int(frame.state),
-                fault_flags=int(frame.fault_flags),
-                battery_mv=frame.battery_mv,
-                imu_temp_degc=frame.imu_temp,
-                protocol_version=frame.protocol_version,
-                host_rx_s=t_rx,
-            )
-            if restarted and self.source.stm32.resets > 1:
-                log.warning("STM32 restarted: tick clock and pulse counters resynchronised")
-        elif isinstance(frame, DriveCmd | AuxCmd | HostHeartbeat):
-            self.counters.host_frames_seen += 1
+        self._to_slam(pairs)
 
-    def _on_scan(self, rs: ReassembledScan) -> None:
-        self._last_scan_rx = self.now()
-        scan = self.source.scan(
-            scan_id=rs.scan_id,
-            tick_ms=rs.tick_ms,
-            period_s=rs.period_s,
-            ranges_mm=rs.ranges_mm,
-            missing=rs.missing,
-            complete=rs.complete,
-            host_rx_s=rs.timestamp,  # the header's receive time
-        )
-        self._release(self.collator.push("scan", scan.t_s, scan, self.now()))
-
-    def _release(self, items: list[Released]) -> None:
-        for r in items:
-            if r.stream != "scan":
-                continue
-            scan: LaserScan = r.item
-            odom = self.fusion.pose_at(scan.t_s)
-            q = self._slam_q
-            if q is None:
-                continue
+    def _to_slam(self, pairs: list[tuple[LaserScan, OdometryPose]]) -> None:
+        q = self._slam_q
+        if q is None:
+            return
+        for pair in pairs:
             self.counters.scans_to_slam += 1
-            if q.put_nowait((scan, odom)) is not None:
+            if q.put_nowait(pair) is not None:
                 self.counters.scans_dropped_queue += 1
 
     def _publish_pose(self, pose: OdometryPose) -> None:
@@ -621,6 +535,10 @@ class Daemon:
                 (odom.x_m, odom.y_m, odom.yaw_rad),
                 (pose[0], pose[1], pose[2]),
                 bool(upd.processed),
+                int(getattr(upd, "n_particles", 0)),
+                float(getattr(upd, "neff", 0.0)),
+                bool(getattr(upd, "resampled", False)),
+                float(getattr(upd, "cpu_s", 0.0)),
             )
         )
         latest = self.fusion.latest
@@ -713,11 +631,12 @@ class Daemon:
         def stale(last: float | None, limit: float) -> bool:
             return (now - last > limit) if last is not None else since > limit
 
-        if stale(self._last_scan_rx, d.lidar_stall_s):
+        gw = self.gateway
+        if stale(gw.last_scan_s, d.lidar_stall_s):
             reasons.append("lidar_stalled")
-        if stale(self._last_odom_rx, d.odometry_stall_s):
+        if stale(gw.last_odometry_s, d.odometry_stall_s):
             reasons.append("odometry_stalled")
-        if stale(self._last_status_rx, d.status_stall_s):
+        if stale(gw.last_status_s, d.status_stall_s):
             reasons.append("stm32_silent")
         if self._notifier_dead():
             reasons.append("can_receive_failed")
@@ -743,27 +662,11 @@ class Daemon:
     def stats(self) -> dict[str, Any]:
         """Everything counted, JSON-ready (diag and stats.json use it)."""
         upd = self._last_update
-        can_stats = dict(self.receiver.stats.as_dict())
-        return {
+        out: dict[str, Any] = {
             "host_state": self.host_state.name,
             "degraded": list(self.degraded_reasons),
-            "can": can_stats,
-            "stm32": self.source.stm32.as_dict(),
+            **self.gateway.stats(),
             "daemon": self.counters.as_dict(),
-            "source": self.source.counters.as_dict(),
-            "tick_clock": {
-                "offset_s": self.source.clock.offset_s,
-                "resyncs": self.source.clock.resyncs,
-                "resets": self.source.clock.resets,
-                "late_frames": self.source.clock.late_frames,
-                "epoch": self.source.clock.epoch,
-            },
-            "odometry": {
-                **self.fusion.counters.as_dict(),
-                "gyro_bias_dps": math.degrees(self.fusion.bias_rad_s),
-                "standstill": self.fusion.standstill,
-            },
-            "collate": self.collator.stats(),
             "teleop": {
                 **self.teleop.counters.as_dict(),
                 "estop_latched": self.teleop.estop_latched,
@@ -771,7 +674,7 @@ class Daemon:
             "queues": {
                 "slam": self._slam_q.qsize() if self._slam_q is not None else 0,
                 "slam_dropped": self._slam_q.dropped if self._slam_q is not None else 0,
-                "collate_scan": self.collator.depth("scan"),
+                "collate_scan": self.gateway.scans_waiting(),
             },
             "slam": {
                 "particles": int(getattr(upd, "n_particles", 0)) if upd is not None else 0,
@@ -781,6 +684,11 @@ class Daemon:
             },
             "cpu_pct": self._cpu_pct,
         }
+        if self.publisher is not None:
+            out["transport"] = {"pub": self.publisher.diag()}
+        if self.server is not None:
+            out.setdefault("transport", {})["router"] = dict(self.server.stats)
+        return out
 
     async def _housekeeping_loop(self) -> None:
         """1 Hz-ish: health, CPU, diag, watchdog, notifier supervision."""
@@ -795,6 +703,7 @@ class Daemon:
         while True:
             await asyncio.sleep(0.05)
             mono = time.monotonic()
+            self._to_slam(self.gateway.poll(self.now()))  # scans whose odometry stalled
             self._update_health()
             if self._notifier_dead():
                 self._restart_notifier()
@@ -1024,7 +933,7 @@ class Daemon:
 
     async def drain(self, timeout_s: float = 30.0) -> None:
         """Wait until every queued scan went through SLAM (replay end, tests)."""
-        self._release(self.collator.flush())
+        self._to_slam(self.gateway.finish())
         deadline = time.monotonic() + timeout_s
         while self.slam_backlog() > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.005)

@@ -9,7 +9,9 @@ frames whose time has come (docs/protocol.md):
   ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0.  **Estop latch**: a command with
   ``estop`` latches; DRIVE_CMD then carries estop = 1, enable = 0, throttle 0 until a client
   releases it with a command that has ``estop = false`` *and* ``enable = false`` (the same
-  "enable goes 0 then 1" rule the firmware applies).
+  "enable goes 0 then 1" rule the firmware applies).  After an **STM32 restart**
+  (:meth:`TeleopController.stm32_restarted`) the same re-arm is required: a car that rebooted
+  does not drive off on a command that was in force before.
 - ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
@@ -82,6 +84,7 @@ class TeleopCounters:
     refused_disabled: int = 0
     estops: int = 0
     deadman_trips: int = 0  #: transitions from driving to deadman-stopped
+    rearms: int = 0  #: STM32 restarts that required enable 0 -> 1 again
     drive_frames: int = 0
     aux_frames: int = 0
     heartbeat_frames: int = 0
@@ -114,6 +117,7 @@ class TeleopController:
         self._last_cmd_s: float | None = None
         self._seq: dict[str, int] = {}
         self.estop_latched = False
+        self.rearm_required = False
         self._next_drive_s: float | None = None
         self._next_aux_s: float | None = None
         self._next_hb_s: float | None = None
@@ -139,9 +143,16 @@ class TeleopController:
             self.estop_latched = True
         elif self.estop_latched and not cmd.enable:
             self.estop_latched = False
+        if self.rearm_required and not cmd.enable:
+            self.rearm_required = False
         self._last = cmd
         self._last_cmd_s = now_s
         return True
+
+    def stm32_restarted(self) -> None:
+        """The STM32 rebooted: stand until a client sends enable = false (then true)."""
+        self.counters.rearms += 1
+        self.rearm_required = True
 
     def forget_client(self, client: str) -> None:
         """A client disconnected: its sequence numbers may restart."""
@@ -162,7 +173,7 @@ class TeleopController:
         if self.estop_latched:
             return DriveCmd(throttle=0, steering=0, enable=0, estop=1)
         cmd = self._last
-        if not live or cmd is None or not cmd.enable:
+        if not live or cmd is None or not cmd.enable or self.rearm_required:
             return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
         return DriveCmd(
             throttle=_clamp(cmd.throttle_pct, cfg.max_throttle_pct),

@@ -16,6 +16,7 @@ from carslam.io.mapfiles import load_map
 from carslam.io.trajectory import read_trajectory_csv
 from carslam.teleop import TeleopCommand
 from firmware_protocol.frames import DriveCmd, HostHeartbeat, HostState
+from firmware_protocol.source import CircleSource
 
 pytestmark = pytest.mark.slow
 
@@ -54,15 +55,13 @@ def test_live_run_ready_stats_drive_and_save(tmp_path: Path) -> None:
 
 def test_teleop_drives_and_deadman_stops_within_250_ms(tmp_path: Path) -> None:
     async def main() -> None:
-        src_kw = {}
-        from firmware_protocol.source import CircleSource
-
         src = CircleSource(mode="circle", seed=1)
         throttle, steering = src.circle_command()
-        async with Harness(tmp_path, source=src, **src_kw) as h:
+        async with Harness(tmp_path, source=src) as h:
             loop = asyncio.get_running_loop()
             await h.run_for(0.3)
-            for seq in range(40):  # a client at 20 Hz for 2 s
+            h.daemon.take_command(TeleopCommand(seq=0, enable=False))  # arm: enable 0 -> 1
+            for seq in range(1, 41):  # a client at 20 Hz for 2 s
                 h.daemon.take_command(
                     TeleopCommand(
                         seq=seq, throttle_pct=throttle, steering_pct=steering, enable=True

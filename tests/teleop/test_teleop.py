@@ -119,3 +119,16 @@ def test_next_due_and_fallen_behind_loop() -> None:
 def test_config_ranges() -> None:
     with pytest.raises(ConfigError, match=r"teleop\.deadman_s"):
         build(TeleopConfig, {"deadman_s": 10.0}, "teleop")
+
+
+def test_stm32_restart_requires_rearm() -> None:
+    ctl = _ctl()
+    ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
+    assert ctl.drive_frame(0.01).enable == 1
+    ctl.stm32_restarted()
+    ctl.command(TeleopCommand(seq=2, throttle_pct=20, enable=True), 0.02)
+    assert ctl.drive_frame(0.03) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+    ctl.command(TeleopCommand(seq=3, enable=False), 0.04)
+    ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.05)
+    assert ctl.drive_frame(0.06).throttle == 20
+    assert ctl.counters.rearms == 1
