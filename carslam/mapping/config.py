@@ -1,0 +1,134 @@
+"""``SlamConfig``: every knob of the SLAM core, validated at the edge (``[slam]`` in the TOML).
+
+Names follow GMapping's (openslam ``gridslamprocessor``, ROS ``slam_gmapping``) where the
+meaning is the same, with units in the names: ``srr``/``srt``/``str``/``stt`` are the odometry
+noise terms, ``linear_update_m``/``angular_update_rad``/``temporal_update_s`` the update
+thresholds, ``resample_threshold`` the Neff/N ratio below which the filter resamples.  See
+docs/slam.md for what each stage does with them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from carslam.config import setting
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """Configuration of :class:`carslam.mapping.filter.SlamFilter`."""
+
+    # -- grid -------------------------------------------------------------------------------
+    resolution_m: float = setting(0.05, min=0.01, max=0.5, doc="cell size of the grids")
+    tile_cells: int = setting(
+        32, choices=(8, 16, 32, 64, 128), doc="cells per side of a copy-on-write map tile"
+    )
+    map_margin_m: float = setting(
+        4.0, min=0.0, max=100.0, doc="extra room added on each side when the map grows"
+    )
+    max_range_m: float = setting(
+        30.0, min=0.5, max=100.0, doc="hits beyond this only clear free space (maxUrange)"
+    )
+    min_range_m: float = setting(0.05, min=0.0, max=5.0, doc="closer hits are ignored")
+    no_return_clear_range_m: float = setting(
+        5.0,
+        min=0.0,
+        max=100.0,
+        doc="a NO_RETURN bin clears free space up to this range (0 = no clearing)",
+    )
+    occupied_threshold: float = setting(
+        0.25, min=0.0, max=1.0, doc="hits/visits above this is 'occupied' in exported maps"
+    )
+    # -- motion model (GMapping's, standard deviations grow linearly with the motion) --------
+    srr: float = setting(0.1, min=0.0, max=5.0, doc="translation noise from translation, m/m")
+    srt: float = setting(0.2, min=0.0, max=5.0, doc="rotation noise from translation, rad/m")
+    str: float = setting(0.1, min=0.0, max=5.0, doc="translation noise from rotation, m/rad")
+    stt: float = setting(0.2, min=0.0, max=5.0, doc="rotation noise from rotation, rad/rad")
+    motion_floor_xy_m: float = setting(
+        0.01, min=1e-4, max=1.0, doc="minimum std of the motion prior, translation"
+    )
+    motion_floor_yaw_rad: float = setting(
+        0.005, min=1e-5, max=1.0, doc="minimum std of the motion prior, rotation"
+    )
+    # -- scan matcher --------------------------------------------------------------------
+    match_sigma_m: float = setting(
+        0.05, min=0.005, max=1.0, doc="std of the point-to-wall residual in the fine search"
+    )
+    match_coarse_sigma_m: float = setting(
+        0.1, min=0.01, max=2.0, doc="std of the residual in the coarse (capture) search"
+    )
+    match_iterations: int = setting(
+        12, min=1, max=100, doc="Gauss-Newton iterations per stage (coarse, fine)"
+    )
+    match_coarse_stride: int = setting(
+        2, min=1, max=16, doc="the coarse search uses every n-th matched endpoint"
+    )
+    match_coarse_tolerance: float = setting(
+        1e-3, min=1e-7, max=0.1, doc="the coarse search stops at a step below this (m, rad)"
+    )
+    match_tolerance: float = setting(
+        1e-4, min=1e-7, max=0.1, doc="the fine search stops at a step below this (m, rad)"
+    )
+    match_beam_skip: int = setting(
+        0, min=0, max=32, doc="beams skipped between matched beams (0 = use all)"
+    )
+    match_min_beams: int = setting(
+        20, min=1, max=10000, doc="fewer matched beams than this: the match failed"
+    )
+    match_max_shift_m: float = setting(
+        0.5, min=0.01, max=5.0, doc="a match further than this from the prior failed"
+    )
+    match_max_turn_rad: float = setting(
+        0.35, min=0.01, max=math.pi, doc="a match turned more than this from the prior failed"
+    )
+    likelihood_sigma_m: float = setting(
+        0.075, min=0.005, max=1.0, doc="std of the endpoint likelihood (GMapping lsigma)"
+    )
+    likelihood_gain: float = setting(
+        3.0, min=0.01, max=1000.0, doc="log-likelihoods are divided by this (GMapping ogain)"
+    )
+    likelihood_null_m: float = setting(
+        0.15, min=0.01, max=5.0, doc="an endpoint with no wall nearby counts as this far"
+    )
+    proposal_step_m: float = setting(
+        0.01, min=0.0, max=0.5, doc="spacing of the 3x3x3 proposal points, translation"
+    )
+    proposal_step_rad: float = setting(
+        0.005, min=0.0, max=0.5, doc="spacing of the 3x3x3 proposal points, rotation"
+    )
+    proposal_sampling: bool = setting(
+        False, doc="draw the pose from the proposal Gaussian (else take its mean, as GMapping)"
+    )
+    # -- update thresholds ---------------------------------------------------------------
+    linear_update_m: float = setting(
+        0.0, min=0.0, max=100.0, doc="process a scan after this much travel (0 = every scan)"
+    )
+    angular_update_rad: float = setting(
+        0.0, min=0.0, max=10.0, doc="process a scan after this much turning"
+    )
+    temporal_update_s: float = setting(
+        -1.0, min=-1.0, max=3600.0, doc="process a scan after this long anyway (-1 = never)"
+    )
+    # -- particles, resampling, CPU budget ------------------------------------------------
+    particles: int = setting(30, min=1, max=10000, doc="initial (and, without budget, fixed) count")
+    particles_min: int = setting(5, min=1, max=10000, doc="fewest particles the budget may pick")
+    particles_max: int = setting(100, min=1, max=10000, doc="most particles the budget may pick")
+    resample_threshold: float = setting(
+        0.5, min=0.0, max=1.0, doc="resample when Neff < resample_threshold * N"
+    )
+    cpu_budget_cores: float = setting(
+        0.0, min=0.0, max=64.0, doc="average CPU allowed, in cores (0 = fixed particle count)"
+    )
+    scan_rate_hz: float = setting(5.5, min=0.1, max=100.0, doc="scans per second arriving")
+    threads: int = setting(
+        0, min=0, max=64, doc="kernel threads (0 = from the budget: ceil(cpu_budget_cores))"
+    )
+
+    def __post_init__(self) -> None:
+        if self.particles_min > self.particles_max:
+            raise ValueError(
+                f"particles_min ({self.particles_min}) > particles_max ({self.particles_max})"
+            )
+        if self.match_coarse_sigma_m < self.match_sigma_m:
+            raise ValueError("match_coarse_sigma_m must not be smaller than match_sigma_m")

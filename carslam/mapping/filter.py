@@ -1,0 +1,398 @@
+"""The Rao-Blackwellized particle filter (GMapping-class SLAM).
+
+G. Grisetti, C. Stachniss, W. Burgard, "Improved techniques for grid mapping with
+Rao-Blackwellized particle filters", IEEE Transactions on Robotics 23(1):34-46, 2007.
+
+Each particle carries a pose, a log weight, a grid (copy-on-write tiles,
+:mod:`carslam.mapping.grid`) and a node in the trajectory tree (:mod:`carslam.mapping.tree`).
+:meth:`SlamFilter.process` takes a scan with the odometry pose at its time and, once the robot
+has moved ``linear_update_m`` / turned ``angular_update_rad`` (or ``temporal_update_s`` has
+passed; with all thresholds 0 every scan is processed), runs one filter step:
+
+1. predict: draw each particle's start pose from GMapping's odometry motion model
+   (:mod:`carslam.mapping.motion`);
+2. improved proposal: scan-match each particle's start pose against its *own* grid
+   (:mod:`carslam.mapping.kernels`), giving the mode of ``p(z | x, m)``; the proposal is the
+   Gaussian product of the match (its Gauss-Newton information divided by
+   ``likelihood_gain``) and the motion prior; the new pose is its mean, or a draw from it with
+   ``proposal_sampling``.  A failed match (too few matched beams, or too far from the motion
+   prior) falls back to the motion sample, as in GMapping;
+3. weight: ``log w += log p(z | x, m) / likelihood_gain - d_M^2 / 2`` with ``d_M`` the
+   Mahalanobis distance of the pose from the motion prediction;
+4. selective resampling: low-variance, when ``Neff < resample_threshold * N``; the particle
+   count for the new set comes from the CPU budget (:mod:`carslam.mapping.budget`);
+5. update the grids: ray-trace the scan into each particle's grid at its new pose (copies
+   that resampling made of one particle, at the same pose, are integrated once and share
+   the result).
+
+All random numbers come from one ``np.random.Generator(seed)`` and are drawn before any kernel
+runs, so a run is reproducible, with or without kernel threads.  With a budget above one core
+(or ``threads > 1``) the per-particle matching runs on a thread pool (the kernels release the
+GIL); the map update stays on the calling thread because it allocates tiles.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.mapping.budget import ParticleBudget
+from carslam.mapping.config import SlamConfig
+from carslam.mapping.grid import OccupancyGrid, TileMaps
+from carslam.mapping.motion import MotionModel, between, compose, wrap
+from carslam.mapping.resample import low_variance, neff, normalized
+from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
+from carslam.mapping.tree import TrajectoryTree
+from carslam.sensor.types import LaserScan, OdometryPose
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class SlamUpdate:
+    """What one :meth:`SlamFilter.process` call did."""
+
+    processed: bool  #: the scan went through a filter step (else only the pose was predicted)
+    pose: FloatArray  #: (x, y, yaw) of the robot base in the map frame (best particle)
+    n_particles: int
+    neff: float
+    resampled: bool
+    cpu_s: float  #: CPU time of this call (all threads)
+
+
+class SlamFilter:
+    """GMapping-class Rao-Blackwellized particle filter; see the module docstring."""
+
+    def __init__(self, config: SlamConfig, *, seed: int) -> None:
+        self.config = config
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.motion = MotionModel(config.srr, config.srt, config.str, config.stt)
+        self.matcher = ScanMatcher(config)
+        self.budget = ParticleBudget(
+            config.cpu_budget_cores,
+            config.scan_rate_hz,
+            config.particles_min,
+            config.particles_max,
+            config.particles,
+        )
+        n = self.budget.n_initial if self.budget.enabled else config.particles
+        self.maps = TileMaps(n, config.resolution_m, config.tile_cells)
+        self.tree = TrajectoryTree()
+        self.poses = np.zeros((n, 3))
+        self.log_weights = np.zeros(n)
+        self._neff = float(n)
+        self._floor = np.array(
+            [config.motion_floor_xy_m, config.motion_floor_xy_m, config.motion_floor_yaw_rad]
+        )
+        self._last_odom: FloatArray | None = None  # odometry at the previous call
+        self._proc_odom = np.zeros(3)  # odometry at the last processed scan
+        self._proc_t_s = 0.0
+        self._travel_m = 0.0
+        self._turn_rad = 0.0
+        threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
+        self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+        self._counters: dict[str, float] = {
+            "scans": 0,
+            "processed": 0,
+            "resamplings": 0,
+            "match_failures": 0,
+            "cpu_s_total": 0.0,
+            "cpu_s_processed": 0.0,
+            "beams_rejected": 0,
+            "beams_missing": 0,
+            "scans_without_hits": 0,
+            "odometry_rejected": 0,
+        }
+
+    # -- public API ------------------------------------------------------------------------
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.poses.shape[0])
+
+    def best_index(self) -> int:
+        return int(np.argmax(self.log_weights))
+
+    def process(self, scan: LaserScan, odom: OdometryPose) -> SlamUpdate:
+        """Feed one scan with the odometry pose at its time; see the module docstring."""
+        cpu0 = time.thread_time()
+        self._counters["scans"] += 1
+        odom_xyz = odom.as_array()
+        if not np.all(np.isfinite(odom_xyz)):
+            # a broken odometry sample is counted and the scan is not used
+            self._counters["odometry_rejected"] += 1
+            pose = self.poses[self.best_index()].copy()
+            return self._finish(cpu0, 0.0, processed=False, pose=pose, resampled=False)
+        if self._last_odom is None:
+            extra = self._first_scan(scan, odom_xyz)
+            self._last_odom = odom_xyz
+            return self._finish(
+                cpu0, extra, processed=True, pose=self.poses[0].copy(), resampled=False
+            )
+        step = between(self._last_odom, odom_xyz)
+        self._last_odom = odom_xyz
+        self._travel_m += float(np.hypot(step[0], step[1]))
+        self._turn_rad += abs(float(step[2]))
+        delta = between(self._proc_odom, odom_xyz)
+        if not self._should_process(scan.t_s):
+            pose = compose(self.poses[self.best_index()], delta)
+            return self._finish(cpu0, 0.0, processed=False, pose=pose, resampled=False)
+        extra, resampled = self._step(scan, odom_xyz, delta)
+        best = self.best_index()
+        return self._finish(
+            cpu0, extra, processed=True, pose=self.poses[best].copy(), resampled=resampled
+        )
+
+    def best_trajectory(self) -> list[tuple[int, FloatArray]]:
+        """(scan.source_index, pose) of every processed scan on the best particle's ancestry."""
+        if len(self.tree) == 0:
+            return []
+        return self.tree.path(self.best_index())
+
+    def best_map(self) -> OccupancyGrid:
+        """The best particle's grid, cropped to the observed cells."""
+        return self.maps.occupancy_grid(self.best_index(), self.config.occupied_threshold)
+
+    def stats(self) -> dict[str, Any]:
+        """Counters and cost figures (JSON-friendly)."""
+        c = self._counters
+        out: dict[str, Any] = {k: (int(v) if isinstance(v, int) else v) for k, v in c.items()}
+        out.update(
+            particles=self.n_particles,
+            particles_chosen=self.budget.choose() if self.budget.enabled else self.n_particles,
+            neff=self._neff,
+            threads=self.threads,
+            cpu_s_per_processed_scan=(c["cpu_s_processed"] / c["processed"])
+            if c["processed"]
+            else 0.0,
+            map_tiles_in_use=self.maps.tiles_in_use,
+            map_tile_capacity=self.maps.capacity,
+            map_bytes=int(self.maps.tiles.nbytes + self.maps.tables.nbytes),
+            map_bytes_in_use=self.maps.bytes_in_use(),
+            tree_nodes=self.tree.nodes,
+        )
+        out.update(self.budget.stats())
+        return out
+
+    def close(self) -> None:
+        """Stop the kernel threads (if any)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __enter__(self) -> SlamFilter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- steps -----------------------------------------------------------------------------
+
+    def _finish(
+        self, cpu0: float, extra_cpu_s: float, *, processed: bool, pose: FloatArray, resampled: bool
+    ) -> SlamUpdate:
+        cpu = time.thread_time() - cpu0 + extra_cpu_s
+        self._counters["cpu_s_total"] += cpu
+        if processed:
+            self._counters["cpu_s_processed"] += cpu
+        self.budget.record(cpu, self.n_particles, processed)
+        return SlamUpdate(
+            processed=processed,
+            pose=pose,
+            n_particles=self.n_particles,
+            neff=self._neff,
+            resampled=resampled,
+            cpu_s=cpu,
+        )
+
+    def _should_process(self, t_s: float) -> bool:
+        cfg = self.config
+        if cfg.linear_update_m <= 0.0 and cfg.angular_update_rad <= 0.0:
+            return True
+        if cfg.linear_update_m > 0.0 and self._travel_m >= cfg.linear_update_m:
+            return True
+        if cfg.angular_update_rad > 0.0 and self._turn_rad >= cfg.angular_update_rad:
+            return True
+        return cfg.temporal_update_s >= 0.0 and abs(t_s - self._proc_t_s) >= cfg.temporal_update_s
+
+    def _prepare(self, scan: LaserScan) -> PreparedScan:
+        prepared = prepare_scan(scan, self.config)
+        self._counters["beams_rejected"] += prepared.rejected
+        self._counters["beams_missing"] += prepared.missing
+        return prepared
+
+    def _first_scan(self, scan: LaserScan, odom_xyz: FloatArray) -> float:
+        """The map frame is the odometry frame at the first scan; every particle starts there."""
+        prepared = self._prepare(scan)
+        self.poses[:] = odom_xyz
+        self._cover(self.poses, prepared)
+        self.maps.integrate(
+            self.poses[:1],
+            prepared.origin,
+            prepared.ends,
+            prepared.is_hit,
+            rows=np.zeros(1, np.int64),
+        )
+        self.maps.share_from(0)
+        self._mark_processed(scan.t_s, odom_xyz)
+        self.tree.add(scan.source_index, np.full(self.n_particles, -1), self.poses)
+        return 0.0
+
+    def _mark_processed(self, t_s: float, odom_xyz: FloatArray) -> None:
+        self._proc_odom = odom_xyz
+        self._proc_t_s = t_s
+        self._travel_m = 0.0
+        self._turn_rad = 0.0
+        self._counters["processed"] += 1
+
+    def _cover(self, poses: FloatArray, prepared: PreparedScan) -> None:
+        reach = prepared.max_reach_m + 1.0
+        self.maps.ensure_covers(
+            float(poses[:, 0].min()) - reach,
+            float(poses[:, 1].min()) - reach,
+            float(poses[:, 0].max()) + reach,
+            float(poses[:, 1].max()) + reach,
+            self.config.map_margin_m,
+        )
+
+    def _step(self, scan: LaserScan, odom_xyz: FloatArray, delta: FloatArray) -> tuple[float, bool]:
+        cfg = self.config
+        n = self.n_particles
+        prepared = self._prepare(scan)
+        # every random number of this step, drawn before any kernel runs
+        motion_noise = self.rng.standard_normal((n, 3))
+        proposal_noise = self.rng.standard_normal((n, 3))
+        prior_mean = self.motion.predict(self.poses, delta)
+        starts = self.motion.sample(self.poses, delta, motion_noise)
+        self._cover(np.vstack([starts, prior_mean]), prepared)
+
+        extra_cpu = 0.0
+        result = MatchResult.empty(n)
+        if prepared.points.shape[0] >= cfg.match_min_beams:
+            extra_cpu = self._match_all(starts, prepared, result)
+            new_poses, log_eta = self._proposal(
+                starts, prior_mean, delta, result, proposal_noise, prepared
+            )
+        else:
+            self._counters["scans_without_hits"] += 1
+            new_poses, log_eta = starts, np.zeros(n)
+        self.poses = new_poses
+        self.log_weights = self.log_weights + log_eta
+        self.log_weights -= self.log_weights.max()
+        weights = normalized(self.log_weights)
+        self._neff = neff(weights)
+
+        parents = np.arange(n, dtype=np.int64)
+        resampled = False
+        if self._neff < cfg.resample_threshold * n:
+            n_new = self.budget.choose() if self.budget.enabled else n
+            parents = low_variance(weights, n_new, self.rng)
+            self.poses = self.poses[parents]
+            self.log_weights = np.zeros(n_new)
+            self.maps.reindex(parents)
+            self._counters["resamplings"] += 1
+            resampled = True
+            self._neff = float(n_new)
+        self._integrate(prepared, parents if resampled else None)
+        self._mark_processed(scan.t_s, odom_xyz)
+        self.tree.add(scan.source_index, parents, self.poses)
+        self.tree.prune()
+        return extra_cpu, resampled
+
+    def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
+        """Scan-match every particle; returns the CPU time spent on pool threads."""
+        n = starts.shape[0]
+        starts = np.ascontiguousarray(starts)
+        if self._pool is None or n < 2:
+            self.matcher.match(self.maps, 0, n, starts, prepared, out)
+            return 0.0
+        bounds = np.linspace(0, n, min(self.threads, n) + 1).astype(int)
+
+        def run(lo: int, hi: int) -> float:
+            t0 = time.thread_time()
+            self.matcher.match(self.maps, lo, hi, starts, prepared, out)
+            return time.thread_time() - t0
+
+        futures = [
+            self._pool.submit(run, int(lo), int(hi)) for lo, hi in itertools.pairwise(bounds)
+        ]
+        return float(sum(f.result() for f in futures))
+
+    def _proposal(
+        self,
+        starts: FloatArray,
+        prior_mean: FloatArray,
+        delta: FloatArray,
+        result: MatchResult,
+        noise: FloatArray,
+        prepared: PreparedScan,
+    ) -> tuple[FloatArray, FloatArray]:
+        """New poses and log weight increments from the match results."""
+        cfg = self.config
+        gain = cfg.likelihood_gain
+        n = starts.shape[0]
+        poses = np.empty((n, 3))
+        log_eta = np.empty(n)
+        for p in range(n):
+            cov_m = self.motion.covariance(float(prior_mean[p, 2]), delta, self._floor)
+            info_m = np.linalg.inv(cov_m)
+            mode = result.poses[p]
+            d = mode - prior_mean[p]
+            d[2] = float(wrap(d[2]))
+            ok = (
+                result.matched[p] >= cfg.match_min_beams
+                and math.hypot(d[0], d[1]) <= cfg.match_max_shift_m
+                and abs(d[2]) <= cfg.match_max_turn_rad
+                and bool(np.all(np.isfinite(mode)))
+            )
+            if not ok:
+                self._counters["match_failures"] += 1
+                poses[p] = starts[p]
+                log_eta[p] = self.matcher.loglik(self.maps, p, starts[p], prepared) / gain
+                continue
+            info_z = result.info[p] / gain
+            info = info_z + info_m
+            cov = np.linalg.inv(info)
+            cov = 0.5 * (cov + cov.T)
+            # product of the match Gaussian (mode, info_z) and the prior (mean, info_m)
+            mean = mode - cov @ (info_m @ d)
+            if cfg.proposal_sampling:
+                try:
+                    chol = np.linalg.cholesky(cov)
+                except np.linalg.LinAlgError:
+                    chol = np.diag(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+                mean = mean + chol @ noise[p]
+            mean[2] = float(wrap(mean[2]))
+            poses[p] = mean
+            log_eta[p] = result.loglik[p] / gain - 0.5 * float(d @ info_m @ d)
+        return poses, log_eta
+
+    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> None:
+        """Map update.  After resampling, the copies of one ancestor share grid and pose: the
+        first copy is integrated and the others take its table (its new tiles are shared)."""
+        if parents is None:
+            self.maps.integrate(self.poses, prepared.origin, prepared.ends, prepared.is_hit)
+            return
+        leader_of: dict[int, int] = {}
+        for k, a in enumerate(parents.tolist()):
+            leader_of.setdefault(a, k)
+        leaders = np.array(sorted(leader_of.values()), dtype=np.int64)
+        self.maps.integrate(
+            np.ascontiguousarray(self.poses[leaders]),
+            prepared.origin,
+            prepared.ends,
+            prepared.is_hit,
+            rows=leaders,
+        )
+        follow = np.array([leader_of[a] for a in parents.tolist()], dtype=np.int64)
+        self.maps.tables = np.ascontiguousarray(self.maps.tables[follow])
+        self.maps.recount()

@@ -1,0 +1,290 @@
+"""Per-particle occupancy grids that share memory: copy-on-write tiles in one pool.
+
+GMapping gives every particle its own map and shares unchanged parts through reference-counted
+patches (Grisetti et al. 2007, section V).  Here every particle's grid is a small table of tile
+numbers into one pool of ``T x T``-cell tiles (:mod:`carslam.mapping.kernels` describes the cell
+channels).  Resampling copies *tables*, not cells: the copies share every tile, and a tile is
+duplicated only when a particle first writes into it while another still refers to it
+(:func:`~carslam.mapping.kernels.integrate_scans`).  Tiles no particle refers to any more go
+back to a free stack after resampling.  The map grows as the car explores by re-indexing the
+tables (new rows/columns of "unknown" tiles); cell coordinates never change, so nothing is
+copied but the tables.
+
+:class:`OccupancyGrid` is the exported, dense map of one particle (ROS ``nav_msgs/OccupancyGrid``
+conventions: row 0 is the lowest y, ``origin_xy_m`` is the lower-left corner of cell (0, 0)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.mapping import kernels
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class OccupancyGrid:
+    """A dense occupancy map: probability of each cell being occupied, NaN where unknown."""
+
+    origin_xy_m: tuple[float, float]  #: map-frame position of the lower-left corner of cell (0, 0)
+    resolution_m: float
+    probability: npt.NDArray[np.float32]  #: (rows, cols); row 0 = lowest y; NaN = unknown
+    occupied_threshold: float = 0.25  #: probabilities above this are walls (GMapping occ_thresh)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.probability.shape[0]), int(self.probability.shape[1]))
+
+    @property
+    def width_m(self) -> float:
+        return self.probability.shape[1] * self.resolution_m
+
+    @property
+    def height_m(self) -> float:
+        return self.probability.shape[0] * self.resolution_m
+
+    def to_occupancy_int8(self) -> npt.NDArray[np.int8]:
+        """ROS ``nav_msgs/OccupancyGrid`` data: -1 unknown, else 0..100 (rounded probability)."""
+        p = self.probability
+        out = np.full(p.shape, -1, dtype=np.int8)
+        known = np.isfinite(p)
+        out[known] = np.clip(np.rint(p[known] * 100.0), 0, 100).astype(np.int8)
+        return out
+
+    def to_trinary_int8(self) -> npt.NDArray[np.int8]:
+        """Like slam_gmapping's published map: -1 unknown, 100 above the threshold, else 0."""
+        p = self.probability
+        out = np.full(p.shape, -1, dtype=np.int8)
+        known = np.isfinite(p)
+        out[known] = np.where(p[known] > self.occupied_threshold, 100, 0).astype(np.int8)
+        return out
+
+    def cell_of(self, x_m: float, y_m: float) -> tuple[int, int]:
+        """(row, col) of the cell containing the map-frame point (may be outside the grid)."""
+        col = math.floor((x_m - self.origin_xy_m[0]) / self.resolution_m)
+        row = math.floor((y_m - self.origin_xy_m[1]) / self.resolution_m)
+        return row, col
+
+
+class TileMaps:
+    """The grids of ``n`` particles: a tile pool, reference counts and one table per particle.
+
+    ``tables[p, i, j]`` is the tile of particle ``p`` covering global tile row ``ty0 + i``,
+    column ``tx0 + j`` (-1 = unknown).
+    """
+
+    def __init__(self, n_particles: int, resolution_m: float, tile_cells: int, capacity: int = 64):
+        if tile_cells & (tile_cells - 1) or tile_cells < 1:
+            raise ValueError(f"tile_cells must be a power of two, got {tile_cells}")
+        self.res = float(resolution_m)
+        self.tile_cells = int(tile_cells)
+        self.shift = int(tile_cells).bit_length() - 1
+        t = self.tile_cells
+        self.tiles = np.zeros((capacity, t, t, kernels.N_CHANNELS), dtype=np.float32)
+        self.refcount = np.zeros(capacity, dtype=np.int32)
+        self.free_stack = np.arange(capacity - 1, -1, -1, dtype=np.int32)
+        self.free_top = np.array([capacity], dtype=np.int64)
+        self.tx0 = 0
+        self.ty0 = 0
+        self.tables = np.full((n_particles, 0, 0), -1, dtype=np.int32)
+        self.grown = 0  #: how often the tables were re-indexed
+        self.pool_grown = 0  #: how often the pool was enlarged
+
+    # -- sizes ---------------------------------------------------------------------------------
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.tables.shape[0])
+
+    @property
+    def capacity(self) -> int:
+        return int(self.tiles.shape[0])
+
+    @property
+    def tiles_in_use(self) -> int:
+        return self.capacity - int(self.free_top[0])
+
+    @property
+    def tile_bytes(self) -> int:
+        return int(self.tiles[0].nbytes)
+
+    def bytes_in_use(self) -> int:
+        return self.tiles_in_use * self.tile_bytes + int(self.tables.nbytes)
+
+    def tile_size_m(self) -> float:
+        return self.tile_cells * self.res
+
+    # -- growth --------------------------------------------------------------------------------
+
+    def ensure_covers(
+        self, x_lo: float, y_lo: float, x_hi: float, y_hi: float, margin_m: float
+    ) -> bool:
+        """Grow the tables so that the box is inside them (with ``margin_m`` more on a side
+        that grows).  Returns True if the tables were re-indexed."""
+        ts = self.tile_size_m()
+        need = (
+            math.floor(x_lo / ts),
+            math.floor(y_lo / ts),
+            math.floor(x_hi / ts),
+            math.floor(y_hi / ts),
+        )
+        _, nty, ntx = self.tables.shape
+        if nty and ntx:
+            have = (self.tx0, self.ty0, self.tx0 + ntx - 1, self.ty0 + nty - 1)
+            if (
+                need[0] >= have[0]
+                and need[1] >= have[1]
+                and need[2] <= have[2]
+                and need[3] <= have[3]
+            ):
+                return False
+        else:
+            have = (need[0], need[1], need[2], need[3])
+        m = math.ceil(margin_m / ts)
+        new_tx0 = min(have[0], need[0] - m) if need[0] < have[0] or not nty else have[0]
+        new_ty0 = min(have[1], need[1] - m) if need[1] < have[1] or not nty else have[1]
+        new_tx1 = max(have[2], need[2] + m) if need[2] > have[2] or not nty else have[2]
+        new_ty1 = max(have[3], need[3] + m) if need[3] > have[3] or not nty else have[3]
+        tables = np.full(
+            (self.n_particles, new_ty1 - new_ty0 + 1, new_tx1 - new_tx0 + 1), -1, dtype=np.int32
+        )
+        if nty and ntx:
+            oi, oj = self.ty0 - new_ty0, self.tx0 - new_tx0
+            tables[:, oi : oi + nty, oj : oj + ntx] = self.tables
+        self.tables = tables
+        self.tx0, self.ty0 = new_tx0, new_ty0
+        self.grown += 1
+        return True
+
+    def grow_pool(self, at_least: int) -> None:
+        """Make room for ``at_least`` more free tiles (the pool grows by half or more)."""
+        extra = max(int(at_least), self.capacity // 2, 16)
+        old = self.capacity
+        t = self.tile_cells
+        tiles = np.zeros((old + extra, t, t, kernels.N_CHANNELS), dtype=np.float32)
+        tiles[:old] = self.tiles
+        self.tiles = tiles
+        self.refcount = np.concatenate([self.refcount, np.zeros(extra, dtype=np.int32)])
+        top = int(self.free_top[0])
+        free = np.concatenate(
+            [np.arange(old + extra - 1, old - 1, -1, dtype=np.int32), self.free_stack[:top]]
+        )
+        self.free_stack = free
+        self.free_top[0] = free.shape[0]
+        self.pool_grown += 1
+
+    # -- particles -----------------------------------------------------------------------------
+
+    def integrate(
+        self,
+        poses: FloatArray,
+        origin: FloatArray,
+        ends: FloatArray,
+        is_hit: npt.NDArray[np.uint8],
+        rows: npt.NDArray[np.int64] | None = None,
+    ) -> None:
+        """Ray-trace one scan into the grids ``rows`` (default: all) at ``poses``, copy-on-write."""
+        tables = self.tables if rows is None else np.ascontiguousarray(self.tables[rows])
+        if tables.shape[0] != poses.shape[0]:
+            raise ValueError(f"{poses.shape[0]} poses for {tables.shape[0]} grids")
+        p = 0
+        n = poses.shape[0]
+        while p < n:
+            p = kernels.integrate_scans(
+                self.tiles,
+                self.refcount,
+                self.free_stack,
+                self.free_top,
+                tables,
+                self.tx0,
+                self.ty0,
+                self.shift,
+                self.res,
+                poses,
+                origin,
+                ends,
+                is_hit,
+                p,
+            )
+            if p < n:
+                self.grow_pool(self._bbox_tiles(poses[p], origin, ends) + n)
+        if rows is not None:
+            self.tables[rows] = tables
+
+    def _bbox_tiles(self, pose: FloatArray, origin: FloatArray, ends: FloatArray) -> int:
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        pts = np.vstack([origin[None, :], ends])
+        x = pose[0] + c * pts[:, 0] - s * pts[:, 1]
+        y = pose[1] + s * pts[:, 0] + c * pts[:, 1]
+        ts = self.tile_size_m()
+        nx = math.floor(x.max() / ts) - math.floor(x.min() / ts) + 1
+        ny = math.floor(y.max() / ts) - math.floor(y.min() / ts) + 1
+        return int(nx * ny)
+
+    def reindex(self, ancestors: npt.NDArray[np.int64]) -> None:
+        """After resampling: particle ``k`` takes the grid of old particle ``ancestors[k]``.
+
+        Tables are copied, tiles shared; reference counts are recounted and tiles no table
+        refers to go back to the free stack.
+        """
+        self.tables = np.ascontiguousarray(self.tables[np.asarray(ancestors, dtype=np.int64)])
+        self.recount()
+
+    def share_from(self, source: int) -> None:
+        """Every particle takes the grid of particle ``source`` (used after the first scan)."""
+        self.reindex(np.full(self.n_particles, source, dtype=np.int64))
+
+    def recount(self) -> None:
+        """Recompute reference counts from the tables and rebuild the free stack."""
+        used = self.tables[self.tables >= 0]
+        counts = np.bincount(used, minlength=self.capacity).astype(np.int32)
+        self.refcount = counts
+        free = np.flatnonzero(counts == 0)[::-1].astype(np.int32)
+        self.free_stack = np.concatenate(
+            [free, np.zeros(self.capacity - free.shape[0], dtype=np.int32)]
+        )
+        self.free_top[0] = free.shape[0]
+
+    # -- export --------------------------------------------------------------------------------
+
+    def dense(self, particle: int) -> tuple[npt.NDArray[np.float32], int, int]:
+        """(cells[rows, cols, channel], cx0, cy0): the particle's whole table as a dense array;
+        dense cell (0, 0) is global cell (cx0, cy0)."""
+        table = self.tables[particle]
+        nty, ntx = table.shape
+        t = self.tile_cells
+        out = np.zeros((nty * t, ntx * t, kernels.N_CHANNELS), dtype=np.float32)
+        for i, j in zip(*np.nonzero(table >= 0)):
+            out[i * t : (i + 1) * t, j * t : (j + 1) * t] = self.tiles[table[i, j]]
+        return out, self.tx0 * t, self.ty0 * t
+
+    def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
+        """The particle's map cropped to the observed cells."""
+        cells, cx0, cy0 = self.dense(particle)
+        visits = cells[:, :, kernels.VISITS]
+        known = visits > 0
+        if not known.any():
+            return OccupancyGrid(
+                origin_xy_m=(0.0, 0.0),
+                resolution_m=self.res,
+                probability=np.full((0, 0), np.nan, dtype=np.float32),
+                occupied_threshold=occupied_threshold,
+            )
+        rows = np.flatnonzero(known.any(axis=1))
+        cols = np.flatnonzero(known.any(axis=0))
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        hits = cells[r0:r1, c0:c1, kernels.HITS]
+        v = visits[r0:r1, c0:c1]
+        prob = np.full(v.shape, np.nan, dtype=np.float32)
+        np.divide(hits, v, out=prob, where=v > 0)
+        return OccupancyGrid(
+            origin_xy_m=((cx0 + c0) * self.res, (cy0 + r0) * self.res),
+            resolution_m=self.res,
+            probability=prob,
+            occupied_threshold=occupied_threshold,
+        )

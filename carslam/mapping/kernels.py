@@ -1,0 +1,856 @@
+"""The hot loops of the SLAM core: numba kernels, each with a pure-Python twin.
+
+Every kernel here is compiled by :func:`carslam.jit.kernel` (``cache=True``, ``nogil=True``) so
+that the filter can run them on a thread pool.  The ``*_py`` twin of each kernel is an
+independent, deliberately plain implementation (no shifts, no caches, no early exits) that the
+tests in ``tests/mapping/test_kernels.py`` compare against the kernel on random inputs and edge
+cases.  Kernels stay within numba 0.56 (no ``np.linalg`` - there is no SciPy on the car -, no
+``parallel=True``, random numbers are drawn by the caller).
+
+Map layout (see :mod:`carslam.mapping.grid`).  All particles' grids live in one tile pool
+``tiles[tile, row, col, channel]`` (float32, ``T x T`` cells per tile) with the channels
+
+    0 hits    endpoints that fell in the cell
+    1 visits  beams that ended in or passed through the cell
+    2,3 sum_dx, sum_dy   sum of the endpoint offsets from the cell's lower-left corner (m)
+
+which is GMapping's ``PointAccumulator``: occupancy = hits / visits and the mean endpoint
+``corner + sum / hits`` locates the wall to sub-cell precision.  A particle's grid is a table
+``table[tile_row, tile_col]`` of tile numbers (-1 = never observed); global cell ``(cx, cy)``
+covers ``[cx * res, (cx + 1) * res)`` and lies in tile ``(cx // T, cy // T)``, table entry
+``(cy // T - ty0, cx // T - tx0)``.  Tiles are shared between particles with reference counts
+and copied on the first write (:func:`integrate_scans`).
+
+Scan matcher (:func:`match_particles`).  A likelihood smooth in the pose: each endpoint ``e``
+is attracted by the mean endpoints ``m_c`` of the occupied cells ``c`` around it whose cell one
+step towards the sensor is not occupied (GMapping's free-cell test, Grisetti et al. 2007),
+weighted by ``g = exp(-|e - m_c|^2 / 2 sigma^2)``.  The sum of these Gaussians along a wall is
+almost constant, so the fit behaves like point-to-line ICP; it is solved by Gauss-Newton
+(iteratively re-weighted least squares, Levenberg damping) first with a wide window and
+``sigma`` (capture), then with a 3x3 window and a narrow ``sigma`` (precision).  The
+observation log-likelihood that enters the particle weight is GMapping's: per endpoint
+``-d^2 / 2 sigma_l^2`` with ``d`` the distance to the nearest valid mean endpoint, clipped at
+``likelihood_null_m``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.jit import kernel
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+HITS, VISITS, SUM_DX, SUM_DY = 0, 1, 2, 3
+N_CHANNELS = 4
+
+#: indices into the matcher's parameter vector (a float64 array keeps the signature stable)
+P_RES = 0
+P_COARSE_RADIUS = 1
+P_COARSE_SIGMA = 2
+P_FINE_SIGMA = 3
+P_ITERATIONS = 4
+P_FULLNESS = 5
+P_LIK_SIGMA = 6
+P_LIK_NULL = 7
+P_MAX_STEP_XY = 8
+P_MAX_STEP_YAW = 9
+P_COARSE_TOL = 10
+P_FINE_TOL = 11
+P_COARSE_STRIDE = 12
+N_PARAMS = 13
+
+# -- cell access --------------------------------------------------------------------------------
+
+
+@kernel
+def _tile_id(table: npt.NDArray[np.int32], tx0: int, ty0: int, shift: int, cx: int, cy: int) -> int:
+    i = (cy >> shift) - ty0
+    j = (cx >> shift) - tx0
+    if i < 0 or j < 0 or i >= table.shape[0] or j >= table.shape[1]:
+        return -1
+    return int(table[i, j])
+
+
+@kernel
+def _occupancy(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    cx: int,
+    cy: int,
+) -> float:
+    """hits / visits of cell (cx, cy), or -1 if unknown."""
+    t = _tile_id(table, tx0, ty0, shift, cx, cy)
+    if t < 0:
+        return -1.0
+    mask = (1 << shift) - 1
+    v = tiles[t, cy & mask, cx & mask, VISITS]
+    if v <= 0.0:
+        return -1.0
+    return float(tiles[t, cy & mask, cx & mask, HITS] / v)
+
+
+@kernel
+def _wall_point(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    res: float,
+    fullness: float,
+    cx: int,
+    cy: int,
+    fx: int,
+    fy: int,
+) -> tuple[bool, float, float]:
+    """(valid, mx, my): cell (cx, cy) is occupied, (fx, fy) is not; its mean endpoint."""
+    t = _tile_id(table, tx0, ty0, shift, cx, cy)
+    if t < 0:
+        return False, 0.0, 0.0
+    mask = (1 << shift) - 1
+    r = cy & mask
+    c = cx & mask
+    hits = tiles[t, r, c, HITS]
+    visits = tiles[t, r, c, VISITS]
+    if visits <= 0.0 or hits <= fullness * visits or hits <= 0.0:
+        return False, 0.0, 0.0
+    if _occupancy(tiles, table, tx0, ty0, shift, fx, fy) >= fullness:
+        return False, 0.0, 0.0
+    mx = cx * res + tiles[t, r, c, SUM_DX] / hits
+    my = cy * res + tiles[t, r, c, SUM_DY] / hits
+    return True, float(mx), float(my)
+
+
+# -- likelihood ---------------------------------------------------------------------------------
+
+
+@kernel
+def pose_loglik(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    params: FloatArray,
+) -> tuple[float, int]:
+    """GMapping's observation log-likelihood of ``points`` (base frame) at ``pose``.
+
+    Returns ``(sum over endpoints of max(-d^2, -null^2) / (2 sigma_l^2), endpoints matched)``
+    where ``d`` is the distance to the nearest valid wall point in the 3x3 cells around the
+    endpoint.
+    """
+    res = params[P_RES]
+    fullness = params[P_FULLNESS]
+    two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
+    null2 = params[P_LIK_NULL] ** 2
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    total = 0.0
+    matched = 0
+    for k in range(points.shape[0]):
+        ex = pose[0] + c * points[k, 0] - s * points[k, 1]
+        ey = pose[1] + s * points[k, 0] + c * points[k, 1]
+        ux = c * dirs[k, 0] - s * dirs[k, 1]
+        uy = s * dirs[k, 0] + c * dirs[k, 1]
+        cx = math.floor(ex / res)
+        cy = math.floor(ey / res)
+        fx = math.floor((ex - ux * res) / res)
+        fy = math.floor((ey - uy * res) / res)
+        best = null2
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                ok, mx, my = _wall_point(
+                    tiles, table, tx0, ty0, shift, res, fullness, cx + dx, cy + dy, fx + dx, fy + dy
+                )
+                if ok:
+                    d2 = (ex - mx) ** 2 + (ey - my) ** 2
+                    if d2 < best:
+                        best = d2
+        if best < null2:
+            matched += 1
+        total -= best / two_s2
+    return total, matched
+
+
+# -- scan matching ------------------------------------------------------------------------------
+
+
+@kernel
+def _solve3(a: FloatArray, b: FloatArray, out: FloatArray) -> bool:
+    """Solve the symmetric 3x3 system ``a x = b`` (Cramer); False if singular."""
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c01 = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    c02 = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    det = a[0, 0] * c00 + a[0, 1] * c01 + a[0, 2] * c02
+    if not (abs(det) > 1e-300):
+        return False
+    c10 = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+    c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    c12 = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+    c20 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+    c21 = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+    c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    out[0] = (c00 * b[0] + c10 * b[1] + c20 * b[2]) / det
+    out[1] = (c01 * b[0] + c11 * b[1] + c21 * b[2]) / det
+    out[2] = (c02 * b[0] + c12 * b[1] + c22 * b[2]) / det
+    return True
+
+
+@kernel
+def _gauss_newton(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    res: float,
+    fullness: float,
+    radius: int,
+    sigma: float,
+    iterations: int,
+    max_step_xy: float,
+    max_step_yaw: float,
+    tolerance: float,
+    stride: int,
+    info: FloatArray,
+) -> int:
+    """Refine ``pose`` in place; fill ``info`` (3x3) with the last normal matrix / sigma^2.
+
+    Uses every ``stride``-th endpoint; stops when a step moves less than ``tolerance`` (m and
+    rad).  Returns the number of endpoints that had a wall point in their window at the last
+    iteration.
+    """
+    h = np.zeros((3, 3))
+    b = np.zeros(3)
+    step = np.zeros(3)
+    inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
+    line_spread2 = (0.25 * res) ** 2
+    used = 0
+    for _it in range(iterations):
+        h[:, :] = 0.0
+        b[:] = 0.0
+        used = 0
+        c = math.cos(pose[2])
+        s = math.sin(pose[2])
+        for k in range(0, points.shape[0], stride):
+            rx = c * points[k, 0] - s * points[k, 1]
+            ry = s * points[k, 0] + c * points[k, 1]
+            ex = pose[0] + rx
+            ey = pose[1] + ry
+            ux = c * dirs[k, 0] - s * dirs[k, 1]
+            uy = s * dirs[k, 0] + c * dirs[k, 1]
+            cx = math.floor(ex / res)
+            cy = math.floor(ey / res)
+            fx = math.floor((ex - ux * res) / res)
+            fy = math.floor((ey - uy * res) / res)
+            sw = 0.0
+            sx = 0.0
+            sy = 0.0
+            sxx = 0.0
+            sxy = 0.0
+            syy = 0.0
+            for dy in range(-radius, radius + 1):
+                for dx in range(-radius, radius + 1):
+                    ok, mx, my = _wall_point(
+                        tiles,
+                        table,
+                        tx0,
+                        ty0,
+                        shift,
+                        res,
+                        fullness,
+                        cx + dx,
+                        cy + dy,
+                        fx + dx,
+                        fy + dy,
+                    )
+                    if not ok:
+                        continue
+                    qx = ex - mx
+                    qy = ey - my
+                    g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
+                    if g < 1e-6:
+                        continue
+                    sw += g
+                    sx += g * mx
+                    sy += g * my
+                    sxx += g * mx * mx
+                    sxy += g * mx * my
+                    syy += g * my * my
+            if sw <= 0.0:
+                continue
+            used += 1
+            wx = sx / sw
+            wy = sy / sw
+            qx = ex - wx
+            qy = ey - wy
+            cxx = sxx / sw - wx * wx
+            cxy = sxy / sw - wx * wy
+            cyy = syy / sw - wy * wy
+            if cxx + cyy > line_spread2:
+                # point-to-line: the wall through the weighted mean along the major axis
+                theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+                nx = -math.sin(theta)
+                ny = math.cos(theta)
+                r = nx * qx + ny * qy
+                w = math.exp(-r * r * inv_two_s2)
+                j2 = -nx * ry + ny * rx
+                h[0, 0] += w * nx * nx
+                h[0, 1] += w * nx * ny
+                h[1, 1] += w * ny * ny
+                h[0, 2] += w * nx * j2
+                h[1, 2] += w * ny * j2
+                h[2, 2] += w * j2 * j2
+                b[0] += w * nx * r
+                b[1] += w * ny * r
+                b[2] += w * j2 * r
+            else:
+                # point-to-point on a lone wall point; J = [[1, 0, -ry], [0, 1, rx]]
+                w = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
+                h[0, 0] += w
+                h[1, 1] += w
+                h[0, 2] += -w * ry
+                h[1, 2] += w * rx
+                h[2, 2] += w * (rx * rx + ry * ry)
+                b[0] += w * qx
+                b[1] += w * qy
+                b[2] += w * (-ry * qx + rx * qy)
+        h[1, 0] = h[0, 1]
+        h[2, 0] = h[0, 2]
+        h[2, 1] = h[1, 2]
+        for i in range(3):
+            for j in range(3):
+                info[i, j] = h[i, j] / (sigma * sigma)
+        if used == 0:
+            return 0
+        # Levenberg damping keeps a degenerate direction (a corridor) where it is
+        for i in range(3):
+            h[i, i] += 1e-3 * h[i, i] + 1e-9
+        if not _solve3(h, b, step):
+            return used
+        sx = -step[0]
+        sy = -step[1]
+        st = -step[2]
+        n_xy = math.sqrt(sx * sx + sy * sy)
+        if n_xy > max_step_xy:
+            sx *= max_step_xy / n_xy
+            sy *= max_step_xy / n_xy
+        if abs(st) > max_step_yaw:
+            st = math.copysign(max_step_yaw, st)
+        pose[0] += sx
+        pose[1] += sy
+        pose[2] += st
+        if n_xy < tolerance and abs(st) < tolerance:
+            break
+    return used
+
+
+@kernel
+def match_particles(
+    tiles: npt.NDArray[np.float32],
+    tables: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    lo: int,
+    hi: int,
+    start_poses: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    params: FloatArray,
+    out_poses: FloatArray,
+    out_info: FloatArray,
+    out_loglik: FloatArray,
+    out_matched: IntArray,
+) -> None:
+    """Scan-match particles ``lo..hi-1`` against their own grids (rows of ``tables``).
+
+    For each particle: Gauss-Newton from ``start_poses[p]``, coarse then fine; writes the
+    mode ``out_poses[p]``, the fine stage's information matrix ``out_info[p]`` (3x3),
+    the log-likelihood at the mode ``out_loglik[p]`` and the matched endpoint count.
+    """
+    res = params[P_RES]
+    fullness = params[P_FULLNESS]
+    iterations = int(params[P_ITERATIONS])
+    pose = np.zeros(3)
+    info = np.zeros((3, 3))
+    for p in range(lo, hi):
+        table = tables[p]
+        pose[:] = start_poses[p]
+        _gauss_newton(
+            tiles,
+            table,
+            tx0,
+            ty0,
+            shift,
+            pose,
+            points,
+            dirs,
+            res,
+            fullness,
+            int(params[P_COARSE_RADIUS]),
+            params[P_COARSE_SIGMA],
+            iterations,
+            params[P_MAX_STEP_XY],
+            params[P_MAX_STEP_YAW],
+            params[P_COARSE_TOL],
+            int(params[P_COARSE_STRIDE]),
+            info,
+        )
+        _gauss_newton(
+            tiles,
+            table,
+            tx0,
+            ty0,
+            shift,
+            pose,
+            points,
+            dirs,
+            res,
+            fullness,
+            1,
+            params[P_FINE_SIGMA],
+            iterations,
+            params[P_MAX_STEP_XY],
+            params[P_MAX_STEP_YAW],
+            params[P_FINE_TOL],
+            1,
+            info,
+        )
+        lik, matched = pose_loglik(tiles, table, tx0, ty0, shift, pose, points, dirs, params)
+        out_poses[p, :] = pose
+        out_info[p, :, :] = info
+        out_loglik[p] = lik
+        out_matched[p] = matched
+
+
+# -- map update ---------------------------------------------------------------------------------
+
+
+@kernel
+def _writable_tile(
+    tiles: npt.NDArray[np.float32],
+    refcount: npt.NDArray[np.int32],
+    free_stack: npt.NDArray[np.int32],
+    free_top: IntArray,
+    table: npt.NDArray[np.int32],
+    i: int,
+    j: int,
+) -> int:
+    """Tile number at table (i, j) that this particle may write: allocate or copy on write."""
+    t = int(table[i, j])
+    if t >= 0 and refcount[t] == 1:
+        return t
+    top = free_top[0] - 1
+    n = int(free_stack[top])
+    free_top[0] = top
+    if t < 0:
+        tiles[n, :, :, :] = 0.0
+    else:
+        tiles[n, :, :, :] = tiles[t, :, :, :]
+        refcount[t] -= 1
+    refcount[n] = 1
+    table[i, j] = n
+    return n
+
+
+@kernel
+def integrate_scans(
+    tiles: npt.NDArray[np.float32],
+    refcount: npt.NDArray[np.int32],
+    free_stack: npt.NDArray[np.int32],
+    free_top: IntArray,
+    tables: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    res: float,
+    poses: FloatArray,
+    origin: FloatArray,
+    ends: FloatArray,
+    is_hit: npt.NDArray[np.uint8],
+    p_start: int,
+) -> int:
+    """Ray-trace the scan into the grid of every particle from ``p_start`` on.
+
+    ``origin`` (2,) is the laser in the base frame, ``ends`` (n, 2) the beam ends in the base
+    frame; a beam with ``is_hit`` marks its end cell hit (and adds the endpoint to the cell's
+    sum), every other cell on its Bresenham line gets a visit; a beam without (a "no return"
+    or a hit beyond the usable range) only visits, its end cell included.  Tiles are made
+    private (copy-on-write) as they are first written.  Before a particle is started the kernel
+    checks that the free stack holds as many tiles as the bounding box of its scan; if not it
+    returns that particle's index (the caller grows the pool and calls again); else it returns
+    ``poses.shape[0]``.
+    """
+    T = 1 << shift
+    mask = T - 1
+    nty = tables.shape[1]
+    ntx = tables.shape[2]
+    for p in range(p_start, poses.shape[0]):
+        c = math.cos(poses[p, 2])
+        s = math.sin(poses[p, 2])
+        sx = poses[p, 0] + c * origin[0] - s * origin[1]
+        sy = poses[p, 1] + s * origin[0] + c * origin[1]
+        x0c = math.floor(sx / res)
+        y0c = math.floor(sy / res)
+        lo_x = x0c
+        hi_x = x0c
+        lo_y = y0c
+        hi_y = y0c
+        for k in range(ends.shape[0]):
+            cx = math.floor((poses[p, 0] + c * ends[k, 0] - s * ends[k, 1]) / res)
+            cy = math.floor((poses[p, 1] + s * ends[k, 0] + c * ends[k, 1]) / res)
+            lo_x = min(lo_x, cx)
+            hi_x = max(hi_x, cx)
+            lo_y = min(lo_y, cy)
+            hi_y = max(hi_y, cy)
+        need = ((hi_x >> shift) - (lo_x >> shift) + 1) * ((hi_y >> shift) - (lo_y >> shift) + 1)
+        if free_top[0] < need:
+            return p
+        table = tables[p]
+        for k in range(ends.shape[0]):
+            ex = poses[p, 0] + c * ends[k, 0] - s * ends[k, 1]
+            ey = poses[p, 1] + s * ends[k, 0] + c * ends[k, 1]
+            x1 = math.floor(ex / res)
+            y1 = math.floor(ey / res)
+            hit = is_hit[k] != 0
+            # Bresenham from (x0c, y0c) to (x1, y1)
+            x = x0c
+            y = y0c
+            ddx = abs(x1 - x0c)
+            ddy = -abs(y1 - y0c)
+            stx = 1 if x1 > x0c else -1
+            sty = 1 if y1 > y0c else -1
+            err = ddx + ddy
+            last_i = -1
+            last_j = -1
+            tile = -1
+            while True:
+                at_end = x == x1 and y == y1
+                i = (y >> shift) - ty0
+                j = (x >> shift) - tx0
+                if 0 <= i < nty and 0 <= j < ntx:
+                    if i != last_i or j != last_j:
+                        tile = _writable_tile(tiles, refcount, free_stack, free_top, table, i, j)
+                        last_i = i
+                        last_j = j
+                    r = y & mask
+                    q = x & mask
+                    tiles[tile, r, q, VISITS] += 1.0
+                    if at_end and hit:
+                        tiles[tile, r, q, HITS] += 1.0
+                        tiles[tile, r, q, SUM_DX] += ex - x * res
+                        tiles[tile, r, q, SUM_DY] += ey - y * res
+                if at_end:
+                    break
+                e2 = 2 * err
+                if e2 >= ddy:
+                    err += ddy
+                    x += stx
+                if e2 <= ddx:
+                    err += ddx
+                    y += sty
+    return poses.shape[0]
+
+
+# -- resampling ---------------------------------------------------------------------------------
+
+
+@kernel
+def low_variance_indices(weights: FloatArray, n_out: int, u0: float) -> IntArray:
+    """Low-variance (systematic) resampling: ``n_out`` ancestor indices for ``weights``.
+
+    ``weights`` must be normalised; ``u0`` is uniform in [0, 1) (drawn by the caller).  Thrun,
+    Burgard, Fox, "Probabilistic Robotics", table 4.4.
+    """
+    out = np.empty(n_out, dtype=np.int64)
+    step = 1.0 / n_out
+    u = u0 * step
+    i = 0
+    acc = weights[0]
+    last = weights.shape[0] - 1
+    for m in range(n_out):
+        target = u + m * step
+        while target >= acc and i < last:
+            i += 1
+            acc += weights[i]
+        out[m] = i
+    return out
+
+
+# -- pure-Python twins --------------------------------------------------------------------------
+
+
+def _cell_py(
+    tiles: np.ndarray, table: np.ndarray, tx0: int, ty0: int, t_cells: int, cx: int, cy: int
+) -> np.ndarray | None:
+    ti, r = divmod(cy, t_cells)
+    tj, q = divmod(cx, t_cells)
+    i, j = ti - ty0, tj - tx0
+    if not (0 <= i < table.shape[0] and 0 <= j < table.shape[1]) or table[i, j] < 0:
+        return None
+    return tiles[table[i, j], r, q]
+
+
+def _occ_py(
+    tiles: np.ndarray, table: np.ndarray, tx0: int, ty0: int, t: int, cx: int, cy: int
+) -> float:
+    cell = _cell_py(tiles, table, tx0, ty0, t, cx, cy)
+    if cell is None or cell[VISITS] <= 0:
+        return -1.0
+    return float(cell[HITS] / cell[VISITS])
+
+
+def _walls_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    res: float,
+    fullness: float,
+    e: np.ndarray,
+    u: np.ndarray,
+    radius: int,
+) -> list[tuple[float, float]]:
+    t = 1 << shift
+    cx, cy = math.floor(e[0] / res), math.floor(e[1] / res)
+    fx, fy = math.floor((e[0] - u[0] * res) / res), math.floor((e[1] - u[1] * res) / res)
+    walls = []
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            cell = _cell_py(tiles, table, tx0, ty0, t, cx + dx, cy + dy)
+            if cell is None or cell[VISITS] <= 0 or cell[HITS] <= 0:
+                continue
+            if cell[HITS] <= fullness * cell[VISITS]:
+                continue
+            if _occ_py(tiles, table, tx0, ty0, t, fx + dx, fy + dy) >= fullness:
+                continue
+            walls.append(
+                (
+                    (cx + dx) * res + float(cell[SUM_DX]) / float(cell[HITS]),
+                    (cy + dy) * res + float(cell[SUM_DY]) / float(cell[HITS]),
+                )
+            )
+    return walls
+
+
+def _rot(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def pose_loglik_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: np.ndarray,
+    points: np.ndarray,
+    dirs: np.ndarray,
+    params: np.ndarray,
+) -> tuple[float, int]:
+    """Twin of :func:`pose_loglik`."""
+    res, fullness = params[P_RES], params[P_FULLNESS]
+    null2 = params[P_LIK_NULL] ** 2
+    rot = _rot(pose[2])
+    total, matched = 0.0, 0
+    for p, d in zip(points, dirs):
+        e = pose[:2] + rot @ p
+        walls = _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, rot @ d, 1)
+        d2 = min([(e[0] - mx) ** 2 + (e[1] - my) ** 2 for mx, my in walls], default=null2)
+        d2 = min(d2, null2)
+        matched += d2 < null2
+        total -= d2 / (2.0 * params[P_LIK_SIGMA] ** 2)
+    return total, matched
+
+
+def _gauss_newton_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: np.ndarray,
+    points: np.ndarray,
+    dirs: np.ndarray,
+    params: np.ndarray,
+    radius: int,
+    sigma: float,
+    tolerance: float,
+    stride: int,
+) -> np.ndarray:
+    res, fullness = params[P_RES], params[P_FULLNESS]
+    info = np.zeros((3, 3))
+    for _ in range(int(params[P_ITERATIONS])):
+        rot = _rot(pose[2])
+        h = np.zeros((3, 3))
+        b = np.zeros(3)
+        used = 0
+        for p, d in zip(points[::stride], dirs[::stride]):
+            r = rot @ p
+            e = pose[:2] + r
+            walls = np.array(
+                _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, rot @ d, radius)
+            ).reshape(-1, 2)
+            g = np.exp(-np.sum((e - walls) ** 2, axis=1) / (2.0 * sigma * sigma))
+            keep = g >= 1e-6
+            walls, g = walls[keep], g[keep]
+            if g.size == 0:
+                continue
+            used += 1
+            mean = (g[:, None] * walls).sum(axis=0) / g.sum()
+            cov = (g[:, None, None] * np.einsum("ki,kj->kij", walls, walls)).sum(axis=0) / g.sum()
+            cov -= np.outer(mean, mean)
+            q = e - mean
+            jac = np.array([[1.0, 0.0, -r[1]], [0.0, 1.0, r[0]]])
+            if np.trace(cov) > (0.25 * res) ** 2:
+                _evals, evecs = np.linalg.eigh(cov)
+                normal = evecs[:, 0]
+                dist = float(normal @ q)
+                w = math.exp(-dist * dist / (2.0 * sigma * sigma))
+                row = normal @ jac
+                h += w * np.outer(row, row)
+                b += w * row * dist
+            else:
+                w = math.exp(-(q @ q) / (2.0 * sigma * sigma))
+                h += w * jac.T @ jac
+                b += w * jac.T @ q
+        info = h / sigma**2
+        if used == 0:
+            break
+        h = h + np.diag(1e-3 * np.diag(h) + 1e-9)
+        step = -np.linalg.solve(h, b)
+        n_xy = math.hypot(step[0], step[1])
+        if n_xy > params[P_MAX_STEP_XY]:
+            step[:2] *= params[P_MAX_STEP_XY] / n_xy
+        step[2] = float(np.clip(step[2], -params[P_MAX_STEP_YAW], params[P_MAX_STEP_YAW]))
+        pose = pose + step
+        if n_xy < tolerance and abs(step[2]) < tolerance:
+            break
+    return pose, info  # type: ignore[return-value]
+
+
+def match_particles_py(
+    tiles: np.ndarray,
+    tables: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    start_poses: np.ndarray,
+    points: np.ndarray,
+    dirs: np.ndarray,
+    params: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Twin of :func:`match_particles` for all particles: (poses, info, loglik, matched)."""
+    n = start_poses.shape[0]
+    poses, infos = np.zeros((n, 3)), np.zeros((n, 3, 3))
+    lik, matched = np.zeros(n), np.zeros(n, dtype=np.int64)
+    for p in range(n):
+        pose = np.array(start_poses[p], dtype=np.float64)
+        pose, _ = _gauss_newton_py(
+            tiles,
+            tables[p],
+            tx0,
+            ty0,
+            shift,
+            pose,
+            points,
+            dirs,
+            params,
+            int(params[P_COARSE_RADIUS]),
+            params[P_COARSE_SIGMA],
+            params[P_COARSE_TOL],
+            int(params[P_COARSE_STRIDE]),
+        )
+        pose, info = _gauss_newton_py(
+            tiles,
+            tables[p],
+            tx0,
+            ty0,
+            shift,
+            pose,
+            points,
+            dirs,
+            params,
+            1,
+            params[P_FINE_SIGMA],
+            params[P_FINE_TOL],
+            1,
+        )
+        poses[p], infos[p] = pose, info
+        lik[p], matched[p] = pose_loglik_py(
+            tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params
+        )
+    return poses, infos, lik, matched
+
+
+def bresenham_py(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:
+    """The cells of the line (x0, y0) -> (x1, y1), both ends included (plain Bresenham)."""
+    cells = []
+    dx, dy = abs(x1 - x0), -abs(y1 - y0)
+    sx, sy = (1 if x1 > x0 else -1), (1 if y1 > y0 else -1)
+    err = dx + dy
+    while True:
+        cells.append((x0, y0))
+        if (x0, y0) == (x1, y1):
+            return cells
+        e2 = 2 * err
+        if e2 >= dy:
+            err += dy
+            x0 += sx
+        if e2 <= dx:
+            err += dx
+            y0 += sy
+
+
+def integrate_dense_py(
+    dense: np.ndarray,
+    cx0: int,
+    cy0: int,
+    res: float,
+    pose: np.ndarray,
+    origin: np.ndarray,
+    ends: np.ndarray,
+    is_hit: np.ndarray,
+) -> None:
+    """Twin of :func:`integrate_scans` for one particle on a dense grid ``dense[y, x, ch]``
+    whose cell (0, 0) is global cell (cx0, cy0)."""
+    rot = _rot(pose[2])
+    s = pose[:2] + rot @ origin
+    x0, y0 = math.floor(s[0] / res), math.floor(s[1] / res)
+    for end, hit in zip(ends, is_hit):
+        e = pose[:2] + rot @ end
+        x1, y1 = math.floor(e[0] / res), math.floor(e[1] / res)
+        for x, y in bresenham_py(x0, y0, x1, y1):
+            i, j = y - cy0, x - cx0
+            if not (0 <= i < dense.shape[0] and 0 <= j < dense.shape[1]):
+                continue
+            dense[i, j, VISITS] += 1
+            if hit and (x, y) == (x1, y1):
+                dense[i, j, HITS] += 1
+                dense[i, j, SUM_DX] += e[0] - x * res
+                dense[i, j, SUM_DY] += e[1] - y * res
+
+
+def low_variance_indices_py(weights: np.ndarray, n_out: int, u0: float) -> np.ndarray:
+    """Twin of :func:`low_variance_indices` (cumulative sum + binary search)."""
+    cum = np.cumsum(weights)
+    targets = (u0 + np.arange(n_out)) / n_out
+    idx = np.searchsorted(cum, targets, side="right")
+    return np.minimum(idx, len(weights) - 1).astype(np.int64)

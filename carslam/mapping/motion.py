@@ -1,0 +1,89 @@
+"""GMapping's odometry motion model and SE(2) helpers.
+
+The odometry increment between two processed scans, ``delta = odom_prev^-1 (+) odom_now``
+(expressed in the robot frame at the previous scan), is perturbed with zero-mean Gaussian
+noise whose standard deviations grow linearly with the motion, exactly as in openslam
+GMapping's ``MotionModel::drawFromMotion``:
+
+    sigma_x   = srr |dx| + str |dyaw| + 0.3 srr |dy|
+    sigma_y   = srr |dy| + str |dyaw| + 0.3 srr |dx|
+    sigma_yaw = stt |dyaw| + srt sqrt(dx^2 + dy^2)
+
+and composed onto each particle: ``x_new = x (+) (delta + noise)``.  The four terms are
+GMapping's ``srr`` (translation from translation), ``srt`` (rotation from translation),
+``str`` (translation from rotation) and ``stt`` (rotation from rotation).  The Gaussian noise is
+drawn by the caller (one seeded ``np.random.Generator`` for the whole filter).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def wrap(a: FloatArray | float) -> FloatArray:
+    """Angles wrapped to [-pi, pi)."""
+    return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
+
+
+def compose(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a (+) b`` for poses (..., 3): b expressed in a's frame, moved to a's parent frame."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    out[..., 2] = wrap(a[..., 2] + b[..., 2])
+    return out
+
+
+def between(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a^-1 (+) b``: pose b expressed in the frame of pose a."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = -s * dx + c * dy
+    out[..., 2] = wrap(b[..., 2] - a[..., 2])
+    return out
+
+
+class MotionModel:
+    """GMapping's odometry noise model with the four terms (srr, srt, str, stt)."""
+
+    def __init__(self, srr: float, srt: float, str_: float, stt: float) -> None:
+        self.srr, self.srt, self.str, self.stt = float(srr), float(srt), float(str_), float(stt)
+
+    def sigmas(self, delta: FloatArray) -> FloatArray:
+        """Standard deviations (x, y, yaw) of the noise added to the increment ``delta``."""
+        dx, dy, dth = (abs(float(v)) for v in delta)
+        sxy = 0.3 * self.srr
+        return np.array(
+            [
+                self.srr * dx + self.str * dth + sxy * dy,
+                self.srr * dy + self.str * dth + sxy * dx,
+                self.stt * dth + self.srt * float(np.hypot(dx, dy)),
+            ]
+        )
+
+    def sample(self, poses: FloatArray, delta: FloatArray, normals: FloatArray) -> FloatArray:
+        """Move every pose (n, 3) by ``delta`` plus noise; ``normals`` (n, 3) are N(0, 1)."""
+        noisy = np.asarray(delta, dtype=np.float64)[None, :] + normals * self.sigmas(delta)
+        return compose(poses, noisy)
+
+    def predict(self, poses: FloatArray, delta: FloatArray) -> FloatArray:
+        """Move every pose by ``delta`` without noise (the mean of :meth:`sample`)."""
+        return compose(poses, np.broadcast_to(np.asarray(delta, dtype=np.float64), poses.shape))
+
+    def covariance(self, yaw_rad: float, delta: FloatArray, floor: FloatArray) -> FloatArray:
+        """Map-frame covariance (3x3) of a pose after the increment, to first order, with the
+        standard deviations floored at ``floor`` (x/y, x/y, yaw)."""
+        sig = np.maximum(self.sigmas(delta), floor)
+        c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return rot @ np.diag(sig**2) @ rot.T
