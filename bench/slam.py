@@ -12,10 +12,10 @@ Runs:
 - ``intel``, ``aces``: the full Freiburg logs (via :mod:`carslam.datasets`), scored with the
   Kümmerle relations metric.
 - ``sim-small``, ``sim-medium``, ``sim-large``: the simulator's worlds driven with the noisy
-  profile, recorded offline to a drive folder and mapped through the CAN decoding path; scored
-  with the average position error against ``truth.csv`` (ATE RMSE alongside).  They need the
-  simulator's offline recorder (``carslam.sim.record_offline``); without it they are reported
-  as unavailable.
+  profile, recorded offline (``carslam sim --offline --record``, in its own child process,
+  not counted in the mapping run's wall time or RSS) and mapped through the CAN decoding path;
+  scored with the average position error against ``truth.csv`` (ATE RMSE alongside).  A run
+  whose input cannot be produced is reported as unavailable.
 
 Targets (met / not met in the table): Intel <= 0.025 m and <= 0.8 deg mean relation error and
 <= 18 ms CPU per processed scan at 30 particles; ACES <= 0.040 m; sim small / medium / large
@@ -75,24 +75,14 @@ COLUMNS = [
 # -- child ----------------------------------------------------------------------------------
 
 
-def _prepare_sim(name: str, work: Path, seed: int) -> tuple[Path, Path | None]:
-    """Record the simulator world ``name`` offline with the noisy profile -> (drive, truth)."""
-    try:
-        from carslam.sim import record_offline  # type: ignore[attr-defined,unused-ignore]
-    except ImportError as exc:
-        raise RuntimeError(f"the simulator's offline recorder is not available: {exc}") from None
-    world = name.removeprefix("sim-")
-    drive = work / f"drive-{world}"
-    record_offline(world=world, drive=world, profile="noisy", out_dir=drive, seed=seed)
-    truth = drive / "truth.csv"
-    return drive, truth if truth.is_file() else None
-
-
-def _worker(name: str, out: Path, particles: int, seed: int, max_scans: int | None) -> int:
+def _worker(
+    name: str, out: Path, particles: int, seed: int, max_scans: int | None, drive: Path | None
+) -> int:
     from carslam.commands.eval import run_eval
     from carslam.commands.map import run_map, slam_config_with
     from carslam.config import build, section_class
     from carslam.datasets import dataset_files
+    from carslam.errors import CarslamError
     from carslam.io.inputs import open_input
 
     out.mkdir(parents=True, exist_ok=True)
@@ -103,14 +93,19 @@ def _worker(name: str, out: Path, particles: int, seed: int, max_scans: int | No
         log, relations = dataset_files(name)
         source = open_input(log)
     else:
-        drive, truth = _prepare_sim(name, out, seed)
+        if drive is None:
+            raise SystemExit(f"{name}: --drive DIR is required")
+        truth = drive / "truth.csv"
         source = open_input(drive)
     run = run_map(source, out / "map", slam, seed=seed, max_scans=max_scans, progress=False)
     result: dict[str, Any] = {"name": name, **run.stats}
     result.pop("slam_config", None)
     result.pop("input_stats", None)
-    if relations is not None or truth is not None:
+    try:
         numbers, _ = run_eval(out / "map", relations=relations, truth=truth)
+    except CarslamError as exc:  # e.g. --max-scans leaves no relation inside the stretch
+        result["eval_error"] = str(exc)
+    else:
         result.update(numbers)
     print(json.dumps(result, default=str))
     return 0
@@ -152,9 +147,41 @@ def _row(name: str, r: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH", "")]))
+    return env
+
+
+def _tail(proc: subprocess.CompletedProcess[str]) -> str:
+    lines = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+    return " | ".join(lines) or f"exit {proc.returncode}"
+
+
+def _record_sim(name: str, drive: Path, seed: int) -> str | None:
+    """Record the simulator world of ``name`` offline (noisy profile); an error text or None."""
+    if (drive / "can.log").is_file():
+        return None
+    world = name.removeprefix("sim-")
+    cmd = [sys.executable, "-m", "carslam.cli", "sim", "--world", world, "--drive", world]
+    cmd += ["--profile", "noisy", "--offline", "--record", str(drive), "--seed", str(seed)]
+    cmd += ["--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=REPO, check=False)
+    return None if proc.returncode == 0 else f"simulator: {_tail(proc)}"
+
+
 def _run_child(
     name: str, work: Path, particles: int, seed: int, max_scans: int | None
 ) -> dict[str, Any]:
+    drive: Path | None = None
+    sim_wall = 0.0
+    if name.startswith("sim-"):
+        drive = work / name / "drive"
+        t0 = time.perf_counter()
+        error = _record_sim(name, drive, seed)
+        sim_wall = time.perf_counter() - t0
+        if error is not None:
+            return {"name": name, "error": error}
     cmd = [
         sys.executable,
         "-m",
@@ -170,17 +197,18 @@ def _run_child(
     ]
     if max_scans is not None:
         cmd += ["--max-scans", str(max_scans)]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH", "")]))
+    if drive is not None:
+        cmd += ["--drive", str(drive)]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=REPO, check=False)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=REPO, check=False)
     wall = time.perf_counter() - t0
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-        return {"name": name, "error": " | ".join(tail) or f"exit {proc.returncode}"}
+        return {"name": name, "error": _tail(proc)}
     result: dict[str, Any] = json.loads(lines[-1])
     result["wall_s_parent"] = wall
+    if drive is not None:
+        result["sim_record_wall_s"] = sim_wall
     return result
 
 
@@ -199,9 +227,10 @@ def main(
     parser.add_argument("--keep", type=Path, help="keep the run folders here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--drive", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv or [])
     if args.worker:
-        return _worker(args.worker, args.out, args.particles, args.seed, args.max_scans)
+        return _worker(args.worker, args.out, args.particles, args.seed, args.max_scans, args.drive)
     names = [n.strip() for n in args.only.split(",")] if args.only else list(RUNS)
     unknown = [n for n in names if n not in RUNS]
     if unknown:
