@@ -5,7 +5,8 @@ Reads ``DIR/trajectory.csv`` (or ``--trajectory NAME``, e.g. ``online.csv``) and
 - with ``--relations``: the Kümmerle et al. (2009) relations metric
   (:mod:`carslam.evaluate.relations`);
 - with ``--truth``: the average position error and the ATE RMSE against a ground-truth
-  ``t,x,y,yaw`` CSV (:mod:`carslam.evaluate.truth`).
+  ``t,x,y,yaw`` CSV (:mod:`carslam.evaluate.truth`); ``--truth`` without a file takes the
+  ``truth.csv`` of the recorded drive the run was mapped from (``stats.json: input``).
 
 It prints a readable report and writes ``DIR/eval.json``: the keys of
 :class:`~carslam.evaluate.relations.RelationsResult` (``trans_error_m_mean`` / ``_std``,
@@ -31,12 +32,33 @@ from carslam.io.carmen import read_relations
 from carslam.io.inputs import DATASET_NAMES
 from carslam.io.trajectory import read_trajectory_csv
 
+#: ``--truth`` without a file: the truth.csv of the drive the run was mapped from
+AUTO = "auto"
+
 
 def resolve_relations_path(spec: str | Path) -> Path:
     p = Path(spec)
     if not p.exists() and str(spec) in DATASET_NAMES:
         return dataset_files(str(spec))[1]
     return p
+
+
+def input_truth_path(run_dir: Path) -> Path:
+    """The ``truth.csv`` of the recorded drive that ``run_dir`` was mapped from."""
+    stats_path = run_dir / "stats.json"
+    try:
+        stats = json.loads(stats_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(
+            f"{stats_path}: cannot read the run's stats ({exc}); give --truth FILE"
+        ) from None
+    source = stats.get("input") if isinstance(stats, dict) else None
+    if not isinstance(source, str):
+        raise InputError(f"{stats_path}: no 'input' recorded; give --truth FILE")
+    truth = Path(source) / "truth.csv"
+    if not truth.is_file():
+        raise InputError(f"{truth}: the run's input has no truth.csv; give --truth FILE")
+    return truth
 
 
 def run_eval(
@@ -68,7 +90,7 @@ def run_eval(
         lines.append(f"{rel_path}:")
         lines.append(r.report())
     if truth is not None:
-        truth_path = Path(truth)
+        truth_path = input_truth_path(d) if str(truth) == AUTO else Path(truth)
         t_truth, p_truth = read_trajectory_csv(truth_path)
         tr = evaluate_truth(t_s, poses, t_truth, p_truth)
         result["truth_file"] = str(truth_path)
@@ -94,7 +116,13 @@ def add_subparser(subparsers: Any) -> None:
     )
     p.add_argument("dir", metavar="DIR", type=Path, help="the --out folder of 'carslam map'")
     p.add_argument("--relations", metavar="FILE", help="*.relations file (or 'intel' / 'aces')")
-    p.add_argument("--truth", metavar="FILE", type=Path, help="ground truth t,x,y,yaw CSV")
+    p.add_argument(
+        "--truth",
+        metavar="FILE",
+        nargs="?",
+        const=AUTO,
+        help="ground truth t,x,y,yaw CSV (without FILE: the mapped drive's truth.csv)",
+    )
     p.add_argument(
         "--trajectory",
         default="trajectory.csv",

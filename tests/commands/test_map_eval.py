@@ -234,6 +234,9 @@ def test_cli_errors(tmp_path: Path, capsys: Any) -> None:
     assert "--relations FILE and/or --truth FILE" in capsys.readouterr().err
     assert cli.main(["eval", str(tmp_path / "d"), "--relations", "x.relations"]) == 2
     assert "trajectory.csv: cannot read" in capsys.readouterr().err
+    (tmp_path / "d" / "trajectory.csv").write_text("t,x,y,yaw\n1,0,0,0\n")
+    assert cli.main(["eval", str(tmp_path / "d"), "--truth"]) == 2
+    assert "stats.json: cannot read" in capsys.readouterr().err
 
 
 def test_particles_override_is_validated() -> None:

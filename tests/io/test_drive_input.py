@@ -139,6 +139,9 @@ def test_map_and_eval_a_drive(drive_dir: Path, tmp_path: Path) -> None:
     run = run_map(open_input(drive_dir), out, None, filter_factory=lambda c, s: OdometryOnly())
     assert run.stats["input_kind"] == "drive"
     result, _ = run_eval(out, truth=drive_dir / "truth.csv")
+    auto, _ = run_eval(out, truth="auto")  # the drive's own truth.csv, found via stats.json
+    assert auto["truth_file"] == str(drive_dir / "truth.csv")
+    assert auto["avg_position_error_m"] == result["avg_position_error_m"]
     assert result["matched_poses"] == run.stats["scans"]
     # 3 s of the noisy profile's odometry: a few centimetres
     assert result["avg_position_error_m"] < 0.05
