@@ -152,8 +152,9 @@ class CarModel:
 
     @classmethod
     def from_profile(
-        cls, profile: str = "noisy", effects: Iterable[Effect] = (), **car: Any
+        cls, profile: str = "noisy", effects: Iterable[Effect] = (), /, **car: Any
     ) -> CarModel:
+        """The profile's car with ``car`` overrides (keyword: parameter name) and effects."""
         base = profile_params(profile)
         params = build(CarParams, {**_as_mapping(base), **car}, "car") if car else base
         return cls(profile=profile, car=params, effects=tuple(effects))
