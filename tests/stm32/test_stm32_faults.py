@@ -21,6 +21,7 @@ from firmware_protocol.frames import (
     Stm32State,
     Stm32Status,
 )
+from firmware_protocol.receiver import FrameReceiver
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import Stm32Emulator
 
@@ -217,3 +218,37 @@ def test_corrupt_segment_breaks_the_trailer_checksum() -> None:
             got = b"".join(scans[f.scan_id][i] for i in range(120))
             bad += crc16_ccitt_false(got) != f.checksum
     assert bad == 1
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_frame_receiver_counts_equal_injected_counts(seed: int) -> None:
+    spec = "drop=0.03,crc=0.01,dlc=0.01,dup=0.01,reorder=0.02,unknown=0.01,reset@7.0,wdreset@12.0"
+    msgs, rep, _ = drive(spec, 15.0, seed=seed)
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    rx.flush()
+    got = rx.stats.as_dict()
+    exp = rep["expected"]
+    assert rep["ambiguous_gaps"] == 0
+    for key in (
+        "crc_errors",
+        "dlc_errors",
+        "dlc_errors_segment",
+        "duplicates",
+        "unknown_ids",
+        "stm32_resets",
+        "counter_values_missing",
+        "lost_frames",
+    ):
+        assert got[key] == exp[key], key
+
+
+def test_corrupted_intact_scan_is_a_checksum_mismatch_for_the_receiver() -> None:
+    msgs, rep, _ = drive("corrupt@1.0,corrupt@2.5", 4.0)
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    rx.flush()
+    assert rep["scans"]["corrupted_intact"] == 2
+    assert rx.stats.as_dict()["checksum_mismatches"] == 2
