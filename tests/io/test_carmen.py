@@ -216,3 +216,24 @@ def test_intel_log_head(intel_dataset: tuple[Path, Path]) -> None:
     assert scans[0].t_text == "976052857.337530"
     rel = read_relations(rel_path)
     assert len(rel) == 2984 and rel.malformed_lines == 0
+
+
+def test_aces_log_head(aces_dataset: tuple[Path, Path]) -> None:
+    log_path, rel_path = aces_dataset
+    reader = CarmenReader(log_path)
+    scans = []
+    for s in reader:
+        scans.append(s)
+        if len(scans) == 500:
+            break
+    st = np.concatenate([s.scan.status for s in scans])
+    r = np.concatenate([s.scan.ranges_m for s in scans])
+    assert np.all(r[st == BinStatus.NO_RETURN] == 50.0)
+    assert np.all(r[st == BinStatus.HIT] < 50.0)
+    assert reader.params["simulator_num_readings"] == "180"
+    assert scans[0].odom.yaw_rad == pytest.approx(-math.pi / 2)
+    rel = read_relations(rel_path)
+    assert len(rel) == 1279
+    # every relation time is the ipc_timestamp of a scan of the log
+    times = {s.scan.t_s for s in CarmenReader(log_path)}
+    assert set(rel.t1_s.tolist()) <= times and set(rel.t2_s.tolist()) <= times
