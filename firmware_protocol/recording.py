@@ -16,9 +16,9 @@ A recording is a folder::
 
 candump -l records no direction; the identifier tells it (0x080..0x09F are the host's frames,
 :func:`is_host_frame`).  The interface name is ``can0`` (as on the car) unless a message carries
-another channel name.  The writer formats lines itself so that the file is the same on every
-python-can version (python-can >= 4.3 appends `` R``/`` T`` to each line, which candump,
-canplayer and python-can 4.1 do not expect); the reader parses them itself so that a malformed
+another channel name.  The writer formats lines itself so that the file is exactly what
+candump writes (python-can's own writer appends a direction `` R``/`` T`` to each line, which
+candump -l never writes); the reader accepts both, and parses lines itself so that a malformed
 line is reported with its file and line number -- and, when reading leniently, counted and
 skipped -- instead of ending the iteration.  Both are checked against python-can's own reader
 in the tests.
