@@ -241,6 +241,7 @@ class DaemonCounters:
     frames_sent: int = 0
     send_failures: int = 0
     receive_errors: int = 0
+    bus_open_failures: int = 0
     notifier_restarts: int = 0
     scans_to_slam: int = 0
     scans_dropped_queue: int = 0  #: the SLAM queue was full: oldest scan dropped
@@ -829,9 +830,10 @@ class Daemon:
                 )
         try:
             await self._start(cleanup)
-            self._notify(READY=1, STATUS="running")
-            self.ready.set()
-            await self._serve_until_stopped()
+            if not self._stop.is_set():
+                self._notify(READY=1, STATUS="running")
+                self.ready.set()
+                await self._serve_until_stopped()
         finally:
             self.host_state = HostState.STOPPING
             self._notify(STOPPING=1, STATUS="stopping")
@@ -853,7 +855,9 @@ class Daemon:
         self._notify(STATUS="loading SLAM kernels")
         self._slam = await loop.run_in_executor(self._slam_exec, self._build_filter)
         if self.bus is None:
-            self.bus = await loop.run_in_executor(self._io_exec, open_bus, self.config.can)
+            self.bus = await self._open_bus_retrying()
+            if self.bus is None:
+                return  # stop requested while waiting for the bus
             cleanup.append(("CAN bus", self.bus.shutdown))
         rec_path = self.config.can.record_file(self.state_dir)
         if rec_path is not None:
@@ -866,7 +870,26 @@ class Daemon:
             self._open_transport(cleanup)
         self._notifier = self._make_notifier()
         cleanup.append(("CAN notifier", self._stop_notifier))
+        self._started_s = self.now()
         self.host_state = HostState.RUNNING
+
+    async def _open_bus_retrying(self) -> Any:
+        """Open the configured bus; while it cannot be opened, say why and retry every 2 s."""
+        loop = asyncio.get_running_loop()
+        assert self._stop is not None
+        attempt = 0
+        while not self._stop.is_set():
+            try:
+                return await loop.run_in_executor(self._io_exec, open_bus, self.config.can)
+            except DaemonError as exc:
+                attempt += 1
+                self.counters.bus_open_failures += 1
+                if attempt == 1 or attempt % 30 == 0:
+                    log.error("%s (retrying every 2 s)", exc)
+                self._notify(STATUS=f"waiting for the CAN bus: {exc}")
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), 2.0)
+        return None
 
     def _build_filter(self) -> Any:
         slam = self._slam_factory(self.config.slam, self.dcfg.seed)
