@@ -2,7 +2,8 @@
 
 The folder (docs/protocol.md, "Recorded data sets") holds ``can.log`` (every frame of both
 sides of the bus) and optionally ``meta.json``, ``world.json`` and ``truth.csv``.  The frames go,
-in file order, through exactly the stages the daemon runs (carslam/daemon.py):
+in file order, through :class:`carslam.odometry.gateway.Gateway`, the receive path the daemon
+itself runs:
 
 1. :class:`firmware_protocol.receiver.FrameReceiver` — decode, E2E checks, scan reassembly;
 2. :class:`carslam.sensor.can_source.CanSource` — tick -> host clock, pulse unwrapping,
@@ -11,9 +12,9 @@ in file order, through exactly the stages the daemon runs (carslam/daemon.py):
 4. :class:`carslam.sensor.collate.OrderedMultiQueue` — a scan is released only once odometry
    up to its time has arrived, and then paired with ``fusion.pose_at(scan.t_s)``.
 
-The "now" of every stage is the frame's timestamp in the log (the recording's clock), so an
-offline run sees the same releases the car would.  Host frames (DRIVE_CMD, AUX_CMD,
-HOST_HEARTBEAT) are counted and otherwise ignored.
+"Now" is the newest frame timestamp of the log (the recording's clock), so an offline run sees
+the same releases the car would (with the daemon's ``scan_queue_size`` and
+``odometry_timeout_s``).  Host frames (DRIVE_CMD, AUX_CMD, HOST_HEARTBEAT) are counted.
 
 Configuration: the ``can``, ``odometry`` and ``daemon`` sections of a
 :class:`carslam.config.CarslamConfig`; without one, the defaults, with the lidar mount taken
@@ -34,14 +35,10 @@ from typing import Any
 from carslam.config import build, section_class
 from carslam.errors import ConfigError, InputError
 from carslam.io.inputs import with_index
-from carslam.odometry.fusion import OdometryFusion
-from carslam.sensor.can_source import CanSource
-from carslam.sensor.collate import OrderedMultiQueue, Released
+from carslam.odometry.gateway import Gateway
 from carslam.sensor.types import LaserScan, OdometryPose
-from firmware_protocol.frames import LidarScanHeader, Odometry, Stm32Status
-from firmware_protocol.receiver import FrameEvent, FrameReceiver
+from firmware_protocol.frames import LidarScanHeader
 from firmware_protocol.recording import Recording, RecordingError
-from firmware_protocol.scan import ReassembledScan
 
 
 def _section(config: Any, name: str) -> Any:
@@ -88,7 +85,9 @@ class DriveInput:
             can_cfg = _mount_from_meta(can_cfg, self.recording.meta, self.path / "meta.json")
         self.can_config = can_cfg
         self.odometry_config = _section(config, "odometry")
-        self.odometry_timeout_s = float(_section(config, "daemon").odometry_timeout_s)
+        daemon = _section(config, "daemon")
+        self.odometry_timeout_s = float(daemon.odometry_timeout_s)
+        self.scan_queue_size = int(daemon.scan_queue_size)
         self._stats: dict[str, Any] = {"format": "drive"}
 
     def count(self) -> int:
@@ -101,90 +100,33 @@ class DriveInput:
             return sum(1 for line in fh if pattern.search(line))
 
     def __iter__(self) -> Iterator[tuple[LaserScan, OdometryPose]]:
-        receiver = FrameReceiver(min_scan_fraction=self.can_config.min_scan_fraction)
-        source = CanSource(self.can_config)
-        fusion = OdometryFusion(self.odometry_config)
-        queue = OrderedMultiQueue(timeout_s=self.odometry_timeout_s)
-        queue.add_stream("odometry")
-        queue.add_stream("scan", waits_for=("odometry",), capacity=1_000_000)
-        counts = {"messages": 0, "host_frames": 0, "scans_released": 0, "scans_forced": 0}
-        now = -math.inf
-
-        def released(items: list[Released]) -> Iterator[tuple[LaserScan, OdometryPose]]:
-            for r in items:
-                if r.stream != "scan":
-                    continue
-                scan: LaserScan = with_index(r.item, counts["scans_released"])
-                counts["scans_released"] += 1
-                counts["scans_forced"] += int(r.forced)
-                yield scan, fusion.pose_at(scan.t_s)
-
-        def handle(event: Any) -> list[Released]:
-            if isinstance(event, ReassembledScan):
-                scan = source.scan(
-                    scan_id=event.scan_id,
-                    tick_ms=event.tick_ms,
-                    period_s=event.period_s,
-                    ranges_mm=event.ranges_mm,
-                    missing=event.missing,
-                    complete=event.complete,
-                    host_rx_s=event.timestamp,
-                )
-                return queue.push("scan", scan.t_s, scan, now)
-            if not isinstance(event, FrameEvent):
-                return []
-            frame, t_rx = event.frame, event.timestamp
-            if isinstance(frame, Odometry):
-                sample = source.odometry(
-                    tick_ms=frame.tick_ms,
-                    gyro_z_lsb=frame.gyro_z,
-                    wheel_speed_cm_s=frame.wheel_speed,
-                    pulses_left=frame.pulses_left,
-                    pulses_right=frame.pulses_right,
-                    reverse=bool(frame.reverse),
-                    host_rx_s=t_rx,
-                )
-                if sample is None:
-                    return []
-                pose = fusion.update(sample)
-                return queue.push("odometry", pose.t_s, pose, now)
-            if isinstance(frame, Stm32Status):
-                source.status(
-                    state=int(frame.state),
-                    fault_flags=int(frame.fault_flags),
-                    battery_mv=frame.battery_mv,
-                    imu_temp_degc=frame.imu_temp,
-                    protocol_version=frame.protocol_version,
-                    host_rx_s=t_rx,
-                )
-            else:
-                counts["host_frames"] += 1
-            return []
-
+        gateway = Gateway(
+            self.can_config,
+            self.odometry_config,
+            scan_queue_size=self.scan_queue_size,
+            odometry_timeout_s=self.odometry_timeout_s,
+        )
+        index = 0
         try:
             for msg in self.recording.messages():
-                counts["messages"] += 1
-                if msg.timestamp and msg.timestamp > now:
-                    now = float(msg.timestamp)
-                for event in receiver.feed(msg):
-                    yield from released(handle(event))
-                yield from released(queue.pop_ready(now))
-            for event in receiver.flush():
-                yield from released(handle(event))
-            yield from released(queue.flush())
+                now_s = max(gateway.newest_frame_s, float(msg.timestamp or 0.0))
+                _, ready = gateway.feed(msg, now_s)
+                for scan, odom in ready:
+                    yield with_index(scan, index), odom
+                    index += 1
+            for scan, odom in gateway.finish():
+                yield with_index(scan, index), odom
+                index += 1
         except RecordingError as exc:
             raise InputError(str(exc)) from None
         finally:
             self._stats = {
                 "format": "drive",
-                **counts,
+                "scans": index,
                 "log_errors": self.recording.errors.count,
                 "log_problems": list(self.recording.errors.first),
                 "malformed_lines": self.recording.errors.count,
-                "receiver": receiver.stats.as_dict(),
-                "can_source": source.counters.as_dict(),
-                "odometry": fusion.counters.as_dict(),
-                "collate": queue.stats(),
+                **gateway.stats(),
                 "meta": {k: v for k, v in self.recording.meta.items() if k != "model_toml"},
             }
 

@@ -62,9 +62,11 @@ def test_drive_scans_and_odometry(drive_dir: Path) -> None:
     assert abs(d_true[2] - d_odo[2]) < 0.05
     stats = src.stats()
     assert stats["format"] == "drive"
-    rx = stats["receiver"]
+    rx = stats["can"]
     assert rx["scans_complete"] + rx["scans_partial"] == len(pairs)
-    assert stats["scans_released"] == len(pairs) and stats["scans_forced"] == 0
+    assert stats["scans"] == len(pairs)
+    assert stats["gateway"]["scans_released"] == len(pairs)
+    assert stats["gateway"]["scans_forced"] == 0
     assert stats["log_errors"] == 0
 
 
