@@ -50,7 +50,6 @@ def test_clean_emulator_stream() -> None:
         assert stats[key] == 0, key
 
 
-@pytest.mark.slow
 def test_counts_equal_injected() -> None:
     spec = (
         "drop=0.02,crc=0.01,dup=0.01,reorder=0.02,dlc=0.01,unknown=0.01,reset@5.0,silence=1.0@9.0"
