@@ -375,6 +375,15 @@ class Stm32Emulator:
         return c
 
     def _produce(self, kind: int, t_s: float) -> Any:
+        if kind == _SEGMENT:  # the hot path: 85 % of the frames
+            rev = self._rev
+            assert rev is not None and rev.reading is not None
+            i = rev.next_segment
+            rev.next_segment += 1
+            r = _ranges(rev.reading, 3 * i, self.n_bins)
+            return LidarSegment(
+                scan_id=rev.scan_id, segment=i, range_0=r[0], range_1=r[1], range_2=r[2]
+            )
         if kind == _STATUS:
             self._n_status += 1
             st = self.source.status()
@@ -420,13 +429,6 @@ class Stm32Emulator:
             )
         rev = self._rev
         assert rev is not None and rev.reading is not None
-        if kind == _SEGMENT:
-            i = rev.next_segment
-            rev.next_segment += 1
-            r = _ranges(rev.reading, 3 * i, self.n_bins)
-            return LidarSegment(
-                scan_id=rev.scan_id, segment=i, range_0=r[0], range_1=r[1], range_2=r[2]
-            )
         # trailer
         self._rev = None
         ranges = np.asarray(rev.reading.ranges_mm, dtype="<u2")
@@ -482,9 +484,10 @@ class Stm32Emulator:
 
 
 def _ranges(reading: LidarReading, first: int, n_bins: int) -> tuple[int, int, int]:
-    r = reading.ranges_mm
-    vals = [int(r[k]) if k < n_bins else 0 for k in range(first, first + 3)]
-    return vals[0], vals[1], vals[2]
+    vals = reading.ranges_mm[first : min(first + 3, n_bins)].tolist()
+    while len(vals) < 3:
+        vals.append(0)
+    return int(vals[0]), int(vals[1]), int(vals[2])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -500,9 +503,11 @@ class BusRunSummary:
     send_errors: int
     frames_received: int
     max_lateness_s: float  #: worst delay of a send behind its schedule
+    receive_errors: int = 0  #: bus.recv failures (the interface went down...)
 
     def as_dict(self) -> dict[str, Any]:
         return {
+            "receive_errors": self.receive_errors,
             "duration_s": round(self.duration_s, 3),
             "frames_sent": self.frames_sent,
             "send_errors": self.send_errors,
@@ -531,14 +536,15 @@ def run_on_bus(
     with the monotonic emulator time of their arrival.  Message timestamps are wall-clock
     (``emulator.t0`` is set so that ``t0 + t_s`` is ``time.time()``).  A frame the bus refuses
     (transmit buffer full: ENOBUFS on SocketCAN) is dropped after ``send_timeout_s`` and
-    counted in ``send_errors``, as the firmware's full mailbox would.  ``on_sent`` and
+    counted in ``send_errors``, as the firmware's full mailbox would; a failing ``recv`` is
+    counted in ``receive_errors`` and the run goes on.  ``on_sent`` and
     ``on_received`` see every frame (e.g. a :class:`~firmware_protocol.recording.
     RecordingWriter`).  ``on_tick()`` is called once per loop turn in this thread: the
     place to act on the emulator from outside (e.g. a reset a signal handler asked for).
     """
     clock0 = time.monotonic() - emulator.t_s
     emulator.t0 = time.time() - emulator.t_s
-    sent = errors = received = 0
+    sent = errors = received = receive_errors = 0
     max_late = 0.0
     end_s = math.inf if duration_s is None else emulator.t_s + duration_s
 
@@ -567,13 +573,18 @@ def run_on_bus(
         send_all(emulator.advance(t))
         if t >= end_s:
             break
-        wait = min(emulator.next_due_s(), end_s) - now_s()
-        msg = bus.recv(timeout=max(0.0, min(wait, max_wait_s)))
-        while msg is not None:
-            received += 1
-            if on_received is not None:
-                on_received(msg)
-            emulator.handle(msg, t_s=now_s())
-            msg = bus.recv(timeout=0.0)
+        wait = max(0.0, min(min(emulator.next_due_s(), end_s) - now_s(), max_wait_s))
+        try:
+            msg = bus.recv(timeout=wait)
+            while msg is not None:
+                received += 1
+                if on_received is not None:
+                    on_received(msg)
+                emulator.handle(msg, t_s=now_s())
+                msg = bus.recv(timeout=0.0)
+        except can.CanError as exc:  # e.g. the interface went down: keep the schedule
+            receive_errors += 1
+            log.debug("receive failed: %s", exc)
+            stop.wait(wait)
     send_all(emulator.flush())
-    return BusRunSummary(emulator.t_s, sent, errors, received, max_late)
+    return BusRunSummary(emulator.t_s, sent, errors, received, max_late, receive_errors)

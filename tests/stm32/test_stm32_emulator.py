@@ -395,3 +395,36 @@ def test_advance_refuses_to_go_back() -> None:
     emu.advance(1.0)
     with pytest.raises(ValueError, match="back in time"):
         emu.advance(0.5)
+
+
+def test_run_on_bus_survives_a_failing_bus() -> None:
+    import threading
+
+    import can
+
+    class FlakyBus(can.BusABC):
+        """Refuses every 3rd send and fails every receive."""
+
+        def __init__(self) -> None:
+            super().__init__(channel="flaky")
+            self.sent = 0
+            self.calls = 0
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            self.calls += 1
+            if self.calls % 3 == 0:
+                raise can.CanOperationError("No buffer space available")
+            self.sent += 1
+
+        def _recv_internal(self, timeout: float | None):  # type: ignore[override]
+            raise can.CanOperationError("Network is down")
+
+    from firmware_protocol.stm32 import run_on_bus
+
+    bus = FlakyBus()
+    emu = Stm32Emulator(RecordingSource(), lidar=False)
+    summary = run_on_bus(bus, emu, threading.Event(), duration_s=0.3)
+    assert summary.send_errors == bus.calls // 3 > 0
+    assert summary.frames_sent == bus.sent and summary.receive_errors > 0
+    assert 0.3 <= summary.duration_s < 0.35
+    bus.shutdown()
