@@ -36,7 +36,7 @@ from typing import Any, TextIO
 
 import can
 
-from carslam.commands.fake_stm32 import parse_faults, recording_meta
+from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_meta
 from carslam.errors import ConfigError
 from firmware_protocol.codec import encode
 from firmware_protocol.faults import FaultInjector
@@ -50,7 +50,6 @@ from firmware_protocol.frames import (
     Stm32Status,
 )
 from firmware_protocol.receiver import FrameEvent, FrameReceiver
-from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.scan import ReassembledScan
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import BusRunSummary, Stm32Emulator, run_on_bus
@@ -161,9 +160,9 @@ def run_demo(
     throttle, steering = source.circle_command()
     emulator = Stm32Emulator(source, faults=faults)
     channel = f"carslam-demo-{os.getpid()}-{time.monotonic_ns()}"
+    writer = open_recording(record, source.world(), meta or {}) if record else None
     stm32_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    writer = RecordingWriter(record, world=source.world(), meta=meta or {}) if record else None
     if writer is not None:
         truth = writer
         emulator.on_odometry = lambda t_s: truth.write_truth(emulator.t0 + t_s, *source.pose())

@@ -32,7 +32,7 @@ from typing import Any
 import can
 
 from carslam import __version__
-from carslam.errors import CarslamError, ConfigError
+from carslam.errors import CarslamError, ConfigError, InputError
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.source import LIDAR_MOUNT_X_M, WHEELBASE_M, CircleSource
@@ -71,6 +71,14 @@ def parse_faults(text: str | None) -> FaultSpec | None:
         return FaultSpec.parse(text)
     except FaultSpecError as exc:
         raise ConfigError(f"--faults: {exc}") from None
+
+
+def open_recording(path: Path, world: dict[str, Any], meta: dict[str, Any]) -> RecordingWriter:
+    """A :class:`RecordingWriter`, or an InputError naming the folder."""
+    try:
+        return RecordingWriter(path, world=world, meta=meta)
+    except OSError as exc:
+        raise InputError(f"--record {path}: cannot write a recording there: {exc}") from None
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -149,7 +157,7 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     stop = threading.Event()
     resets: list[bool] = []
     writer = (
-        RecordingWriter(args.record, world=source.world(), meta=recording_meta(args, spec))
+        open_recording(args.record, source.world(), recording_meta(args, spec))
         if args.record
         else None
     )

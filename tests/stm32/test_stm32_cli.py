@@ -79,6 +79,15 @@ def test_bad_options_are_clear_errors(
     assert rc == 2 and message in capsys.readouterr().err
 
 
+def test_unwritable_record_folder_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "file").write_text("x")
+    argv = ["--interface", "virtual", "--channel", unique_channel(), "--duration", "0.1"]
+    rc = main(["fake-stm32", *argv, "--record", str(tmp_path / "file")])
+    assert rc == 2 and "cannot write a recording there" in capsys.readouterr().err
+
+
 def test_unavailable_interface_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(
         ["fake-stm32", "--interface", "socketcan", "--channel", "nosuchcan9", "--duration", "0.2"]
