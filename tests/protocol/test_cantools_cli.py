@@ -12,7 +12,7 @@ import pytest
 
 from bench.ingest import synthetic_drive
 from firmware_protocol import codec
-from firmware_protocol.frames import Odometry
+from firmware_protocol.frames import Odometry, Stm32Status
 
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "carslam.dbc"
@@ -51,6 +51,7 @@ def test_cantools_decode_candump_log(tmp_path: Path) -> None:
             writer.on_message_received(msg)
     text = log.read_text(encoding="utf-8")
     assert "can0 100#" in text and "can0 201#" in text
+
     done = _cantools("decode", str(DBC), stdin=log)
     assert done.returncode == 0, done.stderr
     out = done.stdout
@@ -66,6 +67,22 @@ def test_cantools_decode_candump_log(tmp_path: Path) -> None:
     assert "host_state: RUNNING" in out and "cpu_load: 35.0 %" in out
     # every frame of the log was decoded, none dropped silently
     assert out.count("LIDAR_SEGMENT(") == sum(1 for m in msgs if m.arbitration_id == 0x201)
+
+
+@pytest.mark.slow
+def test_cantools_decode_plain_candump_output(tmp_path: Path) -> None:
+    """`candump can0 | cantools decode dbc/carslam.dbc` (candump's default format)."""
+    lines = []
+    for frame in (Stm32Status(state=3, fault_flags=8, counter=2), Odometry(gyro_z=131)):
+        data = " ".join(f"{b:02X}" for b in codec.encode_data(frame))
+        lines.append(f"  can0  {frame.FRAME_ID:03X}   [8]  {data}")
+    log = tmp_path / "candump.txt"
+    log.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    done = _cantools("decode", "--single-line", str(DBC), stdin=log)
+    assert done.returncode == 0, done.stderr
+    assert "STM32_STATUS(state: FAILSAFE, fault_flags: cmd_timeout" in done.stdout
+    gyro = re.search(r"ODOMETRY\(gyro_z: (\S+) deg/s", done.stdout)
+    assert gyro is not None and abs(float(gyro.group(1)) - 1.0) < 1e-9
 
 
 def test_cantools_dump_lists_our_messages() -> None:
