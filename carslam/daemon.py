@@ -58,7 +58,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -173,6 +173,7 @@ class Snapshot:
     t_s: npt.NDArray[np.float64]
     trajectory: npt.NDArray[np.float64]  #: (n, 3)
     online: npt.NDArray[np.float64]  #: (n, 3)
+    filter_stats: dict[str, Any] = field(default_factory=dict)
 
 
 def save_snapshot(state_dir: Path, snap: Snapshot) -> list[Path]:
@@ -777,6 +778,7 @@ class Daemon:
             occ = grid.to_occupancy_int8() if grid is not None else None
             origin = tuple(float(v) for v in grid.origin_xy_m) if grid is not None else (0.0, 0.0)
             res = float(grid.resolution_m) if grid is not None else 0.05
+            fstats = dict(self._slam.stats()) if self._slam is not None else {}
         n = len(recs)
         t_s = np.array([r.t_s for r in recs], dtype=np.float64)
         online = np.array([r.online for r in recs], dtype=np.float64).reshape(n, 3)
@@ -787,7 +789,12 @@ class Daemon:
             traj, _ = fill_trajectory(odom, best_rows, n)
         else:
             traj = np.zeros((0, 3))
-        return Snapshot(occ, res, (float(origin[0]), float(origin[1])), t_s, traj, online)
+        return Snapshot(occ, res, (float(origin[0]), float(origin[1])), t_s, traj, online, fstats)
+
+    async def take_snapshot(self) -> Snapshot:
+        """:meth:`snapshot` on the SLAM thread (never concurrently with an update)."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._slam_exec, self.snapshot)
 
     @property
     def records(self) -> list[ScanRecord]:

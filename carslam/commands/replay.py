@@ -1,0 +1,346 @@
+"""``carslam replay DIR [--speed X | --fast] [--serve tcp://127.0.0.1:PORT] --out OUT``.
+
+Feeds a recorded drive (docs/protocol.md, "Recorded data sets") through the very same
+:class:`carslam.daemon.Daemon` that runs on the car, on a private ``virtual`` bus: the recorded
+frames keep their timestamps (``preserve_timestamps``) and the daemon's clock is the newest frame
+time (``data_clock``), so a replay sees the same tick mapping, collation and timeouts as the
+car did.  The daemon is read-only (it never transmits) and teleop is off.
+
+``--speed X`` plays X times real time (1 = as recorded); scans the SLAM worker cannot keep up
+with are dropped and counted, as on the car.  ``--fast`` (the default) plays as fast as the
+daemon takes the frames: the feeder waits for the SLAM worker, so no scan is dropped and the
+result does not depend on the machine.  ``--serve`` binds the daemon's PUB socket there (and
+ROUTER on PORT + 1, the transport's convention) so a viewer can watch while it plays.
+
+``OUT`` receives exactly what ``carslam map`` writes (trajectory.csv, online.csv, map.pgm,
+map.yaml, map.png, stats.json with the same keys), and stats.json also has the daemon's
+counters: ``can`` (the receive statistics: frames, crc_errors, dlc_errors, duplicates,
+counter_values_missing, lost_frames, unknown_ids, error_frames, stm32_resets, scans_complete,
+scans_partial, scans_dropped, checksum_mismatches, ...), ``odometry``, ``collate``,
+``tick_clock``, ``stm32``, ``daemon``; with a ``truth.csv`` in the recording, ``truth`` holds
+the accuracy against it (:func:`carslam.evaluate.truth.evaluate_truth`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import dataclasses
+import itertools
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from carslam.config import CarslamConfig, build, load_config
+from carslam.errors import ConfigError, InputError
+
+log = logging.getLogger(__name__)
+
+_unique = itertools.count()
+#: frames the feeder may be ahead of the daemon
+WINDOW = 64
+
+
+def _merged(obj: Any, over: dict[str, Any], name: str) -> Any:
+    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    values.update(over)
+    return build(type(obj), values, name)
+
+
+def router_for(pub_endpoint: str) -> str:
+    """``tcp://HOST:PORT`` -> ``tcp://HOST:PORT+1`` (the transport's port convention)."""
+    head, sep, port = pub_endpoint.rpartition(":")
+    if not sep or not port.isdigit() or not head.startswith("tcp://"):
+        raise ConfigError(f"--serve {pub_endpoint!r}: expected tcp://HOST:PORT")
+    return f"{head}:{int(port) + 1}"
+
+
+def replay_config(
+    config: CarslamConfig,
+    *,
+    channel: str,
+    serve: str | None,
+    speed: float | None,
+    meta: dict[str, Any],
+    explicit_config: bool,
+) -> CarslamConfig:
+    """The daemon's config for a replay: virtual bus, listen-only, no periodic saves."""
+    can_over: dict[str, Any] = {"interface": "virtual", "channel": channel, "listen_only": True}
+    mount = meta.get("lidar_mount")
+    if not explicit_config and isinstance(mount, list | tuple) and len(mount) == 3:
+        can_over.update(
+            lidar_mount_x_m=float(mount[0]),
+            lidar_mount_y_m=float(mount[1]),
+            lidar_mount_yaw_rad=float(mount[2]),
+        )
+    daemon_over: dict[str, Any] = {"save_period_s": 0.0, "warm_up_kernels": False}
+    if speed is None:  # the feeder waits for SLAM: the queue never has to drop
+        daemon_over["slam_queue_size"] = max(config.daemon.slam_queue_size, 16)
+    transport_over: dict[str, Any] = {"teleop_enabled": False}
+    if serve:
+        transport_over.update(pub_endpoint=serve, router_endpoint=router_for(serve))
+    return dataclasses.replace(
+        config,
+        can=_merged(config.can, can_over, "can"),
+        daemon=_merged(config.daemon, daemon_over, "daemon"),
+        transport=_merged(config.transport, transport_over, "transport"),
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)
+
+
+async def replay_drive(
+    path: Path,
+    out: Path,
+    config: CarslamConfig | None = None,
+    *,
+    speed: float | None = None,
+    serve: str | None = None,
+    progress: bool | None = None,
+) -> dict[str, Any]:
+    """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
+    import can
+
+    from carslam.commands.map import fill_trajectory, peak_rss_mb
+    from carslam.daemon import Daemon
+    from carslam.io.mapfiles import write_map, write_map_png
+    from carslam.io.trajectory import write_trajectory_csv
+    from carslam.progress import Progress
+    from firmware_protocol.recording import Recording, RecordingError
+
+    if speed is not None and not (speed > 0 and math.isfinite(speed)):
+        raise ConfigError(f"--speed must be a positive number, got {speed}")
+    try:
+        rec = Recording.open(path)
+    except RecordingError as exc:
+        raise InputError(str(exc)) from None
+    explicit = config is not None
+    base = config if config is not None else load_config(None)
+    channel = f"carslam-replay-{os.getpid()}-{next(_unique)}"
+    cfg = replay_config(
+        base, channel=channel, serve=serve, speed=speed, meta=rec.meta, explicit_config=explicit
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    wall0 = time.perf_counter()
+    daemon_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    feed_bus = can.Bus(
+        interface="virtual", channel=channel, ignore_config=True, preserve_timestamps=True
+    )
+    daemon = Daemon(
+        cfg,
+        bus=daemon_bus,
+        data_clock=True,
+        serve=serve is not None,
+        state_dir=out,
+        read_only=True,
+        save_on_exit=False,
+        notify=lambda **_kw: False,
+    )
+    task = asyncio.create_task(daemon.run(), name="daemon")
+    sent = 0
+    try:
+        ready = asyncio.create_task(daemon.ready.wait())
+        await asyncio.wait({ready, task}, return_when=asyncio.FIRST_COMPLETED)
+        if task.done():
+            ready.cancel()
+            await task  # raises the start-up error
+            raise InputError("the daemon stopped before it was ready")
+        total = _count_lines(rec.log_path)
+        first_ts: float | None = None
+        start = time.monotonic()
+        with Progress(total, "replay", enabled=progress) as bar:
+            for msg in rec.messages():
+                if speed is not None:
+                    if first_ts is None:
+                        first_ts = float(msg.timestamp)
+                    due = start + (float(msg.timestamp) - first_ts) / speed
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        await asyncio.sleep(delay)
+                feed_bus.send(msg)
+                sent += 1
+                bar.update()
+                if sent - daemon.counters.frames_received > WINDOW or (
+                    speed is None and daemon.slam_pending()
+                ):
+                    await _catch_up(daemon, sent, speed is None)
+                elif sent % 16 == 0:
+                    await asyncio.sleep(0)
+            await _catch_up(daemon, sent, True, full=True)
+        await daemon.drain(timeout_s=300.0)
+        snap = await daemon.take_snapshot()
+        stats = daemon.stats()
+    finally:
+        daemon.request_stop()
+        try:
+            await asyncio.wait_for(asyncio.shield(task), 60)
+        finally:
+            feed_bus.shutdown()
+            daemon_bus.shutdown()
+
+    records = daemon.records
+    n = len(records)
+    if n == 0:
+        raise InputError(f"{path}: no laser scans reached the SLAM filter")
+    write_trajectory_csv(out / "trajectory.csv", snap.t_s, snap.trajectory)
+    write_trajectory_csv(out / "online.csv", snap.t_s, snap.online)
+    if snap.occupancy is not None:
+        write_map(out, snap.occupancy, snap.resolution_m, snap.origin_xy_m)
+        write_map_png(
+            out / "map.png",
+            snap.occupancy,
+            snap.resolution_m,
+            snap.origin_xy_m,
+            snap.trajectory[:, :2],
+        )
+    del fill_trajectory  # (the daemon's snapshot already filled the trajectory)
+    processed = [r for r in records if r.processed]
+    cpu_s_total = float(sum(r.cpu_s for r in records))
+    neffs = [r.neff for r in processed]
+    doc: dict[str, Any] = {
+        "scans": n,
+        "processed_scans": len(processed),
+        "particles": records[-1].n_particles,
+        "cpu_s_total": cpu_s_total,
+        "cpu_ms_per_processed_scan": 1000.0 * cpu_s_total / len(processed) if processed else None,
+        "peak_rss_mb": peak_rss_mb(),
+        "resamplings": sum(1 for r in records if r.resampled),
+        "wall_s": time.perf_counter() - wall0,
+        "seed": cfg.daemon.seed,
+        "input": str(path),
+        "input_kind": "drive",
+        "input_stats": {
+            "frames": sent,
+            "log_errors": rec.errors.count,
+            "log_errors_first": list(rec.errors.first),
+        },
+        "neff_min": min(neffs) if neffs else None,
+        "neff_mean": float(np.mean(neffs)) if neffs else None,
+        "map_cells": (
+            [int(snap.occupancy.shape[1]), int(snap.occupancy.shape[0])]
+            if snap.occupancy is not None
+            else None
+        ),
+        "map_resolution_m": snap.resolution_m,
+        "map_origin_xy_m": list(snap.origin_xy_m),
+        "filter_stats": _jsonable(snap.filter_stats),
+        "slam_config": _jsonable(cfg.slam),
+        "replay": {"speed": speed, "served": serve},
+        **{k: _jsonable(v) for k, v in stats.items()},
+    }
+    if rec.truth is not None and len(rec.truth):
+        doc["truth"] = _truth_metrics(snap.t_s, snap.trajectory, rec.truth)
+    (out / "stats.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return doc
+
+
+def _truth_metrics(t_s: Any, traj: Any, truth: Any) -> dict[str, Any]:
+    from carslam.evaluate.truth import evaluate_truth
+
+    names = truth.dtype.names or ()
+    if {"t", "x", "y", "yaw"} <= set(names):
+        t_truth = np.asarray(truth["t"], dtype=np.float64)
+        poses = np.column_stack([truth["x"], truth["y"], truth["yaw"]]).astype(np.float64)
+    else:
+        arr = np.asarray(truth, dtype=np.float64).reshape(-1, 4)
+        t_truth, poses = arr[:, 0], arr[:, 1:]
+    try:
+        return _jsonable(evaluate_truth(t_s, traj, t_truth, poses))  # type: ignore[no-any-return]
+    except InputError as exc:
+        return {"error": str(exc)}
+
+
+async def _catch_up(daemon: Any, sent: int, wait_slam: bool, *, full: bool = False) -> None:
+    """Wait until the daemon has taken the frames sent (and SLAM is idle, when asked)."""
+    limit = 0 if full else WINDOW // 2
+    while sent - daemon.counters.frames_received > limit or (wait_slam and daemon.slam_pending()):
+        if daemon.stopped.is_set():
+            raise InputError("the daemon stopped during the replay")
+        await asyncio.sleep(0.001)
+
+
+def _count_lines(path: Path) -> int:
+    try:
+        with open(path, "rb") as fh:
+            return sum(1 for _ in fh)
+    except OSError:
+        return 1
+
+
+def add_subparser(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "replay",
+        help="feed a recorded drive through the daemon; write what `carslam map` writes",
+        description=(
+            "Replay a recorded drive folder (can.log [+ world.json, truth.csv, meta.json])"
+            " through the daemon on a virtual bus and write trajectory.csv, online.csv,"
+            " map.pgm, map.yaml, map.png and stats.json (with the CAN receive counters)."
+        ),
+    )
+    p.add_argument("dir", type=Path, metavar="DIR", help="recorded drive folder")
+    p.add_argument("--out", required=True, type=Path, metavar="OUT", help="output folder")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, metavar="X", help="play X times real time")
+    pace.add_argument(
+        "--fast", action="store_true", help="as fast as the daemon takes it (default)"
+    )
+    p.add_argument(
+        "--serve",
+        metavar="tcp://127.0.0.1:PORT",
+        help="serve the live ZeroMQ streams while playing (PUB there, ROUTER on PORT+1)",
+    )
+    p.add_argument("--config", type=Path, metavar="FILE", help="carslam TOML")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_do_replay)
+
+
+def _do_replay(args: argparse.Namespace) -> int:
+    config = load_config(args.config) if args.config is not None else None
+    speed = None if args.fast or args.speed is None else float(args.speed)
+    doc = asyncio.run(
+        replay_drive(
+            args.dir,
+            args.out,
+            config,
+            speed=speed,
+            serve=args.serve,
+            progress=False if args.no_progress else None,
+        )
+    )
+    c = doc["can"]
+    print(
+        f"replayed {doc['input_stats']['frames']} frames: {doc['scans']} scans to SLAM"
+        f" ({doc['processed_scans']} processed), scans complete/partial/dropped"
+        f" {c['scans_complete']}/{c['scans_partial']}/{c['scans_dropped']},"
+        f" lost frames {c['lost_frames']}, CRC errors {c['crc_errors']}"
+    )
+    if "truth" in doc and "ate_rmse_m" in doc["truth"]:
+        t = doc["truth"]
+        print(
+            f"  accuracy vs truth: ATE RMSE {t['ate_rmse_m']:.3f} m, mean position error"
+            f" {t['avg_position_error_m']:.3f} m"
+        )
+    print(f"  wrote {args.out}/trajectory.csv online.csv map.pgm map.yaml map.png stats.json")
+    return 0
