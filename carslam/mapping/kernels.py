@@ -642,16 +642,17 @@ def _walls_py(
                 continue
             walls.append(
                 (
-                    (cx + dx) * res + float(cell[SUM_DX]) / float(cell[HITS]),
-                    (cy + dy) * res + float(cell[SUM_DY]) / float(cell[HITS]),
+                    (cx + dx) * res + float(cell[SUM_DX] / cell[HITS]),
+                    (cy + dy) * res + float(cell[SUM_DY] / cell[HITS]),
                 )
             )
     return walls
 
 
-def _rot(yaw: float) -> np.ndarray:
+def _turn(yaw: float, v: np.ndarray) -> np.ndarray:
+    """``v`` rotated by ``yaw``, with the kernels' operation order (same rounding)."""
     c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
 
 def pose_loglik_py(
@@ -668,11 +669,11 @@ def pose_loglik_py(
     """Twin of :func:`pose_loglik`."""
     res, fullness = params[P_RES], params[P_FULLNESS]
     null2 = params[P_LIK_NULL] ** 2
-    rot = _rot(pose[2])
     total, matched = 0.0, 0
     for p, d in zip(points, dirs):
-        e = pose[:2] + rot @ p
-        walls = _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, rot @ d, 1)
+        r = _turn(pose[2], p)
+        e = np.array([pose[0] + r[0], pose[1] + r[1]])
+        walls = _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, _turn(pose[2], d), 1)
         d2 = min([(e[0] - mx) ** 2 + (e[1] - my) ** 2 for mx, my in walls], default=null2)
         d2 = min(d2, null2)
         matched += d2 < null2
@@ -698,15 +699,15 @@ def _gauss_newton_py(
     res, fullness = params[P_RES], params[P_FULLNESS]
     info = np.zeros((3, 3))
     for _ in range(int(params[P_ITERATIONS])):
-        rot = _rot(pose[2])
         h = np.zeros((3, 3))
         b = np.zeros(3)
         used = 0
         for p, d in zip(points[::stride], dirs[::stride]):
-            r = rot @ p
-            e = pose[:2] + r
+            r = _turn(pose[2], p)
+            e = np.array([pose[0] + r[0], pose[1] + r[1]])
+            u = _turn(pose[2], d)
             walls = np.array(
-                _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, rot @ d, radius)
+                _walls_py(tiles, table, tx0, ty0, shift, res, fullness, e, u, radius)
             ).reshape(-1, 2)
             g = np.exp(-np.sum((e - walls) ** 2, axis=1) / (2.0 * sigma * sigma))
             keep = g >= 1e-6
@@ -831,11 +832,15 @@ def integrate_dense_py(
 ) -> None:
     """Twin of :func:`integrate_scans` for one particle on a dense grid ``dense[y, x, ch]``
     whose cell (0, 0) is global cell (cx0, cy0)."""
-    rot = _rot(pose[2])
-    s = pose[:2] + rot @ origin
-    x0, y0 = math.floor(s[0] / res), math.floor(s[1] / res)
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+
+    def to_map(v: np.ndarray) -> tuple[float, float]:
+        return (pose[0] + c * v[0] - s * v[1], pose[1] + s * v[0] + c * v[1])
+
+    sx, sy = to_map(origin)
+    x0, y0 = math.floor(sx / res), math.floor(sy / res)
     for end, hit in zip(ends, is_hit):
-        e = pose[:2] + rot @ end
+        e = to_map(end)
         x1, y1 = math.floor(e[0] / res), math.floor(e[1] / res)
         for x, y in bresenham_py(x0, y0, x1, y1):
             i, j = y - cy0, x - cx0

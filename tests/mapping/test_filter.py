@@ -1,0 +1,146 @@
+"""The particle filter end to end on a synthetic room: accuracy, determinism, thresholds."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from carslam.config import build
+from carslam.errors import ConfigError
+from carslam.mapping import SlamConfig, SlamFilter
+from carslam.mapping.motion import between, compose
+from carslam.sensor.types import BinStatus, LaserScan, OdometryPose
+
+from . import synth
+
+
+def _run(cfg: SlamConfig, seed: int = 3, n: int = 60, odom_seed: int = 9):
+    """Drive the synthetic loop with drifting odometry; returns (filter, truth, updates)."""
+    rng = np.random.default_rng(odom_seed)
+    truth = synth.drive(n, turn_rad=0.03)
+    odom = truth[0].copy()
+    f = SlamFilter(cfg, seed=seed)
+    updates = []
+    for k in range(n):
+        if k:
+            d = between(truth[k - 1], truth[k])
+            d = d * np.array([1.03, 1.0, 1.04]) + rng.normal(0, [0.003, 0.003, 0.002])
+            odom = compose(odom, d)
+        scan = synth.make_scan(
+            synth.room_segments(), truth[k], n_bins=180, noise_m=0.01, rng=rng,
+            source_index=k, t_s=0.2 * k,
+        )  # fmt: skip
+        updates.append(f.process(scan, synth.odom(odom, 0.2 * k)))
+    return f, truth, updates
+
+
+def _aligned_error(traj: list[tuple[int, np.ndarray]], truth: np.ndarray) -> np.ndarray:
+    """Position errors after expressing both paths relative to their first pose."""
+    idx = [k for k, _ in traj]
+    est = np.array([p for _, p in traj])
+    rel_est = between(np.tile(est[0], (len(est), 1)), est)
+    rel_true = between(np.tile(truth[idx[0]], (len(idx), 1)), truth[idx])
+    return np.hypot(*(rel_est[:, :2] - rel_true[:, :2]).T)  # type: ignore[no-any-return]
+
+
+CFG = SlamConfig(particles=6, match_beam_skip=1)
+
+
+def test_tracks_the_truth_despite_odometry_drift() -> None:
+    f, truth, updates = _run(CFG)
+    traj = f.best_trajectory()
+    assert [k for k, _ in traj] == list(range(60))  # thresholds 0: every scan processed
+    assert all(u.processed for u in updates)
+    err = _aligned_error(traj, truth)
+    assert err.max() < 0.05
+    # dead reckoning alone drifts much further
+    st = f.stats()
+    assert st["processed"] == 60 and st["scans"] == 60
+    assert st["match_failures"] == 0
+    assert st["cpu_s_total"] > 0.0
+    g = f.best_map()
+    assert g.to_occupancy_int8().max() == 100
+
+
+def test_same_seed_same_trajectory_and_threads_change_nothing() -> None:
+    a, _, _ = _run(CFG, seed=5, n=30)
+    b, _, _ = _run(CFG, seed=5, n=30)
+    c, _, _ = _run(
+        build(SlamConfig, {"particles": 6, "match_beam_skip": 1, "threads": 2}), seed=5, n=30
+    )
+    ta, tb, tc = a.best_trajectory(), b.best_trajectory(), c.best_trajectory()
+    assert c.threads == 2 or c.threads == 1  # capped by the cores this machine has
+    for (ka, pa), (kb, pb), (kc, pc) in zip(ta, tb, tc):
+        assert ka == kb == kc
+        np.testing.assert_array_equal(pa, pb)
+        np.testing.assert_array_equal(pa, pc)
+    np.testing.assert_array_equal(a.best_map().probability, c.best_map().probability)
+    c.close()
+    d, _, _ = _run(CFG, seed=6, n=30)
+    assert any(not np.array_equal(p, q) for (_, p), (_, q) in zip(ta, d.best_trajectory()))
+
+
+def test_update_thresholds_and_unprocessed_pose() -> None:
+    cfg = SlamConfig(particles=4, linear_update_m=0.25, angular_update_rad=0.5, match_beam_skip=1)
+    f, _, updates = _run(cfg, n=40)
+    processed = [k for k, u in enumerate(updates) if u.processed]
+    assert processed[0] == 0 and 3 <= len(processed) < 40
+    assert [k for k, _ in f.best_trajectory()] == processed
+    # an unprocessed scan's pose is the best pose composed with the odometry since then
+    assert f.stats()["processed"] == len(processed)
+    last_pose = f.best_trajectory()[-1][1]
+    for k in range(processed[-1] + 1, 40):
+        assert not updates[k].processed
+        assert math.hypot(*(updates[k].pose[:2] - last_pose[:2])) > 0.0
+
+
+def test_temporal_update_forces_processing() -> None:
+    cfg = SlamConfig(particles=2, linear_update_m=100.0, temporal_update_s=0.5)
+    f = SlamFilter(cfg, seed=0)
+    pose = np.array([0.0, -0.5, 0.0])
+    results = []
+    for k in range(8):
+        scan = synth.make_scan(synth.room_segments(), pose, source_index=k, t_s=0.2 * k)
+        results.append(f.process(scan, synth.odom(pose, 0.2 * k)).processed)
+    assert results == [True, False, False, True, False, False, True, False]
+
+
+def _blank_scan(status: BinStatus, n: int = 90) -> LaserScan:
+    return LaserScan(
+        t_s=0.0, ranges_m=np.full(n, 1.0), status=np.full(n, status, dtype=np.uint8),
+        angle_min_rad=-math.pi, angle_increment_rad=2 * math.pi / n,
+    )  # fmt: skip
+
+
+def test_missing_bins_are_ignored_and_no_return_clears() -> None:
+    f = SlamFilter(SlamConfig(particles=2, no_return_clear_range_m=2.0), seed=0)
+    f.process(_blank_scan(BinStatus.MISSING), OdometryPose(0.0, 0.0, 0.0, 0.0))
+    assert f.best_map().shape == (0, 0)  # nothing observed
+    assert f.stats()["beams_missing"] == 90
+    f = SlamFilter(SlamConfig(particles=2, no_return_clear_range_m=2.0), seed=0)
+    f.process(_blank_scan(BinStatus.NO_RETURN), OdometryPose(0.0, 0.0, 0.0, 0.0))
+    g = f.best_map()
+    data = g.to_occupancy_int8()
+    assert data.max() == 0  # free space only, no evidence of occupancy
+    assert 3.8 < g.width_m < 4.4  # cleared to 2 m on each side
+
+
+def test_bad_odometry_is_counted_not_used() -> None:
+    f = SlamFilter(SlamConfig(particles=2), seed=0)
+    scan = synth.make_scan(synth.room_segments(), np.zeros(3))
+    f.process(scan, OdometryPose(0.0, 0.0, 0.0, 0.0))
+    u = f.process(scan, OdometryPose(0.1, float("nan"), 0.0, 0.0))
+    assert not u.processed and np.all(np.isfinite(u.pose))
+    assert f.stats()["odometry_rejected"] == 1
+
+
+def test_config_is_validated_with_key_names() -> None:
+    with pytest.raises(ConfigError, match=r"slam\.resolution_m"):
+        build(SlamConfig, {"resolution_m": 0.0}, "slam")
+    with pytest.raises(ConfigError, match="particles_min"):
+        build(SlamConfig, {"particles_min": 50, "particles_max": 10}, "slam")
+    with pytest.raises(ConfigError, match=r"unknown key slam\.partcles"):
+        build(SlamConfig, {"partcles": 3}, "slam")
+    assert build(SlamConfig, {}, "slam") == SlamConfig()

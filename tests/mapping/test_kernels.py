@@ -1,0 +1,174 @@
+"""Every kernel against its pure-Python twin, on random inputs and edge cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from carslam.mapping import kernels
+from carslam.mapping.config import SlamConfig
+from carslam.mapping.grid import TileMaps
+from carslam.mapping.scanmatch import matcher_params, prepare_scan
+
+from . import synth
+
+
+def _built_maps(n_particles: int = 3, tile_cells: int = 16, n_scans: int = 6, seed: int = 0):
+    """Grids of a few particles that saw the synthetic room from slightly different poses."""
+    rng = np.random.default_rng(seed)
+    cfg = SlamConfig(tile_cells=tile_cells, match_beam_skip=2)
+    maps = TileMaps(n_particles, cfg.resolution_m, cfg.tile_cells, capacity=4)
+    segs = synth.room_segments()
+    truth = synth.drive(n_scans, turn_rad=0.05)
+    maps.ensure_covers(-5, -4, 5, 4, 1.0)
+    for k in range(n_scans):
+        scan = synth.make_scan(segs, truth[k], n_bins=120, noise_m=0.01, rng=rng)
+        prep = prepare_scan(scan, cfg)
+        poses = truth[k] + rng.normal(0.0, [0.01, 0.01, 0.005], (n_particles, 3))
+        maps.integrate(np.ascontiguousarray(poses), prep.origin, prep.ends, prep.is_hit)
+    return cfg, maps, segs, truth
+
+
+def test_integrate_matches_dense_twin() -> None:
+    rng = np.random.default_rng(3)
+    cfg = SlamConfig(tile_cells=8)
+    maps = TileMaps(2, cfg.resolution_m, cfg.tile_cells, capacity=2)
+    maps.ensure_covers(-5, -4, 5, 4, 0.0)
+    segs = synth.room_segments()
+    dense = [np.zeros((maps.tables.shape[1] * 8, maps.tables.shape[2] * 8, 4)) for _ in range(2)]
+    for _ in range(4):
+        pose = np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)])
+        scan = synth.make_scan(segs, pose, n_bins=90, max_range=5.0)  # some NO_RETURN bins
+        prep = prepare_scan(scan, cfg)
+        poses = np.vstack([pose, pose + np.array([0.03, -0.02, 0.01])])
+        maps.integrate(poses, prep.origin, prep.ends, prep.is_hit)
+        for p in range(2):
+            kernels.integrate_dense_py(
+                dense[p], maps.tx0 * 8, maps.ty0 * 8, cfg.resolution_m, poses[p],
+                prep.origin, prep.ends, prep.is_hit,
+            )  # fmt: skip
+    for p in range(2):
+        got, cx0, cy0 = maps.dense(p)
+        assert (cx0, cy0) == (maps.tx0 * 8, maps.ty0 * 8)
+        np.testing.assert_array_equal(got[..., kernels.HITS], dense[p][..., kernels.HITS])
+        np.testing.assert_array_equal(got[..., kernels.VISITS], dense[p][..., kernels.VISITS])
+        np.testing.assert_allclose(got[..., 2:], dense[p][..., 2:], atol=1e-4)
+    assert maps.pool_grown > 0  # the pool started with 2 tiles and had to grow mid-scan
+
+
+def test_bresenham_twin_is_a_connected_line() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        x0, y0, x1, y1 = (int(v) for v in rng.integers(-40, 40, 4))
+        cells = kernels.bresenham_py(x0, y0, x1, y1)
+        assert cells[0] == (x0, y0) and cells[-1] == (x1, y1)
+        assert len(cells) == max(abs(x1 - x0), abs(y1 - y0)) + 1
+        steps = np.abs(np.diff(np.array(cells), axis=0))
+        assert steps.max(initial=0) <= 1
+
+
+@pytest.mark.parametrize("tile_cells", [8, 32])
+def test_pose_loglik_matches_twin(tile_cells: int) -> None:
+    cfg, maps, segs, truth = _built_maps(tile_cells=tile_cells)
+    params = matcher_params(cfg)
+    rng = np.random.default_rng(7)
+    scan = synth.make_scan(segs, truth[2], n_bins=90)
+    prep = prepare_scan(scan, cfg)
+    for trial in range(12):
+        p = trial % maps.n_particles
+        pose = truth[2] + rng.normal(0.0, [0.05, 0.05, 0.03])
+        if trial == 11:
+            pose = np.array([50.0, 50.0, 0.0])  # far outside the map: every beam is a miss
+        got = kernels.pose_loglik(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params,
+        )  # fmt: skip
+        want = kernels.pose_loglik_py(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params,
+        )  # fmt: skip
+        assert got[1] == want[1]
+        assert got[0] == pytest.approx(want[0], rel=1e-6, abs=1e-6)
+    null = -(cfg.likelihood_null_m**2) / (2 * cfg.likelihood_sigma_m**2) * prep.points.shape[0]
+    assert got[0] == pytest.approx(null) and got[1] == 0
+
+
+def test_match_particles_matches_twin() -> None:
+    cfg, maps, segs, truth = _built_maps(n_particles=2)
+    params = matcher_params(cfg)
+    rng = np.random.default_rng(11)
+    scan = synth.make_scan(segs, truth[3], n_bins=90)
+    prep = prepare_scan(scan, cfg)
+    starts = truth[3] + rng.normal(0.0, [0.04, 0.04, 0.02], (2, 3))
+    n = 2
+    out = (np.zeros((n, 3)), np.zeros((n, 3, 3)), np.zeros(n), np.zeros(n, dtype=np.int64))
+    kernels.match_particles(
+        maps.tiles, maps.tables, maps.tx0, maps.ty0, maps.shift, 0, n, starts,
+        prep.points, prep.dirs, params, *out,
+    )  # fmt: skip
+    want = kernels.match_particles_py(
+        maps.tiles, maps.tables, maps.tx0, maps.ty0, maps.shift, starts,
+        prep.points, prep.dirs, params,
+    )  # fmt: skip
+    np.testing.assert_allclose(out[0], want[0], atol=1e-7)
+    np.testing.assert_allclose(out[1], want[1], rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(out[2], want[2], rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(out[3], want[3])
+    # and the match really moved the poses towards the truth
+    assert np.all(np.hypot(*(out[0][:, :2] - truth[3][:2]).T) < 0.03)
+
+
+def test_match_on_empty_grid_leaves_pose() -> None:
+    cfg = SlamConfig()
+    maps = TileMaps(1, cfg.resolution_m, cfg.tile_cells)
+    maps.ensure_covers(-5, -5, 5, 5, 0.0)
+    prep = prepare_scan(synth.make_scan(synth.room_segments(), np.zeros(3), n_bins=60), cfg)
+    start = np.array([[0.3, -0.2, 0.1]])
+    out = (np.zeros((1, 3)), np.zeros((1, 3, 3)), np.zeros(1), np.zeros(1, dtype=np.int64))
+    kernels.match_particles(
+        maps.tiles, maps.tables, maps.tx0, maps.ty0, maps.shift, 0, 1, start,
+        prep.points, prep.dirs, matcher_params(cfg), *out,
+    )  # fmt: skip
+    np.testing.assert_array_equal(out[0], start)
+    assert out[3][0] == 0
+
+
+@pytest.mark.parametrize("n_out", [1, 7, 50, 333])
+def test_low_variance_matches_twin(n_out: int) -> None:
+    rng = np.random.default_rng(n_out)
+    for size in (1, 2, 10, 97):
+        w = rng.random(size) ** 3
+        if size > 3:
+            w[rng.integers(0, size, 2)] = 0.0  # zero weights are never drawn
+        w /= w.sum()
+        for _ in range(5):
+            u0 = float(rng.random())
+            got = kernels.low_variance_indices(w, n_out, u0)
+            want = kernels.low_variance_indices_py(w, n_out, u0)
+            np.testing.assert_array_equal(got, want)
+            assert np.all(w[got] > 0.0)
+    # edge: u0 = 0 and a single dominant weight
+    w = np.array([0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(kernels.low_variance_indices(w, 4, 0.0), [1, 1, 1, 1])
+
+
+def test_solve3_against_numpy() -> None:
+    rng = np.random.default_rng(5)
+    out = np.zeros(3)
+    for _ in range(20):
+        m = rng.normal(size=(3, 3))
+        a = m @ m.T + 0.1 * np.eye(3)
+        b = rng.normal(size=3)
+        assert kernels._solve3(a, b, out)
+        np.testing.assert_allclose(out, np.linalg.solve(a, b), rtol=1e-8, atol=1e-10)
+    assert not kernels._solve3(np.zeros((3, 3)), np.ones(3), out)
+
+
+def test_kernels_are_compiled_nogil() -> None:
+    for k in (kernels.match_particles, kernels.integrate_scans, kernels.pose_loglik):
+        if hasattr(k, "targetoptions"):
+            assert k.targetoptions.get("nogil") is True
+            assert k.targetoptions.get("parallel", False) is False
+    assert math.isfinite(float(kernels.N_PARAMS))
