@@ -13,6 +13,7 @@ and the best of ``--repeat`` runs is reported.  For scale, cantools' generic
 Target: >= 50,000 frames/s (the bus carries ~840/s: 1.7 % of a core at the target).
 
     python -m bench.ingest [--seconds 60] [--repeat 3] [--source synthetic|emulator]
+    python -m bench.ingest --log RECORDING_DIR_OR_LOG
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import argparse
 import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import can
 import numpy as np
@@ -190,6 +192,15 @@ def emulator_drive(seconds: float = 60.0) -> list[can.Message]:
     return out
 
 
+def _read_log(path: Path) -> list[can.Message]:
+    """Every message of a recording (a folder with can.log, or a log file)."""
+    from firmware_protocol.recording import iter_messages
+
+    if path.is_dir():
+        path = path / "can.log"
+    return list(iter_messages(path))
+
+
 def _time_receiver(msgs: Sequence[can.Message]) -> tuple[float, FrameReceiver, int]:
     rx = FrameReceiver()
     feed = rx.feed
@@ -216,13 +227,23 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--repeat", type=int, default=3, help="runs; the best is reported")
     parser.add_argument("--source", choices=("synthetic", "emulator"), default="synthetic")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--log", type=Path, help="a recorded drive (folder with can.log, or a log) instead"
+    )
     args = parser.parse_args(argv)
 
-    msgs = (
-        synthetic_drive(args.seconds, args.seed)
-        if args.source == "synthetic"
-        else (emulator_drive(args.seconds))
-    )
+    if args.log is not None:
+        msgs = _read_log(args.log)
+        args.source = str(args.log)
+        span = msgs[-1].timestamp - msgs[0].timestamp if msgs else 0.0
+        args.seconds = span if span > 0 else 1.0
+    elif args.source == "synthetic":
+        msgs = synthetic_drive(args.seconds, args.seed)
+    else:
+        msgs = emulator_drive(args.seconds)
+    if not msgs:
+        print("no frames to ingest")
+        return 1
     by_kind = {
         "all": msgs,
         "segments only": [m for m in msgs if m.arbitration_id == 0x201],

@@ -172,14 +172,21 @@ class E2EChecker:
         return frozenset(self._shift)
 
     def check(self, frame_id: int, data: bytes | bytearray, timestamp: float = 0.0) -> E2EVerdict:
-        """Classify one frame of an E2E identifier and count the result in ``stats``."""
+        """Classify one frame of an E2E identifier and count the result in ``stats``.
+
+        ``frame_id`` must be one of the identifiers given at construction (ValueError).
+        """
         stats = self.stats
         if len(data) != 8:
             stats.dlc_errors += 1
             self._pending_bad[frame_id] = self._pending_bad.get(frame_id, 0) + 1
             return E2EVerdict.BAD_DLC
         table = _CRC8_TABLE
-        crc = _ID_START[frame_id]
+        try:
+            crc = _ID_START[frame_id]
+            shift = self._shift[frame_id] - 48
+        except KeyError:
+            raise ValueError(f"0x{frame_id:03X} is not an E2E identifier of this checker") from None
         crc = table[crc ^ data[0]]
         crc = table[crc ^ data[1]]
         crc = table[crc ^ data[2]]
@@ -191,7 +198,7 @@ class E2EChecker:
             stats.crc_errors += 1
             self._pending_bad[frame_id] = self._pending_bad.get(frame_id, 0) + 1
             return E2EVerdict.BAD_CRC
-        counter = (data[6] >> (self._shift[frame_id] - 48)) & 0xF
+        counter = (data[6] >> shift) & 0xF
         last = self._last.get(frame_id)
         self._last[frame_id] = (counter, timestamp)
         if last is None:

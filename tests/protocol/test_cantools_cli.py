@@ -85,6 +85,7 @@ def test_cantools_decode_plain_candump_output(tmp_path: Path) -> None:
     assert gyro is not None and abs(float(gyro.group(1)) - 1.0) < 1e-9
 
 
+@pytest.mark.slow
 def test_cantools_dump_lists_our_messages() -> None:
     done = _cantools("dump", str(DBC))
     assert done.returncode == 0, done.stderr

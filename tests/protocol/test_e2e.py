@@ -159,6 +159,11 @@ def test_retract_and_resync() -> None:
     assert chk.stats.counter_values_missing == 0
 
 
+def test_unknown_identifier_is_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="0x201 is not an E2E identifier"):
+        _checker().check(0x201, bytes(8), 0.0)
+
+
 def test_bad_counter_position_rejected() -> None:
     with pytest.raises(ValueError, match="bit 48 or 52"):
         E2EChecker({0x100: 40})
