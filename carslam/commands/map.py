@@ -57,24 +57,13 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 
-class _Update(Protocol):
-    processed: bool
-    pose: Any
-    n_particles: int
-    neff: float
-    resampled: bool
-    cpu_s: float
-
-
-class _Grid(Protocol):
-    origin_xy_m: Any
-    resolution_m: float
-
-    def to_occupancy_int8(self) -> npt.NDArray[np.int8]: ...
-
-
 class FilterLike(Protocol):
-    """The part of ``SlamFilter`` that ``carslam map`` uses (docs/architecture.md)."""
+    """The part of ``SlamFilter`` that ``carslam map`` uses (docs/architecture.md).
+
+    ``process`` returns an update with ``processed``, ``pose`` (x, y, yaw), ``n_particles``,
+    ``neff``, ``resampled`` and ``cpu_s``; ``best_map`` a grid with ``to_occupancy_int8()``,
+    ``origin_xy_m`` and ``resolution_m``; ``close()`` is called at the end if it exists.
+    """
 
     def process(self, scan: LaserScan, odom: OdometryPose) -> Any: ...
 
