@@ -223,3 +223,109 @@ def warm_up() -> None:
         np.zeros(N_STATE), 0.0, 0.0, 0.1, 0.1, 1, 0.001, 0.26, 0.08, 0.0, walls,
         np.array([0.05, 0.3, 0.1]), np.zeros((2, N_HIST)), 0,
     )  # fmt: skip
+
+
+def lidar_geometry_py(
+    hist: npt.NDArray[np.float64],
+    k_now: int,
+    dt_s: float,
+    bin_t_s: npt.NDArray[np.float64],
+    bins: npt.NDArray[np.int64],
+    n_bins: int,
+    mount: npt.NDArray[np.float64],
+    yaw_offset_rad: float,
+    walls: npt.NDArray[np.float64],
+    poses: npt.NDArray[np.float64],
+    ranges: npt.NDArray[np.float64],
+    incidence_deg: npt.NDArray[np.float64],
+) -> None:
+    """Twin of :func:`lidar_geometry`.
+
+    For each bin ``bins[i]`` measured at ``bin_t_s[i]``: the car's pose, linearly interpolated
+    in the pose ring ``hist`` (row j holds grid step j mod len; the newest is ``k_now``; times
+    before boot give step 0), into ``poses[i]``; the beam from the lidar mount at angle
+    ``yaw + mount_yaw + yaw_offset + 2 pi bins[i] / n_bins``; the nearest wall's distance into
+    ``ranges[i]`` (inf: none) and the beam's incidence on it (degrees from the wall's normal)
+    into ``incidence_deg[i]`` (0 without a hit).
+    """
+    n_hist = hist.shape[0]
+    for i in range(bins.shape[0]):
+        idx = bin_t_s[i] / dt_s
+        if idx < 0.0:
+            idx = 0.0
+        i0 = int(idx + 1e-6)  # idx >= 0: truncation is floor
+        frac = idx - i0
+        if frac < 0.0:
+            frac = 0.0
+        elif frac > 1.0:
+            frac = 1.0
+        i1 = i0 + 1 if i0 < k_now else k_now
+        r0, r1 = i0 % n_hist, i1 % n_hist
+        x = hist[r0, 0] + (hist[r1, 0] - hist[r0, 0]) * frac
+        y = hist[r0, 1] + (hist[r1, 1] - hist[r0, 1]) * frac
+        yaw = hist[r0, 2] + (hist[r1, 2] - hist[r0, 2]) * frac
+        poses[i, 0], poses[i, 1], poses[i, 2] = x, y, yaw
+        c, s = math.cos(yaw), math.sin(yaw)
+        ox = x + c * mount[0] - s * mount[1]
+        oy = y + s * mount[0] + c * mount[1]
+        a = yaw + mount[2] + yaw_offset_rad + 2.0 * math.pi * bins[i] / n_bins
+        dx, dy = math.cos(a), math.sin(a)
+        best, best_j = math.inf, -1
+        for j in range(walls.shape[0]):
+            ex = walls[j, 2] - walls[j, 0]
+            ey = walls[j, 3] - walls[j, 1]
+            den = dx * ey - dy * ex
+            if abs(den) < 1e-12:
+                continue
+            wx = walls[j, 0] - ox
+            wy = walls[j, 1] - oy
+            t = (wx * ey - wy * ex) / den
+            u = (wx * dy - wy * dx) / den
+            if t > 1e-9 and 0.0 <= u <= 1.0 and t < best:
+                best, best_j = t, j
+        ranges[i] = best
+        if best_j >= 0:
+            ex = walls[best_j, 2] - walls[best_j, 0]
+            ey = walls[best_j, 3] - walls[best_j, 1]
+            cross = abs(dx * ey - dy * ex) / math.sqrt(ex * ex + ey * ey)
+            incidence_deg[i] = math.degrees(math.acos(min(1.0, cross)))
+        else:
+            incidence_deg[i] = 0.0
+
+
+lidar_geometry = kernel(lidar_geometry_py)
+
+
+def lidar_readout_py(
+    true_m: npt.NDArray[np.float64],
+    z: npt.NDArray[np.float64],
+    u: npt.NDArray[np.float64],
+    p_miss: npt.NDArray[np.float64],
+    bias_m: float,
+    noise_fraction: float,
+    range_min_m: float,
+    range_max_m: float,
+    out_mm: npt.NDArray[np.uint16],
+) -> int:
+    """Twin of :func:`lidar_readout`: noisy range -> mm (0: out of range or missed).
+
+    ``r = true + bias + noise_fraction * true * z``; inside ``range_min_m..range_max_m`` and
+    not missed (``u < min(1, p_miss)``) it reads ``round(r * 1000)`` mm, else 0.  Returns the
+    number of returns lost to misses (the firmware's ``invalid_samples``).
+    """
+    missed_valid = 0
+    for i in range(true_m.shape[0]):
+        t = true_m[i]
+        if not math.isfinite(t):
+            out_mm[i] = 0
+            continue
+        r = t + bias_m + noise_fraction * t * z[i]
+        valid = range_min_m <= r <= range_max_m
+        missed = u[i] < min(1.0, p_miss[i])
+        if valid and missed:
+            missed_valid += 1
+        out_mm[i] = np.uint16(round(r * 1000.0)) if valid and not missed else 0
+    return missed_valid
+
+
+lidar_readout = kernel(lidar_readout_py)

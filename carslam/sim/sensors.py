@@ -32,7 +32,7 @@ import numpy.typing as npt
 from carslam.sim import kernels
 from carslam.sim.effects import Terms
 from carslam.sim.model import CarParams
-from carslam.sim.vehicle import Vehicle
+from carslam.sim.vehicle import DT_S, Vehicle
 from carslam.sim.world import World
 from firmware_protocol.source import LidarReading
 
@@ -94,6 +94,7 @@ class Revolution:
     z: npt.NDArray[np.float64]  #: (n,) standard normals (range noise)
     u: npt.NDArray[np.float64]  #: (n,) uniforms (misses)
     filled: npt.NDArray[np.bool_]
+    next_bin: int = 0  #: bins before this one are filled (bin times increase with k)
     true_range_m: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
     poses: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
 
@@ -119,9 +120,8 @@ class Lidar:
         self.period_s = round(1e5 / car.lidar_rate_hz) * 1e-5
         self.pending: list[Revolution] = []
         self.last_complete: Revolution | None = None
-        # direction and length of every wall, for the incidence angle
-        e = world.walls[:, 2:4] - world.walls[:, 0:2]
-        self._wall_dir = e / np.hypot(e[:, 0], e[:, 1])[:, None]
+        self._mount = np.array(car.lidar_mount, dtype=np.float64)
+        self._p_base = np.full(4096, car.lidar_miss_probability)
 
     def start(self, tick_t_s: float, n_bins: int) -> Revolution:
         if n_bins <= 0:
@@ -148,43 +148,41 @@ class Lidar:
         now = vehicle.t_s + 1e-9
         still: list[Revolution] = []
         for rev in self.pending:
-            todo = np.flatnonzero(~rev.filled & (rev.bin_t_s <= now))
-            if todo.size:
-                self._measure(rev, todo, vehicle)
+            end = int(np.searchsorted(rev.bin_t_s, now, side="right"))
+            if end > rev.next_bin:
+                self._measure(rev, rev.next_bin, end, vehicle)
+                rev.next_bin = end
             if rev.complete:
                 self.last_complete = rev
             else:
                 still.append(rev)
         self.pending = still
 
-    def _measure(self, rev: Revolution, bins: npt.NDArray[np.int64], vehicle: Vehicle) -> None:
+    def _measure(self, rev: Revolution, start: int, end: int, vehicle: Vehicle) -> None:
         car, terms = self.car, self.terms
         n = rev.filled.size
-        poses = vehicle.poses_at(rev.bin_t_s[bins])
-        mx, my, myaw = car.lidar_mount
-        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-        ox = poses[:, 0] + c * mx - s * my
-        oy = poses[:, 1] + s * mx + c * my
-        angles = poses[:, 2] + myaw + terms.lidar_yaw_offset_rad + 2.0 * np.pi * bins / n
-        r_true = np.empty(bins.size)
-        wall = np.empty(bins.size, dtype=np.int64)
-        kernels.cast_rays(ox, oy, angles, self.world.walls, r_true, wall)
-        hit = np.isfinite(r_true)
-        r = np.where(hit, r_true, 0.0)
-        r = r + terms.lidar_range_bias_m + car.lidar_range_noise * r * rev.z[bins]
-        valid = hit & (r >= car.lidar_range_min_m) & (r <= car.lidar_range_max_m)
-        p_miss = np.full(bins.size, car.lidar_miss_probability)
+        t = rev.bin_t_s[start:end]
+        vehicle.check_history(float(t[0]), float(t[-1]))
+        bins = np.arange(start, end, dtype=np.int64)
+        poses = rev.poses[start:end]
+        r_true = rev.true_range_m[start:end]
+        incidence = np.empty(end - start)
+        kernels.lidar_geometry(
+            vehicle.hist, vehicle.k, DT_S, t, bins, n, self._mount,
+            terms.lidar_yaw_offset_rad, self.world.walls, poses, r_true, incidence,
+        )  # fmt: skip
         if terms.has_dropout:
-            d = self._wall_dir[np.maximum(wall, 0)]
-            cross = np.abs(np.cos(angles) * d[:, 1] - np.sin(angles) * d[:, 0])
-            incidence_deg = np.degrees(np.arccos(np.clip(cross, 0.0, 1.0)))
-            p_miss = p_miss + terms.extra_miss_probability(
-                np.where(hit, r_true, np.inf), np.where(hit, incidence_deg, 0.0)
+            hit = np.isfinite(r_true)
+            p_miss = car.lidar_miss_probability + terms.extra_miss_probability(
+                np.where(hit, r_true, np.inf), incidence
             )
-        missed = rev.u[bins] < np.minimum(1.0, p_miss)
-        ok = valid & ~missed
-        rev.reading.ranges_mm[bins] = np.where(ok, np.round(np.where(ok, r, 0.0) * 1000.0), 0.0)
-        rev.reading.invalid_samples += int(np.count_nonzero(missed & valid))
-        rev.true_range_m[bins] = r_true
-        rev.poses[bins] = poses
-        rev.filled[bins] = True
+        else:
+            p_miss = self._p_base[: end - start]
+        rev.reading.invalid_samples += int(
+            kernels.lidar_readout(
+                r_true, rev.z[start:end], rev.u[start:end], p_miss, terms.lidar_range_bias_m,
+                car.lidar_range_noise, car.lidar_range_min_m, car.lidar_range_max_m,
+                rev.reading.ranges_mm[start:end],
+            )
+        )  # fmt: skip
+        rev.filled[start:end] = True

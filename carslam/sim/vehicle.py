@@ -152,6 +152,17 @@ class Vehicle:
         s = self.state
         return float(s[0]), float(s[1]), _wrap(float(s[2]))
 
+    def check_history(self, t_first_s: float, t_last_s: float) -> None:
+        """Refuse times the pose ring does not hold (newer than the state or > 8 s old)."""
+        if (
+            t_last_s > self.t_s + 1e-9
+            or max(t_first_s, 0.0) < self.t_s - (HISTORY_STEPS - 2) * DT_S
+        ):
+            raise ValueError(
+                f"pose wanted at t = {t_first_s:.4f}..{t_last_s:.4f} s, outside the history "
+                f"{self.t_s - (HISTORY_STEPS - 2) * DT_S:.3f}..{self.t_s:.3f}"
+            )
+
     def poses_at(self, t_s: np.ndarray) -> np.ndarray:
         """(n, 3) poses at past times ``t_s`` (<= the state's time), linearly interpolated.
 

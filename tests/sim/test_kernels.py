@@ -124,3 +124,71 @@ def test_integrate_refuses_steps_into_a_wall() -> None:
     front = state[kernels.X] + 0.34
     assert 2.0 - 0.095 - 0.002 <= front < 2.0 - 0.095 + 1e-9
     assert state[kernels.V] == 0.0
+
+
+def _geometry(fn: Any, hist: Any, k_now: int, t: Any, bins: Any, walls: Any) -> tuple[Any, ...]:
+    m = bins.size
+    poses, ranges, inc = np.zeros((m, 3)), np.zeros(m), np.zeros(m)
+    mount = np.array([0.1, 0.02, 0.05])
+    fn(hist, k_now, 0.001, t, bins, 360, mount, 0.01, walls, poses, ranges, inc)
+    return poses, ranges, inc
+
+
+def test_lidar_geometry_matches_twin_and_interpolates() -> None:
+    rng = np.random.default_rng(6)
+    walls = np.vstack([rng.uniform(-6, 6, (30, 4)), [[-8, -8, 8, -8], [8, -8, 8, 8]]])
+    hist = np.zeros((64, kernels.N_HIST))
+    hist[:, 0] = np.linspace(0, 0.63, 64)  # x = 0.01 m per step
+    hist[:, 2] = np.linspace(0, 1.26, 64)
+    for _ in range(10):
+        m = int(rng.integers(1, 40))
+        t = np.sort(rng.uniform(-0.01, 0.063, m))
+        bins = rng.integers(0, 360, m)
+        a = _geometry(kernels.lidar_geometry, hist, 63, t, bins, walls)
+        b = _geometry(kernels.lidar_geometry_py, hist, 63, t, bins, walls)
+        for x, y in zip(a, b):
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+        expected_x = np.clip(t / 0.001, 0, 63) * 0.01
+        np.testing.assert_allclose(a[0][:, 0], expected_x, atol=1e-9)
+        assert np.all((a[2] >= 0) & (a[2] <= 90))
+
+
+def test_lidar_geometry_incidence_on_a_known_wall() -> None:
+    walls = np.array([[2.0, -10.0, 2.0, 10.0]])
+    hist = np.zeros((4, kernels.N_HIST))
+    poses, ranges, inc = np.zeros((3, 3)), np.zeros(3), np.zeros(3)
+    bins = np.array([0, 30, 90])  # 0, 30 and 90 degrees from the wall's normal
+    kernels.lidar_geometry(
+        hist, 0, 0.001, np.zeros(3), bins, 360, np.zeros(3), 0.0, walls, poses, ranges, inc
+    )
+    assert ranges[0] == pytest.approx(2.0) and ranges[1] == pytest.approx(
+        2.0 / math.cos(math.pi / 6)
+    )
+    assert inc[0] == pytest.approx(0.0, abs=1e-6) and inc[1] == pytest.approx(30.0)
+    assert math.isinf(ranges[2]) and inc[2] == 0.0
+
+
+def _readout(fn: Any, true: Any, z: Any, u: Any, p: Any, bias: float) -> tuple[Any, int]:
+    out = np.zeros(true.size, dtype=np.uint16)
+    n = fn(true, z, u, p, bias, 0.01, 0.15, 12.0, out)
+    return out, int(n)
+
+
+def test_lidar_readout_matches_twin_and_edges() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        m = int(rng.integers(1, 400))
+        true = rng.uniform(0.0, 14.0, m)
+        true[rng.random(m) < 0.1] = np.inf
+        z, u, p = rng.standard_normal(m), rng.random(m), rng.uniform(0, 1.2, m)
+        bias = float(rng.uniform(-0.1, 0.1))
+        a, na = _readout(kernels.lidar_readout, true, z, u, p, bias)
+        b, nb = _readout(kernels.lidar_readout_py, true, z, u, p, bias)
+        np.testing.assert_array_equal(a, b)
+        assert na == nb
+    true = np.array([0.149, 0.15, 5.0, 12.0, 12.001, np.inf, 3.0, 3.0])
+    u = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.5])
+    p = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.01, 2.0])  # bin 6, 7: missed
+    out, n = _readout(kernels.lidar_readout, true, np.zeros(8), u, p, 0.0)
+    assert out.tolist() == [0, 150, 5000, 12000, 0, 0, 0, 0]
+    assert n == 2
