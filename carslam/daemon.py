@@ -452,7 +452,7 @@ class Daemon:
         resets = self.source.stm32.resets
         if resets != self._stm32_resets_seen:
             self._stm32_resets_seen = resets
-            if resets > 1 or self.source.stm32.state_name == "BOOT":
+            if self.source.counters.status_frames > 1:
                 log.warning("STM32 restarted: resynchronised; teleop needs enable 0 -> 1")
             self.teleop.stm32_restarted()
         for pose in poses:
