@@ -50,6 +50,7 @@ import functools
 import logging
 import math
 import os
+import shutil
 import signal
 import socket
 import tempfile
@@ -161,6 +162,21 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
             tmp.unlink()
         raise
     fsync_dir(path.parent)
+
+
+def remove_stale_temporaries(state_dir: Path) -> list[Path]:
+    """Delete what a crash mid-save left behind (temp files of :func:`atomic_write`)."""
+    removed = []
+    for p in list(state_dir.glob(".*.tmp")) + list(state_dir.glob(".map-*")):
+        try:
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+        except OSError as exc:
+            log.warning("cannot remove %s: %s", p, exc)
+    return removed
 
 
 @dataclass
@@ -853,6 +869,7 @@ class Daemon:
     async def _start(self, cleanup: list[tuple[str, Callable[[], Any]]]) -> None:
         self._started_s = self.now()
         self.state_dir.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(self.state_dir)
         self._slam_exec = ThreadPoolExecutor(1, thread_name_prefix="carslam-slam")
         cleanup.append(("SLAM worker", lambda: self._slam_exec.shutdown(wait=True)))  # type: ignore[union-attr]
         self._io_exec = ThreadPoolExecutor(1, thread_name_prefix="carslam-io")
