@@ -5,8 +5,10 @@ cantools.  From each loaded message this module *generates* a specialised Python
 encoder at import time: the 8 data bytes become one integer (``int.from_bytes(data,
 "little")``) and every signal is a shift and a mask taken from the DBC's start bit and
 length (sign extension by ``(x ^ m) - m`` for signed signals).  This is the same idea as
-cantools' own codec, compiled per message, without its generic per-signal loop: about ten
-times faster, which matters at ~840 frames/s on a small ARM core.  The tests check the
+cantools' own codec, compiled per message, without its generic per-signal loop; encoding is
+about ten times faster than ``Database.encode_message`` and decoding into a typed frame
+costs less than cantools' decode into a dict, which matters at ~840 frames/s on a small ARM
+core.  The tests check the
 generated codec against ``cantools`` on random frames, and check the DBC against the
 contract's tables, so there is exactly one description of the bits.
 
@@ -36,6 +38,7 @@ Public API:
 from __future__ import annotations
 
 import operator
+import types
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from functools import lru_cache
@@ -185,14 +188,26 @@ def _compile(
         "_crc": e2e_crc,
         "_range": _range_error,
     }
-    args = []
+    exprs = []
     for s in sigs:
         expr = _extract_expr(s)
         if s.name in enums:
             ns[f"_enum_{s.name}"] = enums[s.name]
             expr = f"_enum_{s.name}({expr})"
-        args.append(f"{s.name}={expr}")
-    lines = [f"def decode_{name}(v):", f"    return _cls({', '.join(args)})", ""]
+        exprs.append((s.name, expr))
+    slots = {n: cls.__dict__.get(n) for n, _ in exprs}
+    if all(isinstance(d, types.MemberDescriptorType) for d in slots.values()):
+        # A frozen dataclass' __init__ pays object.__setattr__ per field; filling the slots
+        # directly is 2-3 times faster and gives an equal object (no __post_init__ exists).
+        ns["_new"] = object.__new__
+        lines = [f"def decode_{name}(v):", "    o = _new(_cls)"]
+        for field_name, expr in exprs:
+            ns[f"_set_{field_name}"] = slots[field_name].__set__  # type: ignore[union-attr]
+            lines.append(f"    _set_{field_name}(o, {expr})")
+        lines += ["    return o", ""]
+    else:
+        args = ", ".join(f"{n}={e}" for n, e in exprs)
+        lines = [f"def decode_{name}(v):", f"    return _cls({args})", ""]
     for variant, limits in (("strict", "raw"), ("loose", "bits")):
         lines.append(f"def encode_{name}_{variant}(f):")
         terms = []

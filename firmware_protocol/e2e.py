@@ -123,6 +123,12 @@ class E2EVerdict(enum.IntEnum):
     DUPLICATE = 3
 
 
+_OK = E2EVerdict.OK
+_BAD_DLC = E2EVerdict.BAD_DLC
+_BAD_CRC = E2EVerdict.BAD_CRC
+_DUPLICATE = E2EVerdict.DUPLICATE
+
+
 @dataclass(frozen=True, slots=True)
 class CounterGap:
     """One counter skip: when, the counter that ended it, values skipped, frames lost."""
@@ -180,7 +186,7 @@ class E2EChecker:
         if len(data) != 8:
             stats.dlc_errors += 1
             self._pending_bad[frame_id] = self._pending_bad.get(frame_id, 0) + 1
-            return E2EVerdict.BAD_DLC
+            return _BAD_DLC
         table = _CRC8_TABLE
         try:
             crc = _ID_START[frame_id]
@@ -197,17 +203,17 @@ class E2EChecker:
         if crc ^ CRC8_XOROUT != data[7]:
             stats.crc_errors += 1
             self._pending_bad[frame_id] = self._pending_bad.get(frame_id, 0) + 1
-            return E2EVerdict.BAD_CRC
+            return _BAD_CRC
         counter = (data[6] >> shift) & 0xF
         last = self._last.get(frame_id)
         self._last[frame_id] = (counter, timestamp)
         if last is None:
             self._pending_bad[frame_id] = 0
-            return E2EVerdict.OK
+            return _OK
         delta = (counter - last[0]) & 0xF
         if delta == 1:
             self._pending_bad[frame_id] = 0
-            return E2EVerdict.OK
+            return _OK
         return self._irregular(frame_id, counter, delta, last, timestamp)
 
     def _irregular(
@@ -221,7 +227,7 @@ class E2EChecker:
         if delta == 0 and not long_gap:
             stats.duplicates += 1
             self._last[frame_id] = last  # a repeat does not move the counter on
-            return E2EVerdict.DUPLICATE
+            return _DUPLICATE
         skipped = (delta - 1) & 0xF
         if long_gap and cycles is not None:
             expected = max(0.0, round(cycles) - 1.0)
@@ -232,7 +238,7 @@ class E2EChecker:
         stats.counter_values_missing += skipped
         stats.lost_frames += lost
         self.last_gap[frame_id] = CounterGap(timestamp, counter, skipped, lost)
-        return E2EVerdict.OK
+        return _OK
 
     def retract_last_gap(
         self, frame_id: int, since: float, counter: int | None = None

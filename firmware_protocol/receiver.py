@@ -76,6 +76,7 @@ class Stm32ResetEvent:
 
 Event = FrameEvent | ReassembledScan | Stm32ResetEvent
 
+_OK = E2EVerdict.OK  # module constant: enum attribute lookups cost on the hot path
 _STATUS_ID = Stm32Status.FRAME_ID
 _SEGMENT_ID = LidarSegment.FRAME_ID
 _HEADER_ID = LidarScanHeader.FRAME_ID
@@ -171,7 +172,7 @@ class FrameReceiver:
             stats.note(t, fid, "unknown identifier")
             return out
         verdict = self.e2e.check(fid, data, t)
-        if verdict is not E2EVerdict.OK:
+        if verdict is not _OK:
             stats.note(t, fid, verdict.name)
             return out
         try:
