@@ -233,7 +233,11 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
 
     if args.log is not None:
-        msgs = _read_log(args.log)
+        try:
+            msgs = _read_log(args.log)
+        except (OSError, ValueError) as exc:  # RecordingError names the file and line
+            print(f"bench.ingest: {exc}")
+            return 2
         args.source = str(args.log)
         span = msgs[-1].timestamp - msgs[0].timestamp if msgs else 0.0
         args.seconds = span if span > 0 else 1.0

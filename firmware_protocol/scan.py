@@ -24,7 +24,9 @@ Receiver side: :class:`ScanReassembler` applies every rule of the contract:
   with ``complete=False``: there is no checksum to verify it; ``trailers_missing``);
   a segment of another scan_id does the same (the next header was lost);
 * segments whose header never arrived are dropped, the revolution counted once in
-  ``scans_headerless`` and ``scans_dropped``; a scan that is never closed (lidar stopped)
+  ``scans_headerless`` and ``scans_dropped`` -- unless the header turns up after all
+  (reordered behind some of its segments): then those segments are replayed into it and
+  the counts taken back; a scan that is never closed (lidar stopped)
   is closed by :meth:`ScanReassembler.poll` after ``2 * period + trailer_grace_s``.
 
 Every outcome is counted in a :class:`~firmware_protocol.stats.ReceiveStats`.
@@ -229,7 +231,15 @@ class ScanReassembler:
     and delivered, or None.  Counts go to ``stats``.
     """
 
-    __slots__ = ("_headerless_id", "_last_closed_id", "_open", "grace_s", "min_fraction", "stats")
+    __slots__ = (
+        "_early",
+        "_headerless_id",
+        "_last_closed_id",
+        "_open",
+        "grace_s",
+        "min_fraction",
+        "stats",
+    )
 
     def __init__(
         self,
@@ -247,6 +257,8 @@ class ScanReassembler:
         self.stats = stats if stats is not None else ReceiveStats()
         self._open: _OpenScan | None = None
         self._headerless_id: int | None = None
+        # segments of the headerless revolution, kept in case its header was only late
+        self._early: list[tuple[bytes, float]] = []
         self._last_closed_id: int | None = None
 
     @property
@@ -272,7 +284,17 @@ class ScanReassembler:
             self.stats.note(timestamp, LidarScanHeader.FRAME_ID, f"n_bins {header.n_bins}")
             return closed
         self._open = _OpenScan(header, timestamp, self.grace_s)
+        early = self._early if header.scan_id == self._headerless_id else []
         self._headerless_id = None
+        self._early = []
+        if early:
+            # the header was only late (reordered): take back the drop, replay the segments
+            stats = self.stats
+            stats.scans_headerless -= 1
+            stats.scans_dropped -= 1
+            stats.orphan_segments -= len(early)
+            for data, t in early:
+                self.segment_data(data, t)
         return closed
 
     def segment(self, segment: LidarSegment, timestamp: float = 0.0) -> ReassembledScan | None:
@@ -314,9 +336,10 @@ class ScanReassembler:
             if scan.trailer_wait_until is not None and scan.received == scan.n_seg:
                 return self._close(timestamp)
             return None
-        return self._foreign_segment(data[0], timestamp)
+        return self._foreign_segment(data, timestamp)
 
-    def _foreign_segment(self, scan_id: int, timestamp: float) -> ReassembledScan | None:
+    def _foreign_segment(self, data: bytes | bytearray, timestamp: float) -> ReassembledScan | None:
+        scan_id = data[0]
         if scan_id == self._last_closed_id:
             self.stats.orphan_segments += 1  # late copy of an already closed revolution
             return None
@@ -327,9 +350,12 @@ class ScanReassembler:
         self.stats.orphan_segments += 1
         if scan_id != self._headerless_id:
             self._headerless_id = scan_id
+            self._early = []
             self.stats.scans_headerless += 1
             self.stats.scans_dropped += 1
             self.stats.note(timestamp, LidarSegment.FRAME_ID, f"scan {scan_id} without header")
+        if len(self._early) < 256:
+            self._early.append((bytes(data), timestamp))
         return closed
 
     def trailer(self, trailer: LidarScanTrailer, timestamp: float = 0.0) -> ReassembledScan | None:
@@ -369,6 +395,7 @@ class ScanReassembler:
         """
         closed = None if keep_open else self.flush(timestamp)
         self._headerless_id = None
+        self._early = []
         self._last_closed_id = None
         return closed
 

@@ -178,6 +178,16 @@ def test_headerless_segments_dropped_once() -> None:
     assert rx.stats.orphan_segments == 121
 
 
+def test_header_behind_its_first_segments() -> None:
+    ranges = _ranges(360, 4)
+    header, segments, trailer = ScanSegmenter().frames(5, ranges, 0, 18182)
+    rx = ScanReassembler()
+    (scan,) = _feed(rx, [*segments[:2], header, *segments[2:], trailer])
+    assert scan.complete and np.array_equal(scan.ranges_mm, ranges)
+    s = rx.stats
+    assert (s.scans_headerless, s.scans_dropped, s.orphan_segments) == (0, 0, 0)
+
+
 def test_segment_of_next_scan_closes_open_one() -> None:
     seg = ScanSegmenter()
     a = seg.frames(1, _ranges(360, 1), 0, 18182)
