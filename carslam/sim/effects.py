@@ -205,7 +205,7 @@ class LidarRangeBias(Effect):
 class LidarLatency(Effect):
     name: ClassVar[str] = "lidar_latency"
     summary: ClassVar[str] = "a scan stamped T was measured at the poses of T - latency_s"
-    latency_s: float = setting(0.05, min=-0.5, max=2.0, doc="scan time stamp error, s")
+    latency_s: float = setting(0.05, min=0.0, max=2.0, doc="scan time stamp error, s (>= 0)")
 
     def lidar_latency_s(self) -> float:
         return self.latency_s

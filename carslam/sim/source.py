@@ -8,7 +8,7 @@ clock: ``step(t_s)`` with t = seconds since boot.
 
 Lidar revolutions are filled in bin by bin as the simulation reaches each bin's measuring time
 (the protocol allows it: the emulator reads bin k only after ``step(t)`` with t past it), so
-``motion_skew`` (and a negative ``lidar_latency``) are exact, not predicted.
+``motion_skew`` is exact, not predicted (``lidar_latency`` must be >= 0: the past is known).
 
 With a ``drive`` the source also plays the host: :meth:`host_command` gives the DRIVE_CMD the
 simulated host sends at ``t`` (from a command script or the pure-pursuit driver on the true
