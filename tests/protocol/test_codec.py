@@ -204,3 +204,16 @@ def test_layout_lookup() -> None:
     assert codec.layout(0x201).counter_shift is None
     with pytest.raises(UnknownFrameError):
         codec.layout(0x7FF)
+
+
+def test_package_imports_nothing_from_carslam() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, firmware_protocol, firmware_protocol.receiver, firmware_protocol.scan; "
+        "bad = sorted(m for m in sys.modules if m == 'carslam' or m.startswith('carslam.')); "
+        "print(bad); raise SystemExit(1 if bad else 0)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
