@@ -48,6 +48,7 @@ def _frames_strategy(cls: type[Frame], strict: bool = True) -> st.SearchStrategy
 ANY_FRAME = st.one_of(*[_frames_strategy(c) for c in FRAME_CLASSES])
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(ANY_FRAME, st.floats(0, 1e9))
 def test_round_trip(frame: Frame, t: float) -> None:
     msg = codec.encode(frame, timestamp=t)
@@ -62,6 +63,7 @@ def test_round_trip(frame: Frame, t: float) -> None:
         assert msg.data[7] == e2e_crc(frame.FRAME_ID, msg.data)
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(ANY_FRAME)
 def test_encode_agrees_with_cantools(frame: Frame) -> None:
     db = codec.database()
@@ -75,7 +77,7 @@ def test_encode_agrees_with_cantools(frame: Frame) -> None:
     assert data == expected
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.sampled_from([c.FRAME_ID for c in FRAME_CLASSES]), st.binary(min_size=8, max_size=8))
 def test_decode_agrees_with_cantools_on_random_bytes(frame_id: int, data: bytes) -> None:
     db = codec.database()
@@ -188,6 +190,7 @@ def test_decode_errors() -> None:
         codec.decode_data(0x100, bytes(bad_crc), check_crc=True)
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(st.integers(0, 0x7FF), st.binary(max_size=8))
 def test_random_frames_decode_or_raise_protocol_error(frame_id: int, data: bytes) -> None:
     msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)

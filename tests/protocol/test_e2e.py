@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import crccheck.crc
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol import codec
@@ -25,12 +25,14 @@ def test_check_values() -> None:
     assert crc16_ccitt_false(b"") == 0xFFFF
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(st.binary(max_size=800))
 def test_crcs_match_crccheck(data: bytes) -> None:
     assert crc8_sae_j1850(data) == crccheck.crc.Crc8SaeJ1850.calc(data)
     assert crc16_ccitt_false(data) == crccheck.crc.Crc16CcittFalse.calc(data)
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(st.integers(0, 0x7FF), st.binary(min_size=7, max_size=8))
 def test_e2e_crc_covers_id_then_data(frame_id: int, data: bytes) -> None:
     expected = crc8_sae_j1850(bytes((frame_id & 0xFF, frame_id >> 8)) + data[:7])
@@ -169,6 +171,7 @@ def test_bad_counter_position_rejected() -> None:
         E2EChecker({0x100: 40})
 
 
+@settings(deadline=None)  # the machine is shared: time is not the property
 @given(st.lists(st.sampled_from(["ok", "drop", "crc", "dlc"]), min_size=1, max_size=60))
 def test_lost_frames_equal_silent_drops(plan: list[str]) -> None:
     """Over any pattern of silent drops / CRC / DLC errors, lost_frames == silent drops."""
