@@ -59,7 +59,10 @@ class SlamConfig:
         0.1, min=0.01, max=2.0, doc="std of the residual in the coarse (capture) search"
     )
     match_iterations: int = setting(
-        12, min=1, max=100, doc="Gauss-Newton iterations per stage (coarse, fine)"
+        12, min=1, max=100, doc="most Gauss-Newton iterations of the fine search"
+    )
+    match_coarse_iterations: int = setting(
+        12, min=0, max=100, doc="most Gauss-Newton iterations of the coarse search (0 = none)"
     )
     match_coarse_stride: int = setting(
         2, min=1, max=16, doc="the coarse search uses every n-th matched endpoint"

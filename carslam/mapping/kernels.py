@@ -62,7 +62,8 @@ P_MAX_STEP_YAW = 9
 P_COARSE_TOL = 10
 P_FINE_TOL = 11
 P_COARSE_STRIDE = 12
-N_PARAMS = 13
+P_COARSE_ITERATIONS = 13
+N_PARAMS = 14
 
 # -- cell access --------------------------------------------------------------------------------
 
@@ -404,7 +405,7 @@ def match_particles(
             fullness,
             int(params[P_COARSE_RADIUS]),
             params[P_COARSE_SIGMA],
-            iterations,
+            int(params[P_COARSE_ITERATIONS]),
             params[P_MAX_STEP_XY],
             params[P_MAX_STEP_YAW],
             params[P_COARSE_TOL],
@@ -693,12 +694,13 @@ def _gauss_newton_py(
     params: np.ndarray,
     radius: int,
     sigma: float,
+    iterations: int,
     tolerance: float,
     stride: int,
 ) -> np.ndarray:
     res, fullness = params[P_RES], params[P_FULLNESS]
     info = np.zeros((3, 3))
-    for _ in range(int(params[P_ITERATIONS])):
+    for _ in range(iterations):
         h = np.zeros((3, 3))
         b = np.zeros(3)
         used = 0
@@ -776,6 +778,7 @@ def match_particles_py(
             params,
             int(params[P_COARSE_RADIUS]),
             params[P_COARSE_SIGMA],
+            int(params[P_COARSE_ITERATIONS]),
             params[P_COARSE_TOL],
             int(params[P_COARSE_STRIDE]),
         )
@@ -791,6 +794,7 @@ def match_particles_py(
             params,
             1,
             params[P_FINE_SIGMA],
+            int(params[P_ITERATIONS]),
             params[P_FINE_TOL],
             1,
         )

@@ -113,6 +113,7 @@ def matcher_params(config: SlamConfig) -> FloatArray:
     p[kernels.P_COARSE_TOL] = config.match_coarse_tolerance
     p[kernels.P_FINE_TOL] = config.match_tolerance
     p[kernels.P_COARSE_STRIDE] = config.match_coarse_stride
+    p[kernels.P_COARSE_ITERATIONS] = config.match_coarse_iterations
     return p
 
 
