@@ -14,11 +14,10 @@ armhf under emulation):
    installed version, so pip can never replace one;
 3. the project itself with ``--no-deps`` (a wheel build, so the packaging is checked too);
 4. the kernel tests (``tests/mapping/test_kernels*.py``, ``tests/sim/test_kernels*.py``:
-   whichever exist), from a scratch directory so that the *installed* package is imported,
-   with their own ``NUMBA_CACHE_DIR`` (numba 0.56 and the dev venv's numba must not share
-   cache files);
+   whichever exist) from the checkout, as every test run does, with their own
+   ``NUMBA_CACHE_DIR`` (numba 0.56 and the dev venv's numba must not share cache files);
 5. the compatibility smoke run (tools/bookworm/smoke.py: a ``carslam.jit.kernel`` function and
-   a short SLAM run).
+   a short SLAM run) from a scratch directory, so that it imports the *installed* package.
 
     python tools/bookworm/check.py [--json out.json] [--fresh]
 
@@ -174,7 +173,7 @@ def run_checks(venv: Path) -> dict[str, Any]:
             pytest = [str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
             proc = subprocess.run(
                 [*pytest, f"--junitxml={junit}", *map(str, files)],
-                cwd=scratch,
+                cwd=REPO,  # as in every test run: the tests import helpers as tests.<area>
                 env=env,
                 text=True,
                 capture_output=True,

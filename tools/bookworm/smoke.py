@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -58,6 +59,12 @@ def versions() -> dict[str, Any]:
             info[name] = ".".join(map(str, ver)) if isinstance(ver, tuple) else str(ver)
         except Exception as exc:  # report, do not crash: this is a diagnostic
             info[name] = f"unavailable: {type(exc).__name__}: {exc}"
+    try:
+        import carslam
+
+        info["carslam_from"] = str(Path(carslam.__file__).parent)
+    except ImportError as exc:
+        info["carslam_from"] = f"unavailable: {exc}"
     try:
         import zmq
 
