@@ -47,7 +47,8 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument(
         "--drive",
         help=f"built-in ({', '.join(builtin_drives())}), a CSV (t,throttle,steering or "
-        "x,y[,speed]), or 'live' (obey DRIVE_CMD from the bus); default: the world's tour",
+        "x,y[,speed]), a recording (folder or can.log: its DRIVE_CMDs are replayed), or "
+        "'live' (obey DRIVE_CMD from the bus); default: the world's tour",
     )
     p.add_argument("--profile", choices=PROFILES, help="ideal | noisy (default noisy)")
     p.add_argument("--model", type=Path, help="car model file (TOML): profile, car, effects")

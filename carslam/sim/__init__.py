@@ -6,7 +6,13 @@ real-time runner (:mod:`carslam.sim.online`) and the map plot (:mod:`carslam.sim
 built around it.
 """
 
-from carslam.sim.drives import CommandScript, RouteDriver, builtin_drives, load_drive
+from carslam.sim.drives import (
+    CommandScript,
+    RecordedCommands,
+    RouteDriver,
+    builtin_drives,
+    load_drive,
+)
 from carslam.sim.effects import EFFECTS, Effect, Terms, make_effect, parse_effect
 from carslam.sim.model import (
     PROFILES,
@@ -26,6 +32,7 @@ __all__ = [
     "CarParams",
     "CommandScript",
     "Effect",
+    "RecordedCommands",
     "RouteDriver",
     "SimSource",
     "Terms",

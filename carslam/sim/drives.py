@@ -97,6 +97,67 @@ class CommandScript:
         return t_s >= self.duration_s
 
 
+class RecordedCommands:
+    """The DRIVE_CMD frames of a recorded drive, replayed open-loop at their times.
+
+    Times are relative to the first frame of the log (for the simulator's own recordings:
+    simulation time).  Each recorded command holds until the next one; before the first the
+    car stands (enable = 0).  A frame with estop = 1 is replayed as enable = 0.  Re-simulating
+    a recording with its own model and seed reproduces it byte for byte; with another model it
+    shows what that model predicts for the same commands (the model-discrepancy workflow).
+    """
+
+    def __init__(self, rows: npt.NDArray[np.float64], name: str = "recorded") -> None:
+        if rows.ndim != 2 or rows.shape[1] != 4 or len(rows) == 0:
+            raise SimulationError(f"drive {name}: no DRIVE_CMD frames to replay")
+        self.name = name
+        self.rows = rows  # (n, 4): t_s, throttle, steering, enable
+
+    @classmethod
+    def from_log(cls, path: str | Path, name: str | None = None) -> RecordedCommands:
+        """Read the DRIVE_CMD frames of a can.log (or a recording folder)."""
+        from firmware_protocol.codec import decode
+        from firmware_protocol.errors import ProtocolError
+        from firmware_protocol.frames import DriveCmd
+        from firmware_protocol.recording import CAN_LOG, RecordingError, iter_messages
+
+        p = Path(path)
+        log = p / CAN_LOG if p.is_dir() else p
+        rows: list[tuple[float, float, float, float]] = []
+        t_first: float | None = None
+        try:
+            for msg in iter_messages(log):
+                if t_first is None:
+                    t_first = msg.timestamp
+                if msg.arbitration_id != DriveCmd.FRAME_ID or msg.is_error_frame:
+                    continue
+                try:
+                    cmd = decode(msg)
+                except ProtocolError:
+                    continue  # a damaged frame: the STM32 would drop it too
+                assert isinstance(cmd, DriveCmd)
+                enable = float(bool(cmd.enable) and not cmd.estop)
+                rows.append((msg.timestamp - t_first, cmd.throttle, cmd.steering, enable))
+        except (RecordingError, OSError) as exc:
+            raise InputError(str(exc)) from None
+        label = name or (p.name if p.is_dir() else p.parent.name or p.stem)
+        return cls(np.array(rows, dtype=np.float64).reshape(-1, 4), label)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.rows[-1, 0]) + 0.02
+
+    def command(self, t_s: float, pose: tuple[float, float, float]) -> DriveCommand:
+        i = int(np.searchsorted(self.rows[:, 0], t_s + 1e-9, side="right")) - 1
+        if i < 0:
+            return STAND
+        _, throttle, steering, enable = self.rows[i]
+        return DriveCommand(round(float(throttle)), round(float(steering)), bool(enable))
+
+    def finished(self, t_s: float) -> bool:
+        return t_s >= self.duration_s
+
+
 class RouteDriver:
     """Pure pursuit along a route (see the module docstring)."""
 
@@ -221,16 +282,20 @@ def _parse(text: str, source: str, car: CarParams, name: str) -> CommandScript |
     return RouteDriver(data[:, :2], speeds, car, name)
 
 
-def load_drive(
-    name_or_path: str | Path, car: CarParams | None = None
-) -> CommandScript | RouteDriver:
-    """A built-in drive by name or a drive CSV file (fresh driver state each call)."""
+AnyDrive = CommandScript | RouteDriver | RecordedCommands
+
+
+def load_drive(name_or_path: str | Path, car: CarParams | None = None) -> AnyDrive:
+    """A built-in drive by name, a drive CSV file, or a recording (folder or ``.log``) whose
+    DRIVE_CMD frames are replayed; a fresh driver state each call."""
     car = car or CarParams()
     text = str(name_or_path)
     if text in builtin_drives():
         ref = resources.files("carslam.sim").joinpath("drives", f"{text}.csv")
         return _parse(ref.read_text(encoding="utf-8"), f"drive {text}", car, text)
     path = Path(text)
+    if path.is_dir() or (path.is_file() and path.suffix in (".log", ".asc", ".blf", ".trc")):
+        return RecordedCommands.from_log(path)
     if not path.is_file():
         raise SimulationError(
             f"unknown drive {text!r}: not a built-in ({', '.join(builtin_drives())}) "

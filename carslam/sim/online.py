@@ -22,7 +22,7 @@ from typing import Any
 import can
 import numpy as np
 
-from carslam.sim.drives import CommandScript, RouteDriver
+from carslam.sim.drives import AnyDrive
 from carslam.sim.model import CarModel
 from carslam.sim.runner import (
     AUX_PERIOD_S,
@@ -84,7 +84,7 @@ def _host_loop(
 def run_online(
     world: World,
     model: CarModel,
-    drive: CommandScript | RouteDriver | None,
+    drive: AnyDrive | None,
     *,
     bus_factory: Callable[[], can.BusABC],
     stop: threading.Event,

@@ -29,7 +29,7 @@ import numpy as np
 
 from carslam import __version__
 from carslam.progress import Progress
-from carslam.sim.drives import CommandScript, DriveCommand, RouteDriver
+from carslam.sim.drives import AnyDrive, DriveCommand
 from carslam.sim.model import CarModel
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
@@ -184,7 +184,7 @@ def recording_meta(
 def run_offline(
     world: World,
     model: CarModel,
-    drive: CommandScript | RouteDriver,
+    drive: AnyDrive,
     *,
     seed: int = 0,
     duration_s: float | None = None,

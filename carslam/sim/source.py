@@ -26,7 +26,7 @@ import numpy.typing as npt
 
 from carslam.errors import SimulationError
 from carslam.sim import kernels
-from carslam.sim.drives import CommandScript, DriveCommand, RouteDriver
+from carslam.sim.drives import AnyDrive, DriveCommand
 from carslam.sim.model import CarModel
 from carslam.sim.sensors import Gyro, Lidar, Revolution, WheelEncoders, noise_streams
 from carslam.sim.vehicle import Collision, Vehicle
@@ -53,7 +53,7 @@ class SimSource:
         self,
         world: World,
         model: CarModel | None = None,
-        drive: CommandScript | RouteDriver | None = None,
+        drive: AnyDrive | None = None,
         seed: int = 0,
     ) -> None:
         self.world = world

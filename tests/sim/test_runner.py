@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from carslam.sim.drives import load_drive
+from carslam.sim.drives import RecordedCommands, load_drive
 from carslam.sim.effects import make_effect
 from carslam.sim.model import CarModel
 from carslam.sim.runner import run_offline
@@ -120,3 +120,37 @@ def test_route_drive_runs_to_its_end_without_duration() -> None:
     assert result.duration_s == pytest.approx(60.0, abs=0.02)
     assert result.collisions == []
     assert result.truth.shape[1] == 4
+
+
+def test_replaying_a_recordings_commands_reproduces_it(tmp_path: Path) -> None:
+    world, model = load_world("office"), CarModel()
+    run_offline(
+        world,
+        model,
+        load_drive("office"),
+        seed=9,
+        duration_s=5.0,
+        out_dir=tmp_path / "a",
+        progress=False,
+    )
+    replay = load_drive(tmp_path / "a")
+    assert isinstance(replay, RecordedCommands) and len(replay.rows) == 250
+    run_offline(
+        world, model, replay, seed=9, duration_s=5.0, out_dir=tmp_path / "b", progress=False
+    )
+    for name in ("can.log", "truth.csv"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    # another model, same commands: only the gyro (in ODOMETRY frames) differs
+    biased = model.with_effects([make_effect("gyro_bias", {"bias_dps": 1.0})])
+    run_offline(
+        world, biased, load_drive(tmp_path / "a" / "can.log"), seed=9, duration_s=5.0,
+        out_dir=tmp_path / "c", progress=False,
+    )  # fmt: skip
+    a = list(iter_messages(tmp_path / "a" / "can.log"))
+    c = list(iter_messages(tmp_path / "c" / "can.log"))
+    assert len(a) == len(c)
+    differ = {m.arbitration_id for m, n in zip(a, c) if bytes(m.data) != bytes(n.data)}
+    assert differ == {0x100}
+    assert (tmp_path / "a" / "truth.csv").read_bytes() == (
+        tmp_path / "c" / "truth.csv"
+    ).read_bytes()
