@@ -63,3 +63,14 @@ def test_counts_equal_injected() -> None:
     assert {"crc_errors", "lost_frames", "counter_values_missing", "stm32_resets"} <= set(compared)
     assert all(a == b for a, b in compared.values()), compared
     assert sum(isinstance(e, Stm32ResetEvent) for e in events) == 1
+
+
+def test_watchdog_reset_event() -> None:
+    msgs, _ = _run(2.5, "wdreset@1.0")
+    rx = FrameReceiver(reset_events=True)
+    events = rx.feed_many(msgs)
+    resets = [e for e in events if isinstance(e, Stm32ResetEvent)]
+    assert len(resets) == 1 and resets[0].watchdog
+    assert resets[0].timestamp == pytest.approx(1.0, abs=0.11)
+    s = rx.stats
+    assert (s.stm32_resets, s.lost_frames, s.counter_values_missing, s.duplicates) == (1, 0, 0, 0)
