@@ -95,6 +95,18 @@ class Effect:
     def params(self) -> dict[str, float]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
+    @classmethod
+    def bounds(cls) -> dict[str, tuple[float, float]]:
+        """Each parameter's valid range (e.g. the box a fitter searches in)."""
+        return {
+            f.name: (float(f.metadata["min"]), float(f.metadata["max"]))
+            for f in dataclasses.fields(cls)
+        }
+
+    def replace(self, **params: float) -> Effect:
+        """This term with some parameters changed (validated like a model file)."""
+        return make_effect(self.name, {**self.params(), **params})
+
     def spec(self) -> str:
         """The ``NAME:k=v,...`` form (:func:`parse_effect` reads it back)."""
         args = ",".join(f"{k}={v!r}" for k, v in self.params().items())

@@ -211,3 +211,13 @@ def test_resolve_model_precedence(tmp_path: Path) -> None:
     m = resolve_model(profile="noisy", model_path=path)
     assert m.profile == "noisy" and m.car.gyro_noise_dps == 0.1 and m.car.wheelbase_m == 0.3
     assert resolve_model() == CarModel()
+
+
+def test_terms_support_fitting() -> None:
+    e = make_effect("lidar_incidence_dropout")
+    assert type(e).bounds() == {"threshold_deg": (0.0, 89.0), "slope": (0.0, 100.0)}
+    f = e.replace(slope=0.25)
+    assert f.params() == {"threshold_deg": 40.0, "slope": 0.25} and e.params()["slope"] == 0.5
+    with pytest.raises(SimulationError, match="above the maximum"):
+        e.replace(threshold_deg=120.0)
+    assert EFFECTS["motion_skew"].bounds() == {}
