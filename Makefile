@@ -42,5 +42,8 @@ typecheck: $(STAMP)
 gen-c: $(STAMP)
 	$(PY) tools/gen_c.py
 
+check-c: $(STAMP)
+	$(PY) tools/gen_c.py --check
+
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
