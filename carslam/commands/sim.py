@@ -88,6 +88,10 @@ def _do_sim(args: argparse.Namespace) -> int:
         )
     if args.duration is not None and args.duration <= 0:
         raise SimulationError(f"--duration must be positive, got {args.duration}")
+    if args.plot is not None:
+        from carslam.sim.plot import require_matplotlib
+
+        require_matplotlib()  # fail before the run, not after it
     if args.offline:
         if drive_name == "live":
             raise SimulationError("--drive live needs a bus (--bus); offline there is no host")

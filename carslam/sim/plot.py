@@ -18,6 +18,11 @@ from carslam.sim.source import ScanSnapshot
 from carslam.sim.world import World
 
 
+def require_matplotlib() -> None:
+    """Raise SimulationError (how to install it) when matplotlib is missing."""
+    _pyplot()
+
+
 def _pyplot() -> Any:
     try:
         import matplotlib

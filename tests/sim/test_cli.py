@@ -26,6 +26,7 @@ from firmware_protocol.recording import Recording, iter_messages
 def test_offline_writes_a_recording_and_a_plot(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    pytest.importorskip("matplotlib")
     out, png = tmp_path / "rec", tmp_path / "map.png"
     rc = main(
         [
