@@ -422,7 +422,6 @@ class Daemon:
         self._anchor_odom: OdometryPose | None = None
         self.last_pose_map: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._started_s = 0.0
-        self._map_due = True
         self._last_map_pub = -math.inf
         self._cpu_pct = 0.0
         self._loop_ticks = 0
@@ -503,33 +502,36 @@ class Daemon:
 
     # ------------------------------------------------------------------ SLAM worker
 
-    def _slam_step(self, scan: LaserScan, odom: OdometryPose, want_map: bool) -> tuple[Any, Any]:
-        """On the SLAM thread: one filter update (+ the map when one is due)."""
+    def _slam_step(self, scan: LaserScan, odom: OdometryPose) -> Any:
+        """On the SLAM thread: one filter update."""
         with self._slam_lock:
-            upd = self._slam.process(scan, odom)
-            grid = None
-            if want_map:
-                g = self._slam.best_map()
-                grid = (
-                    g.to_occupancy_int8(),
-                    tuple(float(v) for v in g.origin_xy_m),
-                    float(g.resolution_m),
-                )
-        return upd, grid
+            return self._slam.process(scan, odom)
+
+    def _map_step(self) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
+        """On the SLAM thread: the best particle's map as published (int8 occupancy)."""
+        with self._slam_lock:
+            g = self._slam.best_map()
+            origin = (float(g.origin_xy_m[0]), float(g.origin_xy_m[1]))
+            return g.to_occupancy_int8(), origin, float(g.resolution_m)
+
+    def _map_due(self) -> bool:
+        """A map is due; it waits while scans are queued (their poses are more urgent),
+        but not beyond three periods."""
+        if self.publisher is None:
+            return False
+        age = time.monotonic() - self._last_map_pub
+        period = self.dcfg.map_publish_period_s
+        queued = self._slam_q is not None and self._slam_q.qsize() > 0
+        return age >= period and (not queued or age >= 3 * period)
 
     async def _slam_loop(self) -> None:
         loop = asyncio.get_running_loop()
         assert self._slam_q is not None
         while True:
             scan, odom = await self._slam_q.get()
-            want_map = self.publisher is not None and (
-                time.monotonic() - self._last_map_pub >= self.dcfg.map_publish_period_s
-            )
             self._slam_busy_since = time.monotonic()
             try:
-                upd, grid = await loop.run_in_executor(
-                    self._slam_exec, self._slam_step, scan, odom, want_map
-                )
+                upd = await loop.run_in_executor(self._slam_exec, self._slam_step, scan, odom)
             except Exception:
                 self.counters.slam_errors += 1
                 log.exception("SLAM update failed on scan %d", scan.source_index)
@@ -537,9 +539,19 @@ class Daemon:
             finally:
                 self._slam_busy_since = None
             self._slam_done += 1
-            self._on_slam_update(scan, odom, upd, grid)
+            self._on_slam_update(scan, odom, upd)
+            if self._map_due():
+                self._last_map_pub = time.monotonic()
+                try:
+                    occ, origin, res = await loop.run_in_executor(self._slam_exec, self._map_step)
+                    self.publisher.publish_map(occ, origin, res)
+                except CarslamError as exc:
+                    log.debug("map not published: %s", exc)
+                except Exception:
+                    self.counters.slam_errors += 1
+                    log.exception("map export failed")
 
-    def _on_slam_update(self, scan: LaserScan, odom: OdometryPose, upd: Any, grid: Any) -> None:
+    def _on_slam_update(self, scan: LaserScan, odom: OdometryPose, upd: Any) -> None:
         pose = tuple(float(v) for v in upd.pose)
         self._last_update = upd
         if upd.processed:
@@ -568,12 +580,8 @@ class Daemon:
             return
         try:
             self.publisher.publish_scan(scan, pose)
-            if grid is not None:
-                occ, origin, res = grid
-                self.publisher.publish_map(occ, origin, res)
-                self._last_map_pub = time.monotonic()
         except CarslamError as exc:
-            log.debug("scan/map not published: %s", exc)
+            log.debug("scan not published: %s", exc)
 
     # ------------------------------------------------------------------ transmit path
 
