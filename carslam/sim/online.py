@@ -22,7 +22,7 @@ from typing import Any
 import can
 import numpy as np
 
-from carslam.sim.drives import AnyDrive
+from carslam.sim.drives import AnyDrive, DriveCommand
 from carslam.sim.model import CarModel
 from carslam.sim.runner import (
     AUX_PERIOD_S,
@@ -33,7 +33,10 @@ from carslam.sim.runner import (
 )
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
+from firmware_protocol.codec import decode
+from firmware_protocol.errors import ProtocolError
 from firmware_protocol.faults import FaultInjector
+from firmware_protocol.frames import FaultFlag, Stm32State, Stm32Status
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
@@ -47,21 +50,43 @@ def _host_loop(
     end_when_done: bool,
     counts: dict[str, int],
 ) -> None:
-    """The simulated host: drive commands on the bus in real time."""
+    """The simulated host: drive commands on the bus in real time.
+
+    It also drains its bus handle (the STM32's frames arrive there too) and, like a host's
+    teleop, answers a deadman FAILSAFE (STATUS with cmd_timeout, e.g. after a stall of this
+    process) with one enable = 0 command so that the STM32 returns to IDLE and obeys again.
+    """
     host = HostSide()
     start = time.monotonic()
     k = 0
     hb_every = round(HEARTBEAT_PERIOD_S / DRIVE_PERIOD_S)
     aux_every = round(AUX_PERIOD_S / DRIVE_PERIOD_S)
+    timed_out = False
     while not stop.is_set():
         due = start + k * DRIVE_PERIOD_S
         wait = due - time.monotonic()
         if wait > 0 and stop.wait(wait):
             break
+        msg = bus.recv(timeout=0.0)
+        while msg is not None:
+            if msg.arbitration_id == Stm32Status.FRAME_ID and len(msg.data) == 8:
+                try:
+                    status = decode(msg)
+                except ProtocolError:
+                    status = None
+                if isinstance(status, Stm32Status):
+                    timed_out = status.state == Stm32State.FAILSAFE and bool(
+                        status.fault_flags & FaultFlag.CMD_TIMEOUT
+                    )
+            msg = bus.recv(timeout=0.0)
         t_sim = source.t_s
         cmd = source.host_command(t_sim)
         if cmd is None:
             return
+        if timed_out and cmd.enable:
+            cmd = DriveCommand(0, 0, False)  # re-arm after a deadman trip
+            counts["host_rearms"] += 1
+            timed_out = False
         msgs = [host.drive(cmd, 0.0)]
         aux = host.aux(0.0, periodic=k % aux_every == 0)
         if aux is not None:
@@ -114,7 +139,7 @@ def run_online(
             writer.write_truth(emulator.t0 + t_s, x, y, yaw)
 
     source.truth_listener = on_truth
-    counts = {"host_frames": 0, "host_send_errors": 0}
+    counts = {"host_frames": 0, "host_send_errors": 0, "host_rearms": 0}
     stm_bus = bus_factory()
     host_bus = bus_factory() if drive is not None else None
     host_thread = None
