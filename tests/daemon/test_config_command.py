@@ -76,3 +76,11 @@ def test_example_config_has_every_section_and_key_and_checks_ok(
     cfg = config_from_mapping(data, str(path))
     assert cfg.can.interface == "socketcan" and cfg.can.channel == "can0"
     assert "OK" in capsys.readouterr().out
+
+
+def test_configuration_doc_lists_every_key_of_the_daemon_sections() -> None:
+    text = (REPO / "docs" / "configuration.md").read_text(encoding="utf-8")
+    for name in ("can", "odometry", "teleop", "daemon"):
+        assert f"## [{name}]" in text
+        for f in dataclasses.fields(section_class(name)):
+            assert f"| `{f.name}` |" in text, f"docs/configuration.md lacks {name}.{f.name}"
