@@ -134,7 +134,8 @@ def run_online(
         writer = RecordingWriter(Path(record_dir), world=world.to_json_dict(), meta=meta)
 
     def on_truth(t_s: float, x: float, y: float, yaw: float) -> None:
-        truth.append((t_s, x, y, yaw))
+        if plot_path is not None:  # kept in memory only for the plot
+            truth.append((t_s, x, y, yaw))
         if writer is not None:
             writer.write_truth(emulator.t0 + t_s, x, y, yaw)
 

@@ -71,6 +71,18 @@ def test_recording_decodes_cleanly_with_the_receiver(office_run: Path) -> None:
     assert stats["frames"] > 10000
 
 
+def test_every_frame_decodes_with_the_dbc(office_run: Path) -> None:
+    from firmware_protocol.codec import database
+
+    db = database()
+    names: set[str] = set()
+    for msg in iter_messages(office_run / "can.log"):
+        decoded = db.decode_message(msg.arbitration_id, msg.data)  # raises on a bad frame
+        assert decoded
+        names.add(db.get_message_by_frame_id(msg.arbitration_id).name)
+    assert len(names) == 8  # all messages of the protocol: both directions
+
+
 def test_both_sides_of_the_bus_are_recorded(office_run: Path) -> None:
     msgs = list(iter_messages(office_run / "can.log"))
     ts = [m.timestamp for m in msgs]
