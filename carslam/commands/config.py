@@ -7,7 +7,8 @@ the SLAM budget, the endpoints, the state directory, and every value that differ
 default.  Any error is printed and the exit status is 2.
 
 ``defaults`` prints an annotated TOML file with every section and key at its default value, its
-range and its documentation (systemd/carslam.toml is that file, with the car's comments).
+range and its documentation; ``example`` the same with the car's values and notes (that is
+systemd/carslam.toml).
 """
 
 from __future__ import annotations
@@ -74,6 +75,69 @@ def defaults_toml() -> str:
     return head + "\n" + "\n\n".join(section_toml(name) for name in SECTIONS) + "\n"
 
 
+#: where the car's configuration differs from the defaults (systemd/carslam.toml)
+CAR_VALUES: dict[str, dict[str, Any]] = {
+    "can": {"interface": "socketcan", "channel": "can0"},
+    "slam": {"cpu_budget_cores": 0.5},
+    "transport": {"pub_endpoint": "tcp://0.0.0.0:7700", "router_endpoint": "tcp://0.0.0.0:7701"},
+}
+
+CAR_NOTES: dict[str, str] = {
+    "can": """
+The STM32 link.  On the car: SocketCAN can0 at 500 kbit/s, brought up by the can0 unit
+(`ip link set can0 up type can bitrate 500000`).  SO_RCVBUF needs net.core.rmem_max >= it.
+Record the bus for later `carslam replay` with e.g. record_path = "bus.log".""",
+    "odometry": """
+The reference car (docs/reference-car.md).  Calibrate gyro_scale and the wheel
+circumference with the model-discrepancy workflow before trusting long drives.""",
+    "slam": """
+The particle filter.  cpu_budget_cores = 0.5 lets the budget pick the particle count so
+that the filter uses half a core of the i.MX6 while processing every scan.""",
+    "transport": """
+ZeroMQ.  Streams are readable from the network; teleop stays off until CURVE is set up:
+  carslam viewer --keygen /etc/carslam/keys      (server + client key pairs)
+  curve_server_secret_key_file = "/etc/carslam/keys/server.key_secret"
+  curve_allowed_clients_dir = "/etc/carslam/keys/clients"
+  teleop_enabled = true
+The daemon refuses to start with teleop on a non-loopback address without CURVE.""",
+    "teleop": """
+Driving from a client: DRIVE_CMD every 20 ms from the daemon's own loop, 250 ms deadman.""",
+    "daemon": """
+The daemon.  state_dir empty = $STATE_DIRECTORY (StateDirectory=carslam in the unit,
+i.e. /var/lib/carslam): map.pgm/map.yaml/map.png, trajectory.csv, online.csv.""",
+}
+
+
+def car_example_toml() -> str:
+    """The annotated example for the car (systemd/carslam.toml): every section and key."""
+    from carslam.config import config_from_mapping
+
+    cfg = config_from_mapping(CAR_VALUES, "car")
+    head = (
+        "# carslam example configuration for the car (Debian bookworm armhf, i.MX6, STM32 on"
+        " can0).\n#\n"
+        "# Every section and key is listed with its documentation and allowed range; the values"
+        ' are\n# the defaults except where the car differs (marked "car:").  systemd/'
+        "carslam.service starts\n#   carslam run --config /etc/carslam/carslam.toml\n"
+        "# Check a file before deploying it:  carslam config check /etc/carslam/carslam.toml\n"
+        "# Regenerate this file:              carslam config example > systemd/carslam.toml\n"
+    )
+    parts = [head]
+    for name in SECTIONS:
+        obj = getattr(cfg, name)
+        default = build(type(obj), {}, name)
+        out = []
+        for line in section_toml(name, obj).splitlines():
+            if " = " in line and not line.startswith(("#", "[")):
+                key = line.split(" = ")[0]
+                if getattr(obj, key) != getattr(default, key):
+                    line += f"  # car: default {_toml_value(getattr(default, key))}"
+            out.append(line)
+        note = "\n".join(f"# {ln}" for ln in CAR_NOTES.get(name, "").strip().splitlines())
+        parts.append((note + "\n" if note else "") + "\n".join(out))
+    return "\n\n".join(parts) + "\n"
+
+
 def changed_values(config: CarslamConfig) -> list[str]:
     """``section.key = value`` for every value that differs from its default."""
     out = []
@@ -137,11 +201,16 @@ def add_subparser(subparsers: Any) -> None:
     c.set_defaults(func=_do_config, action="check")
     d = sub.add_parser("defaults", help="print every section and key with its default and doc")
     d.set_defaults(func=_do_config, action="defaults", file=None)
+    e = sub.add_parser("example", help="print the annotated example for the car")
+    e.set_defaults(func=_do_config, action="example", file=None)
 
 
 def _do_config(args: argparse.Namespace) -> int:
     if args.action == "defaults":
         sys.stdout.write(defaults_toml())
+        return 0
+    if args.action == "example":
+        sys.stdout.write(car_example_toml())
         return 0
     try:
         config = check_file(args.file)
