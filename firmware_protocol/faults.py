@@ -64,6 +64,14 @@ that into the receiver's counters (names of :class:`firmware_protocol.stats.Rece
   lost before the first good frame of their identifier since the start or the last reset
   (``unseen_losses``: the receiver has no counter to compare with yet).
 
+Two kinds of reset cannot be seen exactly by any receiver, and the report counts them:
+``ambiguous_resets`` -- the receiver had seen no STATUS other than BOOT since the start or the
+previous reset, or the last STATUS it received had counter 0 too, so the new BOOT STATUS
+(counter 0) looks like a repeat of it; and
+``boot_status_lost`` -- the first STATUS after the reset was dropped, silenced or destroyed,
+so the reset shows only at the next STATUS and the restart of the other counters looks like
+loss until then.  Assert the gap counters exactly only when both are 0.
+
 Per revolution it also keeps what happened to its frames (``scans``: how many revolutions lost
 segments, were corrupted, lost their header or trailer), for the reassembler's counts.
 """
@@ -89,6 +97,7 @@ RESET_KINDS = ("reset", "wdreset")
 
 _E2E_IDS = frozenset(cid for cid, cls in FRAME_CLASS_BY_ID.items() if cls.E2E)
 _LIDAR_IDS = frozenset((0x200, 0x201, 0x202))
+_STATUS_ID = 0x0A0
 TARGETS: dict[str, frozenset[int] | None] = {
     "all": None,
     "e2e": _E2E_IDS,
@@ -303,6 +312,13 @@ class FaultInjector:
         #: E2E ids with a good frame since the start / the last reset (only they can show gaps)
         self._synced: set[int] = set()
         self.unseen_losses = 0
+        # resets a receiver cannot see exactly (module docstring, "ambiguous resets")
+        self._seen_running = False
+        self._awaiting_boot_status = False
+        self.ambiguous_resets = 0
+        self.boot_status_lost = 0
+        self._reset_ambiguous = False
+        self._last_status_counter: int | None = None
         self._scan_serial = 0
         self._scan_id: int | None = None
         self._scans: dict[int, _ScanFate] = {}
@@ -319,6 +335,10 @@ class FaultInjector:
         if watchdog:
             self.watchdog_resets += 1
         self.gaps_hidden_by_reset += sum(1 for g in self._gaps.values() if g.size)
+        self._reset_ambiguous = not self._seen_running
+        self.ambiguous_resets += self._reset_ambiguous
+        self._seen_running = False
+        self._awaiting_boot_status = True
         self._gaps.clear()
         self._synced.clear()
         self._scan_id = None
@@ -393,6 +413,20 @@ class FaultInjector:
                     data=payload,
                 )
             )
+        if cid == _STATUS_ID:
+            delivered = kind is None or kind == "dup"
+            counter = msg.data[6] & 0xF
+            if self._awaiting_boot_status:
+                self._awaiting_boot_status = False
+                if not delivered:
+                    self.boot_status_lost += 1
+                elif counter == self._last_status_counter and not self._reset_ambiguous:
+                    # the BOOT status repeats the counter of the last STATUS received
+                    self.ambiguous_resets += 1
+            if delivered:
+                self._last_status_counter = counter
+                if msg.data[0] & 0xF:
+                    self._seen_running = True  # the receiver saw a state other than BOOT
         for m in out:
             self.frames_out[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return out
@@ -528,6 +562,8 @@ class FaultInjector:
             "silenced_segments": count("silence", e2e=False),
             "resets": self.resets,
             "watchdog_resets": self.watchdog_resets,
+            "ambiguous_resets": self.ambiguous_resets,
+            "boot_status_lost": self.boot_status_lost,
             "reorders_cancelled": self.reorders_cancelled,
             "counter_gaps": gaps_by_name,
             "gaps_hidden_by_reset": self.gaps_hidden_by_reset,

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -177,6 +178,13 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     bus = open_bus(args.interface, args.channel, args.bitrate)
     try:
         with _signals(stop, resets):
+            if not args.quiet:
+                print(
+                    f"fake-stm32: running on {args.interface}:{args.channel} (pid {os.getpid()}; "
+                    "SIGUSR1 reset, SIGUSR2 watchdog reset, Ctrl-C stop)",
+                    file=sys.stderr,
+                    flush=True,
+                )
             summary = run_on_bus(
                 bus,
                 emulator,

@@ -102,10 +102,15 @@ def test_sigusr1_resets_and_sigterm_stops(tmp_path: Path) -> None:
     carslam = Path(sys.executable).with_name("carslam")
     proc = subprocess.Popen(
         [str(carslam), "fake-stm32", "--interface", "virtual", "--channel", "x",
-         "--report", str(report), "--quiet"],
+         "--report", str(report)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )  # fmt: skip
+    assert proc.stderr is not None
+    assert "fake-stm32: running on virtual:x" in proc.stderr.readline()  # signals handled now
     try:
-        time.sleep(2.0)
+        time.sleep(0.3)
         proc.send_signal(signal.SIGUSR1)
         time.sleep(0.3)
         proc.send_signal(signal.SIGUSR2)

@@ -7,6 +7,8 @@ from collections import Counter, defaultdict
 
 import can
 import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
 from stm32_helpers import run
 
 from firmware_protocol.codec import decode, layout
@@ -35,7 +37,13 @@ def drive(
     spec: str, until_s: float, seed: int = 1
 ) -> tuple[list[can.Message], dict, Stm32Emulator]:
     emu = Stm32Emulator(CircleSource(seed=seed), faults=FaultInjector(spec, seed=seed))
-    msgs = run(emu, until_s, lambda t: {"throttle": 15, "steering": 32, "enable": int(t > 0.2)})
+
+    def host(t: float) -> dict[str, int]:
+        # like the daemon: enable = 0 until the STM32 is IDLE again (after boot or a reset)
+        ready = emu.state in (Stm32State.IDLE, Stm32State.DRIVING)
+        return {"throttle": 15, "steering": 32, "enable": int(t > 0.2 and ready)}
+
+    msgs = run(emu, until_s, host)
     msgs += emu.flush()
     assert emu.faults is not None
     return msgs, emu.faults.report(), emu
@@ -186,7 +194,8 @@ def test_reset_from_the_spec_is_performed_and_hides_open_gaps() -> None:
         for m in msgs
         if m.arbitration_id == Stm32Status.FRAME_ID and decode(m).state == Stm32State.BOOT
     ]
-    assert pytest.approx(2.0) in boots and pytest.approx(3.1) in boots
+    # the BOOT status at 3.0 s was dropped; the host made the STM32 IDLE again by 3.1 s
+    assert boots == pytest.approx([0.0, 2.0])
     # the odometry frame dropped at 1.99 s is the last before the reset: its gap is never seen;
     # the BOOT status at 3.0 s is the first after a reset: nothing to compare its counter with
     assert rep["gaps_hidden_by_reset"] == 1 and rep["unseen_losses"] == 1
@@ -252,3 +261,95 @@ def test_corrupted_intact_scan_is_a_checksum_mismatch_for_the_receiver() -> None
     rx.flush()
     assert rep["scans"]["corrupted_intact"] == 2
     assert rx.stats.as_dict()["checksum_mismatches"] == 2
+
+
+# no shrinking: each example simulates 2 s of bus traffic
+@settings(max_examples=12, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])
+@given(
+    drop=st.floats(0, 0.2),
+    crc=st.floats(0, 0.1),
+    dlc=st.floats(0, 0.1),
+    dup=st.floats(0, 0.1),
+    reorder=st.floats(0, 0.2),
+    unknown=st.floats(0, 0.05),
+    reset_at=st.one_of(st.none(), st.floats(0.05, 1.9)),
+    seed=st.integers(0, 2**16),
+)
+def test_any_spec_balances_and_matches_the_receiver(
+    drop: float,
+    crc: float,
+    dlc: float,
+    dup: float,
+    reorder: float,
+    unknown: float,
+    reset_at: float | None,
+    seed: int,
+) -> None:
+    spec = f"drop={drop},crc={crc},dlc={dlc},dup={dup},reorder={reorder},unknown={unknown}"
+    if reset_at is not None:
+        spec += f",reset@{reset_at}"
+    msgs, rep, _ = drive(spec, 2.0, seed=seed)
+    t = rep["totals"]
+    n_in, n_out = sum(rep["frames_in"].values()), sum(rep["frames_out"].values())
+    assert n_out == len(msgs) == n_in - t.get("drop", 0) + t.get("dup", 0) + t.get("unknown", 0)
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    rx.flush()
+    got = rx.stats.as_dict()
+    for key in ("crc_errors", "dlc_errors", "unknown_ids"):
+        assert got[key] == rep["expected"][key], key
+    exact = rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 0
+    if exact:
+        assert got["stm32_resets"] == rep["expected"]["stm32_resets"]
+    # gap counters with a reset: see test_reset_after_a_skip_to_counter_0 (receiver heuristic)
+    if exact and rep["ambiguous_gaps"] == 0 and reset_at is None:
+        for key in ("duplicates", "counter_values_missing", "lost_frames"):
+            assert got[key] == rep["expected"][key], key
+
+
+def test_resets_a_receiver_cannot_see_exactly_are_reported() -> None:
+    # at 0.05 s the receiver has seen only the BOOT status of 0.0 s: the next BOOT status
+    # (counter 0 again) looks like a repeat
+    _msgs, rep, _ = drive("reset@0.05", 1.0)
+    assert rep["ambiguous_resets"] == 1 and rep["boot_status_lost"] == 0
+    # the first STATUS after the reset at 0.5 s is destroyed
+    _msgs, rep, _ = drive("reset@0.5,crc@0.5/status", 1.0)
+    assert rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 1
+    _msgs, rep, _ = drive("reset@0.5,drop@0.6/status", 1.0)
+    assert rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 0
+    # the STATUS at 1.6 s has counter 0 (the 17th): a BOOT status at 1.65 s repeats it
+    _msgs, rep, _ = drive("reset@1.65", 2.0)
+    assert rep["ambiguous_resets"] == 1 and rep["boot_status_lost"] == 0
+
+
+def test_reset_between_two_statuses_is_not_counted_as_loss() -> None:
+    # the STATUS at 0.2 s has counter 2; the reset at 0.255 s sends BOOT (counter 0) 55 ms later
+    msgs, rep, _ = drive("reset@0.255", 1.0)
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    got = rx.stats.as_dict()
+    assert rep["ambiguous_resets"] == rep["boot_status_lost"] == 0
+    assert got["stm32_resets"] == 1
+    assert (got["duplicates"], got["counter_values_missing"], got["lost_frames"]) == (0, 0, 0)
+
+
+@pytest.mark.xfail(
+    reason="FrameReceiver takes a counter skip ending at counter 0 since the previous STATUS "
+    "for the restart of a reset; a frame before the reset that has counter 0 and follows a "
+    "loss is taken back instead, and the real restart after the BOOT status is then seen as a "
+    "duplicate",
+    strict=False,
+)
+def test_reset_after_a_skip_to_counter_0() -> None:
+    # ODOMETRY at 0.31 s is dropped, so the one at 0.32 s (counter 0) ends a skip of 1; the
+    # reset at 0.325 s restarts the counters (BOOT status first, then ODOMETRY counter 0)
+    msgs, rep, _ = drive("drop@0.305/odometry,reset@0.325", 1.0)
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    got = rx.stats.as_dict()
+    assert rep["ambiguous_resets"] == rep["boot_status_lost"] == rep["ambiguous_gaps"] == 0
+    assert got["stm32_resets"] == 1
+    assert (got["duplicates"], got["counter_values_missing"], got["lost_frames"]) == (0, 1, 1)
