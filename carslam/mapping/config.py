@@ -9,6 +9,7 @@ docs/slam.md for what each stage does with them.
 
 from __future__ import annotations
 
+import builtins
 import math
 from dataclasses import dataclass
 
@@ -63,6 +64,21 @@ class SlamConfig:
     )
     match_coarse_iterations: int = setting(
         12, min=0, max=100, doc="most Gauss-Newton iterations of the coarse search (0 = none)"
+    )
+    match_coarse_trigger: float = setting(
+        1.01,
+        min=0.0,
+        max=1.01,
+        doc="run the coarse search when fewer than this fraction of endpoints see a wall"
+        " at the start pose (0 = never, above 1 = always)",
+    )
+    match_residual: builtins.str = setting(
+        "point",
+        choices=("point", "line"),
+        doc="fine search residual: to the wall points (Gaussian-weighted) or to their local line",
+    )
+    match_coarse_residual: builtins.str = setting(
+        "line", choices=("point", "line"), doc="coarse search residual (line converges faster)"
     )
     match_coarse_stride: int = setting(
         2, min=1, max=16, doc="the coarse search uses every n-th matched endpoint"

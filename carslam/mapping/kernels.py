@@ -63,7 +63,10 @@ P_COARSE_TOL = 10
 P_FINE_TOL = 11
 P_COARSE_STRIDE = 12
 P_COARSE_ITERATIONS = 13
-N_PARAMS = 14
+P_COARSE_TRIGGER = 14
+P_COARSE_LINES = 15
+P_FINE_LINES = 16
+N_PARAMS = 17
 
 # -- cell access --------------------------------------------------------------------------------
 
@@ -227,6 +230,7 @@ def _gauss_newton(
     max_step_yaw: float,
     tolerance: float,
     stride: int,
+    lines: bool,
     info: FloatArray,
 ) -> int:
     """Refine ``pose`` in place; fill ``info`` (3x3) with the last normal matrix / sigma^2.
@@ -302,7 +306,7 @@ def _gauss_newton(
             cxx = sxx / sw - wx * wx
             cxy = sxy / sw - wx * wy
             cyy = syy / sw - wy * wy
-            if cxx + cyy > line_spread2:
+            if lines and cxx + cyy > line_spread2:
                 # point-to-line: the wall through the weighted mean along the major axis
                 theta = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
                 nx = -math.sin(theta)
@@ -389,30 +393,13 @@ def match_particles(
     iterations = int(params[P_ITERATIONS])
     pose = np.zeros(3)
     info = np.zeros((3, 3))
+    n_points = points.shape[0]
     for p in range(lo, hi):
         table = tables[p]
         pose[:] = start_poses[p]
-        _gauss_newton(
-            tiles,
-            table,
-            tx0,
-            ty0,
-            shift,
-            pose,
-            points,
-            dirs,
-            res,
-            fullness,
-            int(params[P_COARSE_RADIUS]),
-            params[P_COARSE_SIGMA],
-            int(params[P_COARSE_ITERATIONS]),
-            params[P_MAX_STEP_XY],
-            params[P_MAX_STEP_YAW],
-            params[P_COARSE_TOL],
-            int(params[P_COARSE_STRIDE]),
-            info,
-        )
-        _gauss_newton(
+        # one fine step first: if most endpoints already see a wall, the coarse search is
+        # not needed (the usual case when every scan is processed)
+        used = _gauss_newton(
             tiles,
             table,
             tx0,
@@ -425,13 +412,61 @@ def match_particles(
             fullness,
             1,
             params[P_FINE_SIGMA],
-            iterations,
+            1,
             params[P_MAX_STEP_XY],
             params[P_MAX_STEP_YAW],
             params[P_FINE_TOL],
             1,
+            params[P_FINE_LINES] > 0.0,
             info,
         )
+        fine_iterations = iterations - 1
+        if used < params[P_COARSE_TRIGGER] * n_points:
+            pose[:] = start_poses[p]
+            fine_iterations = iterations
+            _gauss_newton(
+                tiles,
+                table,
+                tx0,
+                ty0,
+                shift,
+                pose,
+                points,
+                dirs,
+                res,
+                fullness,
+                int(params[P_COARSE_RADIUS]),
+                params[P_COARSE_SIGMA],
+                int(params[P_COARSE_ITERATIONS]),
+                params[P_MAX_STEP_XY],
+                params[P_MAX_STEP_YAW],
+                params[P_COARSE_TOL],
+                int(params[P_COARSE_STRIDE]),
+                params[P_COARSE_LINES] > 0.0,
+                info,
+            )
+        if fine_iterations > 0:
+            _gauss_newton(
+                tiles,
+                table,
+                tx0,
+                ty0,
+                shift,
+                pose,
+                points,
+                dirs,
+                res,
+                fullness,
+                1,
+                params[P_FINE_SIGMA],
+                fine_iterations,
+                params[P_MAX_STEP_XY],
+                params[P_MAX_STEP_YAW],
+                params[P_FINE_TOL],
+                1,
+                params[P_FINE_LINES] > 0.0,
+                info,
+            )
         lik, matched = pose_loglik(tiles, table, tx0, ty0, shift, pose, points, dirs, params)
         out_poses[p, :] = pose
         out_info[p, :, :] = info
@@ -697,9 +732,11 @@ def _gauss_newton_py(
     iterations: int,
     tolerance: float,
     stride: int,
-) -> np.ndarray:
+    lines: bool,
+) -> tuple[np.ndarray, np.ndarray, int]:
     res, fullness = params[P_RES], params[P_FULLNESS]
     info = np.zeros((3, 3))
+    used = 0
     for _ in range(iterations):
         h = np.zeros((3, 3))
         b = np.zeros(3)
@@ -722,7 +759,7 @@ def _gauss_newton_py(
             cov -= np.outer(mean, mean)
             q = e - mean
             jac = np.array([[1.0, 0.0, -r[1]], [0.0, 1.0, r[0]]])
-            if np.trace(cov) > (0.25 * res) ** 2:
+            if lines and np.trace(cov) > (0.25 * res) ** 2:
                 _evals, evecs = np.linalg.eigh(cov)
                 normal = evecs[:, 0]
                 dist = float(normal @ q)
@@ -746,7 +783,7 @@ def _gauss_newton_py(
         pose = pose + step
         if n_xy < tolerance and abs(step[2]) < tolerance:
             break
-    return pose, info  # type: ignore[return-value]
+    return pose, info, used
 
 
 def match_particles_py(
@@ -765,39 +802,26 @@ def match_particles_py(
     poses, infos = np.zeros((n, 3)), np.zeros((n, 3, 3))
     lik, matched = np.zeros(n), np.zeros(n, dtype=np.int64)
     for p in range(n):
-        pose = np.array(start_poses[p], dtype=np.float64)
-        pose, _ = _gauss_newton_py(
-            tiles,
-            tables[p],
-            tx0,
-            ty0,
-            shift,
-            pose,
-            points,
-            dirs,
-            params,
-            int(params[P_COARSE_RADIUS]),
-            params[P_COARSE_SIGMA],
-            int(params[P_COARSE_ITERATIONS]),
-            params[P_COARSE_TOL],
-            int(params[P_COARSE_STRIDE]),
-        )
-        pose, info = _gauss_newton_py(
-            tiles,
-            tables[p],
-            tx0,
-            ty0,
-            shift,
-            pose,
-            points,
-            dirs,
-            params,
-            1,
-            params[P_FINE_SIGMA],
-            int(params[P_ITERATIONS]),
-            params[P_FINE_TOL],
-            1,
-        )
+        start = np.array(start_poses[p], dtype=np.float64)
+        fine = (1, params[P_FINE_SIGMA])
+        pose, info, used = _gauss_newton_py(
+            tiles, tables[p], tx0, ty0, shift, start, points, dirs, params, *fine, 1,
+            params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0,
+        )  # fmt: skip
+        fine_iterations = int(params[P_ITERATIONS]) - 1
+        if used < params[P_COARSE_TRIGGER] * points.shape[0]:
+            fine_iterations += 1
+            pose, info, _ = _gauss_newton_py(
+                tiles, tables[p], tx0, ty0, shift, start, points, dirs, params,
+                int(params[P_COARSE_RADIUS]), params[P_COARSE_SIGMA],
+                int(params[P_COARSE_ITERATIONS]), params[P_COARSE_TOL],
+                int(params[P_COARSE_STRIDE]), params[P_COARSE_LINES] > 0.0,
+            )  # fmt: skip
+        if fine_iterations > 0:
+            pose, info, _ = _gauss_newton_py(
+                tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params, *fine,
+                fine_iterations, params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0,
+            )  # fmt: skip
         poses[p], infos[p] = pose, info
         lik[p], matched[p] = pose_loglik_py(
             tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params

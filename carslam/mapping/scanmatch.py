@@ -114,6 +114,9 @@ def matcher_params(config: SlamConfig) -> FloatArray:
     p[kernels.P_FINE_TOL] = config.match_tolerance
     p[kernels.P_COARSE_STRIDE] = config.match_coarse_stride
     p[kernels.P_COARSE_ITERATIONS] = config.match_coarse_iterations
+    p[kernels.P_COARSE_TRIGGER] = config.match_coarse_trigger
+    p[kernels.P_COARSE_LINES] = float(config.match_coarse_residual == "line")
+    p[kernels.P_FINE_LINES] = float(config.match_residual == "line")
     return p
 
 
