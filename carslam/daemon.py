@@ -416,6 +416,7 @@ class Daemon:
         self.server: Any = None
         self._tx_counter: Counter[int] = Counter()
         self._stm32_resets_seen = 0
+        self._counter_marks: dict[str, tuple[int, float]] = {}
         self._records: list[ScanRecord] = []
         self._last_update: Any = None
         self._anchor_map: tuple[float, float, float] | None = None
@@ -666,12 +667,25 @@ class Daemon:
             reasons.append("stm32_silent")
         if self._notifier_dead():
             reasons.append("can_receive_failed")
+        mono = time.monotonic()
+        if self._recent("bus_off", gw.counters.error_classes.get("bus_off", 0), mono, 2.0):
+            reasons.append("can_bus_off")
+        if self._recent("send_failures", self.counters.send_failures, mono, 1.0):
+            reasons.append("can_send_failing")
         self.degraded_reasons = tuple(reasons)
         new = HostState.DEGRADED if reasons else HostState.RUNNING
         if new != self.host_state:
             log.warning("host state %s -> %s %s", self.host_state.name, new.name, reasons or "")
             self.host_state = new
             self._notify(STATUS=self._status_line())
+
+    def _recent(self, name: str, count: int, mono: float, window_s: float) -> bool:
+        """``count`` (a counter) increased within the last ``window_s`` seconds."""
+        last_count, last_change = self._counter_marks.get(name, (0, -math.inf))
+        if count != last_count:
+            self._counter_marks[name] = (count, mono)
+            return True
+        return mono - last_change < window_s
 
     def _notifier_dead(self) -> bool:
         n = self._notifier
