@@ -66,11 +66,15 @@ def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "demo",
         help="the fake STM32 on a virtual bus, decoded live (make demo)",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
+        description=(
+            "The fake STM32 on an in-process virtual bus, driven round a circle by a host "
+            "side that decodes everything live with FrameReceiver; prints frames/s, "
+            "odometry, scans and receive statistics once a second.  No hardware, no display."
+        ),
     )
     p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds (10)")
     p.add_argument("--faults", metavar="SPEC", default=None, help="faults to inject")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
     p.add_argument("--record", type=Path, default=None, metavar="DIR", help="record the drive")
     p.add_argument("--report", type=Path, default=None, metavar="FILE", help="summary as JSON")
     p.add_argument("--quiet", action="store_true", help="only the summary")

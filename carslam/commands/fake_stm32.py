@@ -86,18 +86,29 @@ def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "fake-stm32",
         help="the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
-        description=__doc__.split("\n\n")[0] if __doc__ else None,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Run the fake STM32 in real time on a CAN bus: ODOMETRY 100 Hz, lidar 5.5 Hz in "
+            "segments, STATUS 10 Hz; it obeys DRIVE_CMD like the firmware (BOOT until the "
+            "first enable=0 command, 200 ms deadman, estop latch).  SIGUSR1 resets it, "
+            "SIGUSR2 is a watchdog reset, Ctrl-C/SIGTERM stops it and prints a summary."
+        ),
         epilog=(
             "fault SPEC example: drop=0.05,crc=0.01,dup=0.01,reorder=0.02,dlc=0.01,"
             "unknown=0.01,silence=2.0@10.0,reset@20.0 (see docs/fake-stm32.md)"
         ),
     )
-    p.add_argument("--interface", choices=INTERFACES, default="socketcan")
+    p.add_argument(
+        "--interface", choices=INTERFACES, default="socketcan", help="python-can interface"
+    )
     p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
     p.add_argument("--bitrate", type=int, default=None, help="bit rate, if the interface sets it")
     p.add_argument("--faults", metavar="SPEC", default=None, help="faults to inject")
-    p.add_argument("--source", choices=("circle", "stand"), default="circle")
+    p.add_argument(
+        "--source",
+        choices=("circle", "stand"),
+        default="circle",
+        help="built-in car: obeys DRIVE_CMD in a 6 x 4 m room (circle) or stands still",
+    )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
     p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
     p.add_argument("--n-bins", type=int, default=360, help="lidar bins per revolution")
