@@ -64,10 +64,10 @@ that into the receiver's counters (names of :class:`firmware_protocol.stats.Rece
   lost before the first good frame of their identifier since the start or the last reset
   (``unseen_losses``: the receiver has no counter to compare with yet).
 
-Two kinds of reset cannot be seen exactly by any receiver, and the report counts them:
-``ambiguous_resets`` -- the receiver had seen no STATUS other than BOOT since the start or the
-previous reset, or the last STATUS it received had counter 0 too, so the new BOOT STATUS
-(counter 0) looks like a repeat of it; and
+Two kinds of reset a receiver cannot see exactly from the counters, and the report counts
+them: ``ambiguous_resets`` -- the receiver had seen no STATUS other than BOOT since the start
+or the previous reset, or the last STATUS it received had counter 0 too, so the new BOOT
+STATUS (counter 0) looks like a repeat of it (only its payload differs, if at all); and
 ``boot_status_lost`` -- the first STATUS after the reset was dropped, silenced or destroyed,
 so the reset shows only at the next STATUS and the restart of the other counters looks like
 loss until then.  Assert the gap counters exactly only when both are 0.
