@@ -18,6 +18,7 @@ truth (``truth.csv``, 100 Hz at k 10 ms) is on the same clock.  ``meta.json`` de
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -46,7 +47,7 @@ TRUTH_PERIOD_S = 0.010
 #: a route that has not finished by this factor of its estimated duration is stopped
 ROUTE_TIMEOUT_FACTOR = 1.6
 
-_TRUTH, _DRIVE, _HEARTBEAT, _AUX = range(4)
+_TRUTH, _DRIVE, _HEARTBEAT, _AUX, _LIDAR_OFF = range(5)
 
 
 @dataclass
@@ -139,7 +140,7 @@ def _host_message(frame: Any, t_s: float) -> can.Message:
     return msg
 
 
-def _schedule(duration_s: float) -> tuple[np.ndarray, np.ndarray]:
+def _schedule(duration_s: float, lidar_off_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     def times(period: float, phase: float) -> np.ndarray:
         n = int(np.floor((duration_s - phase) / period + 1e-9)) + 1
         return phase + period * np.arange(max(n, 0))
@@ -150,6 +151,8 @@ def _schedule(duration_s: float) -> tuple[np.ndarray, np.ndarray]:
         (times(HEARTBEAT_PERIOD_S, HEARTBEAT_PHASE_S), _HEARTBEAT),
         (times(AUX_PERIOD_S, AUX_PHASE_S), _AUX),
     ]
+    if lidar_off_s is not None:
+        parts.append((np.array([lidar_off_s]), _LIDAR_OFF))
     t = np.concatenate([p[0] for p in parts])
     kind = np.concatenate([np.full(len(p[0]), p[1]) for p in parts])
     order = np.lexsort((kind, t))
@@ -192,7 +195,7 @@ def run_offline(
     faults: str | None = None,
     n_bins: int = 360,
     progress: bool | None = None,
-    on_message: Callable[[can.Message], None] | None = None,
+    on_message: Callable[[can.Message], object] | None = None,
 ) -> OfflineResult:
     """Simulate a drive in simulated time; with ``out_dir`` write the recording there.
 
@@ -206,9 +209,21 @@ def run_offline(
     emulator = Stm32Emulator(source, faults=injector, n_bins=n_bins)
     source.lidar.period_s = emulator.period_s
     until_done = duration_s is None
-    limit_s = drive.duration_s * (ROUTE_TIMEOUT_FACTOR if until_done else 1.0)
-    end_s = float(duration_s) if duration_s is not None else limit_s
-    times, kinds = _schedule(end_s)
+    period_s = emulator.period_s
+    last_bin_s = (n_bins - 1) * period_s / n_bins  # trailer of a revolution, after its start
+    lidar_off_s = None
+    if until_done:
+        # a route/script: run until it is over, then finish the revolution in progress
+        end_s = drive.duration_s * ROUTE_TIMEOUT_FACTOR + period_s
+    else:
+        # a fixed duration: no revolution is started that cannot end before it (so a clean
+        # drive has no partial scan); resets from a fault spec move the schedule: not then
+        assert duration_s is not None
+        end_s = float(duration_s)
+        last = math.floor((end_s - last_bin_s) / period_s + 1e-9)
+        if (last + 1) * period_s <= end_s and not (injector and injector.reset_times()):
+            lidar_off_s = last * period_s + last_bin_s
+    times, kinds = _schedule(end_s, lidar_off_s)
     host = HostSide()
     meta = recording_meta(source, drive.name, n_bins, emulator.period_10us)
     writer = (
@@ -228,22 +243,30 @@ def run_offline(
             on_message(msg)
 
     t_end = end_s
+    ending_at: float | None = None
     try:
         with Progress(int(end_s * 10), f"sim {world.name}", enabled=progress) as bar:
             shown = 0
             for t, kind in zip(times.tolist(), kinds.tolist()):
+                if ending_at is not None and t > ending_at + 1e-9:
+                    break
                 for msg in emulator.advance(t):
                     put(msg)
                 source.step(t)
+                t_end = t
+                if kind == _LIDAR_OFF:
+                    emulator.lidar = False
+                    continue
                 if kind == _TRUTH:
                     x, y, yaw = source.pose()
                     truth_rows += 1
                     truth.append((t, x, y, yaw))
                     if writer is not None:
                         writer.write_truth(t, x, y, yaw)
-                    if until_done and drive.finished(t):
-                        t_end = t
-                        break
+                    if until_done and ending_at is None and drive.finished(t):
+                        boot = emulator.boot_s
+                        start = boot + math.floor((t - boot) / period_s + 1e-9) * period_s
+                        ending_at = max(t, start + last_bin_s)
                     tenth = int(t * 10)
                     if tenth > shown:
                         bar.update(tenth - shown)
@@ -269,6 +292,10 @@ def run_offline(
                         host_frames += 1
                         put(aux)
                         emulator.handle(aux, t_s=t)
+            if ending_at is not None:
+                t_end = ending_at
+            elif not until_done:
+                t_end = end_s
             for msg in emulator.advance(t_end):
                 put(msg)
             for msg in emulator.flush():

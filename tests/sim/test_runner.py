@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ def office_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
         CarModel(),
         load_drive("office"),
         seed=11,
-        duration_s=12.0,
+        duration_s=12.1,  # ends inside a revolution: it must not be started
         out_dir=out,
         progress=False,
     )
@@ -53,7 +54,7 @@ def test_recording_folder_has_every_file(office_run: Path) -> None:
     truth = rec.truth
     assert truth is not None
     np.testing.assert_allclose(np.diff(truth["t"]), 0.01, atol=1e-6)
-    assert truth["t"][0] == 0.0 and truth["t"][-1] == pytest.approx(12.0)
+    assert truth["t"][0] == 0.0 and truth["t"][-1] == pytest.approx(12.1)
     assert truth["x"][0] == pytest.approx(1.0) and truth["x"][-1] > 2.0  # it drove
 
 
@@ -67,7 +68,7 @@ def test_recording_decodes_cleanly_with_the_receiver(office_run: Path) -> None:
         scans += isinstance(event, ReassembledScan)
     stats = rx.stats.as_dict()
     assert {k: stats[k] for k in ERROR_KEYS} == dict.fromkeys(ERROR_KEYS, 0)
-    assert stats["scans_complete"] == scans >= 12 * 5.5 - 2
+    assert stats["scans_complete"] == scans == 66  # 12.1 s / 0.18182 s, the last one not begun
     assert stats["frames"] > 10000
 
 
@@ -96,7 +97,7 @@ def test_both_sides_of_the_bus_are_recorded(office_run: Path) -> None:
     np.testing.assert_allclose(np.diff(by_kind[HostHeartbeat]), 0.1, atol=1e-6)
     np.testing.assert_allclose(np.diff(by_kind[Odometry]), 0.01, atol=1e-6)
     assert np.max(np.diff(by_kind[AuxCmd])) <= 0.5 + 1e-6
-    assert len(by_kind[DriveCmd]) == 600
+    assert len(by_kind[DriveCmd]) == 605
     drive = [decode(m) for m in msgs if m.arbitration_id == 0x080]
     assert not any(d.enable for d in drive[:20]) and all(d.enable for d in drive[30:])  # type: ignore[union-attr]
 
@@ -125,11 +126,20 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_route_drive_runs_to_its_end_without_duration() -> None:
+    rx = FrameReceiver()
     result = run_offline(
-        load_world("medium"), CarModel.from_profile("ideal"), load_drive("circle"), progress=False
+        load_world("medium"),
+        CarModel.from_profile("ideal"),
+        load_drive("circle"),
+        progress=False,
+        on_message=rx.feed,
     )
-    # the command script ends at 60 s
-    assert result.duration_s == pytest.approx(60.0, abs=0.02)
+    rx.flush()
+    # the command script ends at 60 s, then the revolution in progress is finished
+    assert 60.0 <= result.duration_s <= 60.0 + 0.18182
+    stats = rx.stats.as_dict()
+    assert {k: stats[k] for k in ERROR_KEYS} == dict.fromkeys(ERROR_KEYS, 0)
+    assert stats["scans_complete"] == math.ceil(60.0 / 0.18182)
     assert result.collisions == []
     assert result.truth.shape[1] == 4
 
