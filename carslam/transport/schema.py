@@ -357,6 +357,24 @@ def encode(msg: Message, *, compression: str = "zlib") -> bytes:
     return packed
 
 
+def pack_map(msg: MapMsg, *, compression: str = "zlib") -> bytes:
+    """The msgpack of a map body alone, to be reused by :func:`encode_snapshot_reply`."""
+    packed: bytes = msgpack.packb(_map_body(msg, compression), use_bin_type=True)
+    return packed
+
+
+def encode_snapshot_reply(seq: int, packed_map: bytes | None) -> bytes:
+    """A ``snapshot`` reply around an already packed map (no re-encoding per request)."""
+    head: bytes = msgpack.packb(
+        {"v": list(SCHEMA_VERSION), "type": SnapshotReply.TYPE, "seq": int(seq)},
+        use_bin_type=True,
+    )
+    # a msgpack map is its size header and the key/value pairs: append the "map" pair
+    assert head[0] == 0x83
+    tail: bytes = msgpack.packb("map") + (b"\xc0" if packed_map is None else packed_map)
+    return b"\x84" + head[1:] + tail
+
+
 def encode_pub(msg: PubMessage, *, compression: str = "zlib") -> bytes:
     """One PUB frame: ``topic + b"\\0" + msgpack``."""
     return msg.TYPE.encode("ascii") + TOPIC_SEP + encode(msg, compression=compression)

@@ -1,0 +1,254 @@
+"""The daemon's PUB side: ``pose``, ``scan``, ``map`` and ``diag`` on one socket.
+
+Every message is one frame ``topic\\0msgpack`` (carslam.transport.schema), so subscribers can
+filter by prefix and conflate.  The socket is an XPUB with ``ZMQ_XPUB_NODROP``: when a
+subscriber's queue is at the high-water mark (``transport.send_hwm``) a send fails at once with
+EAGAIN instead of blocking or dropping silently, and the publisher counts the drop per topic
+(``dropped_<topic>``) — a slow viewer never stalls the SLAM loop.  (Trade-off: while one
+subscriber's queue is full, the message is dropped for every subscriber of that topic.)
+
+Maps go through :class:`carslam.transport.mapstream.MapTiler`: a keyframe every
+``map_keyframe_period_s``, dirty tiles in between, consecutive sequence numbers.  A delta that
+could not be sent at all is rolled back (its changes ride with the next one); one sent only in
+part forces a keyframe next.  :meth:`StreamPublisher.map_snapshot` is the state a late joiner's
+snapshot request is answered with (give it to :class:`~carslam.transport.server.CommandServer`).
+
+Works with a plain or a ``zmq.asyncio`` context: sends are non-blocking, so the calls are
+ordinary (non-async) methods.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import secrets
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import zmq
+
+from carslam.errors import TransportError
+from carslam.sensor.types import LaserScan
+from carslam.transport import schema
+from carslam.transport.config import TransportConfig
+from carslam.transport.curve import AUTHENTICATORS, check_security
+from carslam.transport.mapstream import MapState, MapTiler
+
+log = logging.getLogger(__name__)
+
+
+def bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        raise TransportError(f"transport.{what} = {endpoint!r}: cannot bind: {exc}") from None
+
+
+class StreamPublisher:
+    """``StreamPublisher(ctx, config)``: bind the PUB endpoint and publish the four topics."""
+
+    def __init__(
+        self,
+        ctx: zmq.Context[Any],
+        config: TransportConfig,
+        *,
+        stream_id: int | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.config = config
+        self.stream_id = secrets.randbits(32) if stream_id is None else int(stream_id)
+        self.stats: Counter[str] = Counter()
+        self.clock = clock
+        self.wall_clock = wall_clock
+        self._seq: Counter[str] = Counter()
+        self._last_pose_t_s = -math.inf
+        self._pose_interval_s = 1.0 / config.pose_rate_hz
+        self.tiler = MapTiler(
+            stream=self.stream_id,
+            tile_cells=config.map_tile_cells,
+            keyframe_period_s=config.map_keyframe_period_s,
+            max_message_bytes=config.max_message_bytes,
+            clock=clock,
+        )
+        self._ctx: zmq.Context[Any] = zmq.Context.shadow(ctx.underlying)
+        self._security = check_security(config)
+        if self._security is not None:
+            AUTHENTICATORS.acquire(self._ctx, self._security)
+        sock = self._ctx.socket(zmq.XPUB)
+        try:
+            sock.setsockopt(zmq.SNDHWM, config.send_hwm)
+            sock.setsockopt(zmq.XPUB_NODROP, 1)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.MAXMSGSIZE, 4096)  # subscriptions only
+            if self._security is not None:
+                self._security.apply(sock)
+            bind(sock, config.pub_endpoint, "pub_endpoint")
+        except BaseException:
+            sock.close(0)
+            self._release()
+            raise
+        self._sock = sock
+        #: the bound endpoint (a ``tcp://host:*`` wildcard resolved to its port)
+        self.endpoint: str = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.subscriptions: Counter[str] = Counter()
+        self.closed = False
+
+    # ------------------------------------------------------------------ topics
+
+    def publish_pose(
+        self,
+        t_s: float,
+        x_m: float,
+        y_m: float,
+        yaw_rad: float,
+        *,
+        v_m_s: float = 0.0,
+        yaw_rate_rad_s: float = 0.0,
+    ) -> bool:
+        """Publish the pose unless less than 1/pose_rate_hz after the last one (by ``t_s``)."""
+        if self._last_pose_t_s <= t_s < self._last_pose_t_s + self._pose_interval_s * 0.999:
+            self.stats["pose_rate_limited"] += 1
+            return False
+        msg = schema.PoseMsg(
+            self.stream_id, self._seq["pose"] + 1, t_s, x_m, y_m, yaw_rad, v_m_s, yaw_rate_rad_s
+        )
+        if self._send(msg):
+            self._last_pose_t_s = t_s
+            return True
+        return False
+
+    def publish_scan(
+        self, scan: LaserScan, pose: tuple[float, float, float] | npt.NDArray[np.float64]
+    ) -> bool:
+        """Publish ``scan`` with the map-frame base pose (x_m, y_m, yaw_rad) it was taken at."""
+        x, y, yaw = (float(v) for v in pose)
+        msg = schema.ScanMsg(
+            stream=self.stream_id,
+            seq=self._seq["scan"] + 1,
+            t_s=scan.t_s,
+            scan_id=scan.scan_id,
+            pose=(x, y, yaw),
+            mount=(float(scan.mount[0]), float(scan.mount[1]), float(scan.mount[2])),
+            angle_min_rad=scan.angle_min_rad,
+            angle_increment_rad=scan.angle_increment_rad,
+            range_min_m=scan.range_min_m,
+            range_max_m=scan.range_max_m,
+            ranges_m=np.asarray(scan.ranges_m, dtype=np.float32),
+            status=np.asarray(scan.status, dtype=np.uint8),
+        )
+        return self._send(msg)
+
+    def publish_map(
+        self, grid_int8: npt.NDArray[np.int8], origin_xy_m: tuple[float, float], resolution_m: float
+    ) -> int:
+        """Publish the map (keyframe or dirty tiles); returns the number of messages sent."""
+        try:
+            msgs = self.tiler.prepare(grid_int8, origin_xy_m, resolution_m)
+        except TransportError as exc:
+            self._reject("map", str(exc))
+            return 0
+        if not msgs:
+            return 0
+        sent = 0
+        for msg in msgs:
+            if not self._send(msg):
+                break
+            sent += 1
+        if sent == 0:
+            self.tiler.rollback()
+        else:
+            self.tiler.commit(complete=sent == len(msgs))
+            self._seq["map"] = self.tiler.seq
+        return sent
+
+    def publish_diag(self, data: Mapping[str, Any], t_s: float | None = None) -> bool:
+        """Publish diagnostics; the publisher adds its own counters under ``transport``."""
+        payload = dict(data)
+        payload.setdefault("transport", {})
+        if isinstance(payload["transport"], Mapping):
+            payload["transport"] = {**payload["transport"], "pub": self.diag()}
+        t = self.wall_clock() if t_s is None else t_s
+        return self._send(schema.DiagMsg(self.stream_id, self._seq["diag"] + 1, t, payload))
+
+    # ------------------------------------------------------------------ state
+
+    def map_snapshot(self) -> MapState | None:
+        """The last published map and its sequence number (the snapshot provider)."""
+        return self.tiler.snapshot()
+
+    def diag(self) -> dict[str, int]:
+        """Counters: sent_<topic>, dropped_<topic>, invalid_<topic>, map keyframes/deltas..."""
+        out = dict(self.stats)
+        out.update({f"map_{k}": v for k, v in self.tiler.stats.items()})
+        out["map_seq"] = self.tiler.seq
+        return out
+
+    # ------------------------------------------------------------------ plumbing
+
+    def poll_subscriptions(self) -> None:
+        """Read pending (un)subscriptions into :attr:`subscriptions` (topic -> net count)."""
+        while True:
+            try:
+                event = self._sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            if event:
+                topic = event[1:].partition(schema.TOPIC_SEP)[0].decode("ascii", "replace")
+                self.subscriptions[topic] += 1 if event[0] == 1 else -1
+
+    def _send(self, msg: schema.PubMessage) -> bool:
+        topic = msg.TYPE
+        if self.closed:
+            raise TransportError("publisher is closed")
+        try:
+            frame = schema.encode_pub(msg, compression=self.config.map_compression)
+        except schema.SchemaError as exc:
+            self._reject(topic, str(exc))
+            return False
+        if len(frame) > self.config.max_message_bytes:
+            self._reject(topic, f"{len(frame)} bytes exceed max_message_bytes", reason="oversized")
+            return False
+        self.poll_subscriptions()
+        try:
+            self._sock.send(frame, zmq.NOBLOCK)
+        except zmq.Again:
+            self.stats[f"dropped_{topic}"] += 1
+            return False
+        except zmq.ZMQError as exc:
+            self._reject(topic, f"send failed: {exc}", reason="send_error")
+            return False
+        self._seq[topic] += 1 if topic != "map" else 0
+        self.stats[f"sent_{topic}"] += 1
+        self.stats["sent_bytes"] += len(frame)
+        return True
+
+    def _reject(self, topic: str, detail: str, *, reason: str = "invalid") -> None:
+        key = f"{reason}_{topic}"
+        self.stats[key] += 1
+        n = self.stats[key]
+        if n & (n - 1) == 0:  # 1st, 2nd, 4th, 8th... occurrence
+            log.warning(
+                "transport: not publishing %s (%s, %d so far): %s", topic, reason, n, detail
+            )
+
+    def _release(self) -> None:
+        if self._security is not None:
+            AUTHENTICATORS.release(self._ctx)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self._sock.close(0)
+        self._release()
+
+    def __enter__(self) -> StreamPublisher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

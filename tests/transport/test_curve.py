@@ -1,0 +1,139 @@
+"""CURVE: only allow-listed clients connect and drive; teleop off-loopback needs CURVE."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zmq
+
+from carslam.errors import ConfigError
+from carslam.transport import curve, schema
+from carslam.transport.client import StreamClient
+from carslam.transport.publisher import StreamPublisher
+from carslam.transport.server import CommandServer
+from tests.transport.conftest import make_config, wait_for
+
+
+@pytest.fixture
+def keys(tmp_path):
+    curve.generate_keys(tmp_path, ["server", "viewer", "intruder"])
+    return tmp_path
+
+
+def _curve_config(keys, **kw):
+    viewer_public = curve.load_public_key(keys / "viewer.key")
+    return make_config(
+        curve_server_secret_key_file=str(keys / "server.key_secret"),
+        curve_allowed_client_keys=[viewer_public.decode()],
+        teleop_enabled=True,
+        **kw,
+    )
+
+
+def _client(pub_endpoint, router_endpoint, ctx, keys, who: str) -> StreamClient:
+    sec = curve.client_security(keys / "server.key", keys / f"{who}.key_secret")
+    return StreamClient(pub_endpoint, router_endpoint, ctx=ctx, security=sec)
+
+
+def test_allow_listed_client_drives_and_sees_map(ctx, server_factory, keys) -> None:
+    config = _curve_config(keys)
+    with StreamPublisher(ctx, config) as pub:
+        srv = server_factory(config, pub.map_snapshot)
+        pub.publish_map(np.zeros((8, 8), np.int8), (0.0, 0.0), 0.1)
+        client = _client(pub.endpoint, srv.endpoint, ctx, keys, "viewer")
+        assert wait_for(lambda: client.map.state is not None, step=lambda: client.poll(0.01))
+        client.send_command(throttle_pct=15, enable=True)
+        assert wait_for(lambda: client.last_ack is not None, step=lambda: client.poll(0.01))
+        assert client.last_ack == schema.AckReply(1, True)
+        assert wait_for(lambda: len(srv.commands) == 1)
+        viewer_key = curve.load_public_key(keys / "viewer.key").decode()
+        assert srv.commands[0].client == viewer_key  # the CURVE identity, not a socket id
+        client.close()
+
+
+def test_unlisted_or_plain_client_cannot_drive(ctx, server_factory, keys) -> None:
+    config = _curve_config(keys, curve_allowed_clients_dir="")
+    with StreamPublisher(ctx, config) as pub:
+        srv = server_factory(config, pub.map_snapshot)
+        intruder = _client(pub.endpoint, srv.endpoint, ctx, keys, "intruder")
+        plain = StreamClient(pub.endpoint, srv.endpoint, ctx=ctx)
+        for _ in range(20):
+            intruder.send_command(throttle_pct=100, enable=True)
+            plain.send_command(throttle_pct=100, enable=True)
+            pub.publish_pose(0.0, 0.0, 0.0, 0.0)
+            intruder.poll(0.02)
+            plain.poll(0.02)
+        assert srv.commands == []
+        assert intruder.last_ack is None and plain.last_ack is None
+        assert intruder.pose is None and plain.pose is None  # cannot subscribe either
+        assert curve.AUTHENTICATORS.stats["curve_denied"] >= 1
+        intruder.close()
+        plain.close()
+
+
+def test_keys_from_a_directory(ctx, server_factory, keys, tmp_path_factory) -> None:
+    clients = tmp_path_factory.mktemp("clients")
+    (clients / "viewer.key").write_bytes((keys / "viewer.key").read_bytes())
+    config = make_config(
+        curve_server_secret_key_file=str(keys / "server.key_secret"),
+        curve_allowed_clients_dir=str(clients),
+        teleop_enabled=True,
+    )
+    assert curve.allowed_client_keys(config) == {curve.load_public_key(keys / "viewer.key")}
+    srv = server_factory(config)
+    client = _client("tcp://127.0.0.1:1", srv.endpoint, ctx, keys, "viewer")
+    client.ping()
+    assert wait_for(lambda: client.pong is not None, step=lambda: client.poll(0.01))
+    client.close()
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["tcp://0.0.0.0:7701", "tcp://*:7701", "tcp://eth0:7701", "tcp://192.168.1.5:7701"]
+)
+def test_teleop_on_network_without_curve_refused(ctx, endpoint) -> None:
+    config = make_config(router_endpoint=endpoint, teleop_enabled=True)
+    with pytest.raises(curve.TransportSecurityError, match="requires CURVE") as info:
+        CommandServer(ctx, config)
+    assert isinstance(info.value, ConfigError)
+    # view-only on the network is allowed (with a warning)
+    assert curve.check_security(make_config(router_endpoint=endpoint)) is None
+
+
+def test_loopback_rule() -> None:
+    for ep in ("tcp://127.0.0.1:1", "tcp://127.3.0.1:1", "tcp://[::1]:1", "tcp://localhost:1",
+               "ipc:///tmp/x", "inproc://x"):  # fmt: skip
+        assert curve.is_loopback(ep), ep
+    for ep in ("tcp://0.0.0.0:1", "tcp://*:1", "tcp://10.0.0.2:1", "tcp://car.local:1"):
+        assert not curve.is_loopback(ep), ep
+
+
+def test_bad_key_configuration_is_clear(keys) -> None:
+    with pytest.raises(curve.TransportSecurityError, match=r"curve_allowed_client_keys\[0\]"):
+        curve.check_security(_curve_config(keys, curve_allowed_clients_dir="").__class__(
+            curve_server_secret_key_file=str(keys / "server.key_secret"),
+            curve_allowed_client_keys=("too-short",),
+        ))  # fmt: skip
+    with pytest.raises(curve.TransportSecurityError, match="no secret-key"):
+        curve.check_security(make_config(curve_server_secret_key_file=str(keys / "server.key")))
+    with pytest.raises(curve.TransportSecurityError, match="no client is allowed"):
+        curve.check_security(
+            make_config(curve_server_secret_key_file=str(keys / "server.key_secret"))
+        )
+    with pytest.raises(curve.TransportSecurityError, match="curve_server_secret_key_file is"):
+        curve.check_security(make_config(curve_allowed_client_keys=["x" * 40]))
+    with pytest.raises(curve.TransportSecurityError, match="exists"):
+        curve.generate_keys(keys, ["viewer"])
+
+
+def test_authenticator_is_shared_and_released(ctx, keys) -> None:
+    config = _curve_config(keys)
+    pub = StreamPublisher(ctx, config)
+    srv = CommandServer(ctx, config)
+    assert ctx.underlying in curve.AUTHENTICATORS._auth
+    pub.close()
+    assert ctx.underlying in curve.AUTHENTICATORS._auth
+    srv.close()
+    assert ctx.underlying not in curve.AUTHENTICATORS._auth
+    _ = zmq  # the ZAP endpoint can be bound again
+    with StreamPublisher(ctx, config):
+        pass

@@ -1,0 +1,56 @@
+"""Teleop arbitration and request handling without sockets (CommandHandler)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from carslam.transport import schema
+from carslam.transport.mapstream import MapState
+from carslam.transport.server import CommandHandler
+from tests.transport.conftest import make_config
+
+
+class Clock:
+    t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _send(h: CommandHandler, client: str, **kw):
+    reply, cmd = h.handle(schema.encode(schema.TeleopCommand(**kw)), client)
+    return schema.decode(reply, max_bytes=1 << 20), cmd
+
+
+def test_lease_one_driver_estop_from_anyone() -> None:
+    clock = Clock()
+    h = CommandHandler(make_config(teleop_enabled=True, teleop_lease_s=0.5), clock=clock)
+    ack, cmd = _send(h, "a", seq=1, throttle_pct=30, enable=True)
+    assert ack == schema.AckReply(1, True) and cmd is not None and cmd.client == "a"
+    ack, cmd = _send(h, "b", seq=1, throttle_pct=-30, enable=True)
+    assert ack == schema.AckReply(1, False, "not_in_control") and cmd is None
+    ack, cmd = _send(h, "b", seq=2, estop=True)
+    assert ack.accepted and cmd is not None and cmd.estop  # type: ignore[union-attr]
+    assert h.controller == "a"
+    clock.t = 0.4
+    assert _send(h, "a", seq=2)[0].accepted  # type: ignore[union-attr]
+    clock.t = 1.0  # a silent for 0.6 s > lease
+    ack, cmd = _send(h, "b", seq=3, throttle_pct=10)
+    assert ack.accepted and h.controller == "b"  # type: ignore[union-attr]
+    assert h.stats["rejected_not_in_control"] == 1 and h.stats["accepted"] == 4
+
+
+def test_snapshot_reply_is_cached_and_tagged_with_request_seq() -> None:
+    grid = np.full((40, 40), -1, np.int8)
+    grid[3, 3] = 100
+    state = MapState(stream=9, seq=12, grid=grid, origin_xy_m=(1.0, 2.0), resolution_m=0.05)
+    h = CommandHandler(make_config(), lambda: state)
+    for req_seq in (1, 2):
+        reply, cmd = h.handle(schema.encode(schema.SnapshotRequest(req_seq)), "c")
+        msg = schema.decode(reply, max_bytes=1 << 20)
+        assert isinstance(msg, schema.SnapshotReply) and msg.seq == req_seq and cmd is None
+        assert msg.map is not None and msg.map.seq == 12 and msg.map.key
+        assert msg.map.tile_rc.tolist() == [[0, 0]]
+    empty = CommandHandler(make_config(), lambda: None)
+    reply, _ = empty.handle(schema.encode(schema.SnapshotRequest(4)), "c")
+    assert schema.decode(reply, max_bytes=1 << 20) == schema.SnapshotReply(4, None)
