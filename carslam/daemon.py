@@ -268,6 +268,7 @@ class DaemonCounters:
     saves: int = 0
     save_errors: int = 0
     teleop_commands: int = 0
+    firmware_deadman_trips: int = 0  #: the STM32 reported cmd_timeout while we drove
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -471,6 +472,14 @@ class Daemon:
             if self.source.counters.status_frames > 1:
                 log.warning("STM32 restarted: resynchronised; teleop needs enable 0 -> 1")
             self.teleop.stm32_restarted()
+        info = self.source.stm32
+        tripped = info.state_name == "FAILSAFE" and "cmd_timeout" in info.fault_names
+        if tripped and self.teleop.firmware_failsafe():
+            self.counters.firmware_deadman_trips += 1
+            log.warning(
+                "the STM32's deadman tripped (no DRIVE_CMD for 200 ms: the daemon stalled?);"
+                " standing until the client re-arms (enable 0 -> 1)"
+            )
         for pose in poses:
             self._publish_pose(pose)
         self._to_slam(pairs)
@@ -710,6 +719,7 @@ class Daemon:
             "teleop": {
                 **self.teleop.counters.as_dict(),
                 "estop_latched": self.teleop.estop_latched,
+                "rearm_required": self.teleop.rearm_required,
             },
             "queues": {
                 "slam": self._slam_q.qsize() if self._slam_q is not None else 0,

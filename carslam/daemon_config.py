@@ -43,7 +43,7 @@ class DaemonConfig:
         1.0, min=0.2, max=60.0, doc="no scan for this long -> DEGRADED (SLAM pauses)"
     )
     odometry_stall_s: float = setting(
-        0.2, min=0.02, max=60.0, doc="no ODOMETRY for this long -> DEGRADED"
+        0.5, min=0.02, max=60.0, doc="no ODOMETRY for this long -> DEGRADED"
     )
     status_stall_s: float = setting(
         0.5, min=0.1, max=60.0, doc="no STM32_STATUS for this long -> DEGRADED"

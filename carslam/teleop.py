@@ -10,8 +10,11 @@ frames whose time has come (docs/protocol.md):
   ``estop`` latches; DRIVE_CMD then carries estop = 1, enable = 0, throttle 0 until a client
   releases it with a command that has ``estop = false`` *and* ``enable = false`` (the same
   "enable goes 0 then 1" rule the firmware applies).  After an **STM32 restart**
-  (:meth:`TeleopController.stm32_restarted`) the same re-arm is required: a car that rebooted
-  does not drive off on a command that was in force before.
+  (:meth:`TeleopController.stm32_restarted`), and after the *firmware's* deadman tripped
+  (:meth:`TeleopController.firmware_failsafe`: the host went silent for 200 ms, e.g. a stalled
+  process), the same re-arm is required: the daemon sends enable = 0 (which also brings the
+  STM32 from FAILSAFE back to IDLE), and a car does not drive off again on a command that was
+  in force before until the client has sent enable = false, then true.
 - ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
@@ -84,7 +87,7 @@ class TeleopCounters:
     refused_disabled: int = 0
     estops: int = 0
     deadman_trips: int = 0  #: transitions from driving to deadman-stopped
-    rearms: int = 0  #: STM32 restarts that required enable 0 -> 1 again
+    rearms: int = 0  #: STM32 restarts / firmware deadman trips that required enable 0 -> 1
     drive_frames: int = 0
     aux_frames: int = 0
     heartbeat_frames: int = 0
@@ -118,6 +121,7 @@ class TeleopController:
         self._seq: dict[str, int] = {}
         self.estop_latched = False
         self.rearm_required = False
+        self._enabled_sent = False  # the last DRIVE_CMD had enable = 1
         self._next_drive_s: float | None = None
         self._next_aux_s: float | None = None
         self._next_hb_s: float | None = None
@@ -151,6 +155,20 @@ class TeleopController:
 
     def stm32_restarted(self) -> None:
         """The STM32 rebooted: stand until a client sends enable = false (then true)."""
+        self.require_rearm()
+
+    def firmware_failsafe(self) -> bool:
+        """The STM32 reports its deadman tripped (FAILSAFE + cmd_timeout).
+
+        Only when the host was commanding the car (enable 1) does this require a re-arm;
+        returns True then.  A FAILSAFE while standing clears itself with our enable = 0.
+        """
+        if self.rearm_required or self.estop_latched or not self._enabled_sent:
+            return False
+        self.require_rearm()
+        return True
+
+    def require_rearm(self) -> None:
         self.counters.rearms += 1
         self.rearm_required = True
 
@@ -212,7 +230,9 @@ class TeleopController:
         c = self.counters
         out: list[DriveCmd | AuxCmd | HostHeartbeat] = []
         if self._next_drive_s is None or now_s >= self._next_drive_s:
-            out.append(self.drive_frame(now_s))
+            drive = self.drive_frame(now_s)
+            self._enabled_sent = bool(drive.enable)
+            out.append(drive)
             c.drive_frames += 1
             self._next_drive_s = _next(self._next_drive_s, now_s, cfg.drive_period_s)
         aux = self.aux_frame()

@@ -94,3 +94,43 @@ def test_teleop_drives_and_deadman_stops_within_250_ms(tmp_path: Path) -> None:
 def test_config_for_tests_is_valid() -> None:
     cfg = make_config(daemon={"save_period_s": 0.0})
     assert cfg.daemon.save_period_s == 0.0 and cfg.can.interface == "virtual"
+
+
+def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
+    async def main() -> None:
+        src = CircleSource(mode="circle", seed=2)
+        throttle, steering = src.circle_command()
+        async with Harness(tmp_path, source=src) as h:
+            d = h.daemon
+            seq = iter(range(1, 10_000))
+
+            async def client(seconds: float, enable: bool = True) -> None:
+                for _ in range(round(seconds / 0.05)):
+                    d.take_command(
+                        TeleopCommand(
+                            seq=next(seq),
+                            throttle_pct=throttle,
+                            steering_pct=steering,
+                            enable=enable,
+                        )
+                    )
+                    await asyncio.sleep(0.05)
+
+            await h.run_for(0.3)
+            await client(0.1, enable=False)
+            await client(0.8)
+            assert h.emulator.source.v_m_s > 0  # driving
+            real_send = d._send
+            d._send = lambda frame: False  # the daemon "stalls": nothing reaches the bus
+            await client(0.4)
+            d._send = real_send
+            await client(0.6)  # the client keeps asking to drive ...
+            assert d.counters.firmware_deadman_trips == 1
+            assert d.teleop.rearm_required
+            assert h.emulator.source.v_m_s == 0  # ... but the car stands
+            await client(0.1, enable=False)  # re-arm
+            await client(0.6)
+            assert h.emulator.source.v_m_s > 0
+            assert d.source.stm32.state_name == "DRIVING"
+
+    asyncio.run(main())

@@ -132,3 +132,18 @@ def test_stm32_restart_requires_rearm() -> None:
     ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.05)
     assert ctl.drive_frame(0.06).throttle == 20
     assert ctl.counters.rearms == 1
+
+
+def test_firmware_deadman_while_driving_requires_rearm() -> None:
+    ctl = _ctl()
+    assert not ctl.firmware_failsafe()  # standing: FAILSAFE clears with our enable 0
+    ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
+    assert any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.0))
+    assert ctl.firmware_failsafe()  # the host was driving and went silent
+    assert not ctl.firmware_failsafe()  # counted once
+    ctl.command(TeleopCommand(seq=2, throttle_pct=20, enable=True), 0.05)
+    assert ctl.drive_frame(0.06).enable == 0
+    ctl.command(TeleopCommand(seq=3, enable=False), 0.07)
+    ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.08)
+    assert ctl.drive_frame(0.09).enable == 1
+    assert ctl.counters.rearms == 1
