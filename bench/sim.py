@@ -13,6 +13,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from bench._report import table, write_json
 from carslam.sim import kernels
@@ -33,7 +34,7 @@ def main(argv: list[str]) -> int:
     cases.append(
         (worlds[0], CarModel.from_profile("noisy", [make_effect("motion_skew")]), "noisy+skew")
     )
-    rows = []
+    rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, model, label) in enumerate(cases):
             t0 = time.perf_counter()
@@ -64,7 +65,7 @@ def main(argv: list[str]) -> int:
                 }
             )
     print(table(rows))
-    worst = max(r["wall_s"] for r in rows)
+    worst = max(float(r["wall_s"]) for r in rows)
     path = write_json("sim", {"target_wall_s": TARGET_WALL_S, "worst_wall_s": worst, "runs": rows})
     print(f"worst {worst:.2f} s for {SIM_S:.0f} s of driving (target <= {TARGET_WALL_S} s); {path}")
     return 0 if worst <= TARGET_WALL_S else 1
