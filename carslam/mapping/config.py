@@ -60,7 +60,7 @@ class SlamConfig:
         0.1, min=0.01, max=2.0, doc="std of the residual in the coarse (capture) search"
     )
     match_iterations: int = setting(
-        12, min=1, max=100, doc="most Gauss-Newton iterations of the fine search"
+        4, min=1, max=100, doc="most Gauss-Newton iterations of the fine search"
     )
     match_coarse_iterations: int = setting(
         12, min=0, max=100, doc="most Gauss-Newton iterations of the coarse search (0 = none)"

@@ -68,71 +68,6 @@ P_COARSE_LINES = 15
 P_FINE_LINES = 16
 N_PARAMS = 17
 
-# -- cell access --------------------------------------------------------------------------------
-
-
-@kernel
-def _tile_id(table: npt.NDArray[np.int32], tx0: int, ty0: int, shift: int, cx: int, cy: int) -> int:
-    i = (cy >> shift) - ty0
-    j = (cx >> shift) - tx0
-    if i < 0 or j < 0 or i >= table.shape[0] or j >= table.shape[1]:
-        return -1
-    return int(table[i, j])
-
-
-@kernel
-def _occupancy(
-    tiles: npt.NDArray[np.float32],
-    table: npt.NDArray[np.int32],
-    tx0: int,
-    ty0: int,
-    shift: int,
-    cx: int,
-    cy: int,
-) -> float:
-    """hits / visits of cell (cx, cy), or -1 if unknown."""
-    t = _tile_id(table, tx0, ty0, shift, cx, cy)
-    if t < 0:
-        return -1.0
-    mask = (1 << shift) - 1
-    v = tiles[t, cy & mask, cx & mask, VISITS]
-    if v <= 0.0:
-        return -1.0
-    return float(tiles[t, cy & mask, cx & mask, HITS] / v)
-
-
-@kernel
-def _wall_point(
-    tiles: npt.NDArray[np.float32],
-    table: npt.NDArray[np.int32],
-    tx0: int,
-    ty0: int,
-    shift: int,
-    res: float,
-    fullness: float,
-    cx: int,
-    cy: int,
-    fx: int,
-    fy: int,
-) -> tuple[bool, float, float]:
-    """(valid, mx, my): cell (cx, cy) is occupied, (fx, fy) is not; its mean endpoint."""
-    t = _tile_id(table, tx0, ty0, shift, cx, cy)
-    if t < 0:
-        return False, 0.0, 0.0
-    mask = (1 << shift) - 1
-    r = cy & mask
-    c = cx & mask
-    hits = tiles[t, r, c, HITS]
-    visits = tiles[t, r, c, VISITS]
-    if visits <= 0.0 or hits <= fullness * visits or hits <= 0.0:
-        return False, 0.0, 0.0
-    if _occupancy(tiles, table, tx0, ty0, shift, fx, fy) >= fullness:
-        return False, 0.0, 0.0
-    mx = cx * res + tiles[t, r, c, SUM_DX] / hits
-    my = cy * res + tiles[t, r, c, SUM_DY] / hits
-    return True, float(mx), float(my)
-
-
 # -- likelihood ---------------------------------------------------------------------------------
 
 
@@ -158,6 +93,9 @@ def pose_loglik(
     fullness = params[P_FULLNESS]
     two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
     null2 = params[P_LIK_NULL] ** 2
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
     c = math.cos(pose[2])
     s = math.sin(pose[2])
     total = 0.0
@@ -174,13 +112,36 @@ def pose_loglik(
         best = null2
         for dy in range(-1, 2):
             for dx in range(-1, 2):
-                ok, mx, my = _wall_point(
-                    tiles, table, tx0, ty0, shift, res, fullness, cx + dx, cy + dy, fx + dx, fy + dy
-                )
-                if ok:
-                    d2 = (ex - mx) ** 2 + (ey - my) ** 2
-                    if d2 < best:
-                        best = d2
+                x = cx + dx
+                y = cy + dy
+                ti = (y >> shift) - ty0
+                tj = (x >> shift) - tx0
+                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
+                    continue
+                tile = table[ti, tj]
+                if tile < 0:
+                    continue
+                cr = y & mask
+                cq = x & mask
+                hits = tiles[tile, cr, cq, HITS]
+                if hits <= 0.0 or hits <= fullness * tiles[tile, cr, cq, VISITS]:
+                    continue
+                # GMapping's free-cell test: the cell one step back is not occupied
+                x2 = fx + dx
+                y2 = fy + dy
+                ti = (y2 >> shift) - ty0
+                tj = (x2 >> shift) - tx0
+                if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
+                    tile2 = table[ti, tj]
+                    if tile2 >= 0:
+                        v2 = tiles[tile2, y2 & mask, x2 & mask, VISITS]
+                        if v2 > 0.0 and tiles[tile2, y2 & mask, x2 & mask, HITS] >= fullness * v2:
+                            continue
+                mx = x * res + tiles[tile, cr, cq, SUM_DX] / hits
+                my = y * res + tiles[tile, cr, cq, SUM_DY] / hits
+                d2 = (ex - mx) ** 2 + (ey - my) ** 2
+                if d2 < best:
+                    best = d2
         if best < null2:
             matched += 1
         total -= best / two_s2
@@ -244,6 +205,9 @@ def _gauss_newton(
     step = np.zeros(3)
     inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
     line_spread2 = (0.25 * res) ** 2
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
     used = 0
     for _it in range(iterations):
         h[:, :] = 0.0
@@ -270,21 +234,36 @@ def _gauss_newton(
             syy = 0.0
             for dy in range(-radius, radius + 1):
                 for dx in range(-radius, radius + 1):
-                    ok, mx, my = _wall_point(
-                        tiles,
-                        table,
-                        tx0,
-                        ty0,
-                        shift,
-                        res,
-                        fullness,
-                        cx + dx,
-                        cy + dy,
-                        fx + dx,
-                        fy + dy,
-                    )
-                    if not ok:
+                    x = cx + dx
+                    y = cy + dy
+                    ti = (y >> shift) - ty0
+                    tj = (x >> shift) - tx0
+                    if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
                         continue
+                    tile = table[ti, tj]
+                    if tile < 0:
+                        continue
+                    cr = y & mask
+                    cq = x & mask
+                    hits = tiles[tile, cr, cq, HITS]
+                    if hits <= 0.0 or hits <= fullness * tiles[tile, cr, cq, VISITS]:
+                        continue
+                    # GMapping's free-cell test: the cell one step back is not occupied
+                    x2 = fx + dx
+                    y2 = fy + dy
+                    ti = (y2 >> shift) - ty0
+                    tj = (x2 >> shift) - tx0
+                    if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
+                        tile2 = table[ti, tj]
+                        if tile2 >= 0:
+                            v2 = tiles[tile2, y2 & mask, x2 & mask, VISITS]
+                            if (
+                                v2 > 0.0
+                                and tiles[tile2, y2 & mask, x2 & mask, HITS] >= fullness * v2
+                            ):
+                                continue
+                    mx = x * res + tiles[tile, cr, cq, SUM_DX] / hits
+                    my = y * res + tiles[tile, cr, cq, SUM_DY] / hits
                     qx = ex - mx
                     qy = ey - my
                     g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
