@@ -29,13 +29,13 @@ from carslam.sim.runner import (
     DRIVE_PERIOD_S,
     HEARTBEAT_PERIOD_S,
     HostSide,
+    fault_injector,
     recording_meta,
 )
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
 from firmware_protocol.codec import decode
 from firmware_protocol.errors import ProtocolError
-from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import FaultFlag, Stm32State, Stm32Status
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
@@ -121,7 +121,7 @@ def run_online(
 ) -> dict[str, Any]:
     """Run until ``stop``, ``duration_s``, or (with a drive and no duration) the drive's end."""
     source = SimSource(world, model, drive, seed)
-    injector = FaultInjector(faults, seed=seed) if faults else None
+    injector = fault_injector(faults, seed)
     emulator = Stm32Emulator(source, faults=injector)
     source.lidar.period_s = emulator.period_s
     truth: list[tuple[float, float, float, float]] = []

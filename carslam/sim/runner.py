@@ -29,13 +29,14 @@ import can
 import numpy as np
 
 from carslam import __version__
+from carslam.errors import SimulationError
 from carslam.progress import Progress
 from carslam.sim.drives import AnyDrive, DriveCommand
 from carslam.sim.model import CarModel
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
 from firmware_protocol.codec import encode
-from firmware_protocol.faults import FaultInjector
+from firmware_protocol.faults import FaultInjector, FaultSpecError
 from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat, HostState
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator
@@ -140,6 +141,16 @@ def _host_message(frame: Any, t_s: float) -> can.Message:
     return msg
 
 
+def fault_injector(spec: str | None, seed: int) -> FaultInjector | None:
+    """The fault injector of a ``--faults`` SPEC (None: no faults); a bad SPEC is refused."""
+    if not spec:
+        return None
+    try:
+        return FaultInjector(spec, seed=seed)
+    except FaultSpecError as exc:
+        raise SimulationError(f"--faults {spec!r}: {exc}") from None
+
+
 def _schedule(duration_s: float, lidar_off_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     def times(period: float, phase: float) -> np.ndarray:
         n = int(np.floor((duration_s - phase) / period + 1e-9)) + 1
@@ -205,7 +216,7 @@ def run_offline(
     """
     wall0 = time.perf_counter()
     source = SimSource(world, model, drive, seed)
-    injector = FaultInjector(faults, seed=seed) if faults else None
+    injector = fault_injector(faults, seed)
     emulator = Stm32Emulator(source, faults=injector, n_bins=n_bins)
     source.lidar.period_s = emulator.period_s
     until_done = duration_s is None

@@ -59,7 +59,9 @@ class SimSource:
         self.world = world
         self.model = model or CarModel()
         self.drive = drive
-        self.seed = int(seed)
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise SimulationError(f"seed must be a non-negative integer, got {seed!r}")
+        self.seed = seed
         self.car = self.model.car
         kernels.warm_up()
         self.terms = self.model.terms()
