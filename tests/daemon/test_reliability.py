@@ -217,7 +217,11 @@ def test_slow_subscriber_does_not_stall_the_daemon(tmp_path: Path) -> None:
                 assert h.daemon.counters.scans_to_slam >= 12
             drives = h.drive_frames()
             gaps = [b.t_mono - a.t_mono for a, b in itertools.pairwise(drives)]
-            assert max(gaps) < 0.1  # the 50 Hz DRIVE_CMD never stalled
+            span = drives[-1].t_mono - drives[0].t_mono
+            # the 50 Hz DRIVE_CMD kept flowing (a blocked send would stop it for good); the
+            # bound on single gaps is the firmware's 200 ms deadman (a busy CI may add jitter)
+            assert len(drives) >= 0.8 * 50 * span
+            assert max(gaps) < 0.19
         finally:
             sub.close(0)
             ctx.term()
