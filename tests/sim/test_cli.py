@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 import uuid
@@ -20,6 +21,15 @@ from carslam.sim.world import load_world
 from firmware_protocol.codec import encode
 from firmware_protocol.frames import DriveCmd
 from firmware_protocol.recording import Recording, iter_messages
+
+#: live tests run on ``virtual`` normally, on SocketCAN with CARSLAM_TEST_INTERFACE=socketcan
+#: (CARSLAM_TEST_CHANNEL, default vcan0), as the fake STM32's bus tests do
+INTERFACE = os.environ.get("CARSLAM_TEST_INTERFACE", "virtual")
+CHANNEL = os.environ.get("CARSLAM_TEST_CHANNEL", "vcan0")
+
+
+def _channel() -> str:
+    return CHANNEL if INTERFACE == "socketcan" else f"t-{uuid.uuid4().hex[:8]}"
 
 
 @pytest.mark.slow
@@ -123,12 +133,12 @@ def test_online_with_a_drive_records_both_sides(
 
 @pytest.mark.slow
 def test_live_mode_obeys_drive_cmd_from_the_bus() -> None:
-    channel = f"t-{uuid.uuid4().hex[:8]}"
+    channel = _channel()
     stop = threading.Event()
     result: dict = {}
 
     def bus() -> can.BusABC:
-        return can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        return can.Bus(interface=INTERFACE, channel=channel, ignore_config=True)
 
     def sim() -> None:
         world = load_world("medium")
