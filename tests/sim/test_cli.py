@@ -105,14 +105,14 @@ def test_online_with_a_drive_records_both_sides(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "live"
-    channel = f"t-{uuid.uuid4().hex[:8]}"
+    channel = _channel()
     rc = main(
         [
             "sim",
             "--world",
             "office",
             "--bus",
-            f"virtual:{channel}",
+            f"{INTERFACE}:{channel}",
             "--duration",
             "2.5",
             "--record",
