@@ -79,6 +79,26 @@ class Capture:
     stderr: str
 
 
+def _raw_receivers() -> int:
+    """CAN_RAW sockets receiving everything on CHANNEL (the kernel's receive lists)."""
+    try:
+        with open("/proc/net/can/rcvlist_all", encoding="ascii") as fh:
+            rows = [line.split() for line in fh]
+    except FileNotFoundError:
+        return -1
+    return sum(1 for r in rows if len(r) >= 7 and r[0] == CHANNEL and r[-1] == "raw")
+
+
+def _wait_for_receivers(n: int, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while (count := _raw_receivers()) < n:
+        if count < 0:  # no procfs view: give the receivers time instead
+            time.sleep(1.0)
+            return
+        assert time.monotonic() < deadline, f"only {count} of {n} candump sockets bound"
+        time.sleep(0.05)
+
+
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     if importlib.util.find_spec("carslam.commands.fake_stm32") is None:
@@ -97,7 +117,7 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
         )
     assert dump.stdout is not None
     dump.stdout.close()  # the decoder owns the pipe now
-    time.sleep(0.5)  # both candump sockets bound before the first frame
+    _wait_for_receivers(2)  # both candump sockets bound before the first frame
     carslam = Path(sys.executable).with_name("carslam")
     t0 = time.monotonic()
     argv = ["fake-stm32", "--interface", "socketcan", "--channel", CHANNEL]
@@ -123,7 +143,9 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
 
 def test_fake_stm32_runs_for_its_duration(capture: Capture) -> None:
     assert capture.returncode == 0, capture.stderr
-    assert DURATION_S - 0.2 <= capture.elapsed_s < DURATION_S + 15
+    # wall time includes the CLI's start-up in the one-CPU guest; the frames' span is
+    # checked against the duration in test_rates_match_the_protocol
+    assert capture.elapsed_s >= DURATION_S - 0.2
 
 
 def test_only_stm32_frames_classic_8_byte_standard(capture: Capture) -> None:

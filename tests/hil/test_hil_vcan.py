@@ -1,12 +1,13 @@
 """Hardware-in-the-loop tests on a real SocketCAN ``vcan0`` inside a User-Mode Linux guest.
 
-One guest is booted for the whole module (tools/uml/umlcan.py); inside it one pytest session runs
-every guest-side module -- ``tests/hil/guest_*.py`` and the fake STM32's bus-level tests
-``tests/stm32/test_bus_*.py`` with ``CARSLAM_TEST_INTERFACE=socketcan
-CARSLAM_TEST_CHANNEL=vcan0``, the same test bodies that run on python-can's virtual bus
-otherwise (python-can's back2back pattern).  The host tests below read that session's JUnit XML
-and fail with the guest's own failure messages.  A few more tests boot their own short guests to
-check the harness itself (exit status, cwd/environment, timeout, boot failure, cleanup).
+Two guests are booted for the whole module (tools/uml/umlcan.py), each running one pytest
+session: one for our guest-side modules ``tests/hil/guest_*.py`` (kernel default buffers), one
+for the fake STM32's bus-level tests ``tests/stm32/test_bus_*.py`` with
+``CARSLAM_TEST_INTERFACE=socketcan CARSLAM_TEST_CHANNEL=vcan0`` -- the same test bodies that
+run on python-can's virtual bus otherwise (python-can's back2back pattern).  The host tests
+below read the sessions' JUnit XML and fail with the guest's own failure messages.  A few more
+tests boot their own short guests to check the harness itself (exit status, cwd/environment,
+timeout, boot failure, cleanup).
 
 Without linux.uml the module is skipped with the reason; under CI=true it fails instead.
 """
@@ -88,25 +89,53 @@ def stm32_bus_modules() -> list[Path]:
     return sorted((REPO / "tests" / "stm32").glob("test_bus_*.py"))
 
 
-@pytest.fixture(scope="module")
-def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
-    require_guest()
-    out = tmp_path_factory.mktemp("hil")
-    junit, log = out / "guest.xml", out / "guest.log"
-    modules = [*sorted(HERE.glob("guest_*.py")), *stm32_bus_modules()]
+def run_guest_session(out: Path, modules: list[Path], options: object, label: str) -> GuestSession:
+    """Boot one guest and run one pytest session over ``modules`` in it."""
+    junit, log = out / f"{label}.xml", out / f"{label}.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     env.update(CARSLAM_TEST_INTERFACE="socketcan", CARSLAM_TEST_CHANNEL="vcan0")
     argv = [sys.executable, "-m", "pytest", "-q", "--color=no", "-p", "no:cacheprovider"]
     argv += ["-o", "junit_family=xunit2", f"--junitxml={junit}", f"--rootdir={REPO}"]
     argv += [str(m) for m in modules]
     with log.open("w", encoding="utf-8") as fh:
-        result = umlcan.run(argv, cwd=REPO, env=env, output=fh, options=umlcan.GuestOptions())
+        result = umlcan.run(argv, cwd=REPO, env=env, output=fh, options=options)
     text = log.read_text(encoding="utf-8")
-    print(f"HIL guest session: {result.elapsed_s:.1f} s, exit {result.returncode}")
+    print(f"HIL guest session {label}: {result.elapsed_s:.1f} s, exit {result.returncode}")
     if not result.reported or not junit.is_file():
         tail = "\n".join(result.boot_log[-40:])
-        pytest.fail(f"guest session gave no result (exit {result.returncode}):\n{tail}")
+        pytest.fail(f"guest session {label} gave no result (exit {result.returncode}):\n{tail}")
     return GuestSession(result, _parse_junit(junit), text)
+
+
+@pytest.fixture(scope="module")
+def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
+    """Our guest-side modules, with the kernel's default socket buffers."""
+    require_guest()
+    modules = sorted(HERE.glob("guest_*.py"))
+    return run_guest_session(
+        tmp_path_factory.mktemp("hil"), modules, umlcan.GuestOptions(), "guest"
+    )
+
+
+def daemon_receive_buffer_bytes() -> int:
+    from carslam.config import build
+    from carslam.sensor.config import CanConfig
+
+    return int(build(CanConfig, {}).receive_buffer_bytes)
+
+
+@pytest.fixture(scope="module")
+def stm32_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
+    """The fake STM32's bus tests.  Their host side stands for the daemon, whose SocketCAN
+    socket has ``[can] receive_buffer_bytes``: the guest's default receive buffer is set to
+    that (with the kernel's 212992 bytes, a test that reads only after a burst loses frames
+    past ~278, as guest_rcvbuf.py shows)."""
+    require_guest()
+    modules = stm32_bus_modules()
+    if not modules:
+        pytest.skip("no tests/stm32/test_bus_*.py yet: nothing to run on socketcan")
+    options = umlcan.GuestOptions(rmem_default_bytes=daemon_receive_buffer_bytes())
+    return run_guest_session(tmp_path_factory.mktemp("hil"), modules, options, "stm32")
 
 
 def assert_all_passed(session: GuestSession, module: str, at_least: int) -> None:
@@ -133,10 +162,8 @@ def test_fake_stm32_captured_with_candump_and_cantools(guest: GuestSession) -> N
 
 
 @pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])
-def test_stm32_bus_tests_on_socketcan(guest: GuestSession, module: str) -> None:
-    if module == "(none)":
-        pytest.skip("no tests/stm32/test_bus_*.py yet: nothing to run on socketcan")
-    assert_all_passed(guest, module, at_least=1)
+def test_stm32_bus_tests_on_socketcan(stm32_guest: GuestSession, module: str) -> None:
+    assert_all_passed(stm32_guest, module, at_least=1)
 
 
 # --- the harness itself: short guests of their own --------------------------------------
