@@ -336,44 +336,47 @@ class SlamFilter:
         noise: FloatArray,
         prepared: PreparedScan,
     ) -> tuple[FloatArray, FloatArray]:
-        """New poses and log weight increments from the match results."""
+        """New poses and log weight increments from the match results (all particles at once)."""
         cfg = self.config
         gain = cfg.likelihood_gain
         n = starts.shape[0]
-        poses = np.empty((n, 3))
-        log_eta = np.empty(n)
-        for p in range(n):
-            cov_m = self.motion.covariance(float(prior_mean[p, 2]), delta, self._floor)
-            info_m = np.linalg.inv(cov_m)
-            mode = result.poses[p]
-            d = mode - prior_mean[p]
-            d[2] = float(wrap(d[2]))
-            ok = (
-                result.matched[p] >= cfg.match_min_beams
-                and math.hypot(d[0], d[1]) <= cfg.match_max_shift_m
-                and abs(d[2]) <= cfg.match_max_turn_rad
-                and bool(np.all(np.isfinite(mode)))
-            )
-            if not ok:
-                self._counters["match_failures"] += 1
-                poses[p] = starts[p]
-                log_eta[p] = self.matcher.loglik(self.maps, p, starts[p], prepared) / gain
-                continue
-            info_z = result.info[p] / gain
-            info = info_z + info_m
-            cov = np.linalg.inv(info)
-            cov = 0.5 * (cov + cov.T)
-            # product of the match Gaussian (mode, info_z) and the prior (mean, info_m)
-            mean = mode - cov @ (info_m @ d)
-            if cfg.proposal_sampling:
+        # motion prior: R diag(sigma^2) R^T, its information R diag(1/sigma^2) R^T
+        sig2 = np.maximum(self.motion.sigmas(delta), self._floor) ** 2
+        c, s = np.cos(prior_mean[:, 2]), np.sin(prior_mean[:, 2])
+        rot = np.zeros((n, 3, 3))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
+        rot[:, 2, 2] = 1.0
+        info_m = np.einsum("nij,j,nkj->nik", rot, 1.0 / sig2, rot)
+        modes = result.poses
+        d = modes - prior_mean
+        d[:, 2] = wrap(d[:, 2])
+        ok = (
+            (result.matched >= cfg.match_min_beams)
+            & (np.hypot(d[:, 0], d[:, 1]) <= cfg.match_max_shift_m)
+            & (np.abs(d[:, 2]) <= cfg.match_max_turn_rad)
+            & np.all(np.isfinite(modes), axis=1)
+            & np.all(np.isfinite(result.info), axis=(1, 2))
+        )
+        # product of the match Gaussian (mode, info / gain) and the prior (mean, info_m)
+        cov = np.linalg.inv(np.where(ok[:, None, None], result.info / gain, 0.0) + info_m)
+        cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
+        pull = np.einsum("nij,njk,nk->ni", cov, info_m, d)
+        poses = modes - pull
+        if cfg.proposal_sampling:
+            for p in np.flatnonzero(ok):
                 try:
-                    chol = np.linalg.cholesky(cov)
+                    chol = np.linalg.cholesky(cov[p])
                 except np.linalg.LinAlgError:
-                    chol = np.diag(np.sqrt(np.maximum(np.diag(cov), 0.0)))
-                mean = mean + chol @ noise[p]
-            mean[2] = float(wrap(mean[2]))
-            poses[p] = mean
-            log_eta[p] = result.loglik[p] / gain - 0.5 * float(d @ info_m @ d)
+                    chol = np.diag(np.sqrt(np.maximum(np.diag(cov[p]), 0.0)))
+                poses[p] = poses[p] + chol @ noise[p]
+        poses[:, 2] = wrap(poses[:, 2])
+        mahalanobis2 = np.einsum("ni,nij,nj->n", d, info_m, d)
+        log_eta = result.loglik / gain - 0.5 * mahalanobis2
+        for p in np.flatnonzero(~ok):
+            # a failed match keeps the motion sample (GMapping does the same)
+            self._counters["match_failures"] += 1
+            poses[p] = starts[p]
+            log_eta[p] = self.matcher.loglik(self.maps, int(p), starts[p], prepared) / gain
         return poses, log_eta
 
     def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> None:
