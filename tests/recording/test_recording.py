@@ -266,13 +266,6 @@ def _bus_pair() -> tuple[can.BusABC, can.BusABC]:
     )
 
 
-def _collect(bus: can.BusABC, out: list[tuple[float, can.Message]], stop: threading.Event) -> None:
-    while not stop.is_set():
-        m = bus.recv(timeout=0.01)
-        if m is not None:
-            out.append((time.monotonic(), m))
-
-
 @pytest.mark.parametrize("speed", [1.0, 4.0])
 def test_replay_keeps_scaled_timing(tmp_path: Path, speed: float) -> None:
     msgs = [
@@ -280,22 +273,32 @@ def test_replay_keeps_scaled_timing(tmp_path: Path, speed: float) -> None:
         for k in range(8)
     ]
     tx, rx = _bus_pair()
-    got: list[tuple[float, can.Message]] = []
-    stop = threading.Event()
-    th = threading.Thread(target=_collect, args=(rx, got, stop))
-    th.start()
+    send_times: list[float] = []
+    real_send = tx.send
+
+    def timed_send(msg: can.Message, timeout: float | None = None) -> None:
+        send_times.append(time.monotonic())
+        real_send(msg, timeout)
+
+    tx.send = timed_send  # type: ignore[method-assign]
+    t0 = time.monotonic()
     try:
         sent = replay(msgs, tx, speed=speed)
-        time.sleep(0.05)
+        got = []
+        while (m := rx.recv(timeout=0.1)) is not None:
+            got.append(m)
     finally:
-        stop.set()
-        th.join()
         tx.shutdown()
         rx.shutdown()
-    assert sent == 8 and [m.data[0] for _t, m in got] == list(range(8))
-    arrival = np.array([t for t, _m in got]) - got[0][0]
+    assert sent == 8 and [m.data[0] for m in got] == list(range(8))
+    # scheduled against the monotonic clock from the first frame: no drift, only jitter
+    offsets = np.array(send_times) - send_times[0]
     expected = 0.1 * np.arange(8) / speed
-    assert np.all(np.abs(arrival - expected) < 0.03), arrival
+    late = offsets - expected
+    assert np.all(late >= -0.002), offsets  # never early
+    # never drifting: a late frame (a loaded machine oversleeps) does not delay the next ones
+    assert np.median(late) < 0.015 and late.max() < 0.15, offsets
+    assert send_times[0] - t0 < 0.05
 
 
 def test_replay_fast_filter_and_stop(tmp_path: Path) -> None:
