@@ -23,7 +23,8 @@ def test_demo_decodes_and_drives(tmp_path: Path) -> None:
     assert 700 < summary["frames_per_s"] < 900  # ~780/s from the STM32
     assert summary["distance_from_pulses_m"] > 0.3
     lines = out.getvalue().splitlines()
-    assert len(lines) == 2 and "frames/s" in lines[0] and "DRIVING" in lines[1]
+    assert 1 <= len(lines) <= 3 and all("frames/s" in line for line in lines)
+    assert "DRIVING" in lines[-1]
     # the recording has both directions
     msgs = list(Recording.open(tmp_path / "rec").messages())
     host = [m for m in msgs if is_host_frame(m)]
