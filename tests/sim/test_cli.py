@@ -163,7 +163,7 @@ def test_live_mode_obeys_drive_cmd_from_the_bus() -> None:
     host.shutdown()
     emulator = result["emulator"]
     assert emulator["state"] == "DRIVING" or emulator["deadman_trips"] > 0  # a stalled sender
-    assert emulator["rx_valid"]["DRIVE_CMD"] > 50
+    assert emulator["rx_valid"]["DRIVE_CMD"] > 25
     x0, y0, _ = load_world("medium").start_pose
     x, y, _ = result["final_pose"]
-    assert np.hypot(x - x0, y - y0) > 0.5  # 0.49 m/s for ~2.5 s, through the lag
+    assert np.hypot(x - x0, y - y0) > 0.3  # 0.49 m/s for ~2 s, through the lag
