@@ -75,6 +75,8 @@ class CarParams:
     body_half_width_m: float = setting(0.095, min=0.01, max=1.0, doc="half the body width")
     battery_mv: float = setting(8200.0, min=0.0, max=65535.0, doc="battery at boot, mV")
     battery_drain_mv_per_s: float = setting(0.5, min=0.0, max=1000.0, doc="discharge")
+    battery_empty_mv: float = setting(6000.0, min=0.0, max=65535.0, doc="discharge stops here")
+    low_voltage_mv: float = setting(6600.0, min=0.0, max=65535.0, doc="low_voltage flag below")
     imu_temp_degc: float = setting(32.0, min=-40.0, max=85.0, doc="MPU-9250 die temperature")
 
     def __post_init__(self) -> None:

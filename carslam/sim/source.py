@@ -31,6 +31,7 @@ from carslam.sim.model import CarModel
 from carslam.sim.sensors import Gyro, Lidar, Revolution, WheelEncoders, noise_streams
 from carslam.sim.vehicle import Collision, Vehicle
 from carslam.sim.world import World
+from firmware_protocol.frames import FaultFlag
 from firmware_protocol.source import LidarReading, OdometryReading, StatusReading
 
 TRUTH_PERIOD_S = 0.010  #: truth rate of recordings: 100 Hz
@@ -126,11 +127,13 @@ class SimSource:
         return rev.reading
 
     def status(self) -> StatusReading:
-        battery = self.car.battery_mv - self.car.battery_drain_mv_per_s * self._t_s
+        car = self.car
+        battery = max(car.battery_empty_mv, car.battery_mv - car.battery_drain_mv_per_s * self._t_s)
+        flags = int(FaultFlag.LOW_VOLTAGE) if battery < car.low_voltage_mv else 0
         return StatusReading(
             battery_mv=max(0, min(0xFFFF, int(battery))),
-            imu_temp_degc=round(self.car.imu_temp_degc),
-            fault_flags=0,
+            imu_temp_degc=round(car.imu_temp_degc),
+            fault_flags=flags,
         )
 
     def reset(self) -> None:

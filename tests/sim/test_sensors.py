@@ -164,3 +164,17 @@ def test_lidar_scan_rate_and_timing_in_the_runner_helper() -> None:
     sig, _ = run_source(box_world(), "ideal", duration_s=2.0)
     assert np.allclose(np.diff(sig.scan_t_s), PERIOD_S)
     assert CarParams().lidar_rate_hz == 5.5
+
+
+def test_status_battery_drains_and_flags_low_voltage() -> None:
+    from firmware_protocol.frames import FaultFlag
+
+    model = CarModel.from_profile("noisy", battery_mv=6700.0, battery_drain_mv_per_s=10.0)
+    src = SimSource(box_world(), model)
+    st = src.status()
+    assert st.battery_mv == 6700 and st.fault_flags == 0 and st.imu_temp_degc == 32
+    src.step(20.0)
+    st = src.status()
+    assert st.battery_mv == 6500 and st.fault_flags == FaultFlag.LOW_VOLTAGE
+    src.step(200.0)
+    assert src.status().battery_mv == 6000  # empty: it stops there
