@@ -33,25 +33,46 @@ from carslam.sim.world import World, builtin_worlds, load_world
 
 log = logging.getLogger(__name__)
 
+DESCRIPTION = """\
+Simulate the reference car (docs/simulator.md): offline to a recorded drive as fast as it can,
+or in real time as the fake STM32's sensor source on a CAN bus.
+
+examples:
+  carslam sim --world office --offline --record out/office
+  carslam sim --world large --profile ideal --offline --record out/l --plot out/l.png
+  carslam sim --world small --offline --record out/s --effect gyro_bias:bias_dps=0.4
+  carslam sim --world small --bus socketcan:vcan0               (the sim drives its tour)
+  carslam sim --world small --bus socketcan:vcan0 --drive live  (obey DRIVE_CMD on the bus)
+"""
+
 
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "sim",
         help="simulate the car: a recorded drive offline, or the fake STM32's source live",
-        description=__doc__,
+        description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--world", required=True, help=f"built-in ({', '.join(builtin_worlds())}) or world.json"
+        "--world",
+        required=True,
+        metavar="NAME|FILE",
+        help=f"built-in ({', '.join(builtin_worlds())}) or world.json",
     )
     p.add_argument(
         "--drive",
+        metavar="NAME|FILE|live",
         help=f"built-in ({', '.join(builtin_drives())}), a CSV (t,throttle,steering or "
         "x,y[,speed]), a recording (folder or can.log: its DRIVE_CMDs are replayed), or "
         "'live' (obey DRIVE_CMD from the bus); default: the world's tour",
     )
     p.add_argument("--profile", choices=PROFILES, help="ideal | noisy (default noisy)")
-    p.add_argument("--model", type=Path, help="car model file (TOML): profile, car, effects")
+    p.add_argument(
+        "--model",
+        type=Path,
+        metavar="MODEL.toml",
+        help="car model file (TOML): profile, car, effects",
+    )
     p.add_argument(
         "--effect",
         action="append",
@@ -59,16 +80,26 @@ def add_subparser(subparsers: Any) -> None:
         metavar="NAME:k=v,...",
         help=f"add an effect term (repeatable): {', '.join(EFFECTS)}",
     )
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-    p.add_argument("--duration", type=float, help="seconds to simulate (default: the drive's)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="seconds to simulate (default: the drive's)"
+    )
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument(
-        "--bus", help="real time on a bus: virtual[:CHANNEL] or socketcan:CHANNEL (e.g. vcan0)"
+        "--bus",
+        metavar="virtual[:CH]|socketcan:CH",
+        help="real time on a bus: virtual[:CHANNEL] or socketcan:CHANNEL (e.g. vcan0)",
     )
     mode.add_argument("--offline", action="store_true", help="simulated time, as fast as it can")
-    p.add_argument("--record", type=Path, help="write the recorded drive to this folder")
-    p.add_argument("--plot", type=Path, help="write the map plot (PNG) here at the end")
-    p.add_argument("--faults", help="fault-injection SPEC between the STM32 and the bus")
+    p.add_argument(
+        "--record", type=Path, metavar="DIR", help="write the recorded drive to this folder"
+    )
+    p.add_argument(
+        "--plot", type=Path, metavar="FILE.png", help="write the map plot (PNG) here at the end"
+    )
+    p.add_argument(
+        "--faults", metavar="SPEC", help="fault-injection SPEC between the STM32 and the bus"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_do_sim)
 
