@@ -85,7 +85,7 @@ class TileMaps:
         self.tile_cells = int(tile_cells)
         self.shift = int(tile_cells).bit_length() - 1
         t = self.tile_cells
-        self.tiles = np.zeros((capacity, t, t, kernels.N_CHANNELS), dtype=np.float32)
+        self.tiles = np.zeros((capacity, kernels.N_CHANNELS, t, t), dtype=np.float32)
         self.refcount = np.zeros(capacity, dtype=np.int32)
         self.free_stack = np.arange(capacity - 1, -1, -1, dtype=np.int32)
         self.free_top = np.array([capacity], dtype=np.int64)
@@ -166,7 +166,7 @@ class TileMaps:
         extra = max(int(at_least), self.capacity // 2, 16)
         old = self.capacity
         t = self.tile_cells
-        tiles = np.zeros((old + extra, t, t, kernels.N_CHANNELS), dtype=np.float32)
+        tiles = np.zeros((old + extra, kernels.N_CHANNELS, t, t), dtype=np.float32)
         tiles[:old] = self.tiles
         self.tiles = tiles
         self.refcount = np.concatenate([self.refcount, np.zeros(extra, dtype=np.int32)])
@@ -260,7 +260,9 @@ class TileMaps:
         t = self.tile_cells
         out = np.zeros((nty * t, ntx * t, kernels.N_CHANNELS), dtype=np.float32)
         for i, j in zip(*np.nonzero(table >= 0)):
-            out[i * t : (i + 1) * t, j * t : (j + 1) * t] = self.tiles[table[i, j]]
+            out[i * t : (i + 1) * t, j * t : (j + 1) * t] = self.tiles[table[i, j]].transpose(
+                1, 2, 0
+            )
         return out, self.tx0 * t, self.ty0 * t
 
     def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:

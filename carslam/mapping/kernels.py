@@ -8,7 +8,7 @@ cases.  Kernels stay within numba 0.56 (no ``np.linalg`` - there is no SciPy on 
 ``parallel=True``, random numbers are drawn by the caller).
 
 Map layout (see :mod:`carslam.mapping.grid`).  All particles' grids live in one tile pool
-``tiles[tile, row, col, channel]`` (float32, ``T x T`` cells per tile) with the channels
+``tiles[tile, channel, row, col]`` (float32, ``T x T`` cells per tile) with the channels
 
     0 hits    endpoints that fell in the cell
     1 visits  beams that ended in or passed through the cell
@@ -123,8 +123,8 @@ def pose_loglik(
                     continue
                 cr = y & mask
                 cq = x & mask
-                hits = tiles[tile, cr, cq, HITS]
-                if hits <= 0.0 or hits <= fullness * tiles[tile, cr, cq, VISITS]:
+                hits = tiles[tile, HITS, cr, cq]
+                if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
                     continue
                 # GMapping's free-cell test: the cell one step back is not occupied
                 x2 = fx + dx
@@ -134,11 +134,11 @@ def pose_loglik(
                 if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
                     tile2 = table[ti, tj]
                     if tile2 >= 0:
-                        v2 = tiles[tile2, y2 & mask, x2 & mask, VISITS]
-                        if v2 > 0.0 and tiles[tile2, y2 & mask, x2 & mask, HITS] >= fullness * v2:
+                        v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
+                        if v2 > 0.0 and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2:
                             continue
-                mx = x * res + tiles[tile, cr, cq, SUM_DX] / hits
-                my = y * res + tiles[tile, cr, cq, SUM_DY] / hits
+                mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
+                my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
                 d2 = (ex - mx) ** 2 + (ey - my) ** 2
                 if d2 < best:
                     best = d2
@@ -245,8 +245,8 @@ def _gauss_newton(
                         continue
                     cr = y & mask
                     cq = x & mask
-                    hits = tiles[tile, cr, cq, HITS]
-                    if hits <= 0.0 or hits <= fullness * tiles[tile, cr, cq, VISITS]:
+                    hits = tiles[tile, HITS, cr, cq]
+                    if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
                         continue
                     # GMapping's free-cell test: the cell one step back is not occupied
                     x2 = fx + dx
@@ -256,14 +256,14 @@ def _gauss_newton(
                     if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
                         tile2 = table[ti, tj]
                         if tile2 >= 0:
-                            v2 = tiles[tile2, y2 & mask, x2 & mask, VISITS]
+                            v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
                             if (
                                 v2 > 0.0
-                                and tiles[tile2, y2 & mask, x2 & mask, HITS] >= fullness * v2
+                                and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2
                             ):
                                 continue
-                    mx = x * res + tiles[tile, cr, cq, SUM_DX] / hits
-                    my = y * res + tiles[tile, cr, cq, SUM_DY] / hits
+                    mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
+                    my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
                     qx = ex - mx
                     qy = ey - my
                     g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
@@ -565,11 +565,11 @@ def integrate_scans(
                         last_j = j
                     r = y & mask
                     q = x & mask
-                    tiles[tile, r, q, VISITS] += 1.0
+                    tiles[tile, VISITS, r, q] += 1.0
                     if at_end and hit:
-                        tiles[tile, r, q, HITS] += 1.0
-                        tiles[tile, r, q, SUM_DX] += ex - x * res
-                        tiles[tile, r, q, SUM_DY] += ey - y * res
+                        tiles[tile, HITS, r, q] += 1.0
+                        tiles[tile, SUM_DX, r, q] += ex - x * res
+                        tiles[tile, SUM_DY, r, q] += ey - y * res
                 if at_end:
                     break
                 e2 = 2 * err
@@ -618,7 +618,7 @@ def _cell_py(
     i, j = ti - ty0, tj - tx0
     if not (0 <= i < table.shape[0] and 0 <= j < table.shape[1]) or table[i, j] < 0:
         return None
-    return tiles[table[i, j], r, q]
+    return tiles[table[i, j], :, r, q]
 
 
 def _occ_py(
