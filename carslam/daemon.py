@@ -404,7 +404,7 @@ class Daemon:
         self.degraded_reasons: tuple[str, ...] = ()
         self.ready = asyncio.Event()
         self.stopped = asyncio.Event()
-        self._stop: asyncio.Event | None = None
+        self._stop = asyncio.Event()  # the one exit path (set before run(): exits at once)
         self._slam_q: DropOldestQueue[tuple[LaserScan, OdometryPose]] | None = None
         self._slam: Any = None
         self._slam_exec: ThreadPoolExecutor | None = None
@@ -442,8 +442,7 @@ class Daemon:
 
     def request_stop(self) -> None:
         """Ask the daemon to exit gracefully (the one exit path; signal handlers call it)."""
-        if self._stop is not None:
-            self._stop.set()
+        self._stop.set()
 
     def slam_backlog(self) -> int:
         """Scans waiting for or inside the SLAM worker, plus scans waiting in collation."""
@@ -875,7 +874,6 @@ class Daemon:
     async def run(self, *, install_signal_handlers: bool = False) -> int:
         """Run until :meth:`request_stop` (or SIGTERM/SIGINT with handlers); return 0."""
         loop = asyncio.get_running_loop()
-        self._stop = asyncio.Event()
         cleanup: list[tuple[str, Callable[[], Any]]] = []
         if install_signal_handlers:
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -932,7 +930,6 @@ class Daemon:
     async def _open_bus_retrying(self) -> Any:
         """Open the configured bus; while it cannot be opened, say why and retry every 2 s."""
         loop = asyncio.get_running_loop()
-        assert self._stop is not None
         attempt = 0
         while not self._stop.is_set():
             try:
@@ -990,10 +987,8 @@ class Daemon:
         cleanup.append(("ROUTER socket", self.server.close))
 
     async def _serve_until_stopped(self) -> None:
-        assert self._stop is not None
 
         async def stopper() -> None:
-            assert self._stop is not None
             await self._stop.wait()
             raise _StopRequestedError
 
