@@ -6,6 +6,9 @@ the way an engineer would check a bus by hand:
 - ``candump -l vcan0``: the candump log file (the format of recorded drives' ``can.log``);
 - ``candump vcan0 | python -m cantools decode dbc/carslam.dbc``: decoded by our DBC.
 
+Both get an 8 MiB receive buffer (``candump -r``), so a capture starved of CPU for a few seconds
+loses nothing (with the default ~278-frame buffer it does, on a loaded machine).
+
 The log is then checked against docs/protocol.md with code written here from the contract (not
 the project's codec): message rates, DLC 8 and 11-bit identifiers, the E2E alive counters
 (nothing lost between the kernel and candump), CRC-8/SAE-J1850 on every E2E frame, and each
@@ -34,7 +37,14 @@ REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "carslam.dbc"
 CHANNEL = os.environ.get("CARSLAM_TEST_CHANNEL", "vcan0")
 DURATION_S = 3.0
+CAPTURE_RCVBUF_BYTES = 8 * 1024 * 1024
 pytestmark = pytest.mark.hil
+
+if not os.path.exists(f"/sys/class/net/{CHANNEL}") and os.environ.get("CARSLAM_UML_GUEST") != "1":
+    pytest.skip(
+        f"no {CHANNEL} here: run in a guest, python tools/uml/umlcan.py -- pytest {__file__}",
+        allow_module_level=True,
+    )
 
 STATUS, ODOMETRY, HEADER, SEGMENT, TRAILER = 0x0A0, 0x100, 0x200, 0x201, 0x202
 STM32_IDS = {STATUS, ODOMETRY, HEADER, SEGMENT, TRAILER}
@@ -106,8 +116,11 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     if not DBC.is_file():
         pytest.skip(f"{DBC} is not there yet")
     out = tmp_path_factory.mktemp("capture")
-    logger = subprocess.Popen(["candump", "-l", CHANNEL], cwd=out)
-    dump = subprocess.Popen(["candump", CHANNEL], stdout=subprocess.PIPE)
+    # 8 MiB receive buffers (candump -r): a capture that is starved of CPU for a while (a loaded
+    # machine, the single guest CPU) must not drop frames -- see guest_rcvbuf.py
+    rcvbuf = ["-r", str(CAPTURE_RCVBUF_BYTES)]
+    logger = subprocess.Popen(["candump", *rcvbuf, "-l", CHANNEL], cwd=out)
+    dump = subprocess.Popen(["candump", *rcvbuf, CHANNEL], stdout=subprocess.PIPE)
     decoded_path = out / "decoded.txt"
     with decoded_path.open("wb") as decoded_file:
         decoder = subprocess.Popen(
@@ -156,12 +169,15 @@ def test_only_stm32_frames_classic_8_byte_standard(capture: Capture) -> None:
 
 def test_rates_match_the_protocol(capture: Capture) -> None:
     ids = Counter(m.arbitration_id for m in capture.messages)
-    span_s = capture.messages[-1].timestamp - capture.messages[0].timestamp
-    assert DURATION_S - 0.5 <= span_s <= DURATION_S + 0.5
-    assert ids[ODOMETRY] == pytest.approx(100 * span_s, rel=0.1)  # 100 Hz
-    assert ids[STATUS] == pytest.approx(10 * span_s, abs=3)  # 10 Hz
-    assert ids[HEADER] == pytest.approx(5.5 * span_s, abs=2)  # 5.5 Hz lidar
-    assert ids[SEGMENT] == pytest.approx(120 * 5.5 * span_s, rel=0.15)  # 360 bins / 3
+    wall_span_s = capture.messages[-1].timestamp - capture.messages[0].timestamp
+    assert wall_span_s >= DURATION_S - 0.5
+    # rates on the STM32's own clock (100 Hz odometry, every 10 ms: checked below), so that a
+    # capture delayed by a loaded machine does not look like a wrong rate
+    stm32_span_s = (ids[ODOMETRY] - 1) * 0.010
+    assert stm32_span_s == pytest.approx(DURATION_S, abs=0.5)
+    assert ids[STATUS] == pytest.approx(10 * stm32_span_s, abs=2)  # 10 Hz
+    assert ids[HEADER] == pytest.approx(5.5 * stm32_span_s, abs=2)  # 5.5 Hz lidar
+    assert ids[SEGMENT] == pytest.approx(120 * ids[HEADER], abs=120)  # 360 bins / 3 each
 
 
 def test_alive_counters_show_no_lost_frame(capture: Capture) -> None:

@@ -32,6 +32,12 @@ CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: id, dlc, pad, data[8]
 MARKER_ID = 0x7F0  # sent after the burst to read the final drop count
 pytestmark = pytest.mark.hil
 
+if not os.path.exists(f"/sys/class/net/{CHANNEL}") and os.environ.get("CARSLAM_UML_GUEST") != "1":
+    pytest.skip(
+        f"no {CHANNEL} here: run in a guest, python tools/uml/umlcan.py -- pytest {__file__}",
+        allow_module_level=True,
+    )
+
 
 def _rmem(name: str) -> int:
     with open(f"/proc/sys/net/core/{name}", encoding="ascii") as fh:

@@ -19,6 +19,12 @@ import pytest
 CHANNEL = os.environ.get("CARSLAM_TEST_CHANNEL", "vcan0")
 pytestmark = pytest.mark.hil
 
+if not os.path.exists(f"/sys/class/net/{CHANNEL}") and os.environ.get("CARSLAM_UML_GUEST") != "1":
+    pytest.skip(
+        f"no {CHANNEL} here: run in a guest, python tools/uml/umlcan.py -- pytest {__file__}",
+        allow_module_level=True,
+    )
+
 
 def _bus(**kwargs: Any) -> can.BusABC:
     return can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True, **kwargs)
