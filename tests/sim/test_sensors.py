@@ -178,3 +178,24 @@ def test_status_battery_drains_and_flags_low_voltage() -> None:
     assert st.battery_mv == 6500 and st.fault_flags == FaultFlag.LOW_VOLTAGE
     src.step(200.0)
     assert src.status().battery_mv == 6000  # empty: it stops there
+
+
+def test_scan_points_lie_on_the_walls() -> None:
+    from carslam.sim.plot import scan_points_world
+    from carslam.sim.world import load_world
+
+    world = load_world("office")
+    src = SimSource(world, CarModel.from_profile("ideal"))
+    src.lidar.period_s = PERIOD_S
+    src.apply_command(15, 30, True)
+    for k in range(1, 400):
+        src.step(k * 0.005)
+    reading = src.lidar_revolution(2.0, 360)
+    for k in range(1, 40):
+        src.step(2.0 + k * 0.005)
+    snap = src.last_scan()
+    assert snap is not None and np.array_equal(snap.ranges_mm, reading.ranges_mm)
+    pts = scan_points_world(snap, CarParams().lidar_mount)
+    assert len(pts) > 300
+    d = [world.distance_to_walls(x, y) for x, y in pts]
+    assert max(d) < 0.002  # mm rounding
