@@ -49,11 +49,21 @@ class OccupancyGrid:
         return self.probability.shape[0] * self.resolution_m
 
     def to_occupancy_int8(self) -> npt.NDArray[np.int8]:
-        """ROS ``nav_msgs/OccupancyGrid`` data: -1 unknown, else 0..100 (rounded probability)."""
+        """ROS ``nav_msgs/OccupancyGrid`` data: -1 unknown, else 0..100.
+
+        ``probability`` is GMapping's hit ratio, for which a wall is anything above
+        ``occupied_threshold`` (0.25).  So that ROS tools with map_server's defaults
+        (``occupied_thresh`` 0.65, ``free_thresh`` 0.196) show the same walls, the ratio is
+        remapped piecewise linearly: ``[0, threshold] -> [0, 65]``, ``[threshold, 1] ->
+        [65, 100]`` (monotone; 0 stays 0, 1 stays 100).
+        """
         p = self.probability
         out = np.full(p.shape, -1, dtype=np.int8)
         known = np.isfinite(p)
-        out[known] = np.clip(np.rint(p[known] * 100.0), 0, 100).astype(np.int8)
+        thr = min(max(self.occupied_threshold, 1e-6), 1.0 - 1e-6)
+        v = p[known].astype(np.float64)
+        scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
+        out[known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(np.int8)
         return out
 
     def to_trinary_int8(self) -> npt.NDArray[np.int8]:

@@ -117,6 +117,10 @@ def test_occupancy_grid_export_conventions() -> None:
     assert data[r_free, c_free] == 0
     tri = g.to_trinary_int8()
     assert set(np.unique(tri)) <= {-1, 0, 100}
+    # the int8 form puts the filter's wall threshold on map_server's occupied_thresh (65)
+    walls = g.probability > g.occupied_threshold
+    assert np.all(data[walls] >= 65) and np.all(data[np.isfinite(g.probability) & ~walls] <= 65)
+    np.testing.assert_array_equal(data == -1, ~np.isfinite(g.probability))
     empty = TileMaps(1, 0.05, 16).occupancy_grid(0)
     assert empty.shape == (0, 0)
     assert isinstance(g, OccupancyGrid)
