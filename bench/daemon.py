@@ -284,7 +284,12 @@ def main(argv: Sequence[str]) -> int:
     payload: dict[str, Any] = {}
     ok = True
     # the car's configuration: a 0.5-core budget, every scan through the filter
-    slam = {"cpu_budget_cores": BUDGET_CORES, "temporal_update_s": 0.0, "threads": args.threads}
+    slam = {
+        "cpu_budget_cores": BUDGET_CORES,
+        "temporal_update_s": 0.0,
+        "threads": args.threads,
+        "particles_max": 1000,  # the budget, not the cap, chooses the count
+    }
     payload["slam"] = slam
     payload["load_average_before"] = list(os.getloadavg())
     if not args.skip_latency:

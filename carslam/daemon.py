@@ -426,6 +426,7 @@ class Daemon:
         self._started_s = 0.0
         self._last_map_pub = -math.inf
         self._cpu_pct = 0.0
+        self.loop_cores: float | None = None  #: CPU of the event loop thread, cores (EMA)
         self._loop_ticks = 0
         self._slam_done = 0
         self.errors: list[BaseException] = []
@@ -732,6 +733,8 @@ class Daemon:
                 "processed": self.counters.scans_processed,
             },
             "cpu_pct": self._cpu_pct,
+            "loop_cores": self.loop_cores,
+            "slam_budget_cores": getattr(getattr(self._slam, "budget", None), "cores", None),
         }
         if self.publisher is not None:
             out["transport"] = {"pub": self.publisher.diag()}
@@ -745,6 +748,7 @@ class Daemon:
 
         proc = psutil.Process()
         proc.cpu_percent(None)
+        loop_cpu0, loop_wall0 = time.thread_time(), time.monotonic()
         wd_period = self._watchdog_period()
         next_diag = next_wd = time.monotonic()
         last_ticks = -1
@@ -759,6 +763,9 @@ class Daemon:
             if mono >= next_diag:
                 next_diag = mono + self.dcfg.diag_period_s
                 self._cpu_pct = float(proc.cpu_percent(None))
+                loop_cpu, wall = time.thread_time(), time.monotonic()
+                self._share_budget((loop_cpu - loop_cpu0) / max(wall - loop_wall0, 1e-3))
+                loop_cpu0, loop_wall0 = loop_cpu, wall
                 if self.publisher is not None:
                     try:
                         self.publisher.publish_diag(self.stats())
@@ -772,6 +779,23 @@ class Daemon:
                     self._notify(WATCHDOG=1)
                 last_ticks = self._loop_ticks
                 last_slam_done = self._slam_done
+
+    def _share_budget(self, loop_cores: float) -> None:
+        """Give the filter what the event loop leaves of ``[slam] cpu_budget_cores``.
+
+        The loop (CAN decoding, odometry, collation, ZeroMQ, teleop) costs about a tenth of a
+        core at the car's 840 frames/s; with ``daemon.budget_covers_daemon`` the whole daemon,
+        not just the filter, stays within the budget.  Smoothed; the filter keeps >= 1/4.
+        """
+        self.loop_cores = (
+            loop_cores if self.loop_cores is None else (0.7 * self.loop_cores + 0.3 * loop_cores)
+        )
+        total = float(getattr(self.config.slam, "cpu_budget_cores", 0.0))
+        budget = getattr(self._slam, "budget", None)
+        if not self.dcfg.budget_covers_daemon or total <= 0 or budget is None:
+            return
+        if hasattr(budget, "cores"):
+            budget.cores = max(0.25 * total, total - self.loop_cores)
 
     def _slam_ok(self, mono: float, last_done: int) -> bool:
         busy = self._slam_busy_since

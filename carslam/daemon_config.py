@@ -65,6 +65,11 @@ class DaemonConfig:
         doc="a scan in the SLAM worker longer than this = stuck: the watchdog stops beating",
     )
     seed: int = setting(0, min=0, max=2**32 - 1, doc="seed of the particle filter")
+    budget_covers_daemon: bool = setting(
+        True,
+        doc="[slam] cpu_budget_cores is the whole daemon's: the filter gets what the event "
+        "loop (CAN, odometry, ZeroMQ; ~0.1 core) leaves of it",
+    )
     warm_up_kernels: bool = setting(
         True, doc="run one scan through the filter before READY=1 (compiles/loads kernels)"
     )
