@@ -51,7 +51,7 @@ def test_viewer_gets_pose_scan_map_and_diag(tmp_path: Path) -> None:
         st = client.stats
         assert st["received_pose"] >= 100
         rate = (len(poses) - 1) / (poses[-1] - poses[0])
-        assert rate == pytest.approx(50.0, rel=0.2)
+        assert 40.0 <= rate <= 52.0  # 50 Hz (rate-limited by odometry time; CI jitter)
         assert st["received_scan"] >= 12 and st["missed_scan"] == 0
         assert client.scan is not None and client.scan.ranges_m.shape == (360,)
         assert client.map.state is not None
