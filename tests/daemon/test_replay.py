@@ -136,3 +136,17 @@ def test_replay_bad_input_is_a_clear_error(
 ) -> None:
     assert main(["replay", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "no such recording folder" in capsys.readouterr().err
+
+
+def test_replay_equals_carslam_map_on_the_same_drive(drive: Path, tmp_path: Path) -> None:
+    cfg = _config(tmp_path)
+    a, b = tmp_path / "map", tmp_path / "replay"
+    assert main(["map", str(drive), "--out", str(a), "--config", str(cfg), "--no-progress"]) == 0
+    assert main(["replay", str(drive), "--out", str(b), "--config", str(cfg), "--no-progress"]) == 0
+    for name in ("trajectory.csv", "online.csv", "map.pgm", "map.yaml"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    sa = json.loads((a / "stats.json").read_text())
+    sb = json.loads((b / "stats.json").read_text())
+    assert set(sa) <= set(sb)
+    for key in ("scans", "processed_scans", "particles", "resamplings"):
+        assert sa[key] == sb[key], key
