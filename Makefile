@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c hil bookworm clean
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim hil bookworm clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,10 @@ gen-c: $(STAMP)
 
 check-c: $(STAMP)
 	$(PY) tools/gen_c.py --check
+
+# A quick offline simulator run of the office world, with its plot.
+sim: $(STAMP)
+	$(VENV)/bin/carslam sim --world office --offline --record out/sim-office --plot out/sim-office.png
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
