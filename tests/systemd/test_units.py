@@ -253,3 +253,18 @@ def test_oneshot_alternative_sets_the_same_bus_parameters() -> None:
     assert f"restart-ms {round(_seconds(net['CAN']['RestartSec'][0]) * 1000)}" in commands
     assert f"sample-point {float(net['CAN']['SamplePoint'][0].rstrip('%')) / 100:g}" in commands
     assert one(unit, "Service", "Type") == "oneshot"
+
+
+def test_exec_start_matches_the_cli_and_the_example_config_validates() -> None:
+    unit = parse_unit((UNIT_DIR / "carslam.service").read_text())
+    argv = one(unit, "Service", "ExecStart").split()
+    assert argv[1:3] == ["run", "--config"]
+    from carslam.cli import build_parser
+
+    args = build_parser().parse_args([*argv[1:3], str(UNIT_DIR / "carslam.toml")])
+    assert str(args.config).endswith("carslam.toml")
+    # the file the unit points at is installed from systemd/carslam.toml: it must validate
+    from carslam.config import load_config
+
+    cfg = load_config(UNIT_DIR / "carslam.toml")
+    assert cfg.can.interface == "socketcan" and cfg.can.channel == "can0"
