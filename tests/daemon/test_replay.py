@@ -150,3 +150,38 @@ def test_replay_equals_carslam_map_on_the_same_drive(drive: Path, tmp_path: Path
     assert set(sa) <= set(sb)
     for key in ("scans", "processed_scans", "particles", "resamplings"):
         assert sa[key] == sb[key], key
+
+
+def test_replay_serves_the_live_streams(drive: Path, tmp_path: Path) -> None:
+    import asyncio
+    import socket
+    import time
+
+    from carslam.commands.replay import replay_drive
+    from carslam.config import load_config
+    from carslam.transport.client import StreamClient
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    pub = f"tcp://127.0.0.1:{port}"
+
+    def watch() -> StreamClient:
+        client = StreamClient(pub, f"tcp://127.0.0.1:{port + 1}")
+        t_end = time.monotonic() + 6.0
+        while time.monotonic() < t_end and client.stats["received_scan"] < 20:
+            client.poll(0.05)
+        client.close()
+        return client
+
+    async def main() -> tuple[dict[str, object], StreamClient]:
+        loop = asyncio.get_running_loop()
+        watcher = loop.run_in_executor(None, watch)
+        doc = await replay_drive(
+            drive, tmp_path / "out", load_config(_config(tmp_path)), speed=2.0, serve=pub
+        )
+        return doc, await watcher
+
+    doc, client = asyncio.run(main())
+    assert doc["replay"] == {"speed": 2.0, "served": pub}
+    assert client.stats["received_scan"] >= 10 and client.stats["received_pose"] >= 10
