@@ -11,6 +11,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import itertools
+
 from emulate import T0, drive
 
 from carslam.config import build
@@ -33,10 +35,10 @@ def test_clean_drive_gives_every_scan_with_odometry() -> None:
     assert gw.counters.scans_forced == 0
     # each scan's odometry pose is the fused pose at its time: time-ordered, increasing
     ts = [s.t_s for s, _ in pairs]
-    assert all(b > a for a, b in zip(ts, ts[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(ts))
     assert all(abs(o.t_s - s.t_s) < 1e-9 for s, o in pairs)
     # the car drove a circle of radius 1 m: the fused path is close to the truth
-    last_scan, last_odom = pairs[-1]
+    _last_scan, last_odom = pairs[-1]
     assert gw.fusion.distance_m == pytest.approx(src.speed_m_s * 5.5, rel=0.25)
     radius = math.hypot(last_odom.x_m, last_odom.y_m - 1.0)
     assert radius == pytest.approx(1.0, abs=0.15)
@@ -77,7 +79,7 @@ def test_injected_faults_equal_reported_counts(spec: str) -> None:
 
 
 def test_stm32_reset_mid_drive_is_resynchronised() -> None:
-    msgs, emu, _, src = drive(6.0, reset_at_s=3.0)
+    msgs, _emu, _, src = drive(6.0, reset_at_s=3.0)
     pairs, gw = decode_pairs(msgs, CAN, ODO)
     st = gw.receiver.stats
     assert st.stm32_resets == 1 and st.lost_frames == 0
@@ -85,13 +87,13 @@ def test_stm32_reset_mid_drive_is_resynchronised() -> None:
     # no bogus jump: distance keeps matching speed x time (pulses restart at 0)
     assert gw.fusion.distance_m == pytest.approx(src.speed_m_s * 5.6, rel=0.1)
     ts = [s.t_s for s, _ in pairs]
-    assert all(b > a for a, b in zip(ts, ts[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(ts))
     assert max(np.diff(ts)) < 0.5  # at most the revolution lost at the reset
     assert ts[-1] - T0 == pytest.approx(6.0, abs=0.4)  # host times stay right after it
 
 
 def test_lidar_silence_and_odometry_stall() -> None:
-    msgs, _, inj, _ = drive(8.0, faults="silence=2.0@3.0/lidar,silence=0.5@6.0/odometry")
+    msgs, _, _inj, _ = drive(8.0, faults="silence=2.0@3.0/lidar,silence=0.5@6.0/odometry")
     pairs, gw = decode_pairs(msgs, CAN, ODO, odometry_timeout_s=0.3)
     ts = np.array([s.t_s for s, _ in pairs]) - T0
     gap = np.diff(ts).max()
