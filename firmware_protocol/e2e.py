@@ -30,7 +30,10 @@ counter and classifies each frame:
 
 :meth:`E2EChecker.resync` forgets the counters (after an STM32 reset); the last counter skip
 of each identifier is remembered (``last_gap``) so that the receiver can take back skips that
-turn out to be caused by a reset (:meth:`E2EChecker.retract_last_gap`).
+turn out to be caused by a reset (:meth:`E2EChecker.retract` / :meth:`~E2EChecker.
+retract_last_gap`), and a frame classified ``DUPLICATE`` can be accepted after all
+(:meth:`E2EChecker.accept_repeat`) when the receiver sees that its payload differs from the
+frame it seemed to repeat: the first frame of a restarted sender.
 """
 
 from __future__ import annotations
@@ -258,6 +261,33 @@ class E2EChecker:
         self.stats.counter_values_missing -= gap.values_missing
         self.stats.lost_frames -= gap.lost
         return gap
+
+    def retract(self, frame_id: int, gap: CounterGap) -> None:
+        """Take back one counter skip ``gap`` of ``frame_id`` (an STM32 reset explains it)."""
+        self.stats.counter_values_missing -= gap.values_missing
+        self.stats.lost_frames -= gap.lost
+        if self.last_gap.get(frame_id) is gap:
+            del self.last_gap[frame_id]
+
+    def accept_repeat(self, frame_id: int, timestamp: float) -> None:
+        """The frame of ``frame_id`` just classified ``DUPLICATE`` is not a repeat: accept it.
+
+        A repeat is bit-identical to the frame it repeats; a frame with the same counter but
+        another payload is a restarted sender's first frame (the caller decides).  The
+        duplicate is uncounted and the counter taken as the last accepted one at
+        ``timestamp``.
+        """
+        last = self._last.get(frame_id)
+        if last is None:
+            raise ValueError(f"0x{frame_id:03X}: no frame to accept")
+        self.stats.duplicates -= 1
+        self._last[frame_id] = (last[0], timestamp)
+        self._pending_bad[frame_id] = 0
+
+    def last_counter(self, frame_id: int) -> int | None:
+        """The counter of the last accepted frame of ``frame_id`` (None: none since resync)."""
+        last = self._last.get(frame_id)
+        return None if last is None else last[0]
 
     def seen_since(self, frame_id: int, since: float) -> bool:
         """Whether a frame of ``frame_id`` was accepted at or after ``since``."""

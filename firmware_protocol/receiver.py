@@ -20,15 +20,42 @@ DBC-generated codec; enum values outside their tables are ``malformed_frames``. 
 header/trailer frames drive the reassembler; the others become :class:`FrameEvent`s.
 
 STM32 resets.  After a reset the STM32 sends STATUS with state BOOT and restarts its E2E
-counters, tick, pulse counters and scan_id.  A BOOT status after a non-BOOT one (or a BOOT
-status whose counter restarted at 0) is counted in ``stm32_resets``; the receiver then
-forgets the counters of the other STM32 identifiers (the fake STM32 and the firmware send
-the BOOT status first, so their next frames restart at 0 without being a skip) -- except
-where a frame with counter 0 already caused a skip since the previous STATUS (a firmware
-that sent frames before its BOOT status): that skip is taken back.  It also closes the open
-scan (unless it is a revolution 0 that began since the previous STATUS: the restarted
-one).  So a reset is never counted as mass loss; counter skips still open at the reset
-are not counted (the counters restarted).  A reset whose BOOT status is lost looks like loss.
+counters (at 0), its 11-bit millisecond tick, its pulse counters and its scan_id.  The
+receiver recognises the reset and restart frames by these rules:
+
+* A reset is a STATUS with state BOOT (valid CRC) received after a STATUS with another
+  state, or after a BOOT status with other content: a BOOT status whose counter restarted at
+  0 after a skip, or whose counter *equals* that of the last accepted STATUS but whose
+  payload differs (a real repeat is bit-identical: the previous status had counter 0 as
+  well, 1 STATUS in 16).  It is counted in ``stm32_resets``.  The first STATUS ever received
+  is not a reset (the receiver may start at any time).
+* A frame of another STM32 identifier is a *restart frame* when its counter is 0, its content
+  says "just restarted" -- ODOMETRY: ``tick_ms`` <= :data:`RESTART_TICK_MAX_MS`;
+  LIDAR_SCAN_HEADER: ``scan_id`` 0 and such a tick; LIDAR_SCAN_TRAILER: ``scan_id`` 0 -- and
+  it contradicts the continuation of the stream: it ended a counter skip but its tick did
+  not advance by the skipped frames' periods (ODOMETRY, within :data:`TICK_TOLERANCE_MS`;
+  counter 0 and tick 0 recur every 10.24 s in a running stream, so the tick alone proves
+  nothing) or its scan_id did not advance by the skipped revolutions (header, trailer); or
+  it repeated the last accepted counter with another payload.  The latter is accepted, not
+  dropped as a duplicate.  Pulse counters are not used: free-running 8-bit counters of a
+  car that may be standing are no evidence of a restart.
+* At a reset the receiver takes back the STATUS skip of the BOOT status; for each other
+  STM32 identifier, if a restart frame arrived since the previous STATUS (a firmware that
+  sends frames before its BOOT status) the skip it ended is taken back, otherwise its
+  counter is forgotten (the fake STM32 and the firmware send the BOOT status first, so the
+  next frame restarts at 0 without being a skip or a repeat).  Skips of frames lost before
+  the reset stay counted; skips still open at the reset are not seen (the counters
+  restarted).  The open scan is closed, unless it is a revolution 0 whose header is a
+  restart frame since the previous STATUS (the restarted one).
+* Restart frames alone never count a reset or change a count other than the repeat they
+  turn into an accepted frame.  A reset whose BOOT status is lost shows at the next STATUS
+  if that is still BOOT (until then its restarted counters looked like skips: those ended by
+  restart frames are taken back); a BOOT status bit-identical to the last accepted one
+  (the board reset while still in BOOT, same battery reading) or continuing its counter
+  (counter 15 before) cannot be told from a repeat / the next status and is not counted.
+  :class:`firmware_protocol.faults.FaultInjector` reports these (``boot_status_lost``,
+  ``ambiguous_resets``).
+
 With ``reset_events=True`` the receiver also emits a :class:`Stm32ResetEvent`.
 """
 
@@ -40,7 +67,7 @@ from dataclasses import dataclass
 import can
 
 from firmware_protocol.codec import LAYOUTS, MessageLayout
-from firmware_protocol.e2e import E2EChecker, E2EVerdict
+from firmware_protocol.e2e import CounterGap, E2EChecker, E2EVerdict
 from firmware_protocol.errors import DbcError
 from firmware_protocol.frames import (
     PROTOCOL_VERSION,
@@ -49,13 +76,21 @@ from firmware_protocol.frames import (
     LidarScanHeader,
     LidarScanTrailer,
     LidarSegment,
+    Odometry,
     Stm32State,
     Stm32Status,
 )
 from firmware_protocol.scan import ReassembledScan, ScanReassembler
 from firmware_protocol.stats import ReceiveStats
 
-__all__ = ["Event", "FrameEvent", "FrameReceiver", "Stm32ResetEvent"]
+__all__ = [
+    "RESTART_TICK_MAX_MS",
+    "TICK_TOLERANCE_MS",
+    "Event",
+    "FrameEvent",
+    "FrameReceiver",
+    "Stm32ResetEvent",
+]
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,10 +112,20 @@ class Stm32ResetEvent:
 Event = FrameEvent | ReassembledScan | Stm32ResetEvent
 
 _OK = E2EVerdict.OK  # module constant: enum attribute lookups cost on the hot path
+_DUPLICATE = E2EVerdict.DUPLICATE
 _STATUS_ID = Stm32Status.FRAME_ID
 _SEGMENT_ID = LidarSegment.FRAME_ID
 _HEADER_ID = LidarScanHeader.FRAME_ID
 _TRAILER_ID = LidarScanTrailer.FRAME_ID
+_ODOMETRY_ID = Odometry.FRAME_ID
+_BOOT = int(Stm32State.BOOT)
+_TICK_WRAP_MS = 2048
+
+#: The first ODOMETRY / LIDAR_SCAN_HEADER after a reset carries a tick (ms since boot) at
+#: most this large; a restart frame with a larger tick is not recognised as one.
+RESTART_TICK_MAX_MS = 500
+#: Tolerance of the ODOMETRY tick continuity check (firmware sampling jitter), ms.
+TICK_TOLERANCE_MS = 3
 
 
 def _check_segment_layout(lay: MessageLayout) -> None:
@@ -125,8 +170,16 @@ class FrameReceiver:
         self._stm32_ids = tuple(
             k for k, v in LAYOUTS.items() if "STM32" in v.senders and v.counter_shift is not None
         )
+        self._stm32_set = frozenset(self._stm32_ids)
         self._prev_state: int | None = None
         self._prev_status_t = float("-inf")
+        odo_cycle_s = LAYOUTS[_ODOMETRY_ID].cycle_s
+        self._odo_period_ms = round(odo_cycle_s * 1000.0) if odo_cycle_s else None
+        # restart evidence (module doc, "STM32 resets"), per STM32 identifier with a counter
+        self._last_data: dict[int, bytes] = {}  # payload of the last accepted frame
+        self._last_frame: dict[int, Frame] = {}  # ... decoded
+        self._restart_t: dict[int, float] = {}  # time of the last frame that is a restart
+        self._restart_gap: dict[int, CounterGap] = {}  # the counter skip it ended, if any
 
     # -- input ------------------------------------------------------------------------------
     def feed(self, msg: can.Message) -> list[Event]:
@@ -171,16 +224,32 @@ class FrameReceiver:
             stats.unknown_ids += 1
             stats.note(t, fid, "unknown identifier")
             return out
-        verdict = self.e2e.check(fid, data, t)
+        e2e = self.e2e
+        tracked = fid in self._stm32_set
+        gap_before = e2e.last_gap.get(fid) if tracked else None
+        verdict = e2e.check(fid, data, t)
+        repeat_restart = False
         if verdict is not _OK:
-            stats.note(t, fid, verdict.name)
-            return out
+            if not (verdict is _DUPLICATE and tracked and self._restarts_on_repeat(fid, data, t)):
+                stats.note(t, fid, verdict.name)
+                return out
+            repeat_restart = True
         try:
             frame = decoder(int.from_bytes(data, "little"))
         except ValueError as exc:
             stats.malformed_frames += 1
             stats.note(t, fid, f"malformed {bytes(data).hex()}: {exc}")
             return out
+        if tracked:
+            gap = e2e.last_gap.get(fid)
+            new_gap = gap if gap is not None and gap is not gap_before else None
+            if new_gap is not None and fid != _STATUS_ID:
+                self._skip_restart(fid, frame, new_gap, t)
+            self._last_data[fid] = bytes(data)
+            previous = self._last_frame.get(fid)
+            self._last_frame[fid] = frame
+            if fid == _STATUS_ID:
+                self._status(frame, previous, new_gap, repeat_restart, t, out)  # type: ignore[arg-type]
         if fid == _HEADER_ID:
             closed = scans.header(frame, t)  # type: ignore[arg-type]
             if closed is not None:
@@ -195,8 +264,6 @@ class FrameReceiver:
             if closed is not None:
                 out.append(closed)
             return out
-        if fid == _STATUS_ID:
-            self._status(frame, t, out)  # type: ignore[arg-type]
         out.append(FrameEvent(t, frame))
         return out
 
@@ -214,7 +281,73 @@ class FrameReceiver:
         return [closed] if closed is not None else []
 
     # -- STM32 status and resets -------------------------------------------------------------
-    def _status(self, frame: Stm32Status, t: float, out: list[Event]) -> None:
+    def _restarts_on_repeat(self, fid: int, data: bytes | bytearray, t: float) -> bool:
+        """A frame with the counter of the last accepted one: a repeat, or a restart?
+
+        A repeat is bit-identical; a frame with another payload whose content says "just
+        restarted" (:meth:`_restart_content`) is accepted as the restarted sender's first.
+        """
+        last = self._last_data.get(fid)
+        if last is None or last == data:
+            return False
+        try:
+            frame = self._decoders[fid](int.from_bytes(data, "little"))
+        except ValueError:
+            return False  # counted as a duplicate: the decoder would reject it anyway
+        if not self._restart_content(fid, frame):
+            return False
+        self.e2e.accept_repeat(fid, t)
+        if fid != _STATUS_ID:
+            self._restart_t[fid] = t
+            self._restart_gap.pop(fid, None)
+        return True
+
+    @staticmethod
+    def _restart_content(fid: int, frame: Frame) -> bool:
+        """Whether ``frame`` looks like the first of its identifier after a reset."""
+        if fid == _STATUS_ID:
+            return frame.state == _BOOT  # type: ignore[union-attr]
+        if frame.counter != 0:  # type: ignore[union-attr]
+            return False
+        if fid == _ODOMETRY_ID:
+            return frame.tick_ms <= RESTART_TICK_MAX_MS  # type: ignore[union-attr]
+        if fid == _HEADER_ID:
+            return frame.scan_id == 0 and frame.tick_ms <= RESTART_TICK_MAX_MS  # type: ignore[union-attr]
+        if fid == _TRAILER_ID:
+            return frame.scan_id == 0  # type: ignore[union-attr]
+        return False
+
+    def _skip_restart(self, fid: int, frame: Frame, gap: CounterGap, t: float) -> None:
+        """Record ``frame`` as a restart if it ended the counter skip ``gap`` and its content
+        contradicts the continuation the skip implies (tick / scan_id not advanced by the
+        frames the counter says are missing)."""
+        if not self._restart_content(fid, frame):
+            return
+        prev = self._last_frame.get(fid)
+        if prev is None:
+            return
+        steps = gap.values_missing + 1
+        if fid == _ODOMETRY_ID:
+            if self._odo_period_ms is None:
+                return
+            want = (prev.tick_ms + steps * self._odo_period_ms) % _TICK_WRAP_MS  # type: ignore[union-attr]
+            off = (frame.tick_ms - want) % _TICK_WRAP_MS  # type: ignore[union-attr]
+            if min(off, _TICK_WRAP_MS - off) <= TICK_TOLERANCE_MS:
+                return  # the tick continues: a real skip that happens to end at counter 0
+        elif (frame.scan_id - prev.scan_id) % 256 == steps % 256:  # type: ignore[union-attr]
+            return  # scan_id continues
+        self._restart_t[fid] = t
+        self._restart_gap[fid] = gap
+
+    def _status(
+        self,
+        frame: Stm32Status,
+        previous: Frame | None,
+        new_gap: CounterGap | None,
+        repeat_restart: bool,
+        t: float,
+        out: list[Event],
+    ) -> None:
         stats = self.stats
         if frame.protocol_version != PROTOCOL_VERSION:
             stats.protocol_version_mismatches += 1
@@ -222,8 +355,9 @@ class FrameReceiver:
         state = frame.state
         prev = self._prev_state
         if state == Stm32State.BOOT and prev is not None:
-            gap = self.e2e.last_gap.get(_STATUS_ID)
-            restarted = gap is not None and gap.timestamp == t and frame.counter == 0
+            # the counter restarted: a skip ended by counter 0, or counter 0 "repeated" with
+            # another payload (the previous status had counter 0 too)
+            restarted = repeat_restart or (new_gap is not None and frame.counter == 0)
             if prev != Stm32State.BOOT or restarted:
                 self._on_reset(frame, t, out)
         self._prev_state = state
@@ -239,14 +373,26 @@ class FrameReceiver:
         for fid in self._stm32_ids:
             if fid == _STATUS_ID:
                 continue
-            # A skip since the last STATUS ended by counter 0 is the restart (frames sent
-            # after the reset but before the BOOT status); otherwise no frame of this id came
+            # A frame of this id since the previous STATUS that is recognisably a restart was
+            # sent after the reset, before the BOOT status: the skip it ended is no loss and
+            # its counter is already the restarted one.  Otherwise no frame of this id came
             # after the reset yet: forget its counter so the restart is not a skip.
-            if e2e.retract_last_gap(fid, since, counter=0) is None:
+            gap = self._restart_gap.pop(fid, None)
+            if self._restart_t.get(fid, float("-inf")) >= since:
+                if gap is not None and gap.timestamp >= since:
+                    e2e.retract(fid, gap)
+            else:
                 e2e.resync([fid])
-        # a revolution 0 that started since the previous STATUS is the restarted one
+                self._last_data.pop(fid, None)
+                self._last_frame.pop(fid, None)
+        # a revolution 0 whose header is a restart since the previous STATUS: the restarted one
         open_scan = self.scans.open_scan
-        keep = open_scan is not None and open_scan[0] == 0 and open_scan[1] >= since
+        keep = (
+            open_scan is not None
+            and open_scan[0] == 0
+            and open_scan[1] >= since
+            and self._restart_t.get(_HEADER_ID) == open_scan[1]
+        )
         closed = self.scans.reset(t, keep_open=keep)
         if closed is not None:
             out.append(closed)

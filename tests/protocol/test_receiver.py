@@ -256,3 +256,125 @@ def test_random_bytes_never_raise(items: list[tuple[int, bytes, bool, float]]) -
             assert isinstance(ev, FrameEvent | ReassembledScan)
     rx.flush()
     assert rx.stats.frames == len(items)
+
+
+# -- resets: which frames make a restart recognisable (module doc of receiver.py) ----------------
+
+
+def _status_after(msgs: list[can.Message], moved_by: int) -> list[can.Message]:
+    """A firmware that sends ``moved_by`` frames before its first (BOOT) status."""
+    first_status = next(i for i, m in enumerate(msgs) if m.arbitration_id == 0x0A0)
+    status = msgs.pop(first_status)
+    msgs.insert(first_status + moved_by, status)
+    return msgs
+
+
+def test_boot_status_after_a_status_with_counter_0_is_a_reset() -> None:
+    # the STATUS at 1.6 s is the 17th: counter 0; the BOOT status at 1.65 s restarts at 0
+    car = SyntheticCar(seed=3)
+    msgs = car.messages(1.65)
+    last_status = [m for m in msgs if m.arbitration_id == 0x0A0][-1]
+    assert codec.decode(last_status).counter == 0  # type: ignore[union-attr]
+    car.reset(1.65)
+    rx = FrameReceiver(reset_events=True)
+    events = rx.feed_many(msgs + car.messages(3.0))
+    s = rx.stats
+    assert s.stm32_resets == 1
+    assert (s.duplicates, s.counter_values_missing, s.lost_frames) == (0, 0, 0)
+    boots = [
+        e
+        for e in events
+        if isinstance(e, FrameEvent)
+        and isinstance(e.frame, Stm32Status)
+        and e.frame.state == Stm32State.BOOT
+    ]
+    # 0.0 and 0.1 s after the start, 1.65 and 1.75 s after the reset: all delivered
+    assert [round(e.timestamp - car.t0, 3) for e in boots] == [0.0, 0.1, 1.65, 1.75]
+    assert sum(isinstance(e, Stm32ResetEvent) for e in events) == 1
+
+
+def test_repeated_boot_status_is_a_duplicate_not_a_reset() -> None:
+    boot = codec.encode(Stm32Status(state=Stm32State.BOOT, battery_mv=7400), 0.0)
+    again = _copy(boot)
+    again.timestamp = 0.001
+    rx = FrameReceiver(reset_events=True)
+    events = rx.feed_many([boot, again])
+    assert rx.stats.duplicates == 1 and rx.stats.stm32_resets == 0
+    assert not any(isinstance(e, Stm32ResetEvent) for e in events)
+    # same counter, other payload, but not BOOT: still a duplicate (no restart content)
+    rx = FrameReceiver()
+    idle = codec.encode(Stm32Status(state=Stm32State.IDLE, counter=1), 0.1)
+    idle2 = codec.encode(Stm32Status(state=Stm32State.DRIVING, counter=1), 0.11)
+    rx.feed_many([boot, idle, idle2])
+    assert rx.stats.duplicates == 1 and rx.stats.stm32_resets == 0
+
+
+def test_odometry_repeat_with_other_payload_needs_restart_content() -> None:
+    def odo(t: float, tick_ms: int, counter: int, gyro: int = 0) -> can.Message:
+        return codec.encode(Odometry(gyro_z=gyro, tick_ms=tick_ms, counter=counter), t)
+
+    rx = FrameReceiver()
+    # counter 0 again with another tick, but a tick far from a restart: a (bad) repeat
+    rx.feed_many([odo(0.0, 1600, 0), odo(0.01, 1610, 0)])
+    assert rx.stats.duplicates == 1
+    rx = FrameReceiver()
+    # counter 0 again with a small tick: the restarted odometry stream, accepted
+    events = rx.feed_many([odo(0.0, 1600, 0), odo(0.01, 0, 0), odo(0.02, 10, 1)])
+    assert rx.stats.duplicates == 0 and rx.stats.counter_values_missing == 0
+    assert [e.frame.tick_ms for e in events if isinstance(e, FrameEvent)] == [1600, 0, 10]  # type: ignore[union-attr]
+    # a bit-identical repeat stays a repeat whatever its content
+    rx = FrameReceiver()
+    rx.feed_many([odo(0.0, 0, 0), odo(0.001, 0, 0)])
+    assert rx.stats.duplicates == 1
+
+
+def test_frames_before_the_boot_status_after_a_skip_to_counter_0() -> None:
+    # ODOMETRY at 0.31 s is lost, so the one at 0.32 s (counter 0) ends a real skip; the
+    # reset at 0.325 s restarts the odometry at counter 0 *before* the BOOT status: the
+    # restart is not a repeat of 0.32 s, and the real loss stays counted
+    car = SyntheticCar(seed=5)
+    msgs = car.messages(0.321)
+    lost = [i for i, m in enumerate(msgs) if m.arbitration_id == 0x100][-2]
+    del msgs[lost]
+    last_odo = [m for m in msgs if m.arbitration_id == 0x100][-1]
+    assert codec.decode(last_odo).counter == 0  # type: ignore[union-attr]
+    car.reset(0.325)
+    after = _status_after(car.messages(1.5), moved_by=8)
+    rx = FrameReceiver(reset_events=True)
+    events = rx.feed_many(msgs + after)
+    s = rx.stats
+    assert s.stm32_resets == 1
+    assert (s.duplicates, s.counter_values_missing, s.lost_frames) == (0, 1, 1)
+    ticks = [
+        e.frame.tick_ms
+        for e in events
+        if isinstance(e, FrameEvent) and isinstance(e.frame, Odometry)
+    ]
+    assert ticks.count(0) == 2  # boot and restart: both delivered
+
+
+def test_reset_after_a_real_skip_where_the_tick_wraps_to_0() -> None:
+    # ODOMETRY n = 1024 (10.24 s) has counter 0 AND tick 0 without any reset (10240 mod
+    # 2048 = 0); n = 1023 is dropped, then the STM32 resets at 10.245 s.  The frame of 10.24 s
+    # looks like a restart by counter and tick alone; the tick continuity says it is not.
+    stm32 = pytest.importorskip("firmware_protocol.stm32")
+    faults = pytest.importorskip("firmware_protocol.faults")
+    source = pytest.importorskip("firmware_protocol.source")
+    injector = faults.FaultInjector("drop@10.225/odometry,reset@10.245", seed=1)
+    emu = stm32.Stm32Emulator(source.CircleSource(), faults=injector, lidar=False)
+    msgs: list[can.Message] = []
+    for k in range(1, 551):
+        t = k * 0.02
+        emu.handle(codec.encode(DriveCmd(enable=0, counter=k & 0xF), t), t)
+        msgs.extend(emu.advance(t))
+    rep = injector.report()
+    assert rep["injected"] == {"drop": {"ODOMETRY": 1}} and rep["resets"] == 1
+    odo = [
+        codec.decode(m) for m in msgs if m.arbitration_id == 0x100 and 10.235 < m.timestamp < 10.242
+    ]
+    assert [(o.counter, o.tick_ms) for o in odo] == [(0, 0)]  # type: ignore[union-attr]
+    rx = FrameReceiver()
+    rx.feed_many(msgs)
+    s = rx.stats
+    assert s.stm32_resets == 1
+    assert (s.duplicates, s.counter_values_missing, s.lost_frames) == (0, 1, 1)

@@ -335,13 +335,6 @@ def test_reset_between_two_statuses_is_not_counted_as_loss() -> None:
     assert (got["duplicates"], got["counter_values_missing"], got["lost_frames"]) == (0, 0, 0)
 
 
-@pytest.mark.xfail(
-    reason="FrameReceiver takes a counter skip ending at counter 0 since the previous STATUS "
-    "for the restart of a reset; a frame before the reset that has counter 0 and follows a "
-    "loss is taken back instead, and the real restart after the BOOT status is then seen as a "
-    "duplicate",
-    strict=False,
-)
 def test_reset_after_a_skip_to_counter_0() -> None:
     # ODOMETRY at 0.31 s is dropped, so the one at 0.32 s (counter 0) ends a skip of 1; the
     # reset at 0.325 s restarts the counters (BOOT status first, then ODOMETRY counter 0)
