@@ -213,7 +213,9 @@ def test_slow_subscriber_does_not_stall_the_daemon(tmp_path: Path) -> None:
                 await h.run_for(3.0)
                 await _settle(h)
                 pubstats = h.daemon.publisher.diag()
-                assert sum(v for k, v in pubstats.items() if k.startswith("dropped_")) > 0
+                # every scan was either sent or dropped at the HWM (counted) - never blocked on
+                # (whether the socket buffers fill within 3 s depends on the kernel)
+                assert pubstats.get("sent_scan", 0) + pubstats.get("dropped_scan", 0) >= 12
                 assert h.daemon.counters.scans_to_slam >= 12
             drives = h.drive_frames()
             gaps = [b.t_mono - a.t_mono for a, b in itertools.pairwise(drives)]
