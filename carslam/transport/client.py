@@ -22,7 +22,7 @@ and ``PATH.router``.
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -35,6 +35,15 @@ from carslam.transport.mapstream import MapAssembler
 
 #: largest message a client accepts by default (a snapshot of a big map is a few MB)
 CLIENT_MAX_MESSAGE_BYTES = 64 << 20
+TRAJECTORY_POSES = 20_000
+
+
+def sync_context(ctx: zmq.Context[Any]) -> zmq.Context[Any]:
+    """``ctx`` itself if it is a plain context, else a plain shadow of the same libzmq context
+    (sockets of a shadow are not closed by ``ctx.destroy()``: close them yourself)."""
+    if type(ctx) is zmq.Context:
+        return ctx
+    return zmq.Context.shadow(ctx.underlying)
 
 
 def derive_endpoints(base: str) -> tuple[str, str]:
@@ -70,12 +79,12 @@ class StreamClient:
         self.snapshot_retry_s = snapshot_retry_s
         self.clock = clock
         self._own_ctx = ctx is None
-        self.ctx: zmq.Context[Any] = (
-            zmq.Context() if ctx is None else zmq.Context.shadow(ctx.underlying)
-        )
+        self.ctx: zmq.Context[Any] = zmq.Context() if ctx is None else sync_context(ctx)
         self.stats: Counter[str] = Counter()
         self.map = MapAssembler()
         self.pose: schema.PoseMsg | None = None
+        #: (x_m, y_m) of the poses received, oldest first (bounded)
+        self.trajectory: deque[tuple[float, float]] = deque(maxlen=TRAJECTORY_POSES)
         self.scan: schema.ScanMsg | None = None
         self.diag: schema.DiagMsg | None = None
         self.last_ack: schema.AckReply | None = None
@@ -161,6 +170,7 @@ class StreamClient:
         self.stats[f"received_{topic}"] += 1
         if isinstance(msg, schema.PoseMsg):
             self.pose = msg
+            self.trajectory.append((msg.x_m, msg.y_m))
             return
         if isinstance(msg, schema.MapMsg):
             self.map.on_message(msg)

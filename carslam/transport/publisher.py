@@ -34,6 +34,7 @@ import zmq
 from carslam.errors import TransportError
 from carslam.sensor.types import LaserScan
 from carslam.transport import schema
+from carslam.transport.client import sync_context
 from carslam.transport.config import TransportConfig
 from carslam.transport.curve import AUTHENTICATORS, check_security
 from carslam.transport.mapstream import MapState, MapTiler
@@ -75,7 +76,7 @@ class StreamPublisher:
             max_message_bytes=config.max_message_bytes,
             clock=clock,
         )
-        self._ctx: zmq.Context[Any] = zmq.Context.shadow(ctx.underlying)
+        self._ctx: zmq.Context[Any] = sync_context(ctx)
         self._security = check_security(config)
         if self._security is not None:
             AUTHENTICATORS.acquire(self._ctx, self._security)

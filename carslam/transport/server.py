@@ -156,7 +156,11 @@ class CommandServer:
         self.config = config
         self.handler = CommandHandler(config, snapshot_provider, clock=clock)
         self._security = check_security(config)
-        self._ctx = zmq.asyncio.Context.shadow(ctx.underlying)
+        self._ctx = (
+            ctx
+            if isinstance(ctx, zmq.asyncio.Context)
+            else zmq.asyncio.Context.shadow(ctx.underlying)
+        )
         if self._security is not None:
             AUTHENTICATORS.acquire(self._ctx, self._security)
         sock = self._ctx.socket(zmq.ROUTER)

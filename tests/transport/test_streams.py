@@ -34,15 +34,17 @@ def _connect(pub: StreamPublisher, server_endpoint: str, ctx) -> StreamClient:
 
 
 def _subscribed(pub: StreamPublisher, client: StreamClient) -> None:
-    """Wait out the slow-joiner window: publish poses until the client sees one."""
+    """Wait out the slow-joiner window of both SUB sockets: publish until pose and diag came."""
     t = [0.0]
 
     def step() -> None:
         t[0] += 1.0
         pub.publish_pose(t[0], 0.0, 0.0, 0.0)
+        pub.publish_diag({"sync": True})
         client.poll(0.01)
 
-    assert wait_for(lambda: client.pose is not None, step=step)
+    assert wait_for(lambda: client.pose is not None and client.diag is not None, step=step)
+    client.diag = None
 
 
 def test_pose_is_one_frame_and_conflates(ctx) -> None:
@@ -51,11 +53,16 @@ def test_pose_is_one_frame_and_conflates(ctx) -> None:
         _subscribed(pub, client)
         before = client.stats["received_pose"]
         t0 = client.pose.t_s  # type: ignore[union-attr]
+        last_sent = 0
         for i in range(1, 201):
-            pub.publish_pose(t0 + i, float(i), 2.0, 0.5)
+            if pub.publish_pose(t0 + i, float(i), 2.0, 0.5):
+                last_sent = i
+            if i % 20 == 0:
+                time.sleep(0.01)  # let the I/O thread move them (a burst past the HWM drops)
         time.sleep(0.2)
         client.poll(0.1)
-        assert client.pose is not None and client.pose.x_m == 200.0
+        assert last_sent > 150
+        assert client.pose is not None and client.pose.x_m == float(last_sent)
         # conflated: the backlog of 200 poses arrives as (about) one message
         assert client.stats["received_pose"] - before <= 3
         client.close()
@@ -219,9 +226,11 @@ def test_client_refuses_other_major_version(ctx) -> None:
     with pytest.raises(schema.VersionMismatchError, match="major versions differ"):
         wait_for(lambda: False, timeout_s=3.0, step=lambda: (pub.send(bad), client.poll(0.01)))
     # garbage is only counted
-    pub.send(b"pose\x00\xc1")
-    pub.send(b"scan\x00" + msgpack.packb({"v": [1, 0], "type": "scan"}))
-    assert wait_for(lambda: client.stats["rejected_malformed"] >= 2, step=lambda: client.poll(0.01))
+    garbage = [b"pose\x00\xc1", b"scan\x00" + msgpack.packb({"v": [1, 0], "type": "scan"})]
+    assert wait_for(
+        lambda: client.stats["rejected_malformed"] >= 10,
+        step=lambda: ([pub.send(g) for g in garbage], client.poll(0.01)),
+    )
     client.close()
     pub.close(0)
 
