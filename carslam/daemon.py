@@ -266,6 +266,7 @@ class DaemonCounters:
     scans_degraded_skipped: int = 0
     slam_errors: int = 0
     saves: int = 0
+    record_errors: int = 0
     save_errors: int = 0
     teleop_commands: int = 0
     firmware_deadman_trips: int = 0  #: the STM32 reported cmd_timeout while we drove
@@ -611,6 +612,14 @@ class Daemon:
             return False
         self._tx_counter[fid] += 1
         self.counters.frames_sent += 1
+        if self._recorder is not None:  # the recording holds both directions of the bus
+            msg.is_rx = False
+            msg.channel = self.config.can.channel
+            try:
+                self._recorder.on_message_received(msg)
+            except (OSError, ValueError) as exc:
+                self.counters.record_errors += 1
+                log.debug("recording a sent frame failed: %s", exc)
         return True
 
     async def _teleop_loop(self) -> None:

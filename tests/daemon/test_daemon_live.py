@@ -134,3 +134,27 @@ def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
             assert d.source.stm32.state_name == "DRIVING"
 
     asyncio.run(main())
+
+
+def test_bus_recording_has_both_directions_and_replays(tmp_path: Path) -> None:
+    from firmware_protocol.recording import is_host_frame, iter_messages
+
+    cfg = make_config(can={"record_path": "bus.log", "record_max_bytes": 10_000_000})
+
+    async def main() -> None:
+        async with Harness(tmp_path, config=cfg) as h:
+            await h.run_for(2.0)
+
+    asyncio.run(main())
+    logs = sorted((tmp_path / "state").glob("bus*.log"))
+    assert logs, list((tmp_path / "state").iterdir())
+    msgs = [m for p in logs for m in iter_messages(p)]
+    host = [m for m in msgs if is_host_frame(m)]
+    assert len(host) >= 80  # DRIVE_CMD 50 Hz + heartbeats, as sent by the daemon
+    assert len(msgs) - len(host) >= 1000  # the STM32's frames
+    folder = tmp_path / "rec"
+    folder.mkdir()
+    (folder / "can.log").write_bytes(logs[0].read_bytes())
+    from carslam.cli import main as cli
+
+    assert cli(["replay", str(folder), "--out", str(tmp_path / "replayed"), "--no-progress"]) == 0
