@@ -28,7 +28,7 @@ import pytest
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 IN_CI = os.environ.get("CI", "") == "true"
-pytestmark = pytest.mark.hil
+pytestmark = [pytest.mark.hil, pytest.mark.slow]
 
 
 def _load_umlcan() -> ModuleType:
