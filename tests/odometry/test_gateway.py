@@ -102,3 +102,14 @@ def test_lidar_silence_and_odometry_stall() -> None:
     # scans during the odometry stall are released by the timeout, counted as forced
     assert gw.counters.scans_forced >= 1
     assert gw.fusion.counters.gaps >= 1
+
+
+def test_corrupted_segments_drop_their_scans_as_checksum_mismatches() -> None:
+    msgs, _, inj, _ = drive(8.0, faults="corrupt=0.005", seed=3)
+    assert inj is not None
+    pairs, gw = decode_pairs(msgs, CAN, ODO)
+    scans = inj.report()["scans"]
+    st = gw.receiver.stats
+    assert scans["corrupted_intact"] >= 2
+    assert st.checksum_mismatches == scans["corrupted_intact"]
+    assert st.scans_complete == len(pairs)  # corrupted scans are never delivered
