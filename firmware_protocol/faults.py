@@ -64,13 +64,25 @@ that into the receiver's counters (names of :class:`firmware_protocol.stats.Rece
   lost before the first good frame of their identifier since the start or the last reset
   (``unseen_losses``: the receiver has no counter to compare with yet).
 
-Two kinds of reset a receiver cannot see exactly from the counters, and the report counts
-them: ``ambiguous_resets`` -- the receiver had seen no STATUS other than BOOT since the start
-or the previous reset, or the last STATUS it received had counter 0 too, so the new BOOT
-STATUS (counter 0) looks like a repeat of it (only its payload differs, if at all); and
-``boot_status_lost`` -- the first STATUS after the reset was dropped, silenced or destroyed,
-so the reset shows only at the next STATUS and the restart of the other counters looks like
-loss until then.  Assert the gap counters exactly only when both are 0.
+Resets a receiver cannot see exactly, counted in the report:
+
+- ``boot_status_lost`` -- the first STATUS after the reset was dropped, silenced or destroyed
+  (or never sent: the board reset again first), so the reset shows only at the next STATUS
+  and the restart of the other counters looks like loss until then;
+- ``indistinct_resets`` -- the BOOT status was delivered but cannot be told from an ordinary
+  STATUS: no STATUS had been delivered before at all (the first STATUS a receiver sees is no
+  reset), or the last STATUS delivered was BOOT too and the new one is bit-identical to it
+  in bytes 0..6 (a repeat: counter 0 again, same battery reading) or continues its counter
+  (the next status).  A repeat is bit-identical, so a BOOT status with the last status's
+  counter and another payload *is* recognisable (:class:`firmware_protocol.receiver.
+  FrameReceiver` counts it);
+- ``ambiguous_resets`` -- the older, conservative count for a receiver that compares the
+  STATUS counter only: the receiver had seen no STATUS other than BOOT since the start or
+  the previous reset, or the last STATUS it received had counter 0 too.  It includes resets
+  FrameReceiver counts exactly; kept for such receivers.
+
+With ``indistinct_resets == boot_status_lost == 0`` FrameReceiver counts every reset, and
+(when ``ambiguous_gaps`` is 0 too) every gap counter, exactly.
 
 Per revolution it also keeps what happened to its frames (``scans``: how many revolutions lost
 segments, were corrupted, lost their header or trailer), for the reassembler's counts.
@@ -319,6 +331,8 @@ class FaultInjector:
         self.boot_status_lost = 0
         self._reset_ambiguous = False
         self._last_status_counter: int | None = None
+        self.indistinct_resets = 0
+        self._last_status: bytes | None = None  #: bytes 0..6 of the last STATUS delivered
         self._scan_serial = 0
         self._scan_id: int | None = None
         self._scans: dict[int, _ScanFate] = {}
@@ -335,6 +349,8 @@ class FaultInjector:
         if watchdog:
             self.watchdog_resets += 1
         self.gaps_hidden_by_reset += sum(1 for g in self._gaps.values() if g.size)
+        if self._awaiting_boot_status:  # reset again before the last one's STATUS went out
+            self.boot_status_lost += 1
         self._reset_ambiguous = not self._seen_running
         self.ambiguous_resets += self._reset_ambiguous
         self._seen_running = False
@@ -420,16 +436,32 @@ class FaultInjector:
                 self._awaiting_boot_status = False
                 if not delivered:
                     self.boot_status_lost += 1
-                elif counter == self._last_status_counter and not self._reset_ambiguous:
-                    # the BOOT status repeats the counter of the last STATUS received
-                    self.ambiguous_resets += 1
+                else:
+                    if counter == self._last_status_counter and not self._reset_ambiguous:
+                        # the BOOT status repeats the counter of the last STATUS received
+                        self.ambiguous_resets += 1
+                    self.indistinct_resets += self._indistinct(bytes(msg.data[:7]))
             if delivered:
                 self._last_status_counter = counter
+                self._last_status = bytes(msg.data[:7])
                 if msg.data[0] & 0xF:
                     self._seen_running = True  # the receiver saw a state other than BOOT
         for m in out:
             self.frames_out[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return out
+
+    def _indistinct(self, boot: bytes) -> bool:
+        """Whether the delivered BOOT status ``boot`` (bytes 0..6) cannot be told from a
+        repeat of the last STATUS delivered or from its successor (module docstring)."""
+        last = self._last_status
+        if last is None:
+            return True
+        if last[0] & 0xF:  # the last status was not BOOT
+            return False
+        last_counter, counter = last[6] & 0xF, boot[6] & 0xF
+        if counter == last_counter:
+            return boot == last
+        return counter == (last_counter + 1) & 0xF
 
     def flush(self) -> list[can.Message]:
         """A held-back segment, if any (call at the end of a run)."""
@@ -564,6 +596,7 @@ class FaultInjector:
             "watchdog_resets": self.watchdog_resets,
             "ambiguous_resets": self.ambiguous_resets,
             "boot_status_lost": self.boot_status_lost,
+            "indistinct_resets": self.indistinct_resets,
             "reorders_cancelled": self.reorders_cancelled,
             "counter_gaps": gaps_by_name,
             "gaps_hidden_by_reset": self.gaps_hidden_by_reset,
