@@ -127,14 +127,19 @@ class StreamPublisher:
         self, scan: LaserScan, pose: tuple[float, float, float] | npt.NDArray[np.float64]
     ) -> bool:
         """Publish ``scan`` with the map-frame base pose (x_m, y_m, yaw_rad) it was taken at."""
-        x, y, yaw = (float(v) for v in pose)
+        try:
+            x, y, yaw = (float(v) for v in pose)
+            mount = (float(scan.mount[0]), float(scan.mount[1]), float(scan.mount[2]))
+        except (TypeError, ValueError):
+            self._reject("scan", f"pose {pose!r:.60} / mount is not 3 numbers")
+            return False
         msg = schema.ScanMsg(
             stream=self.stream_id,
             seq=self._seq["scan"] + 1,
             t_s=scan.t_s,
             scan_id=scan.scan_id,
             pose=(x, y, yaw),
-            mount=(float(scan.mount[0]), float(scan.mount[1]), float(scan.mount[2])),
+            mount=mount,
             angle_min_rad=scan.angle_min_rad,
             angle_increment_rad=scan.angle_increment_rad,
             range_min_m=scan.range_min_m,
@@ -169,6 +174,9 @@ class StreamPublisher:
 
     def publish_diag(self, data: Mapping[str, Any], t_s: float | None = None) -> bool:
         """Publish diagnostics; the publisher adds its own counters under ``transport``."""
+        if not isinstance(data, Mapping):
+            self._reject("diag", f"expected a mapping, got {type(data).__name__}")
+            return False
         payload = dict(data)
         payload.setdefault("transport", {})
         if isinstance(payload["transport"], Mapping):

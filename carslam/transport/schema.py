@@ -256,7 +256,10 @@ _TELEOP_BOOLS = (
 
 
 def _f(value: float, name: str) -> float:
-    v = float(value)
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise SchemaError("invalid", f"{name} = {value!r:.40} is not a number") from None
     if not math.isfinite(v):
         raise SchemaError("invalid", f"{name} = {value!r} is not finite")
     return v

@@ -246,3 +246,17 @@ def test_endpoint_convention() -> None:
     )
     with pytest.raises(Exception, match="HOST:PORT"):
         derive_endpoints("tcp://car.local")
+
+
+def test_bad_input_to_publisher_is_counted_not_raised(ctx) -> None:
+    with StreamPublisher(ctx, make_config()) as pub:
+        assert not pub.publish_pose(0.0, float("nan"), 0.0, 0.0)
+        assert not pub.publish_pose(0.0, "x", 0.0, 0.0)  # type: ignore[arg-type]
+        assert not pub.publish_scan(_scan(), (0.0, 0.0))  # type: ignore[arg-type]
+        assert pub.publish_map(np.zeros((4, 4), np.float64), (0.0, 0.0), 0.1) == 0  # type: ignore[arg-type]
+        assert not pub.publish_diag({"bad": object()})
+        assert not pub.publish_diag([1, 2])  # type: ignore[arg-type]
+        d = pub.diag()
+        assert d["invalid_pose"] == 2 and d["invalid_scan"] == 1
+        assert d["invalid_map"] == 1 and d["invalid_diag"] == 2
+        assert pub.publish_pose(1.0, 0.0, 0.0, 0.0)  # still works
