@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim hil bookworm clean
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim hil bookworm armhf clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -48,6 +48,20 @@ check-c: $(STAMP)
 # A quick offline simulator run of the office world, with its plot.
 sim: $(STAMP)
 	$(VENV)/bin/carslam sim --world office --offline --record out/sim-office --plot out/sim-office.png
+
+# Hardware-in-the-loop tests on a real SocketCAN vcan0 inside a User-Mode Linux guest.
+hil: $(STAMP)
+	$(PY) -m pytest tests/hil -q
+
+# The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
+bookworm: $(STAMP)
+	$(PY) tools/bookworm/check.py
+
+# The car's armhf stack under qemu-arm (slow: minutes; not part of `make test`).
+armhf: $(STAMP)
+	bash tools/install-system-deps.sh --armhf
+	$(PY) tools/armhf/armhf.py build
+	$(PY) tools/armhf/armhf.py test
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -9,15 +9,24 @@ from pathlib import Path
 
 
 def main(argv: list[str]) -> int:
+    """``python -m bench`` runs all; ``python -m bench NAME [OPTIONS...]`` runs one with options."""
     here = Path(__file__).parent
-    names = argv or sorted(
+    available = sorted(
         m.name for m in pkgutil.iter_modules([str(here)]) if not m.name.startswith("_")
     )
+    if argv and argv[0] in ("-h", "--help"):
+        print(f"usage: python -m bench [NAME [OPTIONS...]]\nbenchmarks: {', '.join(available)}")
+        return 0
+    if argv:
+        name, options = argv[0], argv[1:]
+        if name not in available:
+            print(f"unknown benchmark {name!r}; available: {', '.join(available)}", file=sys.stderr)
+            return 2
+        return int(importlib.import_module(f"bench.{name}").main(options) or 0)
     rc = 0
-    for name in names:
-        module = importlib.import_module(f"bench.{name}")
+    for name in available:
         print(f"== bench.{name}")
-        rc |= int(module.main([]) or 0)
+        rc |= int(importlib.import_module(f"bench.{name}").main([]) or 0)
     return rc
 
 
