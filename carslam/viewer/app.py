@@ -56,6 +56,43 @@ def run_headless(
     return 0
 
 
+class WindowController:
+    """What the window's events do, without the window (the tests drive it directly)."""
+
+    def __init__(self, client: StreamClient, teleop: KeyboardTeleop | None, view: MapView) -> None:
+        self.client = client
+        self.teleop = teleop
+        self.view = view
+
+    def send_due(self, now_s: float) -> None:
+        if self.teleop is None:
+            return
+        fields = self.teleop.tick(now_s)
+        if fields is not None:
+            self.client.send_command(**fields)
+
+    def on_timer(self, now_s: float) -> None:
+        """Every TIMER_PERIOD_S: send the due command first, then receive and redraw."""
+        self.send_due(now_s)
+        self.client.poll(0.0)
+        self.view.update(self.client, self.teleop)
+
+    def on_key(self, key: str | None, pressed: bool, now_s: float) -> None:
+        if self.teleop is None:
+            return
+        if pressed:
+            self.teleop.press(key)
+        else:
+            self.teleop.release(key)
+        self.send_due(now_s)
+
+    def on_leave(self, now_s: float) -> None:
+        """Focus lost or window closed: release every key (one stop command, then silence)."""
+        if self.teleop is not None:
+            self.teleop.release_all()
+            self.send_due(now_s)
+
+
 def has_display() -> bool:
     if sys.platform.startswith(("win", "darwin")):
         return True
@@ -82,22 +119,13 @@ def run_window(
     if fig.canvas.manager is not None:
         fig.canvas.manager.set_window_title(title)
     ax.set_title(HELP if teleop is not None else "view only", fontsize=8)
-    view = MapView(ax)
+    controller = WindowController(client, teleop, MapView(ax))
     t_end = None if duration_s is None else time.monotonic() + duration_s
     failure: list[BaseException] = []
 
-    def send_due() -> None:
-        if teleop is None:
-            return
-        fields = teleop.tick(time.monotonic())
-        if fields is not None:
-            client.send_command(**fields)
-
     def on_timer() -> None:
         try:
-            send_due()
-            client.poll(0.0)
-            view.update(client, teleop)
+            controller.on_timer(time.monotonic())
             fig.canvas.draw_idle()
         except BaseException as exc:  # surfaced after the window closes
             failure.append(exc)
@@ -106,19 +134,13 @@ def run_window(
             plt.close(fig)
 
     def on_press(event: Any) -> None:
-        if teleop is not None:
-            teleop.press(event.key)
-            send_due()
+        controller.on_key(event.key, True, time.monotonic())
 
     def on_release(event: Any) -> None:
-        if teleop is not None:
-            teleop.release(event.key)
-            send_due()
+        controller.on_key(event.key, False, time.monotonic())
 
     def on_leave(_event: Any) -> None:
-        if teleop is not None:
-            teleop.release_all()
-            send_due()
+        controller.on_leave(time.monotonic())
 
     if teleop is not None:
         # the default key bindings (s = save, l = log scale...) would fight the driving keys
@@ -136,11 +158,7 @@ def run_window(
         plt.show()
     finally:
         timer.stop()
-        if teleop is not None:
-            teleop.release_all()
-            fields = teleop.tick(time.monotonic())
-            if fields is not None:
-                client.send_command(**fields)
+        controller.on_leave(time.monotonic())
     if failure:
         raise failure[0]
     return 0

@@ -153,3 +153,48 @@ def test_keygen_makes_usable_pairs(tmp_path, capsys) -> None:
     assert len(sec.secret_key) == 40
     assert main(["viewer", "--keygen", str(tmp_path)]) == 2  # never overwrites
     assert "not overwriting" in capsys.readouterr().err
+
+
+def test_window_controller_drives_through_the_daemon(ctx) -> None:
+    """Keys -> commands at >= 20 Hz -> the daemon's CommandServer; release -> stop, silence."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from carslam.viewer.app import TIMER_PERIOD_S, WindowController
+    from carslam.viewer.teleop import KeyboardTeleop
+
+    config = make_config(teleop_enabled=True)
+    with StreamPublisher(ctx, config) as pub:
+        srv = ServerThread(ctx, config, pub.map_snapshot)
+        client = StreamClient(pub.endpoint, srv.endpoint, ctx=ctx)
+        fig = Figure()
+        FigureCanvasAgg(fig)
+        controller = WindowController(
+            client, KeyboardTeleop(max_throttle_pct=25), MapView(fig.add_subplot(1, 1, 1))
+        )
+        now = 0.0
+        controller.on_key("e", True, now)
+        controller.on_key("up", True, now)
+        for _ in range(25):  # one second of timer ticks with "up" held
+            now += TIMER_PERIOD_S
+            controller.on_timer(now)
+        controller.on_key("up", False, now)
+        for _ in range(25):
+            now += TIMER_PERIOD_S
+            controller.on_timer(now)
+        assert wait_for(lambda: client.last_ack is not None and len(srv.commands) >= 27,
+                        step=lambda: client.poll(0.01))  # fmt: skip
+        time.sleep(0.1)
+        cmds = srv.commands
+        driving = [c for c in cmds if c.throttle_pct == 25]
+        assert len(driving) >= 25 and all(c.enable for c in driving)  # 25 Hz for 1 s
+        assert cmds[-1].throttle_pct == 0 and cmds[-1].enable  # one stop, then silence
+        assert len(cmds) == len(driving) + 2  # + the "e" press before "up"
+        assert [c.seq for c in cmds] == sorted(c.seq for c in cmds)
+        assert "ENABLED" in view_text(controller)
+        client.close()
+        srv.stop()
+
+
+def view_text(controller) -> str:
+    return controller.view.text.get_text()
