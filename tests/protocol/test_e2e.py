@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import crccheck.crc
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from firmware_protocol import codec
@@ -174,7 +174,13 @@ def test_bad_counter_position_rejected() -> None:
 @settings(deadline=None)  # the machine is shared: time is not the property
 @given(st.lists(st.sampled_from(["ok", "drop", "crc", "dlc"]), min_size=1, max_size=60))
 def test_lost_frames_equal_silent_drops(plan: list[str]) -> None:
-    """Over any pattern of silent drops / CRC / DLC errors, lost_frames == silent drops."""
+    """Over any pattern of silent drops / CRC / DLC errors, lost_frames == silent drops.
+
+    Except a run of exactly 16 k bad frames: the counter then advances by 1 after a long gap,
+    which the checker reads as a sender that paused (test_pause_is_not_loss).
+    """
+    runs = "".join("x" if what != "ok" else " " for what in plan).split()
+    assume(not any(len(run) % 16 == 0 for run in runs))
     chk = _checker()
     chk.check(0x100, _odo(0), 0.0)
     silent = 0
@@ -196,3 +202,31 @@ def test_lost_frames_equal_silent_drops(plan: list[str]) -> None:
     assert chk.stats.crc_errors == plan.count("crc")
     assert chk.stats.dlc_errors == plan.count("dlc")
     assert chk.stats.counter_values_missing == len(plan) - plan.count("ok")
+
+
+def test_accept_repeat_retract_and_last_counter() -> None:
+    chk = _checker()
+    assert chk.last_counter(0x100) is None
+    with pytest.raises(ValueError, match="no frame to accept"):
+        chk.accept_repeat(0x100, 0.0)
+    chk.check(0x100, _odo(16), 0.0)  # counter 0
+    assert chk.check(0x100, _odo(0), 0.01) is E2EVerdict.DUPLICATE  # counter 0, other payload
+    chk.accept_repeat(0x100, 0.01)
+    assert chk.stats.duplicates == 0 and chk.last_counter(0x100) == 0
+    assert chk.check(0x100, _odo(1), 0.02) is E2EVerdict.OK  # continues from the accepted one
+    assert chk.check(0x100, _odo(4), 0.05) is E2EVerdict.OK  # 2 lost
+    gap = chk.last_gap[0x100]
+    assert (chk.stats.counter_values_missing, chk.stats.lost_frames) == (2, 2)
+    chk.retract(0x100, gap)
+    assert (chk.stats.counter_values_missing, chk.stats.lost_frames) == (0, 0)
+    assert 0x100 not in chk.last_gap
+
+
+@pytest.mark.parametrize("n_missing", [16, 32])
+def test_pause_is_not_loss(n_missing: int) -> None:
+    """Counter +1 after a long gap: a sender that paused (16 k lost frames look the same)."""
+    chk = _checker()
+    chk.check(0x100, _odo(0), 0.0)
+    t = (n_missing + 1) * 0.01
+    assert chk.check(0x100, _odo(n_missing + 1), t) is E2EVerdict.OK
+    assert (chk.stats.counter_values_missing, chk.stats.lost_frames) == (0, 0)
