@@ -111,10 +111,11 @@ def shift_grid(old: Grid, offset_rc: tuple[int, int], new_shape: tuple[int, int]
 def _tile_any(mask: npt.NDArray[np.bool_], tile: int) -> npt.NDArray[np.uint32]:
     """(k, 2) (tile_row, tile_col) of the tiles where ``mask`` has a True cell, row-major."""
     h, w = mask.shape
-    n_tr, n_tc = -(-h // tile), -(-w // tile)
-    padded = np.zeros((n_tr * tile, n_tc * tile), dtype=bool)
-    padded[:h, :w] = mask
-    hit = padded.reshape(n_tr, tile, n_tc, tile).any(axis=(1, 3))
+    if h == 0 or w == 0:
+        return np.zeros((0, 2), dtype=np.uint32)
+    # OR over each band of `tile` rows, then over each band of columns (ragged edges included)
+    rows = np.logical_or.reduceat(mask, np.arange(0, h, tile), axis=0)
+    hit = np.logical_or.reduceat(rows, np.arange(0, w, tile), axis=1)
     return np.argwhere(hit).astype(np.uint32).reshape(-1, 2)
 
 
@@ -199,7 +200,7 @@ class MapTiler:
         self.state: MapState | None = None
         self.seq = 0  #: sequence number of the last committed message
         self.stats: Counter[str] = Counter()
-        self._pending: tuple[MapState, int, bool] | None = None
+        self._pending: tuple[MapState | None, int, bool, Grid, npt.NDArray[np.uint32]] | None = None
         self._last_key_s = -math.inf
         self._force_key = False
 
@@ -258,8 +259,12 @@ class MapTiler:
                     cells=pack_tiles(grid, chunk, tile),
                 )
             )
-        snapshot = MapState(self.stream, seq, grid.copy(), origin, res)
-        self._pending = (snapshot, seq, key)
+        if base is not None and base is old.grid:  # type: ignore[union-attr]
+            # same geometry: commit copies only the dirty tiles into the published grid
+            self._pending = (None, seq, key, grid, rc)
+        else:
+            snapshot = MapState(self.stream, seq, grid.copy(), origin, res)
+            self._pending = (snapshot, seq, key, grid, rc)
         return msgs
 
     def _chunks(self, grid: Grid, rc: npt.NDArray[np.uint32]) -> list[npt.NDArray[np.uint32]]:
@@ -284,7 +289,17 @@ class MapTiler:
         """The prepared messages went out (``complete=False``: only some of them)."""
         if self._pending is None:
             return
-        state, seq, key = self._pending
+        state, seq, key, grid, rc = self._pending
+        if state is None:
+            assert self.state is not None
+            published = self.state.grid
+            t = self.tile_cells
+            for r, c in rc.astype(np.int64):
+                published[r * t : (r + 1) * t, c * t : (c + 1) * t] = grid[
+                    r * t : (r + 1) * t, c * t : (c + 1) * t
+                ]
+            old = self.state
+            state = MapState(self.stream, seq, published, old.origin_xy_m, old.resolution_m)
         self.state, self.seq = state, seq
         self._pending = None
         if key:
@@ -301,7 +316,9 @@ class MapTiler:
         self.stats["rolled_back"] += 1
 
     def snapshot(self) -> MapState | None:
-        """The last published map with its sequence number (for the snapshot server)."""
+        """The last published map with its sequence number (for the snapshot server).
+
+        Its grid is updated in place by the next commit: copy it to keep it."""
         return self.state
 
 
