@@ -34,6 +34,8 @@ import can
 
 from carslam import __version__
 from carslam.errors import CarslamError, ConfigError, InputError
+from firmware_protocol.bus import CanBusError
+from firmware_protocol.bus import open_bus as protocol_open_bus
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.source import LIDAR_MOUNT_X_M, WHEELBASE_M, CircleSource
@@ -49,20 +51,11 @@ class BusOpenError(CarslamError):
 
 
 def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
-    """A python-can bus that ignores python-can's configuration files (``ignore_config``)."""
-    kwargs: dict[str, Any] = {}
-    if bitrate is not None:
-        kwargs["bitrate"] = bitrate
+    """:func:`firmware_protocol.bus.open_bus`, its :class:`CanBusError` as a BusOpenError."""
     try:
-        return can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        hint = ""
-        if interface == "socketcan":
-            hint = (
-                f" (is {channel} up? e.g. `sudo ip link add dev {channel} type vcan && "
-                f"sudo ip link set up {channel}`)"
-            )
-        raise BusOpenError(f"cannot open {interface} channel {channel!r}: {exc}{hint}") from exc
+        return protocol_open_bus(interface, channel, bitrate=bitrate)
+    except CanBusError as exc:
+        raise BusOpenError(str(exc)) from exc
 
 
 def parse_faults(text: str | None) -> FaultSpec | None:
