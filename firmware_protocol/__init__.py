@@ -12,8 +12,18 @@ alone.  Main names:
 * scan transport (:mod:`.scan`): ``ScanSegmenter``, ``ScanReassembler``, ``ReassembledScan``;
 * statistics (:mod:`.stats`): ``ReceiveStats``;
 * the receive pipeline (:mod:`.receiver`): ``FrameReceiver`` -> ``FrameEvent`` /
-  ``ReassembledScan`` (/ ``Stm32ResetEvent``).
+  ``ReassembledScan`` (/ ``Stm32ResetEvent``);
+* the fake STM32 (:mod:`.stm32`, :mod:`.source`, :mod:`.faults`): ``Stm32Emulator``,
+  ``run_on_bus``, ``SensorSource``, ``CircleSource``, ``FaultInjector``, ``FaultSpec``;
+* recorded drives (:mod:`.recording`): ``Recording``, ``RecordingWriter``, ``replay``,
+  ``iter_messages``.
+
+The fake-STM32 and recording names are imported on first use (PEP 562 module
+``__getattr__``): a receiver-only user does not pay for them (they add 10-20 % to this
+package's import time, measured with ``python -X importtime``).
 """
+
+from typing import TYPE_CHECKING, Any
 
 from firmware_protocol.codec import DBC_PATH, decode, decode_data, encode, encode_data
 from firmware_protocol.e2e import E2EChecker, E2EVerdict, crc8_sae_j1850, crc16_ccitt_false, e2e_crc
@@ -52,12 +62,49 @@ from firmware_protocol.scan import (
 )
 from firmware_protocol.stats import ReceiveStats
 
+if TYPE_CHECKING:
+    from firmware_protocol.faults import FaultInjector, FaultSpec
+    from firmware_protocol.recording import Recording, RecordingWriter, iter_messages, replay
+    from firmware_protocol.source import CircleSource, SensorSource
+    from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
+
+#: name -> module, imported by :func:`__getattr__` on first use
+_LAZY = {
+    "Stm32Emulator": "firmware_protocol.stm32",
+    "run_on_bus": "firmware_protocol.stm32",
+    "CircleSource": "firmware_protocol.source",
+    "SensorSource": "firmware_protocol.source",
+    "FaultInjector": "firmware_protocol.faults",
+    "FaultSpec": "firmware_protocol.faults",
+    "Recording": "firmware_protocol.recording",
+    "RecordingWriter": "firmware_protocol.recording",
+    "replay": "firmware_protocol.recording",
+    "iter_messages": "firmware_protocol.recording",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # the next access does not come here
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
+
 __all__ = [
     "DBC_PATH",
     "FRAME_CLASSES",
     "PROTOCOL_VERSION",
     "AuxCmd",
     "Buzzer",
+    "CircleSource",
     "DbcError",
     "DriveCmd",
     "E2EChecker",
@@ -66,6 +113,8 @@ __all__ = [
     "EncodeRangeError",
     "Event",
     "FaultFlag",
+    "FaultInjector",
+    "FaultSpec",
     "Frame",
     "FrameEvent",
     "FrameReceiver",
@@ -79,9 +128,13 @@ __all__ = [
     "ProtocolError",
     "ReassembledScan",
     "ReceiveStats",
+    "Recording",
+    "RecordingWriter",
     "ScanReassembler",
     "ScanSegmenter",
     "SegmentedScan",
+    "SensorSource",
+    "Stm32Emulator",
     "Stm32ResetEvent",
     "Stm32State",
     "Stm32Status",
@@ -93,5 +146,8 @@ __all__ = [
     "e2e_crc",
     "encode",
     "encode_data",
+    "iter_messages",
+    "replay",
+    "run_on_bus",
     "scan_checksum",
 ]
