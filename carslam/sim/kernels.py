@@ -3,6 +3,10 @@
 Every kernel is compiled by :func:`carslam.jit.kernel` and has a pure-Python twin (``*_py``)
 that does the same arithmetic in the same order; tests compare the two on random inputs and
 edge cases.  Kernels stay within numba 0.56 (no newer features, no random numbers inside).
+Every kernel is a module-level function and calls its helper kernels by their global names:
+numba's on-disk cache (``cache=True``) finds such a function again in the next process, while
+a closure made by a factory is compiled anew in every process.  The twin of a kernel that calls
+helpers is the same code object with the helpers' names bound to their twins (:func:`_twin`).
 
 Ray casting
     Ray ``o + t d`` (``d = (cos a, sin a)``) against wall ``p + u e`` (``e = q - p``): with
@@ -28,6 +32,7 @@ Vehicle integration (docs/reference-car.md, "Motion")
 from __future__ import annotations
 
 import math
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -91,138 +96,135 @@ def _point_segment_distance_py(
 _point_segment_distance = kernel(_point_segment_distance_py)
 
 
-def _make_segment_distance(point_distance: Callable[..., float]) -> Callable[..., Any]:
-    def segment_distance(
-        ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float
-    ) -> float:
-        """Shortest distance between segments AB and CD (0 when they cross)."""
-        r_x, r_y = bx - ax, by - ay
-        s_x, s_y = dx - cx, dy - cy
-        den = r_x * s_y - r_y * s_x
-        if den != 0.0:
-            qx, qy = cx - ax, cy - ay
-            t = (qx * s_y - qy * s_x) / den
-            u = (qx * r_y - qy * r_x) / den
-            if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
-                return 0.0
-        d1 = point_distance(ax, ay, cx, cy, dx, dy)
-        d2 = point_distance(bx, by, cx, cy, dx, dy)
-        d3 = point_distance(cx, cy, ax, ay, bx, by)
-        d4 = point_distance(dx, dy, ax, ay, bx, by)
-        return min(min(d1, d2), min(d3, d4))
+def _twin(compiled: Any, **helpers: Callable[..., Any]) -> Callable[..., Any]:
+    """The pure-Python twin of a kernel that calls other kernels.
 
-    return segment_distance
+    Such a kernel is an ordinary module-level function that calls its helper kernels by their
+    global names (so numba's cache finds it again in the next process: a closure or a function
+    made at run time is recompiled every time).  Its twin is the *same code object* run with
+    the helpers' names bound to their twins -- one source text, no copy to drift apart.
+    """
+    func = getattr(compiled, "py_func", compiled)  # plain function under NUMBA_DISABLE_JIT
+    namespace = dict(func.__globals__)
+    namespace.update(helpers)
+    twin = types.FunctionType(func.__code__, namespace, f"{func.__name__}_py", func.__defaults__)
+    twin.__doc__ = f"Pure-Python twin of :func:`{func.__name__}`."
+    twin.__qualname__ = f"{func.__qualname__}_py"
+    return twin
 
 
-segment_distance_py = _make_segment_distance(_point_segment_distance_py)
-_segment_distance = kernel(_make_segment_distance(_point_segment_distance))
+@kernel
+def segment_distance(
+    ax: float, ay: float, bx: float, by: float, cx: float, cy: float, dx: float, dy: float
+) -> float:
+    """Shortest distance between segments AB and CD (0 when they cross)."""
+    r_x, r_y = bx - ax, by - ay
+    s_x, s_y = dx - cx, dy - cy
+    den = r_x * s_y - r_y * s_x
+    if den != 0.0:
+        qx, qy = cx - ax, cy - ay
+        t = (qx * s_y - qy * s_x) / den
+        u = (qx * r_y - qy * r_x) / den
+        if 0.0 <= t <= 1.0 and 0.0 <= u <= 1.0:
+            return 0.0
+    d1 = _point_segment_distance(ax, ay, cx, cy, dx, dy)
+    d2 = _point_segment_distance(bx, by, cx, cy, dx, dy)
+    d3 = _point_segment_distance(cx, cy, ax, ay, bx, by)
+    d4 = _point_segment_distance(dx, dy, ax, ay, bx, by)
+    return min(min(d1, d2), min(d3, d4))
 
 
-def _make_body_clearance(seg_distance: Callable[..., float]) -> Callable[..., Any]:
-    def body_clearance(
-        x: float,
-        y: float,
-        yaw: float,
-        walls: npt.NDArray[np.float64],
-        rear_m: float,
-        front_m: float,
-    ) -> float:
-        """Distance from the car's axis segment (-rear_m .. front_m) to the nearest wall."""
-        c, s = math.cos(yaw), math.sin(yaw)
-        ax, ay = x - rear_m * c, y - rear_m * s
-        bx, by = x + front_m * c, y + front_m * s
-        best = math.inf
-        for j in range(walls.shape[0]):
-            d = seg_distance(ax, ay, bx, by, walls[j, 0], walls[j, 1], walls[j, 2], walls[j, 3])
-            if d < best:
-                best = d
-        return best
-
-    return body_clearance
+segment_distance_py = _twin(segment_distance, _point_segment_distance=_point_segment_distance_py)
 
 
-body_clearance_py = _make_body_clearance(segment_distance_py)
-body_clearance = kernel(_make_body_clearance(_segment_distance))
+@kernel
+def body_clearance(
+    x: float,
+    y: float,
+    yaw: float,
+    walls: npt.NDArray[np.float64],
+    rear_m: float,
+    front_m: float,
+) -> float:
+    """Distance from the car's axis segment (-rear_m .. front_m) to the nearest wall."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    ax, ay = x - rear_m * c, y - rear_m * s
+    bx, by = x + front_m * c, y + front_m * s
+    best = math.inf
+    for j in range(walls.shape[0]):
+        d = segment_distance(ax, ay, bx, by, walls[j, 0], walls[j, 1], walls[j, 2], walls[j, 3])
+        if d < best:
+            best = d
+    return best
 
 
-def _make_integrate(clearance: Callable[..., float]) -> Callable[..., Any]:
-    def integrate(
-        state: npt.NDArray[np.float64],
-        v_target: float,
-        delta_target: float,
-        tau_v_s: float,
-        tau_delta_s: float,
-        n_steps: int,
-        dt_s: float,
-        wheelbase_m: float,
-        half_track_m: float,
-        slip_s: float,
-        walls: npt.NDArray[np.float64],
-        body: npt.NDArray[np.float64],
-        hist: npt.NDArray[np.float64],
-        hist_row: int,
-    ) -> int:
-        """Advance ``state`` by ``n_steps`` steps of ``dt_s``; return refused (collision) steps.
-
-        ``body`` = (rear_m, front_m, half_width_m); rows ``hist_row + 1 .. hist_row + n_steps``
-        (mod len(hist)) of the ring ``hist`` receive the pose after each step.
-        """
-        alpha_v = 1.0 if tau_v_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_v_s)
-        alpha_d = 1.0 if tau_delta_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_delta_s)
-        n_hist = hist.shape[0]
-        refused = 0
-        for k in range(n_steps):
-            v0, d0 = state[3], state[4]
-            v1 = v0 + (v_target - v0) * alpha_v
-            d1 = d0 + (delta_target - d0) * alpha_d
-            v_mid = 0.5 * (v0 + v1)
-            w = v_mid * math.tan(0.5 * (d0 + d1)) / wheelbase_m
-            yaw0 = state[2]
-            dyaw = w * dt_s
-            if abs(dyaw) < 1e-9:
-                nx = state[0] + v_mid * dt_s * math.cos(yaw0 + 0.5 * dyaw)
-                ny = state[1] + v_mid * dt_s * math.sin(yaw0 + 0.5 * dyaw)
-            else:
-                r = v_mid / w
-                nx = state[0] + r * (math.sin(yaw0 + dyaw) - math.sin(yaw0))
-                ny = state[1] - r * (math.cos(yaw0 + dyaw) - math.cos(yaw0))
-            state[4] = d1
-            moved = v_mid != 0.0
-            if moved and clearance(nx, ny, yaw0 + dyaw, walls, body[0], body[1]) < body[2]:
-                refused += 1
-                state[3] = 0.0
-                state[7] = 0.0
-            else:
-                a = (v1 - v0) / dt_s
-                state[0], state[1], state[2] = nx, ny, yaw0 + dyaw
-                state[3] = v1
-                state[7] = a
-                extra = slip_s * abs(a)
-                state[5] += (abs(v_mid - w * half_track_m) + extra) * dt_s
-                state[6] += (abs(v_mid + w * half_track_m) + extra) * dt_s
-            row = (hist_row + 1 + k) % n_hist
-            hist[row, 0] = state[0]
-            hist[row, 1] = state[1]
-            hist[row, 2] = state[2]
-            hist[row, 3] = state[3]
-        return refused
-
-    return integrate
+body_clearance_py = _twin(body_clearance, segment_distance=segment_distance_py)
 
 
-integrate_py = _make_integrate(body_clearance_py)
-integrate = kernel(_make_integrate(body_clearance))
+@kernel
+def integrate(
+    state: npt.NDArray[np.float64],
+    v_target: float,
+    delta_target: float,
+    tau_v_s: float,
+    tau_delta_s: float,
+    n_steps: int,
+    dt_s: float,
+    wheelbase_m: float,
+    half_track_m: float,
+    slip_s: float,
+    walls: npt.NDArray[np.float64],
+    body: npt.NDArray[np.float64],
+    hist: npt.NDArray[np.float64],
+    hist_row: int,
+) -> int:
+    """Advance ``state`` by ``n_steps`` steps of ``dt_s``; return refused (collision) steps.
+
+    ``body`` = (rear_m, front_m, half_width_m); rows ``hist_row + 1 .. hist_row + n_steps``
+    (mod len(hist)) of the ring ``hist`` receive the pose after each step.
+    """
+    alpha_v = 1.0 if tau_v_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_v_s)
+    alpha_d = 1.0 if tau_delta_s <= 0.0 else 1.0 - math.exp(-dt_s / tau_delta_s)
+    n_hist = hist.shape[0]
+    refused = 0
+    for k in range(n_steps):
+        v0, d0 = state[3], state[4]
+        v1 = v0 + (v_target - v0) * alpha_v
+        d1 = d0 + (delta_target - d0) * alpha_d
+        v_mid = 0.5 * (v0 + v1)
+        w = v_mid * math.tan(0.5 * (d0 + d1)) / wheelbase_m
+        yaw0 = state[2]
+        dyaw = w * dt_s
+        if abs(dyaw) < 1e-9:
+            nx = state[0] + v_mid * dt_s * math.cos(yaw0 + 0.5 * dyaw)
+            ny = state[1] + v_mid * dt_s * math.sin(yaw0 + 0.5 * dyaw)
+        else:
+            r = v_mid / w
+            nx = state[0] + r * (math.sin(yaw0 + dyaw) - math.sin(yaw0))
+            ny = state[1] - r * (math.cos(yaw0 + dyaw) - math.cos(yaw0))
+        state[4] = d1
+        moved = v_mid != 0.0
+        if moved and body_clearance(nx, ny, yaw0 + dyaw, walls, body[0], body[1]) < body[2]:
+            refused += 1
+            state[3] = 0.0
+            state[7] = 0.0
+        else:
+            a = (v1 - v0) / dt_s
+            state[0], state[1], state[2] = nx, ny, yaw0 + dyaw
+            state[3] = v1
+            state[7] = a
+            extra = slip_s * abs(a)
+            state[5] += (abs(v_mid - w * half_track_m) + extra) * dt_s
+            state[6] += (abs(v_mid + w * half_track_m) + extra) * dt_s
+        row = (hist_row + 1 + k) % n_hist
+        hist[row, 0] = state[0]
+        hist[row, 1] = state[1]
+        hist[row, 2] = state[2]
+        hist[row, 3] = state[3]
+    return refused
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel now, not in the middle of a real-time run."""
-    walls = np.array([[0.0, 0.0, 1.0, 0.0]])
-    one = np.zeros(1)
-    cast_rays(one, one + 0.5, one, walls, np.empty(1), np.empty(1, dtype=np.int64))
-    integrate(
-        np.zeros(N_STATE), 0.0, 0.0, 0.1, 0.1, 1, 0.001, 0.26, 0.08, 0.0, walls,
-        np.array([0.05, 0.3, 0.1]), np.zeros((2, N_HIST)), 0,
-    )  # fmt: skip
+integrate_py = _twin(integrate, body_clearance=body_clearance_py)
 
 
 def lidar_geometry_py(
@@ -329,3 +331,33 @@ def lidar_readout_py(
 
 
 lidar_readout = kernel(lidar_readout_py)
+
+
+#: every kernel, by name (warm_up compiles them all; the cache test checks them all)
+KERNELS = (
+    "cast_rays", "segment_distance", "body_clearance", "integrate", "lidar_geometry",
+    "lidar_readout",
+)  # fmt: skip
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel now, not in the middle of a real-time run.
+
+    The argument types are the ones the simulator passes (C-contiguous float64 / int64 /
+    uint16 arrays, Python ints and floats), so no signature is compiled later.
+    """
+    walls = np.array([[0.0, 0.0, 1.0, 0.0]])
+    one = np.zeros(1)
+    cast_rays(one, one + 0.5, one, walls, np.empty(1), np.empty(1, dtype=np.int64))
+    segment_distance(0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0)
+    body_clearance(0.5, 0.5, 0.0, walls, 0.06, 0.34)
+    hist = np.zeros((2, N_HIST))
+    integrate(
+        np.zeros(N_STATE), 0.0, 0.0, 0.1, 0.1, 1, 0.001, 0.26, 0.08, 0.0, walls,
+        np.array([0.05, 0.3, 0.1]), hist, 0,
+    )  # fmt: skip
+    lidar_geometry(
+        hist, 1, 0.001, one, np.zeros(1, dtype=np.int64), 360, np.zeros(3), 0.0, walls,
+        np.zeros((1, 3)), np.zeros(1), np.zeros(1),
+    )  # fmt: skip
+    lidar_readout(one + 1.0, one, one, one, 0.0, 0.01, 0.15, 12.0, np.zeros(1, dtype=np.uint16))

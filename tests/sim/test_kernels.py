@@ -75,7 +75,7 @@ def test_segment_distance_against_brute_force() -> None:
     for _ in range(20):
         a, b, c, d = (rng.uniform(-2, 2, 2) for _ in range(4))
         exact = kernels.segment_distance_py(*a, *b, *c, *d)
-        jit = kernels._segment_distance(*a, *b, *c, *d)
+        jit = kernels.segment_distance(*a, *b, *c, *d)
         assert jit == pytest.approx(exact, abs=1e-12)
         assert exact <= _brute_segment_distance(a, b, c, d) + 1e-12
         assert exact == pytest.approx(_brute_segment_distance(a, b, c, d), abs=0.02)
