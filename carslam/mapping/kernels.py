@@ -66,7 +66,9 @@ P_COARSE_ITERATIONS = 13
 P_COARSE_TRIGGER = 14
 P_COARSE_LINES = 15
 P_FINE_LINES = 16
-N_PARAMS = 17
+P_PRIOR_XY = 17
+P_PRIOR_YAW = 18
+N_PARAMS = 19
 
 # -- likelihood ---------------------------------------------------------------------------------
 
@@ -192,6 +194,7 @@ def _gauss_newton(
     tolerance: float,
     stride: int,
     lines: bool,
+    prior: FloatArray,
     info: FloatArray,
 ) -> int:
     """Refine ``pose`` in place; fill ``info`` (3x3) with the last normal matrix / sigma^2.
@@ -204,6 +207,7 @@ def _gauss_newton(
     b = np.zeros(3)
     step = np.zeros(3)
     inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
+    inv_s2 = 1.0 / (sigma * sigma)
     line_spread2 = (0.25 * res) ** 2
     mask = (1 << shift) - 1
     nty = table.shape[0]
@@ -321,7 +325,19 @@ def _gauss_newton(
                 info[i, j] = h[i, j] / (sigma * sigma)
         if used == 0:
             return 0
-        # Levenberg damping keeps a degenerate direction (a corridor) where it is
+        # in information units, plus the prior (x_start, 1 / sigma_prior^2): a MAP fit, so a
+        # degenerate direction (a corridor) stays where the motion put it
+        for i in range(3):
+            b[i] *= inv_s2
+            for j in range(3):
+                h[i, j] *= inv_s2
+        h[0, 0] += prior[3]
+        h[1, 1] += prior[3]
+        h[2, 2] += prior[4]
+        b[0] += prior[3] * (pose[0] - prior[0])
+        b[1] += prior[3] * (pose[1] - prior[1])
+        b[2] += prior[4] * (pose[2] - prior[2])
+        # Levenberg damping
         for i in range(3):
             h[i, i] += 1e-3 * h[i, i] + 1e-9
         if not _solve3(h, b, step):
@@ -373,9 +389,13 @@ def match_particles(
     pose = np.zeros(3)
     info = np.zeros((3, 3))
     n_points = points.shape[0]
+    prior = np.zeros(5)
+    prior[3] = params[P_PRIOR_XY]
+    prior[4] = params[P_PRIOR_YAW]
     for p in range(lo, hi):
         table = tables[p]
         pose[:] = start_poses[p]
+        prior[:3] = start_poses[p]
         # one fine step first: if most endpoints already see a wall, the coarse search is
         # not needed (the usual case when every scan is processed)
         used = _gauss_newton(
@@ -397,6 +417,7 @@ def match_particles(
             params[P_FINE_TOL],
             1,
             params[P_FINE_LINES] > 0.0,
+            prior,
             info,
         )
         fine_iterations = iterations - 1
@@ -422,6 +443,7 @@ def match_particles(
                 params[P_COARSE_TOL],
                 int(params[P_COARSE_STRIDE]),
                 params[P_COARSE_LINES] > 0.0,
+                prior,
                 info,
             )
         if fine_iterations > 0:
@@ -444,6 +466,7 @@ def match_particles(
                 params[P_FINE_TOL],
                 1,
                 params[P_FINE_LINES] > 0.0,
+                prior,
                 info,
             )
         lik, matched = pose_loglik(tiles, table, tx0, ty0, shift, pose, points, dirs, params)
@@ -712,8 +735,10 @@ def _gauss_newton_py(
     tolerance: float,
     stride: int,
     lines: bool,
+    start: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     res, fullness = params[P_RES], params[P_FULLNESS]
+    w_prior = np.array([params[P_PRIOR_XY], params[P_PRIOR_XY], params[P_PRIOR_YAW]])
     info = np.zeros((3, 3))
     used = 0
     for _ in range(iterations):
@@ -753,6 +778,8 @@ def _gauss_newton_py(
         info = h / sigma**2
         if used == 0:
             break
+        h = info + np.diag(w_prior)
+        b = b / sigma**2 + w_prior * (pose - start)
         h = h + np.diag(1e-3 * np.diag(h) + 1e-9)
         step = -np.linalg.solve(h, b)
         n_xy = math.hypot(step[0], step[1])
@@ -785,7 +812,7 @@ def match_particles_py(
         fine = (1, params[P_FINE_SIGMA])
         pose, info, used = _gauss_newton_py(
             tiles, tables[p], tx0, ty0, shift, start, points, dirs, params, *fine, 1,
-            params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0,
+            params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0, start,
         )  # fmt: skip
         fine_iterations = int(params[P_ITERATIONS]) - 1
         if used < params[P_COARSE_TRIGGER] * points.shape[0]:
@@ -794,12 +821,12 @@ def match_particles_py(
                 tiles, tables[p], tx0, ty0, shift, start, points, dirs, params,
                 int(params[P_COARSE_RADIUS]), params[P_COARSE_SIGMA],
                 int(params[P_COARSE_ITERATIONS]), params[P_COARSE_TOL],
-                int(params[P_COARSE_STRIDE]), params[P_COARSE_LINES] > 0.0,
+                int(params[P_COARSE_STRIDE]), params[P_COARSE_LINES] > 0.0, start,
             )  # fmt: skip
         if fine_iterations > 0:
             pose, info, _ = _gauss_newton_py(
                 tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params, *fine,
-                fine_iterations, params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0,
+                fine_iterations, params[P_FINE_TOL], 1, params[P_FINE_LINES] > 0.0, start,
             )  # fmt: skip
         poses[p], infos[p] = pose, info
         lik[p], matched[p] = pose_loglik_py(

@@ -117,6 +117,10 @@ def matcher_params(config: SlamConfig) -> FloatArray:
     p[kernels.P_COARSE_TRIGGER] = config.match_coarse_trigger
     p[kernels.P_COARSE_LINES] = float(config.match_coarse_residual == "line")
     p[kernels.P_FINE_LINES] = float(config.match_residual == "line")
+    p[kernels.P_PRIOR_XY] = 1.0 / config.match_prior_xy_m**2 if config.match_prior_xy_m > 0 else 0.0
+    p[kernels.P_PRIOR_YAW] = (
+        1.0 / config.match_prior_yaw_rad**2 if config.match_prior_yaw_rad > 0 else 0.0
+    )
     return p
 
 
