@@ -12,11 +12,21 @@ A recording is a folder::
 ``CanutilsLogReader`` reads)::
 
     (1700000000.123456) can0 100#0102030405060708
-    (1700000000.124001) can0 20000080#0000000000000000      <- an error frame
+    (1700000000.124001) can0 20000080#0000080000000000      <- an error frame
 
 candump -l records no direction; the identifier tells it (0x080..0x09F are the host's frames,
-:func:`is_host_frame`).  The interface name is ``can0`` (as on the car) unless a message carries
-another channel name.  The writer formats lines itself so that the file is exactly what
+:func:`is_host_frame`).  One recording is one bus: :class:`RecordingWriter` writes its own
+``channel`` (``can0``, as on the car) on every line, whatever channel name python-can put on a
+message (received frames carry the bus's channel, sent ones none).  :func:`format_candump_line`
+alone keeps a message's channel name (converting a multi-bus log keeps its buses apart).
+
+Error frames are written as SocketCAN has them (linux/can.h, linux/can/error.h): identifier
+``CAN_ERR_FLAG | class`` (0x20000000 | e.g. 0x40 bus-off, 0x80 bus error, 0x04 controller
+problem) in 8 hex digits and the 8 data bytes with the details (``data[1]`` controller state,
+``data[2..3]`` protocol violation ...), exactly as candump writes them; they are read back as
+``is_error_frame`` messages with the class in ``arbitration_id`` and the data kept.
+(python-can's own ``CanutilsLogReader`` recognises only lines with the bus-error bit 0x80 and
+drops their data.)  The writer formats lines itself so that the file is exactly what
 candump writes (python-can's own writer appends a direction `` R``/`` T`` to each line, which
 candump -l never writes); the reader accepts both, and parses lines itself so that a malformed
 line is reported with its file and line number -- and, when reading leniently, counted and
@@ -77,10 +87,13 @@ TRUTH_CSV = "truth.csv"
 META_JSON = "meta.json"
 DEFAULT_CHANNEL = "can0"
 
-#: SocketCAN error-frame flag and the bus-error class bit (linux/can.h, can/error.h)
+#: SocketCAN error-frame flag and error classes (linux/can.h, linux/can/error.h)
 CAN_ERR_FLAG = 0x20000000
+CAN_ERR_MASK = 0x1FFFFFFF
+CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_BUSERROR = 0x00000080
-_ERROR_FRAME_TEXT = f"{CAN_ERR_FLAG | CAN_ERR_BUSERROR:08X}#0000000000000000"
+#: data bytes of a SocketCAN error frame (CAN_ERR_DLC)
+CAN_ERR_DLC = 8
 
 #: the structured dtype of :attr:`Recording.truth`
 TRUTH_DTYPE = np.dtype([("t", "f8"), ("x", "f8"), ("y", "f8"), ("yaw", "f8")])
@@ -106,8 +119,14 @@ def is_host_frame(msg: can.Message) -> bool:
 # candump -l lines
 
 
-def format_candump_line(msg: can.Message, channel: str = DEFAULT_CHANNEL) -> str:
-    """One ``candump -l`` line (without newline) for ``msg``."""
+def format_candump_line(
+    msg: can.Message, channel: str = DEFAULT_CHANNEL, *, keep_msg_channel: bool = True
+) -> str:
+    """One ``candump -l`` line (without newline) for ``msg``.
+
+    The interface name is ``msg.channel`` when it has one and ``keep_msg_channel`` (an integer
+    channel ``n`` is written ``can<n>``), otherwise ``channel``.
+    """
     ts = msg.timestamp or 0.0
     if ts < 0 or not math.isfinite(ts):
         raise ValueError(f"cannot write timestamp {ts!r} in candump format")
@@ -115,11 +134,15 @@ def format_candump_line(msg: can.Message, channel: str = DEFAULT_CHANNEL) -> str
     usec = round((ts - sec) * 1e6)
     if usec >= 1_000_000:
         sec, usec = sec + 1, usec - 1_000_000
-    chan = msg.channel if isinstance(msg.channel, str) and msg.channel else channel
-    if isinstance(msg.channel, int):
-        chan = f"can{msg.channel}"
+    chan = channel
+    if keep_msg_channel:
+        if isinstance(msg.channel, str) and msg.channel:
+            chan = msg.channel
+        elif isinstance(msg.channel, int) and not isinstance(msg.channel, bool):
+            chan = f"can{msg.channel}"
     if msg.is_error_frame:
-        return f"({sec:010d}.{usec:06d}) {chan} {_ERROR_FRAME_TEXT}"
+        err_id = CAN_ERR_FLAG | (msg.arbitration_id & CAN_ERR_MASK)
+        return f"({sec:010d}.{usec:06d}) {chan} {err_id:08X}#{bytes(msg.data).hex().upper()}"
     ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
     if msg.is_remote_frame:
         body = f"R{msg.dlc}" if msg.dlc else "R"
@@ -167,7 +190,7 @@ def parse_candump_line(line: str) -> can.Message | None:
         raise ValueError(f"identifier {ident_text!r} is not hexadecimal") from None
     extended = len(ident_text) == 8
     if extended and can_id & CAN_ERR_FLAG:
-        return can.Message(timestamp=timestamp, is_error_frame=True, channel=channel)
+        return _error_frame(timestamp, can_id, data_text, channel, is_rx)
     if not extended and can_id > 0x7FF:
         raise ValueError(f"identifier {ident_text} does not fit 11 bits")
     if extended and can_id > 0x1FFFFFFF:
@@ -208,6 +231,29 @@ def parse_candump_line(line: str) -> can.Message | None:
         is_fd=is_fd,
         bitrate_switch=brs,
         error_state_indicator=esi,
+        dlc=len(data),
+        data=data,
+        channel=channel,
+        is_rx=is_rx,
+    )
+
+
+def _error_frame(
+    timestamp: float, can_id: int, data_text: str, channel: str, is_rx: bool
+) -> can.Message:
+    if len(data_text) % 2:
+        raise ValueError(f"error frame data {data_text!r} has an odd number of hex digits")
+    try:
+        data = bytes.fromhex(data_text)
+    except ValueError:
+        raise ValueError(f"error frame data {data_text!r} is not hexadecimal") from None
+    if len(data) > CAN_ERR_DLC:
+        raise ValueError(f"error frame has {len(data)} data bytes, at most {CAN_ERR_DLC}")
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=can_id & CAN_ERR_MASK,
+        is_extended_id=True,
+        is_error_frame=True,
         dlc=len(data),
         data=data,
         channel=channel,
@@ -443,6 +489,13 @@ class RecordingWriter(can.Listener):
     ``world.json`` and ``meta.json`` are written at once (``meta`` may be updated until
     :meth:`stop`, which rewrites it); ``can.log`` and ``truth.csv`` are streamed.  Thread safe
     (a Notifier calls from its own thread).
+
+    Every line names ``channel``: one recording is one bus.  can.log is in time order (as
+    candump writes it, and as readers of a drive expect): a message stamped earlier than the
+    one before it (e.g. a frame received while the writer's caller was sending) is written
+    with the previous timestamp, and counted -- ``timestamps_adjusted`` and
+    ``timestamps_adjusted_max_s`` (the largest shift), reported in meta.json's ``can_log``
+    object at :meth:`stop` (with ``frames`` and ``channel``) and logged once as a warning.
     """
 
     def __init__(
@@ -458,6 +511,8 @@ class RecordingWriter(can.Listener):
         self.channel = channel
         self.meta: dict[str, Any] = dict(meta or {})
         self.count = 0
+        self.timestamps_adjusted = 0
+        self.timestamps_adjusted_max_s = 0.0
         self._lock = threading.Lock()
         self._truth_fh: IO[str] | None = None
         self._last_ts = 0.0
@@ -474,10 +529,24 @@ class RecordingWriter(can.Listener):
             if self._log_fh is None:
                 raise ValueError(f"{self.path / CAN_LOG}: the recording is closed")
             if msg.timestamp < self._last_ts:
-                # candump logs are in time order; keep it so (as python-can's writer does)
+                # candump logs are in time order; keep it so, and say so
+                shift_s = self._last_ts - msg.timestamp
+                if self.timestamps_adjusted == 0:
+                    log.warning(
+                        "%s: message %d (id 0x%X) is %.6f s older than the one before; "
+                        "written with the previous timestamp (counted in meta.json "
+                        "can_log.timestamps_adjusted)",
+                        self.path / CAN_LOG,
+                        self.count + 1,
+                        msg.arbitration_id,
+                        shift_s,
+                    )
+                self.timestamps_adjusted += 1
+                self.timestamps_adjusted_max_s = max(self.timestamps_adjusted_max_s, shift_s)
                 msg = _with_timestamp(msg, self._last_ts)
             self._last_ts = msg.timestamp
-            self._log_fh.write(format_candump_line(msg, self.channel) + "\n")
+            line = format_candump_line(msg, self.channel, keep_msg_channel=False)
+            self._log_fh.write(line + "\n")
             self.count += 1
 
     def write_truth(self, t_s: float, x_m: float, y_m: float, yaw_rad: float) -> None:
@@ -496,7 +565,16 @@ class RecordingWriter(can.Listener):
                     os.fsync(fh.fileno())
                     fh.close()
             self._log_fh = self._truth_fh = None
-            _write_json(self.path / META_JSON, self.meta)
+            _write_json(self.path / META_JSON, {**self.meta, "can_log": self.log_report()})
+
+    def log_report(self) -> dict[str, Any]:
+        """What was written to can.log: ``frames``, ``channel``, ``timestamps_adjusted``..."""
+        return {
+            "frames": self.count,
+            "channel": self.channel,
+            "timestamps_adjusted": self.timestamps_adjusted,
+            "timestamps_adjusted_max_s": round(self.timestamps_adjusted_max_s, 6),
+        }
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -519,6 +597,8 @@ def _with_timestamp(msg: can.Message, timestamp: float) -> can.Message:
         is_remote_frame=msg.is_remote_frame,
         is_error_frame=msg.is_error_frame,
         is_fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+        error_state_indicator=msg.error_state_indicator,
         dlc=msg.dlc,
         data=msg.data,
         channel=msg.channel,

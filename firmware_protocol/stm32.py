@@ -539,8 +539,11 @@ def run_on_bus(
     counted in ``send_errors``, as the firmware's full mailbox would; a failing ``recv`` is
     counted in ``receive_errors`` and the run goes on.  ``on_sent`` and
     ``on_received`` see every frame (e.g. a :class:`~firmware_protocol.recording.
-    RecordingWriter`).  ``on_tick()`` is called once per loop turn in this thread: the
-    place to act on the emulator from outside (e.g. a reset a signal handler asked for).
+    RecordingWriter`); a sent frame is re-stamped with the wall-clock time its ``send``
+    returned (its scheduled time is ``emulator.t0`` + the emulator time it was due), so sent
+    and received frames are on one clock and in the order they crossed the bus.
+    ``on_tick()`` is called once per loop turn in this thread: the place to act on the
+    emulator from outside (e.g. a reset a signal handler asked for).
     """
     clock0 = time.monotonic() - emulator.t_s
     emulator.t0 = time.time() - emulator.t_s
@@ -563,6 +566,10 @@ def run_on_bus(
                 log.debug("send failed: %s", exc)
                 continue
             sent += 1
+            # the frame's timestamp becomes the instant it went out (as a bus capture shows
+            # it), on the wall clock received frames are stamped with: a recording of both
+            # directions is then in time order by itself
+            m.timestamp = time.time()
             if on_sent is not None:
                 on_sent(m)
 

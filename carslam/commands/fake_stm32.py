@@ -11,7 +11,9 @@ obeys DRIVE_CMD from the bus exactly like the firmware (BOOT until the first ena
 command, 200 ms deadman, estop latch).  SIGUSR1 resets the STM32, SIGUSR2 makes it a watchdog
 reset.  ``--faults`` takes the SPEC of :mod:`firmware_protocol.faults` (docs/fake-stm32.md).
 At the end it prints what it sent, received and injected; ``--report FILE`` also writes that
-as JSON (keys ``emulator``, ``bus``, ``faults``), the ground truth for reliability tests.
+as JSON (keys ``emulator``, ``bus``, ``faults``, ``recording``), the ground truth for
+reliability tests (``recording``: frames written to can.log and how many out-of-order
+timestamps the writer had to adjust; null without ``--record``).
 ``--record DIR`` writes a recorded drive of everything it sent and received (can.log,
 world.json, truth.csv at 100 Hz, meta.json).
 """
@@ -208,6 +210,7 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
         "bus": summary.as_dict(),
         "emulator": emulator.stats(),
         "faults": faults.report() if faults else None,
+        "recording": writer.log_report() if writer is not None else None,
     }
     if args.report:
         args.report.parent.mkdir(parents=True, exist_ok=True)
@@ -235,6 +238,13 @@ def print_summary(report: dict[str, Any], out: Any) -> None:
         f"  deadman trips {emu['deadman_trips']}, estops {emu['estops']}, resets {emu['resets']} "
         f"(watchdog {emu['watchdog_resets']}), clamped commands {emu['commands_clamped']}\n"
     )
+    rec = report.get("recording")
+    if rec:
+        w(
+            f"  recorded {rec['frames']} frames on {rec['channel']}, "
+            f"{rec['timestamps_adjusted']} out-of-order timestamps adjusted "
+            f"(max {rec['timestamps_adjusted_max_s']:.6f} s)\n"
+        )
     faults = report.get("faults")
     if faults:
         w(f"  faults {faults['spec']} (seed {faults['seed']}):\n")

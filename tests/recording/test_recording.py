@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from firmware_protocol.recording import (
+    CAN_ERR_BUSERROR,
+    CAN_ERR_BUSOFF,
     CAN_LOG,
     ReadErrors,
     Recording,
@@ -39,8 +41,15 @@ def key(m: can.Message) -> tuple:
         m.is_extended_id,
         m.is_error_frame,
         m.is_remote_frame,
-        bytes(m.data) if not m.is_error_frame else b"",
+        bytes(m.data),
     )
+
+
+def pc_key(m: can.Message) -> tuple:
+    """What python-can's candump reader keeps: error frames lose their class and data."""
+    if m.is_error_frame:
+        return (round(m.timestamp, 6), True)
+    return key(m)
 
 
 def sample_messages(t0: float = 1_700_000_000.0) -> list[can.Message]:
@@ -55,7 +64,15 @@ def sample_messages(t0: float = 1_700_000_000.0) -> list[can.Message]:
             is_extended_id=False,
         )
     )
-    msgs.append(can.Message(timestamp=t0 + 0.5, is_error_frame=True))
+    # a bus error (class 0x80) with its details: protocol violation in the data field
+    msgs.append(
+        can.Message(
+            timestamp=t0 + 0.5,
+            is_error_frame=True,
+            arbitration_id=CAN_ERR_BUSERROR,
+            data=bytes([0, 0, 0x08, 0x0A, 0, 0, 0, 0]),
+        )
+    )
     msgs.append(
         can.Message(
             timestamp=t0 + 0.6, arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\x01\x02"
@@ -85,7 +102,16 @@ def test_folder_round_trip(tmp_path: Path) -> None:
     r = Recording.open(tmp_path / "drive")
     assert [key(m) for m in r.messages()] == [key(m) for m in msgs]
     assert r.world == json.loads(json.dumps(world))
-    assert r.meta == {"wheelbase_m": 0.26, "notes": "written after the start"}
+    assert r.meta == {
+        "wheelbase_m": 0.26,
+        "notes": "written after the start",
+        "can_log": {
+            "frames": len(msgs),
+            "channel": "can0",
+            "timestamps_adjusted": 0,
+            "timestamps_adjusted_max_s": 0.0,
+        },
+    }
     assert r.truth is not None and r.truth.dtype.names == ("t", "x", "y", "yaw")
     assert np.allclose(r.truth["x"], [1, 2, 3, 4, 5]) and r.errors.count == 0
 
@@ -97,7 +123,7 @@ def test_can_log_is_exactly_candump_l(tmp_path: Path) -> None:
     lines = (tmp_path / CAN_LOG).read_text().splitlines()
     assert lines[0].startswith("(1700000000.000000) can0 0A0#")
     assert "(1700000000.500000) can0 080#0000000000000000" in lines
-    assert "(1700000000.500000) can0 20000080#0000000000000000" in lines
+    assert "(1700000000.500000) can0 20000080#0000080A00000000" in lines
     assert "(1700000000.600000) can0 1ABCDEF0#0102" in lines
     assert lines[-1] == "(1700000000.700000) can0 123#R4"
     assert not any(line.endswith((" R", " T")) for line in lines)
@@ -108,12 +134,13 @@ def test_python_can_reads_our_log_and_we_read_its_log(tmp_path: Path) -> None:
     write_messages(tmp_path / "ours.log", msgs)
     with can.CanutilsLogReader(str(tmp_path / "ours.log")) as reader:
         theirs = list(reader)
-    assert [key(m) for m in theirs] == [key(m) for m in msgs]
+    assert [pc_key(m) for m in theirs] == [pc_key(m) for m in msgs]
     # python-can's own writer (which may add " R"/" T")
     with can.CanutilsLogWriter(str(tmp_path / "pc.log"), channel="can0") as writer:
         for m in msgs:
             writer.on_message_received(m)
-    assert [key(m) for m in iter_messages(tmp_path / "pc.log")] == [key(m) for m in msgs]
+    ours = list(iter_messages(tmp_path / "pc.log"))
+    assert [key(m) for m in ours] == [key(m) for m in msgs]  # it writes 20000080#<data>
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf", ".csv"])
@@ -236,14 +263,88 @@ def test_missing_recording_is_a_clear_error(tmp_path: Path) -> None:
         Recording.open(tmp_path)
 
 
-def test_writer_keeps_time_order_and_refuses_after_close(tmp_path: Path) -> None:
-    rec = RecordingWriter(tmp_path)
+def test_writer_keeps_time_order_counts_and_reports_it(tmp_path: Path, caplog) -> None:
+    rec = RecordingWriter(tmp_path, meta={"seed": 1})
     rec(can.Message(timestamp=2.0, arbitration_id=0x100, data=b"\x01"))
-    rec(can.Message(timestamp=1.5, arbitration_id=0x100, data=b"\x02"))
+    rec(can.Message(timestamp=1.5, arbitration_id=0x101, data=b"\x02"))
+    rec(can.Message(timestamp=2.5, arbitration_id=0x100, data=b"\x03"))
+    rec(can.Message(timestamp=2.25, arbitration_id=0x102, data=b"\x04"))
     rec.stop()
-    assert [m.timestamp for m in Recording.open(tmp_path)] == [2.0, 2.0]
+    assert [m.timestamp for m in Recording.open(tmp_path)] == [2.0, 2.0, 2.5, 2.5]
+    assert rec.timestamps_adjusted == 2 and rec.timestamps_adjusted_max_s == 0.5
+    meta = Recording.open(tmp_path).meta
+    assert meta["seed"] == 1
+    assert meta["can_log"] == {
+        "frames": 4,
+        "channel": "can0",
+        "timestamps_adjusted": 2,
+        "timestamps_adjusted_max_s": 0.5,
+    }
+    assert "message 2 (id 0x101) is 0.500000 s older" in caplog.text
+    assert caplog.text.count("older than the one before") == 1  # warned once, counted always
+
+
+def test_writer_refuses_after_close(tmp_path: Path) -> None:
+    rec = RecordingWriter(tmp_path)
+    rec.stop()
     with pytest.raises(ValueError, match="closed"):
         rec(can.Message(timestamp=3.0, arbitration_id=0x100))
+
+
+@pytest.mark.parametrize(
+    ("err_class", "data", "line"),
+    [
+        (CAN_ERR_BUSOFF, bytes(8), "20000040#0000000000000000"),
+        # controller problem (0x04), data[1] = 0x10 rx error-passive; with error counters
+        (0x04, bytes([0, 0x10, 0, 0, 0, 0, 0x80, 0x7F]), "20000004#001000000000807F"),
+        (CAN_ERR_BUSERROR | CAN_ERR_BUSOFF, bytes([0, 0, 0x02]), "200000C0#000002"),
+    ],
+)
+def test_error_frames_keep_class_and_data(
+    tmp_path: Path, err_class: int, data: bytes, line: str
+) -> None:
+    msg = can.Message(
+        timestamp=10.25, is_error_frame=True, arbitration_id=err_class, data=data, channel="vcan0"
+    )
+    assert format_candump_line(msg) == f"(0000000010.250000) vcan0 {line}"
+    with RecordingWriter(tmp_path) as rec:
+        rec(msg)
+    (back,) = Recording.open(tmp_path, strict=True).messages()
+    assert back.is_error_frame and back.arbitration_id == err_class
+    assert bytes(back.data) == data and back.dlc == len(data)
+    assert back.timestamp == 10.25 and back.channel == "can0"
+    assert not is_host_frame(back)
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        ("(1.0) can0 20000040#000", "error frame data '000' has an odd number"),
+        ("(1.0) can0 20000040#00ZZ", "error frame data '00ZZ' is not hexadecimal"),
+        ("(1.0) can0 20000040#000000000000000000", "9 data bytes, at most 8"),
+    ],
+)
+def test_bad_error_frame_lines(line: str, reason: str) -> None:
+    with pytest.raises(ValueError, match=reason):
+        parse_candump_line(line)
+
+
+def test_writer_names_its_own_channel_on_every_line(tmp_path: Path) -> None:
+    msgs = [
+        can.Message(timestamp=1.0, arbitration_id=0x100, data=b"\x01", channel="vcan3"),
+        can.Message(timestamp=1.1, arbitration_id=0x080, data=bytes(8)),  # sent: no channel
+        can.Message(timestamp=1.2, arbitration_id=0x100, data=b"\x02", channel=2),
+    ]
+    with RecordingWriter(tmp_path, channel="can1") as rec:
+        for m in msgs:
+            rec(m)
+    lines = (tmp_path / CAN_LOG).read_text().splitlines()
+    assert [line.split()[1] for line in lines] == ["can1"] * 3
+    assert {m.channel for m in Recording.open(tmp_path)} == {"can1"}
+    # converting a log on its own keeps each message's bus
+    write_messages(tmp_path / "conv.log", msgs)
+    names = [line.split()[1] for line in (tmp_path / "conv.log").read_text().splitlines()]
+    assert names == ["vcan3", "can0", "can2"]
 
 
 def test_is_host_frame() -> None:

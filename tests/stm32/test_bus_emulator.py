@@ -188,3 +188,36 @@ def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) 
     assert sent == len(got) == rec.count
     assert 0.2 <= elapsed < 0.6
     assert [bytes(m.data) for m in got] == [bytes(m.data) for m in Recording.open(tmp_path)]
+
+
+def test_live_recording_is_one_bus_in_time_order(
+    bus_pair: tuple[can.BusABC, can.BusABC], tmp_path
+) -> None:
+    """Both directions of a live run: one channel name, sent frames at their send time."""
+    stm32, host = bus_pair
+    emu = Stm32Emulator(CircleSource(seed=4))
+    with RecordingWriter(tmp_path, channel="can1") as rec:
+        t_before = time.time()
+        with running(stm32, emu, 1.0, on_sent=rec, on_received=rec) as result:
+            got = host_loop(host, 1.2, lambda t: {"throttle": 10, "steering": 0, "enable": 0})
+        t_after = time.time()
+    summary = result["summary"]
+    assert summary.frames_received > 30  # the host's DRIVE_CMDs at 50 Hz
+    lines = (tmp_path / "can.log").read_text().splitlines()
+    assert len(lines) == summary.frames_sent + summary.frames_received == rec.count
+    # received frames carry the bus's channel name, sent ones none: the file names one bus
+    assert {line.split()[1] for line in lines} == {"can1"}
+    msgs = list(Recording.open(tmp_path))
+    n_cmds = sum(1 for m in msgs if m.arbitration_id == DriveCmd.FRAME_ID)
+    assert n_cmds == summary.frames_received
+    # sent frames are stamped when they went out, on the clock of the received ones
+    stamps = [m.timestamp for m in msgs]
+    assert t_before <= stamps[0] and stamps[-1] <= t_after + 1e-3
+    host_seen = {bytes(m.data) for m in got}
+    assert {bytes(m.data) for m in msgs if m.arbitration_id != DriveCmd.FRAME_ID} == host_seen
+    meta = Recording.open(tmp_path).meta["can_log"]
+    assert meta["frames"] == rec.count and meta["channel"] == "can1"
+    assert meta["timestamps_adjusted"] == rec.timestamps_adjusted
+    # only a frame received while the loop was sending can arrive out of order, never many
+    assert rec.timestamps_adjusted <= summary.frames_received
+    assert rec.timestamps_adjusted_max_s < 0.05
