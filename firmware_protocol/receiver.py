@@ -32,13 +32,13 @@ receiver recognises the reset and restart frames by these rules:
 * A frame of another STM32 identifier is a *restart frame* when its counter is 0, its content
   says "just restarted" -- ODOMETRY: ``tick_ms`` <= :data:`RESTART_TICK_MAX_MS`;
   LIDAR_SCAN_HEADER: ``scan_id`` 0 and such a tick; LIDAR_SCAN_TRAILER: ``scan_id`` 0 -- and
-  it contradicts the continuation of the stream: it ended a counter skip but its tick did
-  not advance by the skipped frames' periods (ODOMETRY, within :data:`TICK_TOLERANCE_MS`;
-  counter 0 and tick 0 recur every 10.24 s in a running stream, so the tick alone proves
-  nothing) or its scan_id did not advance by the skipped revolutions (header, trailer); or
-  it repeated the last accepted counter with another payload.  The latter is accepted, not
-  dropped as a duplicate.  Pulse counters are not used: free-running 8-bit counters of a
-  car that may be standing are no evidence of a restart.
+  it contradicts the continuation of the stream: its tick did not advance by one period per
+  frame the counter says was sent since the previous one (ODOMETRY, within
+  :data:`TICK_TOLERANCE_MS`; counter 0 and tick 0 recur every 10.24 s in a running stream,
+  so the tick alone proves nothing), or its scan_id not by one per revolution (header,
+  trailer); or it repeated the last accepted counter with another payload.  The latter is
+  accepted, not dropped as a duplicate.  Pulse counters are not used: free-running 8-bit
+  counters of a car that may be standing are no evidence of a restart.
 * At a reset the receiver takes back the STATUS skip of the BOOT status; for each other
   STM32 identifier, if a restart frame arrived since the previous STATUS (a firmware that
   sends frames before its BOOT status) the skip it ended is taken back, otherwise its
@@ -54,7 +54,7 @@ receiver recognises the reset and restart frames by these rules:
   (the board reset while still in BOOT, same battery reading) or continuing its counter
   (counter 15 before) cannot be told from a repeat / the next status and is not counted.
   :class:`firmware_protocol.faults.FaultInjector` reports these (``boot_status_lost``,
-  ``ambiguous_resets``).
+  ``indistinct_resets``).
 
 With ``reset_events=True`` the receiver also emits a :class:`Stm32ResetEvent`.
 """
@@ -243,8 +243,8 @@ class FrameReceiver:
         if tracked:
             gap = e2e.last_gap.get(fid)
             new_gap = gap if gap is not None and gap is not gap_before else None
-            if new_gap is not None and fid != _STATUS_ID:
-                self._skip_restart(fid, frame, new_gap, t)
+            if frame.counter == 0 and fid != _STATUS_ID and not repeat_restart:  # type: ignore[union-attr]
+                self._check_restart(fid, frame, new_gap, t)
             self._last_data[fid] = bytes(data)
             previous = self._last_frame.get(fid)
             self._last_frame[fid] = frame
@@ -317,16 +317,16 @@ class FrameReceiver:
             return frame.scan_id == 0  # type: ignore[union-attr]
         return False
 
-    def _skip_restart(self, fid: int, frame: Frame, gap: CounterGap, t: float) -> None:
-        """Record ``frame`` as a restart if it ended the counter skip ``gap`` and its content
-        contradicts the continuation the skip implies (tick / scan_id not advanced by the
-        frames the counter says are missing)."""
+    def _check_restart(self, fid: int, frame: Frame, gap: CounterGap | None, t: float) -> None:
+        """Record ``frame`` (counter 0, accepted; ``gap`` the counter skip it ended, if any)
+        as a restart if its content restarted and contradicts the continuation its counter
+        implies: tick / scan_id not advanced by the frames sent since the previous one."""
         if not self._restart_content(fid, frame):
             return
         prev = self._last_frame.get(fid)
         if prev is None:
             return
-        steps = gap.values_missing + 1
+        steps = 1 if gap is None else gap.values_missing + 1
         if fid == _ODOMETRY_ID:
             if self._odo_period_ms is None:
                 return
@@ -337,7 +337,10 @@ class FrameReceiver:
         elif (frame.scan_id - prev.scan_id) % 256 == steps % 256:  # type: ignore[union-attr]
             return  # scan_id continues
         self._restart_t[fid] = t
-        self._restart_gap[fid] = gap
+        if gap is None:
+            self._restart_gap.pop(fid, None)
+        else:
+            self._restart_gap[fid] = gap
 
     def _status(
         self,

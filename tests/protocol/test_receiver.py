@@ -378,3 +378,30 @@ def test_reset_after_a_real_skip_where_the_tick_wraps_to_0() -> None:
     s = rx.stats
     assert s.stm32_resets == 1
     assert (s.duplicates, s.counter_values_missing, s.lost_frames) == (0, 1, 1)
+
+
+def test_restart_frame_before_the_boot_status_keeps_its_counter() -> None:
+    # ODOMETRY counter 15 before the reset, the restarted one (counter 0, tick 0) continues
+    # the counter but not the tick; it comes before the BOOT status, so the receiver keeps
+    # following the restarted counter: the loss of counter 1 after the reset is counted
+    def odo(t: float, tick_ms: int, counter: int) -> can.Message:
+        return codec.encode(Odometry(tick_ms=tick_ms, counter=counter), t)
+
+    msgs = [
+        codec.encode(Stm32Status(state=Stm32State.IDLE, counter=3), 0.0),
+        odo(0.01, 2000, 15),
+        odo(0.015, 0, 0),  # restarted
+        codec.encode(Stm32Status(state=Stm32State.BOOT, counter=0), 0.016),
+        odo(0.035, 20, 2),  # counter 1 lost
+    ]
+    rx = FrameReceiver()
+    rx.feed_many(msgs)
+    s = rx.stats
+    assert s.stm32_resets == 1
+    assert (s.duplicates, s.counter_values_missing, s.lost_frames) == (0, 1, 1)
+    # the same counter 0 with the tick continuing is no restart: the counter is forgotten at
+    # the reset (the real restart is still to come), so the skip after it is not seen
+    msgs[2] = odo(0.015, 2010, 0)
+    rx = FrameReceiver()
+    rx.feed_many(msgs)
+    assert rx.stats.stm32_resets == 1 and rx.stats.lost_frames == 0
