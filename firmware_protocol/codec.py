@@ -17,7 +17,8 @@ Public API:
 ``decode(msg, *, check_crc=False) -> Frame``
     a :mod:`can.Message` to a typed frame (:mod:`firmware_protocol.frames`).  Raises
     :class:`UnknownFrameError` for identifiers the contract does not define (and extended
-    identifiers), :class:`MalformedFrameError` for a DLC other than 8, error/remote frames
+    identifiers and CAN FD frames, even with 8 data bytes: the contract is classic CAN),
+    :class:`MalformedFrameError` for a DLC other than 8, error/remote frames
     and enum values outside their tables; with ``check_crc`` an :class:`E2EError` for a
     wrong E2E CRC.  Does not track counters (that is :class:`~firmware_protocol.e2e.E2EChecker`).
 ``decode_data(frame_id, data) -> Frame``
@@ -329,6 +330,8 @@ def decode(msg: can.Message, *, check_crc: bool = False) -> Frame:
         raise MalformedFrameError("CAN error frame")
     if msg.is_extended_id:
         raise UnknownFrameError(f"extended identifier 0x{msg.arbitration_id:08X}")
+    if msg.is_fd:  # the contract is classic CAN 2.0A; an FD frame is not one of its frames
+        raise UnknownFrameError(f"CAN FD frame 0x{msg.arbitration_id:03X}")
     if msg.is_remote_frame:
         raise MalformedFrameError(f"remote frame 0x{msg.arbitration_id:03X}")
     return decode_data(msg.arbitration_id, msg.data, check_crc=check_crc)
