@@ -47,6 +47,7 @@ import asyncio
 import contextlib
 import dataclasses
 import functools
+import json
 import logging
 import math
 import os
@@ -1045,6 +1046,15 @@ class Daemon:
         while self.slam_backlog() > 0 and time.monotonic() < deadline:
             await asyncio.sleep(0.005)
 
+    def _write_stats(self) -> None:
+        """``stats.json`` in the state directory: every counter of this run (atomic)."""
+        try:
+            text = json.dumps(self.stats(), indent=2, default=str) + "\n"
+            atomic_write(self.state_dir / "stats.json", lambda p: p.write_text(text, "utf-8"))
+        except (OSError, TypeError, ValueError) as exc:
+            self.errors.append(exc)
+            log.error("writing %s failed: %s", self.state_dir / "stats.json", exc)
+
     async def _shutdown(self, cleanup: list[tuple[str, Callable[[], Any]]]) -> None:
         # stop commanding the car first: one neutral DRIVE_CMD, a STOPPING heartbeat
         if not self.read_only and self.bus is not None:
@@ -1059,6 +1069,8 @@ class Daemon:
             except TimeoutError as exc:
                 self.errors.append(exc)
                 log.error("final save did not finish in %.1f s", self.dcfg.shutdown_timeout_s)
+        if self.save_on_exit:
+            self._write_stats()
         for what, close in reversed(cleanup):
             try:
                 res = close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import sys
 from pathlib import Path
 
@@ -49,6 +50,8 @@ def test_live_run_ready_stats_drive_and_save(tmp_path: Path) -> None:
         t, poses = read_trajectory_csv(state / "trajectory.csv")
         assert len(t) >= 10 and poses.shape[1] == 3
         assert not list(state.glob(".*tmp")) and not list(state.glob(".map-*"))
+        final = json.loads((state / "stats.json").read_text())  # every counter of the run
+        assert final["can"]["scans_complete"] >= 10 and final["host_state"] == "STOPPING"
 
     asyncio.run(main())
 
