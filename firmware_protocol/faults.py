@@ -76,10 +76,6 @@ Resets a receiver cannot see exactly, counted in the report:
   (the next status).  A repeat is bit-identical, so a BOOT status with the last status's
   counter and another payload *is* recognisable (:class:`firmware_protocol.receiver.
   FrameReceiver` counts it);
-- ``ambiguous_resets`` -- the older, conservative count for a receiver that compares the
-  STATUS counter only: the receiver had seen no STATUS other than BOOT since the start or
-  the previous reset, or the last STATUS it received had counter 0 too.  It includes resets
-  FrameReceiver counts exactly; kept for such receivers.
 
 With ``indistinct_resets == boot_status_lost == 0`` FrameReceiver counts every reset, and
 (when ``ambiguous_gaps`` is 0 too) every gap counter, exactly.
@@ -325,12 +321,8 @@ class FaultInjector:
         self._synced: set[int] = set()
         self.unseen_losses = 0
         # resets a receiver cannot see exactly (module docstring, "ambiguous resets")
-        self._seen_running = False
         self._awaiting_boot_status = False
-        self.ambiguous_resets = 0
         self.boot_status_lost = 0
-        self._reset_ambiguous = False
-        self._last_status_counter: int | None = None
         self.indistinct_resets = 0
         self._last_status: bytes | None = None  #: bytes 0..6 of the last STATUS delivered
         self._scan_serial = 0
@@ -351,9 +343,6 @@ class FaultInjector:
         self.gaps_hidden_by_reset += sum(1 for g in self._gaps.values() if g.size)
         if self._awaiting_boot_status:  # reset again before the last one's STATUS went out
             self.boot_status_lost += 1
-        self._reset_ambiguous = not self._seen_running
-        self.ambiguous_resets += self._reset_ambiguous
-        self._seen_running = False
         self._awaiting_boot_status = True
         self._gaps.clear()
         self._synced.clear()
@@ -431,21 +420,14 @@ class FaultInjector:
             )
         if cid == _STATUS_ID:
             delivered = kind is None or kind == "dup"
-            counter = msg.data[6] & 0xF
             if self._awaiting_boot_status:
                 self._awaiting_boot_status = False
                 if not delivered:
                     self.boot_status_lost += 1
                 else:
-                    if counter == self._last_status_counter and not self._reset_ambiguous:
-                        # the BOOT status repeats the counter of the last STATUS received
-                        self.ambiguous_resets += 1
                     self.indistinct_resets += self._indistinct(bytes(msg.data[:7]))
             if delivered:
-                self._last_status_counter = counter
                 self._last_status = bytes(msg.data[:7])
-                if msg.data[0] & 0xF:
-                    self._seen_running = True  # the receiver saw a state other than BOOT
         for m in out:
             self.frames_out[frame_name(m.arbitration_id, unknown="UNKNOWN_ID")] += 1
         return out
@@ -594,7 +576,6 @@ class FaultInjector:
             "silenced_segments": count("silence", e2e=False),
             "resets": self.resets,
             "watchdog_resets": self.watchdog_resets,
-            "ambiguous_resets": self.ambiguous_resets,
             "boot_status_lost": self.boot_status_lost,
             "indistinct_resets": self.indistinct_resets,
             "reorders_cancelled": self.reorders_cancelled,

@@ -299,7 +299,7 @@ def test_any_spec_balances_and_matches_the_receiver(
     got = rx.stats.as_dict()
     for key in ("crc_errors", "dlc_errors", "unknown_ids"):
         assert got[key] == rep["expected"][key], key
-    exact = rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 0
+    exact = rep["indistinct_resets"] == 0 and rep["boot_status_lost"] == 0
     if exact:
         assert got["stm32_resets"] == rep["expected"]["stm32_resets"]
     # gap counters with a reset: see test_reset_after_a_skip_to_counter_0 (receiver heuristic)
@@ -309,18 +309,25 @@ def test_any_spec_balances_and_matches_the_receiver(
 
 
 def test_resets_a_receiver_cannot_see_exactly_are_reported() -> None:
-    # at 0.05 s the receiver has seen only the BOOT status of 0.0 s: the next BOOT status
-    # (counter 0 again) looks like a repeat
-    _msgs, rep, _ = drive("reset@0.05", 1.0)
-    assert rep["ambiguous_resets"] == 1 and rep["boot_status_lost"] == 0
-    # the first STATUS after the reset at 0.5 s is destroyed
+    # the first STATUS after the reset at 0.5 s is destroyed: nothing on the bus says BOOT
     _msgs, rep, _ = drive("reset@0.5,crc@0.5/status", 1.0)
-    assert rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 1
+    assert rep["indistinct_resets"] == 0 and rep["boot_status_lost"] == 1
     _msgs, rep, _ = drive("reset@0.5,drop@0.6/status", 1.0)
-    assert rep["ambiguous_resets"] == 0 and rep["boot_status_lost"] == 0
-    # the STATUS at 1.6 s has counter 0 (the 17th): a BOOT status at 1.65 s repeats it
-    _msgs, rep, _ = drive("reset@1.65", 2.0)
-    assert rep["ambiguous_resets"] == 1 and rep["boot_status_lost"] == 0
+    assert rep["indistinct_resets"] == 0 and rep["boot_status_lost"] == 0
+
+
+@pytest.mark.parametrize("reset_at", [0.05, 1.65])
+def test_boot_status_with_a_repeated_counter_is_still_a_reset(reset_at: float) -> None:
+    # at 0.05 s the receiver has seen only the BOOT status of 0.0 s, and the STATUS at 1.6 s
+    # has counter 0 (the 17th): in both cases the new BOOT status (counter 0 again) repeats the
+    # last counter, but its payload differs, so the receiver counts the reset
+    msgs, rep, _ = drive(f"reset@{reset_at}", 2.0)
+    assert rep["indistinct_resets"] == 0 and rep["boot_status_lost"] == 0
+    rx = FrameReceiver()
+    for m in msgs:
+        rx.feed(m)
+    rx.flush()
+    assert rx.stats.as_dict()["stm32_resets"] == rep["expected"]["stm32_resets"] == 1
 
 
 def test_reset_between_two_statuses_is_not_counted_as_loss() -> None:
@@ -330,7 +337,7 @@ def test_reset_between_two_statuses_is_not_counted_as_loss() -> None:
     for m in msgs:
         rx.feed(m)
     got = rx.stats.as_dict()
-    assert rep["ambiguous_resets"] == rep["boot_status_lost"] == 0
+    assert rep["indistinct_resets"] == rep["boot_status_lost"] == 0
     assert got["stm32_resets"] == 1
     assert (got["duplicates"], got["counter_values_missing"], got["lost_frames"]) == (0, 0, 0)
 
@@ -343,6 +350,6 @@ def test_reset_after_a_skip_to_counter_0() -> None:
     for m in msgs:
         rx.feed(m)
     got = rx.stats.as_dict()
-    assert rep["ambiguous_resets"] == rep["boot_status_lost"] == rep["ambiguous_gaps"] == 0
+    assert rep["indistinct_resets"] == rep["boot_status_lost"] == rep["ambiguous_gaps"] == 0
     assert got["stm32_resets"] == 1
     assert (got["duplicates"], got["counter_values_missing"], got["lost_frames"]) == (0, 1, 1)
