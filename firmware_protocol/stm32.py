@@ -67,13 +67,14 @@ import numpy as np
 from firmware_protocol.codec import decode_data, encode, layout
 from firmware_protocol.e2e import E2EChecker, E2EVerdict, crc16_ccitt_false
 from firmware_protocol.errors import ProtocolError
-from firmware_protocol.faults import FaultInjector, frame_name
+from firmware_protocol.faults import FaultInjector, FaultSpec, frame_name
 from firmware_protocol.frames import (
     PROTOCOL_VERSION,
     AuxCmd,
     DriveCmd,
     FaultFlag,
     HostHeartbeat,
+    HostState,
     LidarScanHeader,
     LidarScanTrailer,
     LidarSegment,
@@ -81,9 +82,9 @@ from firmware_protocol.frames import (
     Stm32State,
     Stm32Status,
 )
-from firmware_protocol.source import LidarReading, SensorSource
+from firmware_protocol.source import CircleSource, LidarReading, SensorSource
 
-__all__ = ["BusRunSummary", "Stm32Emulator", "run_on_bus"]
+__all__ = ["BusRunSummary", "EmulatedDrive", "Stm32Emulator", "emulate_drive", "run_on_bus"]
 
 log = logging.getLogger(__name__)
 
@@ -488,6 +489,120 @@ def _ranges(reading: LidarReading, first: int, n_bins: int) -> tuple[int, int, i
     while len(vals) < 3:
         vals.append(0)
     return int(vals[0]), int(vals[1]), int(vals[2])
+
+
+# ---------------------------------------------------------------------------------------------
+# a whole drive offline: the fake STM32 and a host
+
+#: message timestamps of an emulated drive start here (a plausible wall-clock time)
+DRIVE_T0 = 1_700_000_000.0
+DRIVE_CMD_PERIOD_S = 0.02  #: 50 Hz, as the daemon sends it
+HEARTBEAT_PERIOD_S = 0.1  #: 10 Hz
+AUX_PERIOD_S = 0.5  #: 2 Hz
+
+
+class EmulatedDrive:
+    """The car's bus traffic, both directions, as fast as it can be computed.
+
+    The STM32 side is :class:`Stm32Emulator` on a :class:`~firmware_protocol.source.
+    CircleSource` (``seed``: its sensor noise and the fault injector's draws); the host side
+    is a plain daemon: DRIVE_CMD at 50 Hz (enable = 0 until the STM32 has left BOOT or
+    FAILSAFE -- what the firmware needs to accept driving -- then throttle 20 %, steering
+    30 %), HOST_HEARTBEAT at 10 Hz and AUX_CMD at 2 Hz; every host frame is also handed to
+    the emulator, which obeys it.  About 840 frames/s, the contract's mix.
+
+    ``messages(t_end_s)`` returns every frame up to emulator time ``t_end_s`` (seconds since
+    the start; timestamps ``t0 + t``) in bus order: call it repeatedly to continue the drive.
+    ``reset(t_s)`` resets the STM32 at ``t_s`` (now or later; the host side goes on).
+    ``faults`` (a :class:`~firmware_protocol.faults.FaultSpec`, its text, or an injector)
+    act on the STM32's frames, exactly as in ``carslam fake-stm32 --faults``.
+    """
+
+    def __init__(
+        self,
+        seed: int = 0,
+        *,
+        faults: FaultInjector | FaultSpec | str | None = None,
+        t0: float = DRIVE_T0,
+        n_bins: int = 360,
+        source: SensorSource | None = None,
+    ) -> None:
+        if faults is not None and not isinstance(faults, FaultInjector):
+            faults = FaultInjector(faults, seed=seed)
+        self.faults = faults
+        self.source = source if source is not None else CircleSource(seed=seed)
+        self.emulator = Stm32Emulator(self.source, faults=faults, n_bins=n_bins, t0=t0)
+        self.t0 = t0
+        self._next_s = {"drive": 0.0, "heartbeat": 0.0, "aux": 0.0}
+        self._counters = {DriveCmd.FRAME_ID: 0, HostHeartbeat.FRAME_ID: 0, AuxCmd.FRAME_ID: 0}
+
+    @property
+    def t_s(self) -> float:
+        return self.emulator.t_s
+
+    def reset(self, t_s: float | None = None, watchdog: bool = False) -> None:
+        """Reset the STM32 at ``t_s`` (default: now, the time :meth:`messages` reached)."""
+        if t_s is None or abs(t_s - self.emulator.t_s) <= _EPS:
+            self.emulator.reset(watchdog)
+        elif t_s > self.emulator.t_s:
+            self.emulator.request_reset(t_s, watchdog)
+        else:
+            raise ValueError(f"reset at {t_s} s: the drive is already at {self.emulator.t_s} s")
+
+    def _host_frame(self, kind: str) -> DriveCmd | HostHeartbeat | AuxCmd:
+        if kind == "drive":
+            driving = self.emulator.state in (Stm32State.IDLE, Stm32State.DRIVING)
+            frame: DriveCmd | HostHeartbeat | AuxCmd = DriveCmd(
+                throttle=20 if driving else 0,
+                steering=30 if driving else 0,
+                enable=int(driving),
+                counter=self._counters[DriveCmd.FRAME_ID],
+            )
+        elif kind == "heartbeat":
+            frame = HostHeartbeat(
+                host_state=HostState.RUNNING,
+                cpu_load=350,
+                particles=30,
+                counter=self._counters[HostHeartbeat.FRAME_ID],
+            )
+        else:
+            frame = AuxCmd(headlights=1, counter=self._counters[AuxCmd.FRAME_ID])
+        self._counters[frame.FRAME_ID] = (self._counters[frame.FRAME_ID] + 1) % 16
+        return frame
+
+    def messages(self, t_end_s: float) -> list[can.Message]:
+        """Every frame from where the drive is up to ``t_end_s``, in bus order."""
+        out: list[can.Message] = []
+        periods = {"drive": DRIVE_CMD_PERIOD_S, "heartbeat": HEARTBEAT_PERIOD_S}
+        periods["aux"] = AUX_PERIOD_S
+        while True:
+            kind = min(self._next_s, key=self._next_s.__getitem__)
+            t = self._next_s[kind]
+            if t > t_end_s + _EPS:
+                break
+            out += self.emulator.advance(t)  # the STM32's frames due before (and at) t
+            msg = encode(self._host_frame(kind), timestamp=self.t0 + t)
+            self.emulator.handle(msg, t)
+            out.append(msg)
+            self._next_s[kind] = (round(t / periods[kind]) + 1) * periods[kind]
+        out += self.emulator.advance(t_end_s)
+        return out
+
+    def flush(self) -> list[can.Message]:
+        """Frames the fault injector still holds back (once, at the end of the drive)."""
+        return self.emulator.flush()
+
+
+def emulate_drive(
+    duration_s: float,
+    seed: int = 0,
+    faults: FaultInjector | FaultSpec | str | None = None,
+) -> list[can.Message]:
+    """``duration_s`` of the car's bus traffic, both directions (:class:`EmulatedDrive`)."""
+    if not duration_s >= 0:
+        raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
+    drive = EmulatedDrive(seed, faults=faults)
+    return drive.messages(duration_s) + drive.flush()
 
 
 # ---------------------------------------------------------------------------------------------
