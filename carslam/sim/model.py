@@ -65,7 +65,12 @@ class CarParams:
     gyro_lsb_per_dps: float = setting(131.0, min=1.0, max=1000.0, doc="gyro sensitivity")
     gyro_range_dps: float = setting(250.0, min=1.0, max=2000.0, doc="gyro full scale")
     wheel_speed_noise_cm_s: float = setting(1.0, min=0.0, max=100.0, doc="sigma, cm/s")
-    lidar_rate_hz: float = setting(5.5, min=1.0, max=20.0, doc="revolutions per second")
+    lidar_rate_hz: float = setting(
+        5.5,
+        min=1.53,
+        max=20.0,
+        doc="revolutions per second (the header's period, 10 us units, must fit 16 bits)",
+    )
     lidar_range_noise: float = setting(0.01, min=0.0, max=1.0, doc="range sigma / range")
     lidar_range_min_m: float = setting(0.15, min=0.0, max=100.0, doc="shortest return")
     lidar_range_max_m: float = setting(12.0, min=0.1, max=100.0, doc="longest return")

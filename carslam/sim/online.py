@@ -3,9 +3,11 @@
 :func:`firmware_protocol.stm32.run_on_bus` runs the emulator against a monotonic clock; the
 simulated STM32 obeys every DRIVE_CMD on the bus, so the daemon's teleop (or the viewer's
 keyboard) drives the simulated car exactly as it would drive the real one.  With a drive the
-simulator also plays the host on a second bus handle (same channel): DRIVE_CMD every 20 ms,
-HOST_HEARTBEAT at 10 Hz, AUX_CMD on change and every 500 ms, as in offline runs; without one
-(``--drive live``) it only listens.  A recording, when asked for, gets every frame the
+simulator also plays the host (:class:`carslam.sim.host.SimHost`, as offline) on its own thread
+and a second bus handle (same channel): DRIVE_CMD every 20 ms, HOST_HEARTBEAT at 10 Hz, AUX_CMD
+on change and every 500 ms; without one (``--drive live``) it only listens.  The host thread
+steers on the source's pose snapshot (published under a lock after each step), never on the
+state the integrator is writing.  A recording, when asked for, gets every frame the
 emulator sends and every frame it receives (both directions), and the truth at 100 Hz on the
 bus's wall clock.
 """
@@ -22,21 +24,12 @@ from typing import Any
 import can
 import numpy as np
 
-from carslam.sim.drives import AnyDrive, DriveCommand
+from carslam.sim.drives import AnyDrive
+from carslam.sim.host import DRIVE_PERIOD_S, SimHost
 from carslam.sim.model import CarModel
-from carslam.sim.runner import (
-    AUX_PERIOD_S,
-    DRIVE_PERIOD_S,
-    HEARTBEAT_PERIOD_S,
-    HostSide,
-    fault_injector,
-    recording_meta,
-)
+from carslam.sim.runner import fault_injector, recording_meta
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
-from firmware_protocol.codec import decode
-from firmware_protocol.errors import ProtocolError
-from firmware_protocol.frames import FaultFlag, Stm32State, Stm32Status
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
@@ -50,18 +43,16 @@ def _host_loop(
     end_when_done: bool,
     counts: dict[str, int],
 ) -> None:
-    """The simulated host: drive commands on the bus in real time.
+    """The simulated host (:class:`~carslam.sim.host.SimHost`) on the bus in real time.
 
-    It also drains its bus handle (the STM32's frames arrive there too) and, like a host's
-    teleop, answers a deadman FAILSAFE (STATUS with cmd_timeout, e.g. after a stall of this
-    process) with one enable = 0 command so that the STM32 returns to IDLE and obeys again.
+    Every 20 ms: drain the bus handle (the STM32's frames arrive there too; a STATUS reporting
+    a deadman FAILSAFE -- e.g. after a stall of this process -- or a restart makes the host
+    re-arm with one enable = 0 command), take the drive's command for the source's latest
+    pose snapshot, send the frames due.
     """
-    host = HostSide()
+    host = SimHost()
     start = time.monotonic()
     k = 0
-    hb_every = round(HEARTBEAT_PERIOD_S / DRIVE_PERIOD_S)
-    aux_every = round(AUX_PERIOD_S / DRIVE_PERIOD_S)
-    timed_out = False
     while not stop.is_set():
         due = start + k * DRIVE_PERIOD_S
         wait = due - time.monotonic()
@@ -69,38 +60,20 @@ def _host_loop(
             break
         msg = bus.recv(timeout=0.0)
         while msg is not None:
-            if msg.arbitration_id == Stm32Status.FRAME_ID and len(msg.data) == 8:
-                try:
-                    status = decode(msg)
-                except ProtocolError:
-                    status = None
-                if isinstance(status, Stm32Status):
-                    timed_out = status.state == Stm32State.FAILSAFE and bool(
-                        status.fault_flags & FaultFlag.CMD_TIMEOUT
-                    )
+            host.observe(msg)
             msg = bus.recv(timeout=0.0)
-        t_sim = source.t_s
+        t_sim, _ = source.snapshot()
         cmd = source.host_command(t_sim)
         if cmd is None:
             return
-        if timed_out and cmd.enable:
-            cmd = DriveCommand(0, 0, False)  # re-arm after a deadman trip
-            counts["host_rearms"] += 1
-            timed_out = False
-        msgs = [host.drive(cmd, 0.0)]
-        aux = host.aux(0.0, periodic=k % aux_every == 0)
-        if aux is not None:
-            msgs.append(aux)
-        if k % hb_every == 0:
-            msgs.append(host.heartbeat(0.0))
-        for m in msgs:
-            m.timestamp = time.time()
+        for m in host.messages(cmd, time.monotonic() - start, timestamp=time.time()):
             try:
                 bus.send(m, timeout=0.01)
                 counts["host_frames"] += 1
             except can.CanError as exc:
                 counts["host_send_errors"] += 1
                 log.debug("host send failed: %s", exc)
+        counts["host_rearms"] = host.rearms
         if end_when_done and source.drive is not None and source.drive.finished(t_sim):
             stop.set()
         k += 1
@@ -122,8 +95,7 @@ def run_online(
     """Run until ``stop``, ``duration_s``, or (with a drive and no duration) the drive's end."""
     source = SimSource(world, model, drive, seed)
     injector = fault_injector(faults, seed)
-    emulator = Stm32Emulator(source, faults=injector)
-    source.lidar.period_s = emulator.period_s
+    emulator = Stm32Emulator(source, faults=injector, period_10us=source.lidar.period_10us)
     truth: list[tuple[float, float, float, float]] = []
     writer: RecordingWriter | None = None
     meta = recording_meta(

@@ -1,13 +1,15 @@
 """Offline simulation: the fake STM32 on a :class:`SimSource`, in simulated time, to a recording.
 
 The loop plays both sides of the bus as fast as it can.  The STM32 side is
-:class:`firmware_protocol.stm32.Stm32Emulator` sampling the simulator; the host side is what
-carslam's daemon would put on the bus: DRIVE_CMD every 20 ms (from the drive: a command script
-or the pure-pursuit driver), HOST_HEARTBEAT at 10 Hz and AUX_CMD on change and every 500 ms
-(brake light on while the commanded throttle is 0).  Host frames are handled by the emulator
-*and* written to the recording, so ``can.log`` holds every frame both sides put on the bus.
-Host events run at fixed phases (DRIVE_CMD at 2.5 ms + k 20 ms, HOST_HEARTBEAT at 7.5 ms +
-k 100 ms, AUX_CMD at 12.5 ms + k 500 ms), never at the same instant as an STM32 frame.
+:class:`firmware_protocol.stm32.Stm32Emulator` sampling the simulator; the host side is
+:class:`carslam.sim.host.SimHost` -- the daemon's teleop controller fed by the drive (a command
+script, the pure-pursuit driver, recorded commands): DRIVE_CMD every 20 ms, HOST_HEARTBEAT at
+10 Hz and AUX_CMD on change and every 500 ms (brake light on while the commanded throttle is
+0).  Host frames are handled by the emulator *and* written to the recording, so ``can.log``
+holds every frame both sides put on the bus.  The host's tick is at 2.5 ms + k 20 ms (its
+frames of a tick in the order DRIVE_CMD, AUX_CMD, HOST_HEARTBEAT), never at the same instant as
+an STM32 frame.  The emulator runs at the model's lidar rate (``lidar_rate_hz`` -> the header's
+period in 10 us units).
 
 Clock: message timestamps are seconds of simulation time (the emulator's ``t0`` = 0), the
 truth (``truth.csv``, 100 Hz at k 10 ms) is on the same clock.  ``meta.json`` describes the car
@@ -31,24 +33,21 @@ import numpy as np
 from carslam import __version__
 from carslam.errors import SimulationError
 from carslam.progress import Progress
-from carslam.sim.drives import AnyDrive, DriveCommand
+from carslam.sim.drives import AnyDrive
+from carslam.sim.host import DRIVE_PERIOD_S, SimHost
 from carslam.sim.model import CarModel
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
-from firmware_protocol.codec import encode
 from firmware_protocol.faults import FaultInjector, FaultSpecError
-from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat, HostState
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator
 
-DRIVE_PERIOD_S, DRIVE_PHASE_S = 0.020, 0.0025
-HEARTBEAT_PERIOD_S, HEARTBEAT_PHASE_S = 0.100, 0.0075
-AUX_PERIOD_S, AUX_PHASE_S = 0.500, 0.0125
+DRIVE_PHASE_S = 0.0025  #: the host's 20 ms tick is at 2.5 ms + k 20 ms
 TRUTH_PERIOD_S = 0.010
 #: a route that has not finished by this factor of its estimated duration is stopped
 ROUTE_TIMEOUT_FACTOR = 1.6
 
-_TRUTH, _DRIVE, _HEARTBEAT, _AUX, _LIDAR_OFF = range(5)
+_TRUTH, _HOST, _LIDAR_OFF = range(3)
 
 
 @dataclass
@@ -80,67 +79,6 @@ class OfflineResult:
         }
 
 
-class HostSide:
-    """The host's frames, with their E2E counters."""
-
-    def __init__(self) -> None:
-        self._counters = {DriveCmd.FRAME_ID: 0, HostHeartbeat.FRAME_ID: 0, AuxCmd.FRAME_ID: 0}
-        self._last_aux: tuple[int, ...] | None = None
-        self._last_aux_s = -1e9
-        self.last_command = DriveCommand(0, 0, False)
-
-    def _counter(self, frame_id: int) -> int:
-        c = self._counters[frame_id]
-        self._counters[frame_id] = (c + 1) & 0xF
-        return c
-
-    def drive(self, cmd: DriveCommand, t_s: float) -> can.Message:
-        self.last_command = cmd
-        frame = DriveCmd(
-            throttle=cmd.throttle_pct,
-            steering=cmd.steering_pct,
-            enable=int(cmd.enable),
-            estop=0,
-            counter=self._counter(DriveCmd.FRAME_ID),
-        )
-        return _host_message(frame, t_s)
-
-    def heartbeat(self, t_s: float) -> can.Message:
-        frame = HostHeartbeat(
-            host_state=HostState.RUNNING,
-            cpu_load=0,
-            particles=0,
-            counter=self._counter(HostHeartbeat.FRAME_ID),
-        )
-        return _host_message(frame, t_s)
-
-    def aux(self, t_s: float, periodic: bool) -> can.Message | None:
-        cmd = self.last_command
-        brake = int(cmd.throttle_pct == 0)
-        left, right = int(cmd.steering_pct > 50), int(cmd.steering_pct < -50)
-        state = (0, brake, left, right, 0, 0)
-        if not periodic and state == self._last_aux:
-            return None
-        self._last_aux, self._last_aux_s = state, t_s
-        frame = AuxCmd(
-            headlights=0,
-            brake_light=brake,
-            indicator_left=left,
-            indicator_right=right,
-            hazard=0,
-            buzzer=0,
-            counter=self._counter(AuxCmd.FRAME_ID),
-        )
-        return _host_message(frame, t_s)
-
-
-def _host_message(frame: Any, t_s: float) -> can.Message:
-    msg = encode(frame, timestamp=t_s)
-    msg.is_rx = False
-    msg.channel = "can0"
-    return msg
-
-
 def fault_injector(spec: str | None, seed: int) -> FaultInjector | None:
     """The fault injector of a ``--faults`` SPEC (None: no faults); a bad SPEC is refused."""
     if not spec:
@@ -158,9 +96,7 @@ def _schedule(duration_s: float, lidar_off_s: float | None = None) -> tuple[np.n
 
     parts = [
         (times(TRUTH_PERIOD_S, 0.0), _TRUTH),
-        (times(DRIVE_PERIOD_S, DRIVE_PHASE_S), _DRIVE),
-        (times(HEARTBEAT_PERIOD_S, HEARTBEAT_PHASE_S), _HEARTBEAT),
-        (times(AUX_PERIOD_S, AUX_PHASE_S), _AUX),
+        (times(DRIVE_PERIOD_S, DRIVE_PHASE_S), _HOST),
     ]
     if lidar_off_s is not None:
         parts.append((np.array([lidar_off_s]), _LIDAR_OFF))
@@ -217,8 +153,9 @@ def run_offline(
     wall0 = time.perf_counter()
     source = SimSource(world, model, drive, seed)
     injector = fault_injector(faults, seed)
-    emulator = Stm32Emulator(source, faults=injector, n_bins=n_bins)
-    source.lidar.period_s = emulator.period_s
+    emulator = Stm32Emulator(
+        source, faults=injector, n_bins=n_bins, period_10us=source.lidar.period_10us
+    )
     until_done = duration_s is None
     period_s = emulator.period_s
     last_bin_s = (n_bins - 1) * period_s / n_bins  # trailer of a revolution, after its start
@@ -235,7 +172,7 @@ def run_offline(
         if (last + 1) * period_s <= end_s and not (injector and injector.reset_times()):
             lidar_off_s = last * period_s + last_bin_s
     times, kinds = _schedule(end_s, lidar_off_s)
-    host = HostSide()
+    host = SimHost()
     meta = recording_meta(source, drive.name, n_bins, emulator.period_10us)
     writer = (
         RecordingWriter(Path(out_dir), world=world.to_json_dict(), meta=meta)
@@ -248,6 +185,7 @@ def run_offline(
     def put(msg: can.Message) -> None:
         nonlocal frames
         frames += 1
+        host.observe(msg)  # the STM32's STATUS: deadman trip or restart -> re-arm
         if writer is not None:
             writer.on_message_received(msg)
         if on_message is not None:
@@ -283,26 +221,12 @@ def run_offline(
                         bar.update(tenth - shown)
                         shown = tenth
                     continue
-                if kind == _DRIVE:
-                    cmd = source.host_command(t)
-                    assert cmd is not None
-                    msg = host.drive(cmd, t)
-                elif kind == _HEARTBEAT:
-                    msg = host.heartbeat(t)
-                else:
-                    aux = host.aux(t, periodic=True)
-                    if aux is None:
-                        continue
-                    msg = aux
-                host_frames += 1
-                put(msg)
-                emulator.handle(msg, t_s=t)
-                if kind == _DRIVE:
-                    aux = host.aux(t, periodic=False)
-                    if aux is not None:
-                        host_frames += 1
-                        put(aux)
-                        emulator.handle(aux, t_s=t)
+                cmd = source.host_command(t)
+                assert cmd is not None
+                for msg in host.messages(cmd, t, timestamp=t):
+                    host_frames += 1
+                    put(msg)
+                    emulator.handle(msg, t_s=t)
             if ending_at is not None:
                 t_end = ending_at
             elif not until_done:

@@ -117,7 +117,8 @@ class Lidar:
         self.car, self.terms, self.world = car, terms, world
         self.rng_range, self.rng_miss = rng_range, rng_miss
         #: revolution period as the header carries it (10 us units: 0.18182 s at 5.5 Hz)
-        self.period_s = round(1e5 / car.lidar_rate_hz) * 1e-5
+        self.period_10us = round(1e5 / car.lidar_rate_hz)
+        self.period_s = self.period_10us * 1e-5
         self.pending: list[Revolution] = []
         self.last_complete: Revolution | None = None
         self._mount = np.array(car.lidar_mount, dtype=np.float64)

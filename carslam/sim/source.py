@@ -18,6 +18,7 @@ pose).
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -79,6 +80,12 @@ class SimSource:
         self.lidar = Lidar(self.car, self.terms, world, rng["lidar_range"], rng["lidar_miss"])
         self._t_s = 0.0
         self.resets = 0
+        #: simulation time of the STM32's last boot (0, then the time of each reset): the
+        #: gyro's bias drift runs on seconds since boot (docs/reference-car.md)
+        self.boot_s = 0.0
+        # (t_s, x_m, y_m, yaw_rad) published after each step, for readers on other threads
+        self._snapshot_lock = threading.Lock()
+        self._snapshot = (0.0, *self.vehicle.pose())
         #: called with (t_s, x_m, y_m, yaw_rad) at every 10 ms of simulation time reached
         self.truth_listener: Callable[[float, float, float, float], None] | None = None
         self._truth_k = 0
@@ -89,6 +96,9 @@ class SimSource:
             raise SimulationError(f"step({t_s}) goes back in time (simulation is at {self._t_s})")
         self._t_s = max(self._t_s, float(t_s))
         self.vehicle.advance_to(self._t_s)
+        snapshot = (self._t_s, *self.vehicle.pose())
+        with self._snapshot_lock:
+            self._snapshot = snapshot
         if self.lidar.pending:
             self.lidar.fill(self.vehicle)
         if self.truth_listener is not None:
@@ -112,7 +122,7 @@ class SimSource:
         v = self.vehicle
         left, right = self.encoders.pulses(v.wheel_paths_m())
         return OdometryReading(
-            gyro_z_lsb=self.gyro.sample_lsb(v.yaw_rate_rad_s, self._t_s),
+            gyro_z_lsb=self.gyro.sample_lsb(v.yaw_rate_rad_s, self._t_s - self.boot_s),
             wheel_speed_cm_s=self.encoders.speed_cm_s(v.v_m_s, v.accel_m_s2),
             pulses_left=left,
             pulses_right=right,
@@ -137,7 +147,9 @@ class SimSource:
         )
 
     def reset(self) -> None:
+        """The STM32 restarts now: pulse counters from 0, the gyro's time since boot from 0."""
         self.resets += 1
+        self.boot_s = self._t_s
         self.encoders.reset(self.vehicle.wheel_paths_m())
 
     # -- truth and host -----------------------------------------------------------------------
@@ -146,8 +158,22 @@ class SimSource:
         return self._t_s
 
     def pose(self) -> tuple[float, float, float]:
-        """True pose of the rear-axle centre now: (x_m, y_m, yaw_rad)."""
+        """True pose of the rear-axle centre now: (x_m, y_m, yaw_rad).
+
+        Only for the thread that steps the source; another thread uses :meth:`snapshot`.
+        """
         return self.vehicle.pose()
+
+    def snapshot(self) -> tuple[float, tuple[float, float, float]]:
+        """``(t_s, (x_m, y_m, yaw_rad))`` as of the last completed step; safe from any thread.
+
+        The integrator writes the vehicle state in place without the GIL, so reading it from
+        another thread mid-step can mix coordinates of different steps; the snapshot is
+        published under a lock after each step.
+        """
+        with self._snapshot_lock:
+            t_s, x, y, yaw = self._snapshot
+        return t_s, (x, y, yaw)
 
     def pose_at(self, t_s: float) -> tuple[float, float, float]:
         """True pose at a past time (up to 8 s back)."""
@@ -167,7 +193,10 @@ class SimSource:
         )
 
     def host_command(self, t_s: float) -> DriveCommand | None:
-        """The command the simulated host sends at ``t_s`` (None without a drive)."""
+        """The command the simulated host sends at ``t_s`` (None without a drive).
+
+        The driver steers on the pose of :meth:`snapshot` (the host may run on its own thread).
+        """
         if self.drive is None:
             return None
-        return self.drive.command(t_s, self.pose())
+        return self.drive.command(t_s, self.snapshot()[1])

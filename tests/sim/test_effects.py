@@ -231,3 +231,18 @@ def test_dropout_probability_follows_the_formula(name: str, params: dict[str, fl
         expected = p[sel].sum()
         sigma = math.sqrt(np.sum(p[sel] * (1 - p[sel])) / n_scans)
         assert observed[sel].sum() == pytest.approx(expected, abs=4 * sigma + 0.1)
+
+
+def test_gyro_bias_drift_runs_on_seconds_since_the_stm32_booted() -> None:
+    model = CarModel.from_profile(
+        "ideal", [make_effect("gyro_bias_drift", {"drift_dps_per_min": 60.0})]
+    )
+    src = SimSource(box_world(), model)
+    lsb_per_dps = model.car.gyro_lsb_per_dps
+    src.step(10.0)
+    assert src.odometry().gyro_z_lsb == round(10.0 * lsb_per_dps)  # 1 deg/s per s since boot
+    src.reset()  # as the emulator does at an STM32 reset: step(t), then reset()
+    assert src.boot_s == 10.0
+    assert src.odometry().gyro_z_lsb == 0
+    src.step(14.0)
+    assert src.odometry().gyro_z_lsb == round(4.0 * lsb_per_dps)

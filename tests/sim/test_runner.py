@@ -176,3 +176,24 @@ def test_replaying_a_recordings_commands_reproduces_it(tmp_path: Path) -> None:
     assert (tmp_path / "a" / "truth.csv").read_bytes() == (
         tmp_path / "c" / "truth.csv"
     ).read_bytes()
+
+
+def test_the_models_lidar_rate_is_the_emulators(tmp_path: Path) -> None:
+    model = CarModel.from_profile("ideal", lidar_rate_hz=10.0)
+    rx = FrameReceiver()
+    result = run_offline(
+        load_world("office"),
+        model,
+        load_drive("office"),
+        duration_s=2.0,
+        out_dir=tmp_path,
+        progress=False,
+        on_message=rx.feed,
+    )
+    rx.flush()
+    assert result.meta["lidar_period_10us"] == 10000
+    assert result.source.lidar.period_s == pytest.approx(0.1)
+    stats = rx.stats.as_dict()
+    assert stats["scans_complete"] == 20 and stats["scans_partial"] == 0  # 2 s at 10 Hz
+    scan = result.source.last_scan()
+    assert scan is not None and scan.tick_t_s == pytest.approx(1.9)

@@ -1,0 +1,133 @@
+"""The simulated host's side of the bus, on the daemon's teleop controller.
+
+A drive (command script, route driver, recorded commands) plays the *client*: every 20 ms its
+:class:`~carslam.sim.drives.DriveCommand` becomes a :class:`~carslam.teleop.TeleopCommand`
+(brake light while the throttle is 0, the indicator of a steering beyond +-50 %), and the
+daemon's controller turns it into the frames carslam's daemon would send (docs/protocol.md):
+DRIVE_CMD every 20 ms, AUX_CMD on change and every 500 ms, HOST_HEARTBEAT (RUNNING) every
+100 ms.  The controller's rules therefore hold in the simulator too: clamping, the deadman,
+and the re-arm after the STM32's deadman tripped (STATUS FAILSAFE + cmd_timeout, e.g. this
+process stalled) or after an STM32 restart (STATUS BOOT while the host was driving): the host
+sends enable = 0 once (FAILSAFE -> IDLE, BOOT -> IDLE), then the drive's commands again.
+:class:`SimHost` numbers the frames (E2E alive counters, as the daemon's sender does) and
+encodes them.  Offline (:mod:`carslam.sim.runner`) and online (:mod:`carslam.sim.online`) use
+the same object; only the clock differs.
+
+Timing on the simulated clock: :meth:`TeleopController.due` keeps its DRIVE_CMD and
+HOST_HEARTBEAT deadlines on the grid of its first call, and the AUX_CMD repeat ``aux_period_s``
+after the last one.  On an exact 20 ms tick grid a deadline equal to a tick could fall a float
+rounding error after it and slip a whole tick, so the first call is made 5 ms early (every
+grid deadline then lies 5 ms before its tick) and the repeat period is 5 ms short of 500 ms
+(the repeat falls on the 25th tick, exactly 500 ms later).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import can
+
+from carslam.sim.drives import DriveCommand
+from carslam.teleop import HeartbeatInfo, TeleopCommand, TeleopConfig, TeleopController
+from firmware_protocol.codec import decode, encode
+from firmware_protocol.errors import ProtocolError
+from firmware_protocol.frames import (
+    AuxCmd,
+    DriveCmd,
+    FaultFlag,
+    HostHeartbeat,
+    HostState,
+    Stm32State,
+    Stm32Status,
+)
+
+DRIVE_PERIOD_S = 0.020  #: DRIVE_CMD period; the host's loop runs at this tick
+HEARTBEAT_PERIOD_S = 0.100
+AUX_PERIOD_S = 0.500
+_MARGIN_S = 0.25 * DRIVE_PERIOD_S  #: 5 ms; see the module docstring
+
+#: the daemon's controller with the contract's periods; the sim's drives may use full range
+SIM_TELEOP = TeleopConfig(
+    drive_period_s=DRIVE_PERIOD_S,
+    heartbeat_period_s=HEARTBEAT_PERIOD_S,
+    aux_period_s=AUX_PERIOD_S - _MARGIN_S,
+    max_throttle_pct=100,
+    max_steering_pct=100,
+)
+_RUNNING = HeartbeatInfo(host_state=HostState.RUNNING)
+HostFrame = DriveCmd | AuxCmd | HostHeartbeat
+
+
+class SimHost:
+    """The simulated host (see the module docstring); call :meth:`tick` every 20 ms."""
+
+    def __init__(self, channel: str = "can0") -> None:
+        self.channel = channel
+        self.teleop = TeleopController(SIM_TELEOP, heartbeat=lambda: _RUNNING)
+        self._seq = 0
+        self._counters: dict[int, int] = {}
+        self._first = True
+        self._driving = False  #: the last DRIVE_CMD had enable = 1
+        self.rearms = 0  #: deadman trips / STM32 restarts answered with enable = 0
+        self.last_command = DriveCommand(0, 0, False)
+
+    def observe(self, msg: can.Message) -> None:
+        """A frame from the bus: STATUS FAILSAFE + cmd_timeout or BOOT -> re-arm."""
+        if msg.arbitration_id != Stm32Status.FRAME_ID or len(msg.data) != 8:
+            return
+        try:
+            status = decode(msg)
+        except ProtocolError:
+            return
+        if not isinstance(status, Stm32Status):
+            return
+        timed_out = status.state == Stm32State.FAILSAFE and bool(
+            status.fault_flags & FaultFlag.CMD_TIMEOUT
+        )
+        if timed_out and self.teleop.firmware_failsafe():
+            self.rearms += 1
+        elif status.state == Stm32State.BOOT and self._driving and not self.teleop.rearm_required:
+            self.teleop.stm32_restarted()
+            self.rearms += 1
+
+    def frames(self, cmd: DriveCommand, now_s: float) -> list[HostFrame]:
+        """The numbered frames the host sends at ``now_s`` for the drive's command ``cmd``."""
+        self.last_command = cmd
+        self._seq += 1
+        teleop = self.teleop
+        enable = cmd.enable and not teleop.rearm_required  # re-arm: enable = 0 once
+        teleop.command(
+            TeleopCommand(
+                seq=self._seq,
+                throttle_pct=cmd.throttle_pct,
+                steering_pct=cmd.steering_pct,
+                enable=enable,
+                brake_light=cmd.throttle_pct == 0,
+                indicator_left=cmd.steering_pct > 50,
+                indicator_right=cmd.steering_pct < -50,
+                client="sim",
+            ),
+            now_s,
+        )
+        due = teleop.due(now_s - _MARGIN_S if self._first else now_s)
+        self._first = False
+        out: list[HostFrame] = []
+        for frame in due:
+            fid = type(frame).FRAME_ID
+            counter = self._counters.get(fid, 0)
+            self._counters[fid] = (counter + 1) & 0xF
+            if isinstance(frame, DriveCmd):
+                self._driving = bool(frame.enable)
+            out.append(dataclasses.replace(frame, counter=counter))
+        return out
+
+    def messages(self, cmd: DriveCommand, now_s: float, timestamp: float) -> list[can.Message]:
+        """:meth:`frames` encoded, stamped ``timestamp``, marked as sent by the host."""
+        return [self._message(f, timestamp) for f in self.frames(cmd, now_s)]
+
+    def _message(self, frame: Any, timestamp: float) -> can.Message:
+        msg = encode(frame, timestamp=timestamp)
+        msg.is_rx = False
+        msg.channel = self.channel
+        return msg
