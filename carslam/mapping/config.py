@@ -90,13 +90,13 @@ class SlamConfig:
         1e-4, min=1e-7, max=0.1, doc="the fine search stops at a step below this (m, rad)"
     )
     match_prior_xy_m: float = setting(
-        0.1,
+        0.0,
         min=0.0,
         max=100.0,
         doc="std of the start pose in the matcher's MAP fit, translation (0 = no prior)",
     )
     match_prior_yaw_rad: float = setting(
-        0.1, min=0.0, max=10.0, doc="std of the start pose in the matcher's MAP fit, rotation"
+        0.0, min=0.0, max=10.0, doc="std of the start pose in the matcher's MAP fit, rotation"
     )
     match_beam_skip: int = setting(
         0, min=0, max=32, doc="beams skipped between matched beams (0 = use all)"
