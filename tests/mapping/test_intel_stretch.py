@@ -3,8 +3,8 @@
 The first 800 scans (about 2.5 minutes of the log, the robot's first loops through the lab)
 with 10 particles, every scan processed; the Kümmerle relations whose both scans lie in the
 stretch are evaluated.  Bound: mean translational error <= 0.035 m and mean rotational error
-<= 0.8 deg (measured: about 0.015 m / 0.2 deg; C++ GMapping reaches 0.031-0.04 m on the whole
-log).
+<= 0.8 deg (measured: 0.016 m / 0.18 deg on 77 relations; C++ GMapping reaches 0.031-0.04 m
+on the whole log).
 """
 
 from __future__ import annotations
