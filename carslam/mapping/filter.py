@@ -158,6 +158,10 @@ class SlamFilter:
             return []
         return self.tree.path(self.best_index())
 
+    def trajectory(self) -> list[tuple[int, FloatArray]]:
+        """Alias of :meth:`best_trajectory` (the name docs/architecture.md uses)."""
+        return self.best_trajectory()
+
     def best_map(self) -> OccupancyGrid:
         """The best particle's grid, cropped to the observed cells."""
         return self.maps.occupancy_grid(self.best_index(), self.config.occupied_threshold)

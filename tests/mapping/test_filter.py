@@ -52,6 +52,7 @@ def test_tracks_the_truth_despite_odometry_drift() -> None:
     f, truth, updates = _run(CFG)
     traj = f.best_trajectory()
     assert [k for k, _ in traj] == list(range(60))  # thresholds 0: every scan processed
+    assert [k for k, _ in f.trajectory()] == [k for k, _ in traj]
     assert all(u.processed for u in updates)
     err = _aligned_error(traj, truth)
     assert err.max() < 0.05
