@@ -7,10 +7,10 @@
     carslam sim --world small --bus socketcan:vcan0          # real time; the sim drives
     carslam sim --world small --bus socketcan:vcan0 --drive live   # obey DRIVE_CMD from the bus
 
-``--drive`` defaults to the world's built-in tour (``live``: send nothing, the car obeys the
-bus's DRIVE_CMD -- the daemon's teleop or the viewer's keyboard).  ``--model`` loads a model
-file, ``--profile`` picks ideal/noisy, ``--effect NAME:k=v,...`` (repeatable) adds effect terms
-(docs/simulator.md).
+``--drive`` defaults to a built-in world's tour (a custom world needs one; ``live``: send
+nothing, the car obeys the bus's DRIVE_CMD -- the daemon's teleop or the viewer's keyboard).
+``--model`` loads a model file, ``--profile`` picks ideal/noisy, ``--effect NAME:k=v,...``
+(repeatable) adds effect terms (docs/simulator.md).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -107,18 +108,20 @@ def add_subparser(subparsers: Any) -> None:
 def _do_sim(args: argparse.Namespace) -> int:
     world = load_world(args.world)
     model = resolve_model(profile=args.profile, model_path=args.model, effect_specs=args.effect)
-    drive_name = args.drive or world.name
+    drive_name = args.drive or _default_drive(args.world)
     if (
         drive_name != "live"
         and drive_name not in builtin_drives()
-        and not Path(drive_name).is_file()
+        and not Path(drive_name).exists()  # a drive CSV, a can.log or a recording folder
     ):
         raise SimulationError(
-            f"no drive {drive_name!r}: give --drive NAME|FILE|live "
+            f"no drive {drive_name!r}: give --drive NAME|FILE|DIR|live "
             f"(built-in: {', '.join(builtin_drives())})"
         )
-    if args.duration is not None and args.duration <= 0:
-        raise SimulationError(f"--duration must be positive, got {args.duration}")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise SimulationError(
+            f"--duration must be a positive number of seconds, got {args.duration}"
+        )
     if args.plot is not None:
         from carslam.sim.plot import require_matplotlib
 
@@ -126,8 +129,23 @@ def _do_sim(args: argparse.Namespace) -> int:
     if args.offline:
         if drive_name == "live":
             raise SimulationError("--drive live needs a bus (--bus); offline there is no host")
+        if args.record is None and args.plot is None:
+            raise SimulationError(
+                "--offline writes the recorded drive to --record DIR: give --record DIR "
+                "(and/or --plot FILE.png); without either the run would produce nothing"
+            )
         return _offline(args, world, model, drive_name)
     return _online(args, world, model, drive_name)
+
+
+def _default_drive(world_arg: str) -> str:
+    """The built-in world's tour; a custom world (any file, even office.json) has none."""
+    if world_arg in builtin_worlds() and world_arg in builtin_drives():
+        return world_arg
+    raise SimulationError(
+        f"--world {world_arg}: custom worlds have no built-in tour, give --drive "
+        f"(a route or command script CSV, a recording, {', '.join(builtin_drives())} or live)"
+    )
 
 
 def _offline(args: argparse.Namespace, world: World, model: CarModel, drive_name: str) -> int:
@@ -172,7 +190,8 @@ def _offline(args: argparse.Namespace, world: World, model: CarModel, drive_name
 
 def open_bus(spec: str) -> Any:
     """``virtual[:CHANNEL]`` or ``socketcan:CHANNEL`` -> a python-can bus (no config files)."""
-    import can
+    from firmware_protocol.bus import CanBusError
+    from firmware_protocol.bus import open_bus as open_can_bus
 
     interface, _, channel = spec.partition(":")
     if interface not in ("virtual", "socketcan"):
@@ -180,9 +199,9 @@ def open_bus(spec: str) -> Any:
     if interface == "socketcan" and not channel:
         raise SimulationError("--bus socketcan needs a channel, e.g. socketcan:vcan0")
     try:
-        return can.Bus(interface=interface, channel=channel or "carslam", ignore_config=True)
-    except (can.CanError, OSError) as exc:
-        raise SimulationError(f"--bus {spec}: cannot open: {exc}") from None
+        return open_can_bus(interface, channel or "carslam")
+    except CanBusError as exc:
+        raise SimulationError(f"--bus {spec}: {exc}") from None
 
 
 def _online(args: argparse.Namespace, world: World, model: CarModel, drive_name: str) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 from carslam.sim.drives import AnyDrive
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
 from carslam.sim.model import CarModel
-from carslam.sim.runner import fault_injector, recording_meta
+from carslam.sim.runner import check_duration, fault_injector, recording_meta
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
 from firmware_protocol.recording import RecordingWriter
@@ -93,6 +93,7 @@ def run_online(
     plot_path: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run until ``stop``, ``duration_s``, or (with a drive and no duration) the drive's end."""
+    check_duration(duration_s)
     source = SimSource(world, model, drive, seed)
     injector = fault_injector(faults, seed)
     emulator = Stm32Emulator(source, faults=injector, period_10us=source.lidar.period_10us)

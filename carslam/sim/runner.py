@@ -79,6 +79,21 @@ class OfflineResult:
         }
 
 
+def check_duration(duration_s: float | None) -> None:
+    """Refuse a duration that is not a positive finite number of seconds (None: the drive's)."""
+    if duration_s is None:
+        return
+    if (
+        isinstance(duration_s, bool)
+        or not isinstance(duration_s, int | float)
+        or not math.isfinite(duration_s)
+        or duration_s <= 0
+    ):
+        raise SimulationError(
+            f"duration_s must be a positive finite number of seconds, got {duration_s!r}"
+        )
+
+
 def fault_injector(spec: str | None, seed: int) -> FaultInjector | None:
     """The fault injector of a ``--faults`` SPEC (None: no faults); a bad SPEC is refused."""
     if not spec:
@@ -150,6 +165,7 @@ def run_offline(
     the car has stood, at most 1.6 x its estimated time).  ``progress`` None draws a bar on a
     terminal.  ``on_message`` sees every frame of both sides in bus order.
     """
+    check_duration(duration_s)
     wall0 = time.perf_counter()
     source = SimSource(world, model, drive, seed)
     injector = fault_injector(faults, seed)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -14,9 +15,12 @@ import numpy as np
 import pytest
 
 from carslam.cli import main
+from carslam.errors import SimulationError
+from carslam.sim.drives import load_drive
 from carslam.sim.effects import make_effect
 from carslam.sim.model import CarModel
 from carslam.sim.online import run_online
+from carslam.sim.runner import run_offline
 from carslam.sim.world import load_world
 from firmware_protocol.codec import encode
 from firmware_protocol.frames import DriveCmd
@@ -75,23 +79,79 @@ def test_model_file_is_read(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (["--world", "atlantis", "--offline"], "unknown world 'atlantis'"),
+        (["--world", "atlantis", "--offline", "--record", "x"], "unknown world 'atlantis'"),
         (
             ["--world", "office", "--offline", "--effect", "gyro_bias:b=1"],
             "unknown key gyro_bias.b",
         ),
         (["--world", "office", "--offline", "--drive", "live"], "--drive live needs a bus"),
         (["--world", "office", "--offline", "--drive", "nope.csv"], "no drive 'nope.csv'"),
-        (["--world", "office", "--offline", "--duration", "-1"], "--duration must be positive"),
+        (["--world", "office", "--offline", "--duration", "-1"], "--duration must be a positive"),
+        (["--world", "office", "--offline", "--duration", "nan"], "--duration must be a positive"),
+        (["--world", "office", "--offline", "--duration", "inf"], "--duration must be a positive"),
+        (["--world", "office", "--offline", "--duration", "0"], "--duration must be a positive"),
+        (["--world", "office", "--offline"], "--offline writes the recorded drive to --record"),
         (["--world", "office", "--bus", "carrier-pigeon"], "expected virtual"),
+        (
+            ["--world", "office", "--bus", "socketcan:nosuch9"],
+            "--bus socketcan:nosuch9: cannot open",
+        ),
         (["--world", "office", "--offline", "--model", "missing.toml"], "no such model file"),
-        (["--world", "office", "--offline", "--seed", "-3"], "seed must be a non-negative"),
-        (["--world", "office", "--offline", "--faults", "drop=lots"], "--faults 'drop=lots'"),
+        (
+            ["--world", "office", "--offline", "--record", "{tmp}", "--seed", "-3"],
+            "seed must be a non-negative",
+        ),
+        (
+            ["--world", "office", "--offline", "--record", "{tmp}", "--faults", "drop=lots"],
+            "--faults 'drop=lots'",
+        ),
     ],
 )
-def test_errors_are_clear(args: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_errors_are_clear(
+    args: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = [a.replace("{tmp}", str(tmp_path / "rec")) for a in args]
     assert main(["sim", *args]) == 2
     assert needle in capsys.readouterr().err
+
+
+def test_a_custom_world_needs_a_drive(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # even a file named like a built-in world gets no built-in tour
+    world = tmp_path / "office.json"
+    load_world("office").save(world)
+    rc = main(["sim", "--world", str(world), "--offline", "--record", str(tmp_path / "r")])
+    assert rc == 2
+    assert "custom worlds have no built-in tour, give --drive" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    rc = main(
+        ["sim", "--world", str(world), "--drive", "circle", "--offline", "--duration", "1",
+         "--record", str(tmp_path / "r"), "--no-progress"]
+    )  # fmt: skip
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out)["drive"] == "circle"
+
+
+def test_drive_from_a_recording_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    common = ["--world", "office", "--offline", "--duration", "2", "--seed", "4", "--no-progress"]
+    assert main(["sim", *common, "--record", str(a)]) == 0
+    capsys.readouterr()
+    assert main(["sim", *common, "--drive", str(a), "--record", str(b)]) == 0
+    assert json.loads(capsys.readouterr().out)["drive"] == "a"
+    for name in ("can.log", "truth.csv"):
+        assert (a / name).read_bytes() == (b / name).read_bytes()
+
+
+@pytest.mark.parametrize("duration", [math.nan, math.inf, 0.0, -1.0])
+def test_runners_refuse_a_bad_duration(duration: float) -> None:
+    world, model = load_world("office"), CarModel()
+    with pytest.raises(SimulationError, match="duration_s must be a positive finite"):
+        run_offline(world, model, load_drive("office"), duration_s=duration, progress=False)
+    with pytest.raises(SimulationError, match="duration_s must be a positive finite"):
+        run_online(
+            world, model, None, bus_factory=lambda: None, stop=threading.Event(),  # type: ignore[arg-type,return-value]
+            duration_s=duration,
+        )  # fmt: skip
 
 
 def test_a_mode_is_required() -> None:
