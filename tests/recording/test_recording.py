@@ -233,6 +233,27 @@ def test_broken_blf_and_asc_are_recording_errors(tmp_path: Path) -> None:
     assert errors.count == 1
 
 
+def test_asc_lines_python_can_does_not_recognise_are_skipped_uncounted(tmp_path: Path) -> None:
+    """A known limit (docs/fake-stm32.md): python-can's ASCReader drops lines that do not look
+    like a message without telling anyone, so iter_messages cannot count them."""
+    asc = tmp_path / "drive.asc"
+    asc.write_text(
+        "date Sat Dec 12 03:33:05.000 pm 2026\nbase hex  timestamps absolute\n"
+        "internal events logged\nBegin Triggerblock Sat Dec 12 03:33:05.000 pm 2026\n"
+        "   0.000 1  100             Rx   d 8 01 02 03 04 05 06 07 08\n"
+        "this line is garbage\n"
+        "   0.005 1  102             Rx   d 8 01 02\n"  # truncated: DLC 8, two bytes
+        "   0.010 1  101             Rx   d 8 01 02 03 04 05 06 07 08\n"
+        "End TriggerBlock\n"
+    )
+    errors = ReadErrors()
+    got = list(iter_messages(asc, strict=False, errors=errors))
+    assert [m.arbitration_id for m in got] == [0x100, 0x102, 0x101]  # the garbage line: gone
+    assert errors.count == 0  # invisible to us: nothing to count
+    truncated = got[1]
+    assert len(truncated.data) == 2  # passed on as it is, not refused
+
+
 @pytest.mark.parametrize(
     ("name", "content", "reason"),
     [

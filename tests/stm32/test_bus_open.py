@@ -138,3 +138,16 @@ def test_receive_buffer_capped_by_rmem_max_warns(socket_bus: can.BusABC, caplog)
     assert granted is not None and granted < 8 * rmem_max
     assert f"net.core.rmem_max = {rmem_max}" in caplog.text
     assert f"receive_buffer_bytes = {4 * rmem_max} capped" in caplog.text
+
+
+def test_fake_stm32_without_socketcan_says_what_to_do(capsys) -> None:
+    exc = _can_socket_error()
+    if exc is None or exc.errno != errno.EAFNOSUPPORT:
+        pytest.skip("this kernel has SocketCAN")
+    from carslam.cli import main
+
+    rc = main(["fake-stm32", "--interface", "socketcan", "--channel", "vcan0", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "cannot open socketcan channel 'vcan0'" in err
+    assert "use --interface virtual or a vcan under User-Mode Linux" in err
