@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim hil bookworm armhf clean
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil bookworm armhf clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,10 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench
+
+# SLAM accuracy/CPU/memory table on the real logs and the simulator's worlds (takes minutes).
+bench-slam: $(STAMP)
+	$(PY) -m bench slam
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

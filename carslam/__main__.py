@@ -1,0 +1,7 @@
+"""``python -m carslam`` is the ``carslam`` command."""
+
+import sys
+
+from carslam.cli import main
+
+sys.exit(main())
