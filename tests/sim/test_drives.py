@@ -101,9 +101,10 @@ def test_builtin_tour_covers_the_world_safely(name: str) -> None:
     world = load_world(name)
     drive = load_drive(name)
     assert isinstance(drive, RouteDriver)
+    assert drive.duration_s <= 120.0  # the estimate (before driving) is within the spec too
     poses, src = _follow(world, drive, 200.0)
     assert drive.done_at_s is not None, f"tour {name} did not reach its end"
-    assert 60.0 <= drive.duration_s <= 125.0
+    assert 60.0 <= drive.duration_s <= 120.0  # docs/simulator.md: tours of ~60-120 s
     assert src.collisions == []
     # well clear of every wall
     step = poses[::10]
