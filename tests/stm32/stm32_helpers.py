@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import can
 
+from firmware_protocol.bus import open_bus as protocol_open_bus
 from firmware_protocol.codec import encode
 from firmware_protocol.frames import DriveCmd
 from firmware_protocol.stm32 import Stm32Emulator
@@ -19,7 +20,8 @@ _unique = itertools.count()
 
 
 def open_bus(channel: str) -> can.BusABC:
-    return can.Bus(interface=INTERFACE, channel=channel, ignore_config=True)
+    """A bus of the test interface, opened the way carslam opens buses."""
+    return protocol_open_bus(INTERFACE, channel)
 
 
 def unique_channel() -> str:

@@ -218,6 +218,8 @@ def test_live_recording_is_one_bus_in_time_order(
     meta = Recording.open(tmp_path).meta["can_log"]
     assert meta["frames"] == rec.count and meta["channel"] == "can1"
     assert meta["timestamps_adjusted"] == rec.timestamps_adjusted
-    # only a frame received while the loop was sending can arrive out of order, never many
+    # only a frame received while the loop was sending can arrive out of order (stamped by the
+    # bus when it arrived, taken by the loop after sends stamped later): a host frame, and by
+    # no more than a loop turn of a loaded machine (a 1-CPU UML guest: ~0.15 s)
     assert rec.timestamps_adjusted <= summary.frames_received
-    assert rec.timestamps_adjusted_max_s < 0.05
+    assert rec.timestamps_adjusted_max_s < 1.0

@@ -1,8 +1,9 @@
 """firmware_protocol.bus.open_bus: virtual buses, clear errors, SO_RCVBUF.
 
-The SocketCAN success path (a real vcan0, SO_RCVBUF on a CAN_RAW socket) runs in the UML
-guest (tests/hil/); here SO_RCVBUF is exercised on an ordinary datagram socket, which the
-kernel sizes by the same rules (socket(7)).
+The SocketCAN tests at the end run where ``CARSLAM_TEST_INTERFACE=socketcan`` -- the UML
+guest of tests/hil/test_hil_vcan.py runs every tests/stm32/test_bus_*.py module there, on a
+real vcan0.  Elsewhere SO_RCVBUF is exercised on an ordinary datagram socket, which the kernel
+sizes by the same rules (socket(7)).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections.abc import Iterator
 
 import can
 import pytest
-from stm32_helpers import unique_channel
+from stm32_helpers import CHANNEL, INTERFACE, unique_channel
 
 from carslam.commands.fake_stm32 import BusOpenError
 from carslam.commands.fake_stm32 import open_bus as cli_open_bus
@@ -151,3 +152,56 @@ def test_fake_stm32_without_socketcan_says_what_to_do(capsys) -> None:
     assert rc == 2
     assert "cannot open socketcan channel 'vcan0'" in err
     assert "use --interface virtual or a vcan under User-Mode Linux" in err
+
+
+socketcan_only = pytest.mark.skipif(
+    INTERFACE != "socketcan", reason="needs CARSLAM_TEST_INTERFACE=socketcan (the HIL guest)"
+)
+
+
+@socketcan_only
+def test_socketcan_buses_see_each_other() -> None:
+    a, b = open_bus("socketcan", CHANNEL), open_bus("socketcan", CHANNEL)
+    try:
+        a.send(can.Message(arbitration_id=0x124, data=b"\x05", is_extended_id=False))
+        got = b.recv(timeout=2.0)
+        assert got is not None and got.arbitration_id == 0x124 and got.channel == CHANNEL
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@socketcan_only
+def test_socketcan_receive_buffer_is_set_and_reported(caplog) -> None:
+    want = min(_rmem_max(), 1 << 20) // 2
+    with caplog.at_level(logging.INFO, logger="firmware_protocol.bus"):
+        bus = open_bus("socketcan", CHANNEL, receive_buffer_bytes=want)
+    try:
+        assert receive_buffer_bytes(bus) == 2 * want
+        assert f"receive_buffer_bytes = {want}: the kernel reports SO_RCVBUF {2 * want}" in (
+            caplog.text
+        )
+    finally:
+        bus.shutdown()
+
+
+@socketcan_only
+def test_socketcan_receive_buffer_capped_by_rmem_max(caplog) -> None:
+    rmem_max = _rmem_max()
+    with caplog.at_level(logging.WARNING, logger="firmware_protocol.bus"):
+        bus = open_bus("socketcan", CHANNEL, receive_buffer_bytes=4 * rmem_max)
+    try:
+        granted = receive_buffer_bytes(bus)
+        assert granted is not None and granted < 8 * rmem_max
+        assert f"net.core.rmem_max = {rmem_max}" in caplog.text
+    finally:
+        bus.shutdown()
+
+
+@socketcan_only
+def test_socketcan_missing_channel_says_how_to_create_it() -> None:
+    with pytest.raises(CanBusError) as info:
+        open_bus("socketcan", "nosuchcan7")
+    assert "ip link add dev nosuchcan7 type vcan && sudo ip link set up nosuchcan7" in str(
+        info.value
+    )
