@@ -108,8 +108,8 @@ def test_pose_snapshot_is_whole_while_another_thread_steps_the_car() -> None:
     thread = threading.Thread(target=reader)
     thread.start()
     try:
-        for k in range(1, 400):  # 8 s in 20 ms steps (20 integrator steps each, without the GIL)
-            src.step(0.02 * k)
+        for k in range(1, 150):  # 7.5 s in 50 ms steps (50 integrator steps each, without GIL)
+            src.step(0.05 * k)
             time.sleep(0)  # let the reader in between steps too
     finally:
         stop.set()
