@@ -64,7 +64,7 @@ def open_bus(
     try:
         bus = can.Bus(interface=interface, channel=channel, ignore_config=True, **kwargs)
     except NotImplementedError as exc:  # also can.CanInterfaceNotImplementedError
-        known = ", ".join(sorted(can.VALID_INTERFACES))
+        known = ", ".join(sorted(getattr(can, "VALID_INTERFACES", ())))
         raise CanBusError(
             f"cannot open {where}: python-can has no usable interface {interface!r} ({exc}; "
             f"python-can knows: {known})"
@@ -136,7 +136,7 @@ def set_receive_buffer(bus: can.BusABC, nbytes: int) -> int | None:
     return granted
 
 
-def receive_buffer_bytes(bus: can.BusABC) -> int | None:
+def receive_buffer_size(bus: can.BusABC) -> int | None:
     """The ``SO_RCVBUF`` the kernel reports for a SocketCAN bus (None: no socket)."""
     sock = getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket):

@@ -20,7 +20,7 @@ from stm32_helpers import CHANNEL, INTERFACE, unique_channel
 from carslam.commands.fake_stm32 import BusOpenError
 from carslam.commands.fake_stm32 import open_bus as cli_open_bus
 from firmware_protocol import bus as busmod
-from firmware_protocol.bus import CanBusError, open_bus, receive_buffer_bytes, set_receive_buffer
+from firmware_protocol.bus import CanBusError, open_bus, receive_buffer_size, set_receive_buffer
 from firmware_protocol.errors import ProtocolError
 
 
@@ -98,7 +98,7 @@ def test_receive_buffer_on_a_virtual_bus_is_ignored_with_a_warning(caplog) -> No
     with caplog.at_level(logging.WARNING, logger="firmware_protocol.bus"):
         bus = open_bus("virtual", unique_channel(), receive_buffer_bytes=65536)
     try:
-        assert receive_buffer_bytes(bus) is None
+        assert receive_buffer_size(bus) is None
         assert "receive_buffer_bytes = 65536 ignored" in caplog.text
     finally:
         bus.shutdown()
@@ -128,7 +128,7 @@ def test_receive_buffer_reports_the_doubled_size(socket_bus: can.BusABC, caplog)
     want = min(_rmem_max(), 1 << 20) // 2
     with caplog.at_level(logging.INFO, logger="firmware_protocol.bus"):
         granted = set_receive_buffer(socket_bus, want)
-    assert granted == 2 * want == receive_buffer_bytes(socket_bus)
+    assert granted == 2 * want == receive_buffer_size(socket_bus)
     assert "Linux doubles it" in caplog.text and "capped" not in caplog.text
 
 
@@ -177,7 +177,7 @@ def test_socketcan_receive_buffer_is_set_and_reported(caplog) -> None:
     with caplog.at_level(logging.INFO, logger="firmware_protocol.bus"):
         bus = open_bus("socketcan", CHANNEL, receive_buffer_bytes=want)
     try:
-        assert receive_buffer_bytes(bus) == 2 * want
+        assert receive_buffer_size(bus) == 2 * want
         assert f"receive_buffer_bytes = {want}: the kernel reports SO_RCVBUF {2 * want}" in (
             caplog.text
         )
@@ -191,7 +191,7 @@ def test_socketcan_receive_buffer_capped_by_rmem_max(caplog) -> None:
     with caplog.at_level(logging.WARNING, logger="firmware_protocol.bus"):
         bus = open_bus("socketcan", CHANNEL, receive_buffer_bytes=4 * rmem_max)
     try:
-        granted = receive_buffer_bytes(bus)
+        granted = receive_buffer_size(bus)
         assert granted is not None and granted < 8 * rmem_max
         assert f"net.core.rmem_max = {rmem_max}" in caplog.text
     finally:
