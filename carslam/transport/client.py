@@ -136,14 +136,15 @@ class StreamClient:
 
     # ------------------------------------------------------------------ receiving
 
-    def poll(self, timeout_s: float = 0.0) -> int:
-        """Handle every message waiting (waiting up to ``timeout_s`` for the first one)."""
+    def poll(self, timeout_s: float = 0.0, max_messages: int = 2000) -> int:
+        """Handle the messages waiting (up to ``max_messages``, so a flood cannot starve the
+        caller), waiting up to ``timeout_s`` for the first one; returns how many."""
         self._maybe_request_snapshot()
         n = 0
         events = dict(self.poller.poll(int(timeout_s * 1000)))
-        while events:
+        while events and n < max_messages:
             for sock in events:
-                while True:
+                while n < max_messages:
                     try:
                         data = sock.recv(zmq.NOBLOCK)
                     except zmq.Again:

@@ -42,6 +42,8 @@ SnapshotProvider = Callable[[], MapState | None]
 #: how many clients' last sequence numbers are remembered
 MAX_CLIENTS = 64
 REQUEST_TYPES = ("teleop", "snapshot_req", "ping")
+#: replies queued per client at most (further replies are dropped and counted)
+ROUTER_SNDHWM = 20
 
 
 class CommandHandler:
@@ -167,7 +169,8 @@ class CommandServer:
         try:
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes + 4096)
-            sock.setsockopt(zmq.SNDHWM, 1000)
+            # replies may be whole-map snapshots: a small queue bounds the memory they take
+            sock.setsockopt(zmq.SNDHWM, ROUTER_SNDHWM)
             sock.setsockopt(zmq.RCVHWM, 1000)
             if self._security is not None:
                 self._security.apply(sock)

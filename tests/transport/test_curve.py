@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import zmq
 
 from carslam.errors import ConfigError
 from carslam.transport import curve, schema
@@ -128,12 +127,13 @@ def test_bad_key_configuration_is_clear(keys) -> None:
 def test_authenticator_is_shared_and_released(ctx, keys) -> None:
     config = _curve_config(keys)
     pub = StreamPublisher(ctx, config)
-    srv = CommandServer(ctx, config)
-    assert ctx.underlying in curve.AUTHENTICATORS._auth
-    pub.close()
-    assert ctx.underlying in curve.AUTHENTICATORS._auth
-    srv.close()
+    srv = CommandServer(ctx, config)  # its sockets live in an asyncio shadow: close it
+    try:
+        assert ctx.underlying in curve.AUTHENTICATORS._auth
+        pub.close()
+        assert ctx.underlying in curve.AUTHENTICATORS._auth
+    finally:
+        srv.close()
     assert ctx.underlying not in curve.AUTHENTICATORS._auth
-    _ = zmq  # the ZAP endpoint can be bound again
-    with StreamPublisher(ctx, config):
-        pass
+    with StreamPublisher(ctx, config):  # the ZAP endpoint can be bound again
+        assert ctx.underlying in curve.AUTHENTICATORS._auth

@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 import pytest
-import zmq
 
 from carslam.cli import main
 from carslam.sensor.types import LaserScan
@@ -15,7 +14,7 @@ from carslam.transport import curve
 from carslam.transport.client import StreamClient
 from carslam.transport.publisher import StreamPublisher
 from carslam.viewer.render import UNKNOWN_GREY, MapView, map_image, render_png
-from tests.transport.conftest import ServerThread, make_config, wait_for
+from tests.transport.conftest import make_config, wait_for
 
 pytest.importorskip("matplotlib")
 
@@ -39,23 +38,16 @@ def _scan() -> LaserScan:
     )
 
 
-@pytest.fixture
-def ctx():
-    context = zmq.Context()
-    yield context
-    context.destroy(linger=0)
-
-
 def test_map_image_levels() -> None:
     img = map_image(np.array([[-1, 0, 100, 50]], np.int8))
     np.testing.assert_allclose(img, [[UNKNOWN_GREY, 1.0, 0.0, 0.5]])
 
 
 @pytest.mark.slow
-def test_headless_viewer_writes_png_of_live_stream(ctx, tmp_path) -> None:
+def test_headless_viewer_writes_png_of_live_stream(ctx, server_factory, tmp_path) -> None:
     config = make_config(teleop_enabled=False)
     pub = StreamPublisher(ctx, config)
-    srv = ServerThread(ctx, config, pub.map_snapshot)
+    srv = server_factory(config, pub.map_snapshot)
     grid = _room()
     pub.publish_map(grid, (-2.5, -2.0), 0.05)  # before the viewer starts: via snapshot
     stop = threading.Event()
@@ -78,7 +70,6 @@ def test_headless_viewer_writes_png_of_live_stream(ctx, tmp_path) -> None:
     finally:
         stop.set()
         thread.join()
-        srv.stop()
         pub.close()
     assert rc == 0
     import matplotlib.image
@@ -97,13 +88,13 @@ def test_headless_without_daemon_fails_clearly(tmp_path, capsys) -> None:
     assert (tmp_path / "x.png").exists()
 
 
-def test_map_view_follows_growth(ctx, tmp_path) -> None:
+def test_map_view_follows_growth(ctx, server_factory, tmp_path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     config = make_config()
     with StreamPublisher(ctx, config) as pub:
-        srv = ServerThread(ctx, config, pub.map_snapshot)
+        srv = server_factory(config, pub.map_snapshot)
         client = StreamClient(pub.endpoint, srv.endpoint, ctx=ctx)
         grid = _room()
         pub.publish_map(grid, (0.0, 0.0), 0.05)
@@ -125,7 +116,6 @@ def test_map_view_follows_growth(ctx, tmp_path) -> None:
         png = render_png(client, tmp_path / "growth.png")
         assert png.stat().st_size > 1000
         client.close()
-        srv.stop()
 
 
 def test_option_errors_are_clear(capsys) -> None:
@@ -155,7 +145,7 @@ def test_keygen_makes_usable_pairs(tmp_path, capsys) -> None:
     assert "not overwriting" in capsys.readouterr().err
 
 
-def test_window_controller_drives_through_the_daemon(ctx) -> None:
+def test_window_controller_drives_through_the_daemon(ctx, server_factory) -> None:
     """Keys -> commands at >= 20 Hz -> the daemon's CommandServer; release -> stop, silence."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -165,7 +155,7 @@ def test_window_controller_drives_through_the_daemon(ctx) -> None:
 
     config = make_config(teleop_enabled=True)
     with StreamPublisher(ctx, config) as pub:
-        srv = ServerThread(ctx, config, pub.map_snapshot)
+        srv = server_factory(config, pub.map_snapshot)
         client = StreamClient(pub.endpoint, srv.endpoint, ctx=ctx)
         fig = Figure()
         FigureCanvasAgg(fig)
@@ -178,10 +168,12 @@ def test_window_controller_drives_through_the_daemon(ctx) -> None:
         for _ in range(25):  # one second of timer ticks with "up" held
             now += TIMER_PERIOD_S
             controller.on_timer(now)
+            time.sleep(0.005)  # (simulated time; a little real time for the I/O thread)
         controller.on_key("up", False, now)
         for _ in range(25):
             now += TIMER_PERIOD_S
             controller.on_timer(now)
+            time.sleep(0.002)
         assert wait_for(lambda: client.last_ack is not None and len(srv.commands) >= 27,
                         step=lambda: client.poll(0.01))  # fmt: skip
         time.sleep(0.1)
@@ -193,7 +185,6 @@ def test_window_controller_drives_through_the_daemon(ctx) -> None:
         assert [c.seq for c in cmds] == sorted(c.seq for c in cmds)
         assert "ENABLED" in view_text(controller)
         client.close()
-        srv.stop()
 
 
 def view_text(controller) -> str:
