@@ -9,10 +9,13 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 import pytest
 import zmq
 
 from carslam.config import build
+from carslam.transport.client import StreamClient
 from carslam.transport.config import TransportConfig
 from carslam.transport.schema import TeleopCommand
 from carslam.transport.server import CommandServer, SnapshotProvider
@@ -35,6 +38,13 @@ def wait_for(
             return True
         time.sleep(0.005)
     return cond()
+
+
+def grid_of(client: StreamClient) -> npt.NDArray[np.int8]:
+    """The client's assembled grid (which must exist)."""
+    state = client.map.state
+    assert state is not None, "no map assembled yet"
+    return state.grid
 
 
 class ServerThread:

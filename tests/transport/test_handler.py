@@ -30,13 +30,13 @@ def test_lease_one_driver_estop_from_anyone() -> None:
     ack, cmd = _send(h, "b", seq=1, throttle_pct=-30, enable=True)
     assert ack == schema.AckReply(1, False, "not_in_control") and cmd is None
     ack, cmd = _send(h, "b", seq=2, estop=True)
-    assert ack.accepted and cmd is not None and cmd.estop  # type: ignore[union-attr]
+    assert ack.accepted and cmd is not None and cmd.estop
     assert h.controller == "a"
     clock.t = 0.4
-    assert _send(h, "a", seq=2)[0].accepted  # type: ignore[union-attr]
+    assert _send(h, "a", seq=2)[0].accepted
     clock.t = 1.0  # a silent for 0.6 s > lease
     ack, cmd = _send(h, "b", seq=3, throttle_pct=10)
-    assert ack.accepted and h.controller == "b"  # type: ignore[union-attr]
+    assert ack.accepted and h.controller == "b"
     assert h.stats["rejected_not_in_control"] == 1 and h.stats["accepted"] == 4
 
 

@@ -226,7 +226,7 @@ def test_rollback_keeps_changes_for_the_next_delta() -> None:
 def test_bad_grids_are_refused_clearly() -> None:
     t = tiler(Clock())
     with pytest.raises(TransportError, match="int8"):
-        t.prepare(np.zeros((4, 4), np.float32), (0.0, 0.0), 0.05)  # type: ignore[arg-type]
+        t.prepare(np.zeros((4, 4), np.float32), (0.0, 0.0), 0.05)
     with pytest.raises(TransportError, match="2-D"):
         t.prepare(np.zeros(4, np.int8), (0.0, 0.0), 0.05)
     with pytest.raises(TransportError, match="finite"):

@@ -13,7 +13,7 @@ from carslam.sensor.types import LaserScan
 from carslam.transport import schema
 from carslam.transport.client import StreamClient, derive_endpoints
 from carslam.transport.publisher import StreamPublisher
-from tests.transport.conftest import make_config, wait_for
+from tests.transport.conftest import grid_of, make_config, wait_for
 
 
 def _scan(n: int = 360) -> LaserScan:
@@ -135,10 +135,8 @@ def test_late_joiner_gets_whole_map_then_follows_deltas(ctx, server_factory) -> 
         grid = np.pad(grid, ((10, 0), (0, 20)), constant_values=-1)
         grid[0, 0] = 0
         pub.publish_map(grid, (-5.0, -8.0), 0.05)
-        assert wait_for(
-            lambda: client.map.state.grid.shape == grid.shape, step=lambda: client.poll(0.01)
-        )
-        np.testing.assert_array_equal(client.map.state.grid, grid)
+        assert wait_for(lambda: grid_of(client).shape == grid.shape, step=lambda: client.poll(0.01))
+        np.testing.assert_array_equal(grid_of(client), grid)
         assert client.map.stats["deltas"] >= 1 and client.stats["snapshot_requests"] == 1
         # a delta lost on the way: the client resyncs through a snapshot
         grid[5, 5] = 50
@@ -150,7 +148,7 @@ def test_late_joiner_gets_whole_map_then_follows_deltas(ctx, server_factory) -> 
             lambda: client.map.stats["gaps"] == 1 and not client.map.need_snapshot,
             step=lambda: client.poll(0.01),
         )
-        np.testing.assert_array_equal(client.map.state.grid, grid)
+        np.testing.assert_array_equal(grid_of(client), grid)
         assert client.stats["snapshot_requests"] == 2
         client.close()
 
@@ -253,7 +251,7 @@ def test_bad_input_to_publisher_is_counted_not_raised(ctx) -> None:
         assert not pub.publish_pose(0.0, float("nan"), 0.0, 0.0)
         assert not pub.publish_pose(0.0, "x", 0.0, 0.0)  # type: ignore[arg-type]
         assert not pub.publish_scan(_scan(), (0.0, 0.0))  # type: ignore[arg-type]
-        assert pub.publish_map(np.zeros((4, 4), np.float64), (0.0, 0.0), 0.1) == 0  # type: ignore[arg-type]
+        assert pub.publish_map(np.zeros((4, 4), np.float64), (0.0, 0.0), 0.1) == 0
         assert not pub.publish_diag({"bad": object()})
         assert not pub.publish_diag([1, 2])  # type: ignore[arg-type]
         d = pub.diag()

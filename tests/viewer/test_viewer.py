@@ -14,7 +14,7 @@ from carslam.transport import curve
 from carslam.transport.client import StreamClient
 from carslam.transport.publisher import StreamPublisher
 from carslam.viewer.render import UNKNOWN_GREY, MapView, map_image, render_png
-from tests.transport.conftest import make_config, wait_for
+from tests.transport.conftest import grid_of, make_config, wait_for
 
 pytest.importorskip("matplotlib")
 
@@ -109,7 +109,7 @@ def test_map_view_follows_growth(ctx, server_factory, tmp_path) -> None:
         step = lambda: (pub.publish_pose(time.monotonic(), 0, 0, 0), client.poll(0.01))  # noqa: E731
         assert wait_for(lambda: client.pose is not None, step=step)  # subscribed
         pub.publish_map(bigger, (-1.0, 0.0), 0.05)
-        assert wait_for(lambda: client.map.state.grid.shape == bigger.shape, step=step)
+        assert wait_for(lambda: grid_of(client).shape == bigger.shape, step=step)
         assert view.update(client)
         assert view.ax.get_xlim() == (-1.0, 5.0)
         np.testing.assert_array_equal(view.image.get_array(), map_image(bigger))
