@@ -48,6 +48,15 @@ IntArray = npt.NDArray[np.int64]
 HITS, VISITS, SUM_DX, SUM_DY = 0, 1, 2, 3
 N_CHANNELS = 4
 
+#: beam codes of the map update (``is_hit``): free space only, end cell hit, "no return"
+BEAM_FREE, BEAM_HIT, BEAM_NO_RETURN = 0, 1, 2
+#: a no-return beam adds this much of a visit to each cell it clears (a real beam adds 1): it
+#: is weak evidence - the RPLIDAR drops ~1 % of bins at random, whatever is in front of them
+NO_RETURN_VISIT = 0.25
+#: a no-return beam stops before the first cell with hits > this x visits (the matcher's
+#: fullness threshold): it never clears through or beyond a wall of the particle's map
+NO_RETURN_STOP = 0.1
+
 #: indices into the matcher's parameter vector (a float64 array keeps the signature stable)
 P_RES = 0
 P_COARSE_RADIUS = 1
@@ -507,6 +516,29 @@ def _writable_tile(
 
 
 @kernel
+def _is_wall(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    x: int,
+    y: int,
+) -> bool:
+    """Cell (x, y) of this grid has hits > ``NO_RETURN_STOP`` x visits (no-return rays stop)."""
+    i = (y >> shift) - ty0
+    j = (x >> shift) - tx0
+    if i < 0 or j < 0 or i >= table.shape[0] or j >= table.shape[1]:
+        return False
+    t = table[i, j]
+    if t < 0:
+        return False
+    mask = (1 << shift) - 1
+    h = tiles[t, HITS, y & mask, x & mask]
+    return h > 0.0 and h > NO_RETURN_STOP * tiles[t, VISITS, y & mask, x & mask]
+
+
+@kernel
 def integrate_scans(
     tiles: npt.NDArray[np.float32],
     refcount: npt.NDArray[np.int32],
@@ -526,9 +558,12 @@ def integrate_scans(
     """Ray-trace the scan into the grid of every particle from ``p_start`` on.
 
     ``origin`` (2,) is the laser in the base frame, ``ends`` (n, 2) the beam ends in the base
-    frame; a beam with ``is_hit`` marks its end cell hit (and adds the endpoint to the cell's
-    sum), every other cell on its Bresenham line gets a visit; a beam without (a "no return"
-    or a hit beyond the usable range) only visits, its end cell included.  Tiles are made
+    frame; a beam with ``is_hit == BEAM_HIT`` marks its end cell hit (and adds the endpoint to
+    the cell's sum), every other cell on its Bresenham line gets a visit; a ``BEAM_FREE`` beam
+    (a hit beyond the usable range) only visits, its end cell included.  A ``BEAM_NO_RETURN``
+    beam adds ``NO_RETURN_VISIT`` to each cell and stops before the first cell of the
+    particle's grid that is occupied (hits > ``NO_RETURN_STOP`` x visits), or before a
+    diagonal step that passes between two cells of which one is occupied.  Tiles are made
     private (copy-on-write) as they are first written.  Before a particle is started the kernel
     checks that the free stack holds as many tiles as the bounding box of its scan; if not it
     returns that particle's index (the caller grows the pool and calls again); else it returns
@@ -565,7 +600,10 @@ def integrate_scans(
             ey = poses[p, 1] + s * ends[k, 0] + c * ends[k, 1]
             x1 = math.floor(ex / res)
             y1 = math.floor(ey / res)
-            hit = is_hit[k] != 0
+            code = is_hit[k]
+            hit = code == BEAM_HIT
+            weak = code == BEAM_NO_RETURN
+            visit = NO_RETURN_VISIT if weak else 1.0
             # Bresenham from (x0c, y0c) to (x1, y1)
             x = x0c
             y = y0c
@@ -582,13 +620,15 @@ def integrate_scans(
                 i = (y >> shift) - ty0
                 j = (x >> shift) - tx0
                 if 0 <= i < nty and 0 <= j < ntx:
+                    r = y & mask
+                    q = x & mask
+                    if weak and _is_wall(tiles, table, tx0, ty0, shift, x, y):
+                        break
                     if i != last_i or j != last_j:
                         tile = _writable_tile(tiles, refcount, free_stack, free_top, table, i, j)
                         last_i = i
                         last_j = j
-                    r = y & mask
-                    q = x & mask
-                    tiles[tile, VISITS, r, q] += 1.0
+                    tiles[tile, VISITS, r, q] += visit
                     if at_end and hit:
                         tiles[tile, HITS, r, q] += 1.0
                         tiles[tile, SUM_DX, r, q] += ex - x * res
@@ -596,6 +636,16 @@ def integrate_scans(
                 if at_end:
                     break
                 e2 = 2 * err
+                if (
+                    weak
+                    and e2 >= ddy
+                    and e2 <= ddx
+                    and (
+                        _is_wall(tiles, table, tx0, ty0, shift, x + stx, y)
+                        or _is_wall(tiles, table, tx0, ty0, shift, x, y + sty)
+                    )
+                ):
+                    break  # a diagonal step between two wall cells: no slipping through
                 if e2 >= ddy:
                     err += ddy
                     x += stx
@@ -871,16 +921,31 @@ def integrate_dense_py(
     def to_map(v: np.ndarray) -> tuple[float, float]:
         return (pose[0] + c * v[0] - s * v[1], pose[1] + s * v[0] + c * v[1])
 
+    def wall(x: int, y: int) -> bool:
+        i, j = y - cy0, x - cx0
+        if not (0 <= i < dense.shape[0] and 0 <= j < dense.shape[1]):
+            return False
+        h = dense[i, j, HITS]
+        return bool(h > 0 and h > NO_RETURN_STOP * dense[i, j, VISITS])
+
     sx, sy = to_map(origin)
     x0, y0 = math.floor(sx / res), math.floor(sy / res)
-    for end, hit in zip(ends, is_hit):
+    for end, code in zip(ends, is_hit):
         e = to_map(end)
         x1, y1 = math.floor(e[0] / res), math.floor(e[1] / res)
-        for x, y in bresenham_py(x0, y0, x1, y1):
+        hit, weak = code == BEAM_HIT, code == BEAM_NO_RETURN
+        line = bresenham_py(x0, y0, x1, y1)
+        for k, (x, y) in enumerate(line):
+            if weak and k > 0:
+                px, py = line[k - 1]
+                if px != x and py != y and (wall(x, py) or wall(px, y)):
+                    break
             i, j = y - cy0, x - cx0
             if not (0 <= i < dense.shape[0] and 0 <= j < dense.shape[1]):
                 continue
-            dense[i, j, VISITS] += 1
+            if weak and wall(x, y):
+                break
+            dense[i, j, VISITS] += NO_RETURN_VISIT if weak else 1.0
             if hit and (x, y) == (x1, y1):
                 dense[i, j, HITS] += 1
                 dense[i, j, SUM_DX] += e[0] - x * res

@@ -6,9 +6,11 @@ need, in the robot *base* frame (the scan's ``mount`` is applied here):
 - ``ends``/``is_hit`` for the map update: a ``HIT`` within ``[min_range_m, max_range_m]``
   marks its end cell; a ``HIT`` beyond ``max_range_m`` only clears free space up to
   ``max_range_m`` (GMapping's ``maxUrange``); a ``NO_RETURN`` bin clears free space up to
-  ``no_return_clear_range_m`` and adds no evidence of occupancy; a ``MISSING`` bin is ignored
-  completely.  A ``HIT`` whose range is not finite or below ``min_range_m`` is dropped and
-  counted in :attr:`PreparedScan.rejected`.
+  ``no_return_clear_range_m`` and adds no evidence of occupancy - weakly (a quarter of a real
+  beam's visit) and never through a cell the particle's grid holds as a wall, since the
+  RPLIDAR also drops ~1 % of bins at random whatever is in front of them; a ``MISSING`` bin
+  is ignored completely.  A ``HIT`` whose range is not finite or below ``min_range_m`` is
+  dropped and counted in :attr:`PreparedScan.rejected`.
 - ``points``/``dirs`` for matching: the usable hits (every ``match_beam_skip + 1``-th) and their
   unit beam directions.
 
@@ -39,7 +41,9 @@ class PreparedScan:
 
     origin: FloatArray  #: (2,) laser position in the base frame
     ends: FloatArray  #: (n, 2) beam ends for the map update
-    is_hit: npt.NDArray[np.uint8]  #: (n,) 1 = the end cell is a hit, 0 = free space only
+    #: (n,) beam codes: kernels.BEAM_HIT (end cell hit), BEAM_FREE (free space only),
+    #: BEAM_NO_RETURN (weak clearing that stops at the grid's walls)
+    is_hit: npt.NDArray[np.uint8]
     points: FloatArray  #: (k, 2) endpoints used for matching
     dirs: FloatArray  #: (k, 2) unit beam directions of ``points``
     hits: int  #: usable hits
@@ -73,9 +77,11 @@ def prepare_scan(scan: LaserScan, config: SlamConfig) -> PreparedScan:
     ends = np.empty((rr.shape[0], 2))
     ends[:, 0] = mx + rr * np.cos(a)
     ends[:, 1] = my + rr * np.sin(a)
-    is_hit = hit[use].astype(np.uint8)
+    code = np.where(hit, kernels.BEAM_HIT, kernels.BEAM_FREE)
+    code = np.where(clear_no_return, kernels.BEAM_NO_RETURN, code)
+    is_hit = code[use].astype(np.uint8)
 
-    sel = np.flatnonzero(is_hit)[:: config.match_beam_skip + 1]
+    sel = np.flatnonzero(is_hit == kernels.BEAM_HIT)[:: config.match_beam_skip + 1]
     points = np.ascontiguousarray(ends[sel])
     dirs = np.empty_like(points)
     dirs[:, 0] = np.cos(a[sel])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from carslam.mapping import kernels
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import TileMaps
 from carslam.mapping.scanmatch import matcher_params, prepare_scan
+from carslam.sensor.types import BinStatus
 
 from . import synth
 
@@ -56,6 +58,33 @@ def test_integrate_matches_dense_twin() -> None:
         np.testing.assert_array_equal(got[..., kernels.VISITS], dense[p][..., kernels.VISITS])
         np.testing.assert_allclose(got[..., 2:], dense[p][..., 2:], atol=1e-4)
     assert maps.pool_grown > 0  # the pool started with 2 tiles and had to grow mid-scan
+
+
+def test_integrate_no_returns_through_walls_matches_dense_twin() -> None:
+    """Random dropped bins (NO_RETURN) in front of walls: kernel and twin agree."""
+    rng = np.random.default_rng(5)
+    cfg = SlamConfig(tile_cells=8, no_return_clear_range_m=6.0)
+    maps = TileMaps(1, cfg.resolution_m, cfg.tile_cells, capacity=4)
+    maps.ensure_covers(-5, -4, 5, 4, 0.0)
+    segs = synth.room_segments()
+    dense = np.zeros((maps.tables.shape[1] * 8, maps.tables.shape[2] * 8, 4))
+    for _ in range(6):
+        pose = np.array([[rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)]])
+        scan = synth.make_scan(segs, pose[0], n_bins=120, max_range=12.0)
+        status = scan.status.copy()
+        status[rng.random(status.shape[0]) < 0.3] = BinStatus.NO_RETURN
+        scan = dataclasses.replace(scan, status=status)
+        prep = prepare_scan(scan, cfg)
+        assert (prep.is_hit == kernels.BEAM_NO_RETURN).sum() > 10
+        maps.integrate(pose, prep.origin, prep.ends, prep.is_hit)
+        kernels.integrate_dense_py(
+            dense, maps.tx0 * 8, maps.ty0 * 8, cfg.resolution_m, pose[0],
+            prep.origin, prep.ends, prep.is_hit,
+        )  # fmt: skip
+    got, _, _ = maps.dense(0)
+    np.testing.assert_array_equal(got[..., kernels.HITS], dense[..., kernels.HITS])
+    np.testing.assert_array_equal(got[..., kernels.VISITS], dense[..., kernels.VISITS])
+    assert np.any(got[..., kernels.VISITS] % 1.0 != 0.0)  # weak (fractional) visits happened
 
 
 def test_bresenham_twin_is_a_connected_line() -> None:

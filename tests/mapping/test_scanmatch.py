@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from carslam.mapping import kernels
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import TileMaps
 from carslam.mapping.scanmatch import MatchResult, ScanMatcher, prepare_scan
@@ -69,7 +70,7 @@ def test_prepare_scan_bin_rules() -> None:
     # ends: hit 2 m, far hit clipped to 10 m (free only), no-return cleared to 3 m, hit 4 m
     reach = np.hypot(prep.ends[:, 0] - 0.2, prep.ends[:, 1] - 0.1)
     np.testing.assert_allclose(reach, [2.0, 10.0, 3.0, 4.0])
-    np.testing.assert_array_equal(prep.is_hit, [1, 0, 0, 1])
+    np.testing.assert_array_equal(prep.is_hit, [1, 0, 2, 1])  # hit, free, no return, hit
     # the mount's yaw turns the beams: bin 0 looks along +y of the base
     np.testing.assert_allclose(prep.ends[0], [0.2, 2.1], atol=1e-12)
     np.testing.assert_allclose(prep.origin, [0.2, 0.1])
@@ -85,3 +86,56 @@ def test_no_return_clearing_can_be_disabled() -> None:
     )  # fmt: skip
     prep = prepare_scan(scan, cfg)
     assert prep.ends.shape == (0, 2) and prep.cleared == 0 and prep.max_reach_m == 0.0
+
+
+def _wall_scan(status: BinStatus, n: int = 41) -> LaserScan:
+    """Bins spread over +-20 deg towards a wall at x = 2.025 m (base at the origin, no mount)."""
+    angles = np.linspace(-0.35, 0.35, n)
+    ranges = 2.025 / np.cos(angles)  # the middle of a cell column
+    return LaserScan(
+        t_s=0.0, ranges_m=ranges, status=np.full(n, status, dtype=np.uint8),
+        angle_min_rad=-0.35, angle_increment_rad=0.7 / (n - 1), mount=(0.0, 0.0, 0.0),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("hits_first", [1, 5])
+def test_no_returns_do_not_erase_a_wall(hits_first: int) -> None:
+    """A wall hit N times survives M no-return beams through it; the space behind it stays
+    unknown, the space in front is cleared (weakly)."""
+    cfg = SlamConfig(no_return_clear_range_m=5.0)
+    maps = TileMaps(1, cfg.resolution_m, cfg.tile_cells)
+    maps.ensure_covers(-1, -2, 6, 2, 0.5)
+    pose = np.zeros((1, 3))
+    hit = prepare_scan(_wall_scan(BinStatus.HIT), cfg)
+    for _ in range(hits_first):
+        maps.integrate(pose, hit.origin, hit.ends, hit.is_hit)
+    before, cx0, cy0 = maps.dense(0)
+    before = before.copy()
+    wall = before[..., kernels.HITS] > 0
+    nr = prepare_scan(_wall_scan(BinStatus.NO_RETURN), cfg)
+    assert np.all(nr.is_hit == kernels.BEAM_NO_RETURN)
+    for _ in range(200):
+        maps.integrate(pose, nr.origin, nr.ends, nr.is_hit)
+    after, _, _ = maps.dense(0)
+    occ = after[..., kernels.HITS] / np.maximum(after[..., kernels.VISITS], 1e-9)
+    assert np.all(occ[wall] > cfg.occupied_threshold)  # every wall cell is still a wall
+    np.testing.assert_array_equal(after[wall], before[wall])  # untouched
+    x = (np.arange(after.shape[1]) + cx0 + 0.5) * cfg.resolution_m
+    y = (np.arange(after.shape[0]) + cy0 + 0.5) * cfg.resolution_m
+    # behind the wall (away from its two ends, where a beam may pass beside the last hit cell)
+    behind = (x[None, :] > 2.1) & (np.abs(y[:, None]) < 0.6)
+    assert after[..., kernels.VISITS][behind].max() == 0.0
+    # in front of it, along the middle beam, every cell was cleared by each no-return (weakly)
+    row0 = (np.arange(after.shape[0]) + cy0 == 0)[:, None]  # the cells with y in [0, res)
+    front = (x[None, :] > 0.3) & (x[None, :] < 1.8) & row0
+    gained = (after - before)[..., kernels.VISITS][front]
+    assert gained.size > 20
+    assert np.all(gained >= 200 * kernels.NO_RETURN_VISIT)
+    assert np.all(gained % (200 * kernels.NO_RETURN_VISIT) == 0.0)
+    # the same beams at full strength (free space only, as a far hit) would erase the wall
+    free = np.zeros_like(nr.is_hit)
+    for _ in range(200):
+        maps.integrate(pose, nr.origin, nr.ends, free)
+    erased, _, _ = maps.dense(0)
+    occ = erased[..., kernels.HITS] / np.maximum(erased[..., kernels.VISITS], 1e-9)
+    assert np.all(occ[wall] < 0.1)
