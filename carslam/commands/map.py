@@ -135,6 +135,25 @@ def fill_trajectory(
     return out, known
 
 
+class _Rows:
+    """A float64 table filled one row per scan, grown geometrically (no per-scan objects)."""
+
+    def __init__(self, width: int, capacity: int) -> None:
+        self._a = np.empty((max(int(capacity), 16), width), dtype=np.float64)
+        self.n = 0
+
+    def append(self, *values: float) -> None:
+        if self.n == self._a.shape[0]:
+            grown = np.empty((2 * self.n, self._a.shape[1]), dtype=np.float64)
+            grown[: self.n] = self._a
+            self._a = grown
+        self._a[self.n] = values
+        self.n += 1
+
+    def array(self) -> FloatArray:
+        return self._a[: self.n]
+
+
 def peak_rss_mb() -> float:
     """Peak resident set size of this process, MiB (ru_maxrss is KiB on Linux)."""
     kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -182,21 +201,18 @@ def run_map(
     total = source.count()
     if max_scans is not None:
         total = min(total, max_scans)
-    t_list: list[float] = []
-    odom_list: list[tuple[float, float, float]] = []
-    online_list: list[tuple[float, float, float]] = []
+    # t, odometry x y yaw, online x y yaw of every scan; neff of every processed scan
+    rows = _Rows(7, total + 1)
+    neffs = _Rows(1, 1024)
     cpu_s_total = 0.0
     processed = resamplings = 0
-    neffs: list[float] = []
     particles = 0
     try:
         with Progress(total, "mapping", enabled=progress) as bar:
             for i, (scan, odom) in enumerate(itertools.islice(source, max_scans)):
                 upd = slam.process(with_index(scan, i), odom)
-                t_list.append(scan.t_s)
-                odom_list.append((odom.x_m, odom.y_m, odom.yaw_rad))
                 x, y, yaw = (float(v) for v in upd.pose)
-                online_list.append((x, y, yaw))
+                rows.append(scan.t_s, odom.x_m, odom.y_m, odom.yaw_rad, x, y, yaw)
                 cpu_s_total += float(upd.cpu_s)
                 particles = int(upd.n_particles)
                 if upd.processed:
@@ -204,7 +220,7 @@ def run_map(
                     neffs.append(float(upd.neff))
                 resamplings += int(bool(getattr(upd, "resampled", False)))
                 bar.update()
-        n = len(t_list)
+        n = rows.n
         if n == 0:
             raise InputError(f"{source.path}: no laser scans found")
         best = slam.best_trajectory()
@@ -215,9 +231,12 @@ def run_map(
         close = getattr(slam, "close", None)
         if callable(close):
             close()
-    t_s = np.array(t_list)
-    odom_arr = np.array(odom_list)
-    online = np.array(online_list)
+    table = rows.array()
+    t_s = table[:, 0].copy()
+    odom_arr = table[:, 1:4].copy()
+    online = table[:, 4:7].copy()
+    del rows, table
+    neff_arr = neffs.array()[:, 0]
     trajectory, is_processed = fill_trajectory(odom_arr, best, n)
     write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
     write_trajectory_csv(out / "online.csv", t_s, online)
@@ -238,8 +257,8 @@ def run_map(
         "input": str(source.path),
         "input_kind": source.kind,
         "input_stats": source.stats(),
-        "neff_min": min(neffs) if neffs else None,
-        "neff_mean": float(np.mean(neffs)) if neffs else None,
+        "neff_min": float(neff_arr.min()) if neff_arr.size else None,
+        "neff_mean": float(np.mean(neff_arr)) if neff_arr.size else None,
         "map_cells": [int(occ.shape[1]), int(occ.shape[0])],
         "map_resolution_m": float(grid.resolution_m),
         "map_origin_xy_m": list(origin),

@@ -10,6 +10,14 @@ back to a free stack after resampling.  The map grows as the car explores by re-
 tables (new rows/columns of "unknown" tiles); cell coordinates never change, so nothing is
 copied but the tables.
 
+Memory.  The pool lives in a private anonymous memory mapping (:class:`TilePool`).  Enlarging
+it is ``mremap(2)`` (Python's ``mmap.resize``): the kernel moves the pages, so growth copies
+no cells and never holds the old and the new pool at once, and the free tail of the pool is
+untouched zero pages that cost no RAM until a tile is first used.  Where ``mremap`` is not
+available (or a view of the pool is still held elsewhere) the pool falls back to
+allocate-and-copy.  The peak resident size of the maps is therefore the peak number of tiles in
+use, not 2.5x the pool's capacity.
+
 :class:`OccupancyGrid` is the exported, dense map of one particle (ROS ``nav_msgs/OccupancyGrid``
 conventions: row 0 is the lowest y, ``origin_xy_m`` is the lower-left corner of cell (0, 0)).
 """
@@ -17,6 +25,7 @@ conventions: row 0 is the lowest y, ``origin_xy_m`` is the lower-left corner of 
 from __future__ import annotations
 
 import math
+import mmap
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +90,65 @@ class OccupancyGrid:
         return row, col
 
 
+class TilePool:
+    """A float32 ``(capacity, channels, T, T)`` array that grows in place when it can.
+
+    The array is a view of a private anonymous ``mmap``; :meth:`grow` drops that view and
+    resizes the mapping (``mremap``, no copy), or - if resizing is impossible - allocates a new
+    mapping and copies.  Anyone holding ``array`` across :meth:`grow` keeps a view of the old
+    storage (which forces the copying path); callers re-read ``array`` after growing.
+    """
+
+    def __init__(self, capacity: int, channels: int, tile_cells: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"tile pool capacity must be >= 1, got {capacity}")
+        self.cell_shape = (int(channels), int(tile_cells), int(tile_cells))
+        self.tile_bytes = 4 * channels * tile_cells * tile_cells
+        self.resized_in_place = 0  #: growths done by mremap
+        self.copied = 0  #: growths done by allocate-and-copy
+        self._mm: mmap.mmap | None = None
+        self.array = self._allocate(int(capacity))
+
+    @property
+    def capacity(self) -> int:
+        return int(self.array.shape[0])
+
+    def _view(self, mm: mmap.mmap, capacity: int) -> npt.NDArray[np.float32]:
+        flat = np.frombuffer(mm, dtype=np.float32, count=capacity * self.tile_bytes // 4)
+        return flat.reshape((capacity, *self.cell_shape))
+
+    def _allocate(self, capacity: int) -> npt.NDArray[np.float32]:
+        private = getattr(mmap, "MAP_PRIVATE", None)
+        if private is None:  # no POSIX mmap flags (Windows): plain zeroed array
+            self._mm = None
+            return np.zeros((capacity, *self.cell_shape), dtype=np.float32)
+        # MAP_PRIVATE: a shared anonymous mapping cannot grow with mremap (SIGBUS past the end)
+        self._mm = mmap.mmap(-1, capacity * self.tile_bytes, flags=private)
+        return self._view(self._mm, capacity)
+
+    def grow(self, capacity: int) -> npt.NDArray[np.float32]:
+        """Enlarge to ``capacity`` tiles (new tiles are zero); returns the new ``array``."""
+        old = self.capacity
+        if capacity <= old:
+            return self.array
+        mm = self._mm
+        if mm is not None:
+            del self.array  # our view must go before the mapping may move
+            try:
+                mm.resize(capacity * self.tile_bytes)
+            except (BufferError, OSError, SystemError, TypeError, ValueError):
+                self.array = self._view(mm, old)
+            else:
+                self.array = self._view(mm, capacity)
+                self.resized_in_place += 1
+                return self.array
+        previous = self.array
+        self.array = self._allocate(capacity)
+        self.array[:old] = previous
+        self.copied += 1
+        return self.array
+
+
 class TileMaps:
     """The grids of ``n`` particles: a tile pool, reference counts and one table per particle.
 
@@ -95,7 +163,8 @@ class TileMaps:
         self.tile_cells = int(tile_cells)
         self.shift = int(tile_cells).bit_length() - 1
         t = self.tile_cells
-        self.tiles = np.zeros((capacity, kernels.N_CHANNELS, t, t), dtype=np.float32)
+        self.pool = TilePool(capacity, kernels.N_CHANNELS, t)
+        self.tiles = self.pool.array
         self.refcount = np.zeros(capacity, dtype=np.int32)
         self.free_stack = np.arange(capacity - 1, -1, -1, dtype=np.int32)
         self.free_top = np.array([capacity], dtype=np.int64)
@@ -121,7 +190,7 @@ class TileMaps:
 
     @property
     def tile_bytes(self) -> int:
-        return int(self.tiles[0].nbytes)
+        return self.pool.tile_bytes
 
     def bytes_in_use(self) -> int:
         return self.tiles_in_use * self.tile_bytes + int(self.tables.nbytes)
@@ -175,10 +244,8 @@ class TileMaps:
         """Make room for ``at_least`` more free tiles (the pool grows by half or more)."""
         extra = max(int(at_least), self.capacity // 2, 16)
         old = self.capacity
-        t = self.tile_cells
-        tiles = np.zeros((old + extra, kernels.N_CHANNELS, t, t), dtype=np.float32)
-        tiles[:old] = self.tiles
-        self.tiles = tiles
+        del self.tiles  # TilePool.grow can move the storage only if no view of it is left
+        self.tiles = self.pool.grow(old + extra)
         self.refcount = np.concatenate([self.refcount, np.zeros(extra, dtype=np.int32)])
         top = int(self.free_top[0])
         free = np.concatenate(
@@ -275,10 +342,30 @@ class TileMaps:
             )
         return out, self.tx0 * t, self.ty0 * t
 
+    def _channels(
+        self, particle: int, channels: tuple[int, ...]
+    ) -> tuple[npt.NDArray[np.float32], int, int]:
+        """(cells[channel, rows, cols], cx0, cy0) of the particle's observed tiles only: the
+        bounding box of its non-empty table entries, ``channels`` only (the export of a large
+        map then costs two float32 planes of the observed area, not the whole table x 4)."""
+        table = self.tables[particle]
+        t = self.tile_cells
+        ti, tj = np.nonzero(table >= 0)
+        if ti.size == 0:
+            return np.zeros((len(channels), 0, 0), dtype=np.float32), 0, 0
+        i0, j0 = int(ti.min()), int(tj.min())
+        ni, nj = int(ti.max()) - i0 + 1, int(tj.max()) - j0 + 1
+        out = np.zeros((len(channels), ni * t, nj * t), dtype=np.float32)
+        chan = list(channels)
+        for i, j in zip(ti.tolist(), tj.tolist()):
+            r, c = (i - i0) * t, (j - j0) * t
+            out[:, r : r + t, c : c + t] = self.tiles[table[i, j], chan]
+        return out, (self.tx0 + j0) * t, (self.ty0 + i0) * t
+
     def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
         """The particle's map cropped to the observed cells."""
-        cells, cx0, cy0 = self.dense(particle)
-        visits = cells[:, :, kernels.VISITS]
+        cells, cx0, cy0 = self._channels(particle, (kernels.HITS, kernels.VISITS))
+        visits = cells[1]
         known = visits > 0
         if not known.any():
             return OccupancyGrid(
@@ -290,7 +377,7 @@ class TileMaps:
         rows = np.flatnonzero(known.any(axis=1))
         cols = np.flatnonzero(known.any(axis=0))
         r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-        hits = cells[r0:r1, c0:c1, kernels.HITS]
+        hits = cells[0, r0:r1, c0:c1]
         v = visits[r0:r1, c0:c1]
         prob = np.full(v.shape, np.nan, dtype=np.float32)
         np.divide(hits, v, out=prob, where=v > 0)
