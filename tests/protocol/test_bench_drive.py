@@ -1,4 +1,4 @@
-"""The ingest benchmark's synthetic drive carries the contract's traffic mix."""
+"""The emulated drive (the ingest benchmark's and these tests' drive) carries the contract's mix."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ from collections import Counter
 
 import pytest
 
-from bench.ingest import SyntheticCar, synthetic_drive
 from firmware_protocol import codec
 from firmware_protocol.frames import Stm32State, Stm32Status
+from firmware_protocol.stm32 import EmulatedDrive, emulate_drive
 
 
 def test_traffic_mix_matches_the_contract() -> None:
     seconds = 10.0
-    msgs = synthetic_drive(seconds, seed=3)
+    msgs = emulate_drive(seconds, seed=3)
     per_s = {k: v / seconds for k, v in Counter(m.arbitration_id for m in msgs).items()}
     assert per_s[0x100] == pytest.approx(100, abs=0.2)
     assert per_s[0x0A0] == pytest.approx(10, abs=0.2)
@@ -30,7 +30,7 @@ def test_traffic_mix_matches_the_contract() -> None:
 
 
 def test_reset_restarts_the_stm32_side() -> None:
-    car = SyntheticCar(seed=0)
+    car = EmulatedDrive(seed=0)
     car.messages(1.0)
     car.reset(1.0)
     after = car.messages(1.2)

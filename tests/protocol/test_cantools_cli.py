@@ -10,9 +10,9 @@ from pathlib import Path
 import can
 import pytest
 
-from bench.ingest import synthetic_drive
 from firmware_protocol import codec
 from firmware_protocol.frames import Odometry, Stm32Status
+from firmware_protocol.stm32 import emulate_drive
 
 REPO = Path(__file__).resolve().parents[2]
 DBC = REPO / "dbc" / "carslam.dbc"
@@ -32,7 +32,7 @@ def _cantools(*args: str, stdin: Path | None = None) -> subprocess.CompletedProc
 
 @pytest.mark.slow
 def test_cantools_decode_candump_log(tmp_path: Path) -> None:
-    msgs = synthetic_drive(0.25, seed=1)
+    msgs = emulate_drive(0.25, seed=1)
     log = tmp_path / "can.log"
     special = codec.encode(
         Odometry(gyro_z=-262, wheel_speed=55, tick_ms=2047, reverse=1, counter=7),

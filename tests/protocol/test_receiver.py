@@ -1,4 +1,4 @@
-"""FrameReceiver: the whole pipeline on synthetic drives with exactly known faults."""
+"""FrameReceiver: the whole pipeline on emulated drives with exactly known faults."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench.ingest import SyntheticCar, synthetic_drive
 from firmware_protocol import codec
 from firmware_protocol.frames import (
     DriveCmd,
@@ -23,6 +22,7 @@ from firmware_protocol.frames import (
 from firmware_protocol.receiver import FrameEvent, FrameReceiver, Stm32ResetEvent
 from firmware_protocol.scan import ReassembledScan
 from firmware_protocol.stats import STATS_KEYS
+from firmware_protocol.stm32 import EmulatedDrive, emulate_drive
 
 REQUIRED_KEYS = [
     "frames", "crc_errors", "dlc_errors", "duplicates", "counter_values_missing",
@@ -34,7 +34,7 @@ REQUIRED_KEYS = [
 @pytest.fixture(scope="module")
 def drive() -> list[can.Message]:
     """3 s of traffic, cut after the last complete revolution."""
-    msgs = synthetic_drive(3.0, seed=4)
+    msgs = emulate_drive(3.0, seed=4)
     last_trailer = max(i for i, m in enumerate(msgs) if m.arbitration_id == 0x202)
     return msgs[: last_trailer + 1]
 
@@ -163,7 +163,7 @@ def test_injected_faults_are_counted_exactly(drive: list[can.Message]) -> None:
 
 @pytest.mark.parametrize("status_first", [True, False])
 def test_reset_is_not_mass_loss(status_first: bool) -> None:
-    car = SyntheticCar(seed=1)
+    car = EmulatedDrive(seed=1)
     msgs = car.messages(2.05)
     car.reset(2.05)
     after = car.messages(4.0)
@@ -198,7 +198,7 @@ def test_boot_at_start_is_not_a_reset(drive: list[can.Message]) -> None:
 
 
 def test_loss_after_reset_still_counted() -> None:
-    car = SyntheticCar(seed=2)
+    car = EmulatedDrive(seed=2)
     msgs = car.messages(1.0)
     car.reset(1.0)
     after = car.messages(2.0)
@@ -271,7 +271,7 @@ def _status_after(msgs: list[can.Message], moved_by: int) -> list[can.Message]:
 
 def test_boot_status_after_a_status_with_counter_0_is_a_reset() -> None:
     # the STATUS at 1.6 s is the 17th: counter 0; the BOOT status at 1.65 s restarts at 0
-    car = SyntheticCar(seed=3)
+    car = EmulatedDrive(seed=3)
     msgs = car.messages(1.65)
     last_status = [m for m in msgs if m.arbitration_id == 0x0A0][-1]
     assert codec.decode(last_status).counter == 0  # type: ignore[union-attr]
@@ -288,8 +288,9 @@ def test_boot_status_after_a_status_with_counter_0_is_a_reset() -> None:
         and isinstance(e.frame, Stm32Status)
         and e.frame.state == Stm32State.BOOT
     ]
-    # 0.0 and 0.1 s after the start, 1.65 and 1.75 s after the reset: all delivered
-    assert [round(e.timestamp - car.t0, 3) for e in boots] == [0.0, 0.1, 1.65, 1.75]
+    # the first STATUS after the start and after the reset (the host arms the STM32 with its
+    # next command): both delivered
+    assert [round(e.timestamp - car.t0, 3) for e in boots] == [0.0, 1.65]
     assert sum(isinstance(e, Stm32ResetEvent) for e in events) == 1
 
 
@@ -332,7 +333,7 @@ def test_frames_before_the_boot_status_after_a_skip_to_counter_0() -> None:
     # ODOMETRY at 0.31 s is lost, so the one at 0.32 s (counter 0) ends a real skip; the
     # reset at 0.325 s restarts the odometry at counter 0 *before* the BOOT status: the
     # restart is not a repeat of 0.32 s, and the real loss stays counted
-    car = SyntheticCar(seed=5)
+    car = EmulatedDrive(seed=5)
     msgs = car.messages(0.321)
     lost = [i for i, m in enumerate(msgs) if m.arbitration_id == 0x100][-2]
     del msgs[lost]
