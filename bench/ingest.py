@@ -26,22 +26,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import can
-import numpy as np
 
 from bench._report import table, write_json
 from firmware_protocol import codec
-from firmware_protocol.frames import (
-    AuxCmd,
-    DriveCmd,
-    Frame,
-    HostHeartbeat,
-    HostState,
-    Odometry,
-    Stm32State,
-    Stm32Status,
-)
 from firmware_protocol.receiver import FrameReceiver
-from firmware_protocol.scan import ScanSegmenter
 from firmware_protocol.stm32 import emulate_drive
 
 TARGET_FRAMES_PER_S = 50_000.0
@@ -177,146 +165,6 @@ def main(argv: list[str]) -> int:
     path = write_json("ingest", result)
     print(f"wrote {path}")
     return 0 if ok else 1
-
-
-# ---------------------------------------------------------------------------------------------
-# DEPRECATED -- not used by the benchmark.  The former traffic generator, kept only until the
-# protocol tests that still import it build their drives with firmware_protocol.stm32's
-# EmulatedDrive / emulate_drive (tests must not depend on bench/); then this section goes.
-# It differs from the emulator in one way tests rely on: its STM32 reports BOOT for 0.15 s
-# after a (re)boot whatever the host sends (the emulator, like the firmware, leaves BOOT at
-# the host's first enable = 0 command).
-
-N_BINS = 360
-PERIOD_10US = 18182  # 5.5 Hz
-
-
-class SyntheticCar:
-    """Both ends of the bus as a timeline of encoded messages (no physics: a room echo).
-
-    ``messages(t_end_s)`` returns every frame due up to ``t_end_s`` (seconds since boot),
-    timestamps ``t0 + t``; ``reset(t_s)`` restarts the STM32 side like the firmware (BOOT
-    status first, counters, tick, scan_id and pulse counters restarted).
-    """
-
-    def __init__(self, seed: int = 0, t0: float = 1_700_000_000.0) -> None:
-        self.rng = np.random.default_rng(seed)
-        self.t0 = t0
-        self.segmenter = ScanSegmenter()
-        self.counters: dict[int, int] = {}
-        self.boot_s = 0.0
-        self.t_s = 0.0
-        self._next = {"status": 0.0, "odo": 0.0, "scan": 0.0, "drive": 0.0, "hb": 0.0, "aux": 0.0}
-        self.scan_id = 0
-        self.pulses = 0.0
-        self._pending: list[tuple[float, int, can.Message]] = []
-        self._seq = 0
-
-    def _counter(self, frame_id: int) -> int:
-        c = self.counters.get(frame_id, 0)
-        self.counters[frame_id] = (c + 1) & 0xF
-        return c
-
-    def _tick(self, t: float) -> int:
-        return int((t - self.boot_s) * 1000.0 + 1e-9) % 2048
-
-    def _push(self, t: float, msg: can.Message) -> None:
-        self._pending.append((t, self._seq, msg))
-        self._seq += 1
-
-    def reset(self, t_s: float) -> None:
-        """STM32 reset at ``t_s``: drop the revolution in progress, restart everything."""
-        self._pending = [p for p in self._pending if p[0] <= t_s]
-        self.boot_s = t_s
-        for fid in (Stm32Status.FRAME_ID, Odometry.FRAME_ID):
-            self.counters.pop(fid, None)
-        self.segmenter.reset()
-        self.scan_id = 0
-        self.pulses = 0.0
-        for key in ("status", "odo", "scan"):
-            self._next[key] = t_s
-
-    def _ranges(self, t: float) -> np.ndarray:
-        ang = np.arange(N_BINS) * (2 * math.pi / N_BINS) + 0.3 * t
-        c, s = np.abs(np.cos(ang)) + 1e-6, np.abs(np.sin(ang)) + 1e-6
-        r = np.minimum(2.0 / c, 1.5 / s) * 1000.0
-        r += self.rng.normal(0.0, 10.0, N_BINS)
-        r[self.rng.random(N_BINS) < 0.01] = 0.0
-        return np.clip(r, 0, 12000).astype(np.uint16)
-
-    def _emit_due(self, t_end: float) -> None:
-        nx = self._next
-        while True:
-            key = min(nx, key=nx.__getitem__)
-            t = nx[key]
-            if t > t_end:
-                return
-            ts = self.t0 + t
-            frame: Frame
-            if key == "status":
-                state = Stm32State.BOOT if t - self.boot_s < 0.15 else Stm32State.DRIVING
-                frame = Stm32Status(
-                    state=state,
-                    battery_mv=7400,
-                    imu_temp=31,
-                    counter=self._counter(Stm32Status.FRAME_ID),
-                )
-                self._push(t, codec.encode(frame, ts))
-                nx[key] = t + 0.1
-            elif key == "odo":
-                self.pulses += 0.5
-                p = int(self.pulses) & 0xFF
-                frame = Odometry(
-                    gyro_z=int(self.rng.normal(0, 300)),
-                    wheel_speed=100,
-                    pulses_left=p,
-                    pulses_right=p,
-                    tick_ms=self._tick(t),
-                    counter=self._counter(Odometry.FRAME_ID),
-                )
-                self._push(t, codec.encode(frame, ts))
-                nx[key] = t + 0.01
-            elif key == "scan":
-                period_s = PERIOD_10US * 1e-5
-                header, segments, trailer = self.segmenter.frames(
-                    self.scan_id, self._ranges(t), self._tick(t), PERIOD_10US, 2
-                )
-                self.scan_id = (self.scan_id + 1) & 0xFF
-                self._push(t, codec.encode(header, ts))
-                for seg in segments:
-                    ti = t + (3 * seg.segment + 2) * period_s / N_BINS
-                    self._push(ti, codec.encode(seg, self.t0 + ti))
-                tt = t + period_s * (N_BINS - 0.5) / N_BINS
-                self._push(tt, codec.encode(trailer, self.t0 + tt))
-                nx[key] = t + period_s
-            elif key == "drive":
-                frame = DriveCmd(throttle=20, steering=-5, enable=1, counter=self._counter(0x080))
-                self._push(t, codec.encode(frame, ts))
-                nx[key] = t + 0.02
-            elif key == "hb":
-                frame = HostHeartbeat(
-                    host_state=HostState.RUNNING,
-                    cpu_load=350,
-                    particles=30,
-                    counter=self._counter(0x090),
-                )
-                self._push(t, codec.encode(frame, ts))
-                nx[key] = t + 0.1
-            else:
-                self._push(t, codec.encode(AuxCmd(headlights=1, counter=self._counter(0x081)), ts))
-                nx[key] = t + 0.5
-
-    def messages(self, t_end_s: float) -> list[can.Message]:
-        """Every frame due up to ``t_end_s`` in time order."""
-        self._emit_due(t_end_s)
-        due = sorted(p for p in self._pending if p[0] <= t_end_s)
-        self._pending = [p for p in self._pending if p[0] > t_end_s]
-        return [m for _, _, m in due]
-
-
-def synthetic_drive(seconds: float = 60.0, seed: int = 0) -> list[can.Message]:
-    """Deprecated (see :class:`SyntheticCar`)."""
-    return SyntheticCar(seed).messages(seconds)
 
 
 if __name__ == "__main__":
