@@ -16,7 +16,8 @@ alone.  Main names:
 * the fake STM32 (:mod:`.stm32`, :mod:`.source`, :mod:`.faults`): ``Stm32Emulator``,
   ``run_on_bus``, ``SensorSource``, ``CircleSource``, ``FaultInjector``, ``FaultSpec``;
 * recorded drives (:mod:`.recording`): ``Recording``, ``RecordingWriter``, ``replay``,
-  ``iter_messages``.
+  ``iter_messages``; ``emulate_drive`` / ``EmulatedDrive`` (:mod:`.stm32`);
+* buses (:mod:`.bus`): ``open_bus``, ``CanBusError``.
 
 The fake-STM32 and recording names are imported on first use (PEP 562 module
 ``__getattr__``): a receiver-only user does not pay for them (they add 10-20 % to this
@@ -63,15 +64,20 @@ from firmware_protocol.scan import (
 from firmware_protocol.stats import ReceiveStats
 
 if TYPE_CHECKING:
+    from firmware_protocol.bus import CanBusError, open_bus
     from firmware_protocol.faults import FaultInjector, FaultSpec
     from firmware_protocol.recording import Recording, RecordingWriter, iter_messages, replay
     from firmware_protocol.source import CircleSource, SensorSource
-    from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
+    from firmware_protocol.stm32 import EmulatedDrive, Stm32Emulator, emulate_drive, run_on_bus
 
 #: name -> module, imported by :func:`__getattr__` on first use
 _LAZY = {
     "Stm32Emulator": "firmware_protocol.stm32",
     "run_on_bus": "firmware_protocol.stm32",
+    "emulate_drive": "firmware_protocol.stm32",
+    "EmulatedDrive": "firmware_protocol.stm32",
+    "open_bus": "firmware_protocol.bus",
+    "CanBusError": "firmware_protocol.bus",
     "CircleSource": "firmware_protocol.source",
     "SensorSource": "firmware_protocol.source",
     "FaultInjector": "firmware_protocol.faults",
@@ -104,12 +110,14 @@ __all__ = [
     "PROTOCOL_VERSION",
     "AuxCmd",
     "Buzzer",
+    "CanBusError",
     "CircleSource",
     "DbcError",
     "DriveCmd",
     "E2EChecker",
     "E2EError",
     "E2EVerdict",
+    "EmulatedDrive",
     "EncodeRangeError",
     "Event",
     "FaultFlag",
@@ -144,9 +152,11 @@ __all__ = [
     "decode",
     "decode_data",
     "e2e_crc",
+    "emulate_drive",
     "encode",
     "encode_data",
     "iter_messages",
+    "open_bus",
     "replay",
     "run_on_bus",
     "scan_checksum",
