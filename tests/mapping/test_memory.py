@@ -102,3 +102,39 @@ def test_tree_rejects_bad_parents() -> None:
         tree.add(1, np.array([0, 2]), np.zeros((2, 3)))
     with pytest.raises(ValueError, match="parents for"):
         tree.add(1, np.array([0, 1]), np.zeros((3, 3)))
+
+
+def test_lean_export_equals_the_dense_definition() -> None:
+    from carslam.mapping import kernels
+    from carslam.mapping.config import SlamConfig
+    from carslam.mapping.grid import TileMaps
+    from carslam.mapping.scanmatch import prepare_scan
+
+    from . import synth
+
+    cfg = SlamConfig(tile_cells=8)
+    maps = TileMaps(2, cfg.resolution_m, cfg.tile_cells, capacity=2)  # grows mid-scan
+    maps.ensure_covers(-12, -9, 12, 9, 1.0)  # far larger than the observed room
+    rng = np.random.default_rng(5)
+    for k in range(3):
+        pose = np.array([0.3 * k, -0.2 * k, 0.1 * k])
+        scan = synth.make_scan(synth.room_segments(), pose, n_bins=90, noise_m=0.01, rng=rng)
+        prep = prepare_scan(scan, cfg)
+        poses = np.vstack([pose, pose + 0.02])
+        maps.integrate(poses, prep.origin, prep.ends, prep.is_hit)
+    assert maps.pool.resized_in_place + maps.pool.copied == maps.pool_grown > 0
+    for p in range(2):
+        grid = maps.occupancy_grid(p)
+        cells, cx0, cy0 = maps.dense(p)
+        visits, hits = cells[..., kernels.VISITS], cells[..., kernels.HITS]
+        rows = np.flatnonzero((visits > 0).any(axis=1))
+        cols = np.flatnonzero((visits > 0).any(axis=0))
+        v = visits[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+        h = hits[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+        want = np.where(v > 0, h / np.where(v > 0, v, 1.0), np.nan).astype(np.float32)
+        np.testing.assert_array_equal(grid.probability, want)
+        assert grid.origin_xy_m == (
+            (cx0 + cols[0]) * cfg.resolution_m,
+            (cy0 + rows[0]) * cfg.resolution_m,
+        )
+        assert grid.shape[0] < maps.tables.shape[1] * 8  # cropped, not the whole table
