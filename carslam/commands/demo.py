@@ -1,11 +1,32 @@
-"""``carslam demo`` (``make demo``): the fake STM32 decoded live, no hardware, no display.
+"""``carslam demo`` (``make demo``): the whole system on one machine, no hardware.
 
 ::
 
-    carslam demo [--duration 10] [--faults SPEC] [--seed N] [--record DIR] [--quiet]
+    carslam demo [--duration 40] [--world office] [--drive office] [--out demo-out]
+                 [--viewer auto|on|headless|off] [--faults SPEC] [--seed N] [--report FILE]
+    carslam demo --decode-only [--duration 10] [--faults SPEC] [--record DIR]
 
-Stage one of the end-to-end demo.  In one process, on an in-process python-can ``virtual``
-bus:
+End to end (the default), in one process on an in-process python-can ``virtual`` bus:
+
+- the simulator (:class:`carslam.sim.SimSource`, the reference car's ``noisy`` profile in a
+  built-in world) behind the fake STM32 (:class:`firmware_protocol.stm32.Stm32Emulator`) in
+  real time, optionally behind a fault injector, recorded with its ground truth into
+  ``OUT/recording`` (a recording ``carslam replay`` and ``carslam map`` read);
+- the daemon (:class:`carslam.daemon.Daemon`, exactly what ``carslam run`` runs) on the same
+  bus, serving its ZeroMQ streams on 127.0.0.1;
+- a pilot: a teleop client that drives a built-in route (pure pursuit on the simulator's pose)
+  by sending commands over ZeroMQ at 20 Hz, as the viewer's keyboard would;
+- the viewer, when it is installed: a window when a display is present, otherwise headless
+  into ``OUT/viewer.png``.
+
+It ends with ``OUT/map.png`` (+ ``map.pgm``/``map.yaml`` for ROS map_server),
+``OUT/trajectory.csv`` and an accuracy report against the simulator's truth (ATE RMSE, mean
+position and yaw error; ``OUT/demo.json`` with ``--report``), after well under a minute of
+driving.  Exit status 0 when the map and trajectory match the truth (ATE RMSE <= 0.3 m) and
+the receive counts are consistent, 1 otherwise.
+
+``--decode-only`` is the first stage: the fake STM32 decoded live, no daemon.  In one
+process, on an in-process python-can ``virtual`` bus:
 
 - the fake STM32 (:class:`firmware_protocol.stm32.Stm32Emulator` with the built-in
   :class:`~firmware_protocol.source.CircleSource`) runs in real time in a thread
@@ -25,8 +46,10 @@ the pipeline worked (scans reassembled, the car drove, counts consistent), 1 oth
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -35,9 +58,10 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import can
+import numpy as np
 
 from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_meta
-from carslam.errors import ConfigError
+from carslam.errors import CarslamError, ConfigError
 from firmware_protocol.codec import encode
 from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import (
@@ -65,17 +89,35 @@ CHECKED = ("crc_errors", "dlc_errors", "duplicates", "unknown_ids", "stm32_reset
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "demo",
-        help="the fake STM32 on a virtual bus, decoded live (make demo)",
-        description=(
-            "The fake STM32 on an in-process virtual bus, driven round a circle by a host "
-            "side that decodes everything live with FrameReceiver; prints frames/s, "
-            "odometry, scans and receive statistics once a second.  No hardware, no display."
-        ),
+        help="simulator + fake STM32 + daemon + viewer: drive, map, compare with the truth",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
     )
-    p.add_argument("--duration", type=float, default=10.0, metavar="S", help="seconds (10)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds of driving (end to end: 40; --decode-only: 10)",
+    )
+    p.add_argument("--world", default="office", help="built-in world (office)")
+    p.add_argument("--drive", default="office", help="built-in route the pilot drives (office)")
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--viewer",
+        choices=("auto", "on", "headless", "off"),
+        default="auto",
+        help="auto: a window with a display, else headless into OUT/viewer.png",
+    )
+    p.add_argument("--decode-only", action="store_true", help="stage one: live decode only")
     p.add_argument("--faults", metavar="SPEC", default=None, help="faults to inject")
-    p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
-    p.add_argument("--record", type=Path, default=None, metavar="DIR", help="record the drive")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="record the drive (end to end: OUT/recording by default)",
+    )
     p.add_argument("--report", type=Path, default=None, metavar="FILE", help="summary as JSON")
     p.add_argument("--quiet", action="store_true", help="only the summary")
     p.set_defaults(func=_do_demo)
@@ -316,6 +358,10 @@ def print_summary(summary: dict[str, Any], out: TextIO) -> None:
 
 
 def _do_demo(args: argparse.Namespace) -> int:
+    if not args.decode_only:
+        return _do_end_to_end(args)
+    if args.duration is None:
+        args.duration = 10.0
     if not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     spec = parse_faults(args.faults)
@@ -334,3 +380,422 @@ def _do_demo(args: argparse.Namespace) -> int:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return 1 if summary["problems"] else 0
+
+
+# ---------------------------------------------------------------------------------------------
+# stage two: the end-to-end demo (simulator + fake STM32 + daemon + viewer)
+
+#: where the end-to-end demo writes by default
+DEFAULT_OUT = Path("out/demo")
+#: the pilot's command period (the viewer sends at >= 20 Hz too)
+PILOT_PERIOD_S = 0.05
+#: accuracy the end-to-end demo must reach against the simulator's truth (ATE RMSE, m)
+MAX_ATE_RMSE_M = 0.3
+
+
+def _free_port_pair() -> int:
+    """A TCP port p on 127.0.0.1 with p + 1 free too (PUB and ROUTER, the viewer's convention)."""
+    import socket
+
+    while True:
+        with socket.socket() as a:
+            a.bind(("127.0.0.1", 0))
+            port = int(a.getsockname()[1])
+        with socket.socket() as b:
+            try:
+                b.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+        return port
+
+
+def _display_available() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _viewer_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("carslam.commands.viewer") is not None
+
+
+class _Simulator:
+    """The simulated car behind the fake STM32, in real time, recorded (both directions)."""
+
+    def __init__(
+        self,
+        channel: str,
+        world_name: str,
+        seed: int,
+        faults: FaultInjector | None,
+        record: Path,
+    ) -> None:
+        from carslam.sim.model import resolve_model
+        from carslam.sim.runner import recording_meta as sim_meta
+        from carslam.sim.source import SimSource
+        from carslam.sim.world import load_world
+        from firmware_protocol.recording import RecordingWriter
+
+        self.world = load_world(world_name)
+        self.model = resolve_model(profile="noisy")
+        self.source = SimSource(self.world, self.model, None, seed)
+        self.emulator = Stm32Emulator(self.source, faults=faults)
+        self.source.lidar.period_s = self.emulator.period_s
+        meta = sim_meta(self.source, "teleop", self.emulator.n_bins, self.emulator.period_10us)
+        meta["clock"] = "wall clock (time.time()) of the bus"
+        self.writer = RecordingWriter(record, world=self.world.to_json_dict(), meta=meta)
+        writer = self.writer
+        emulator = self.emulator
+        self.source.truth_listener = lambda t, x, y, yaw: writer.write_truth(
+            emulator.t0 + t, x, y, yaw
+        )
+        self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self.stop = threading.Event()
+        self.summary: BusRunSummary | None = None
+        self.errors: list[BaseException] = []
+        self.thread = threading.Thread(target=self._run, name="demo-sim", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            self.summary = run_on_bus(
+                self.bus, self.emulator, self.stop, on_sent=self.writer, on_received=self.writer
+            )
+        except BaseException as exc:  # reported by the main thread
+            self.errors.append(exc)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5)
+        self.bus.shutdown()
+        self.writer.meta.update(
+            duration_s=round(self.emulator.t_s, 3),
+            collisions=[c.__dict__ for c in self.source.collisions],
+            emulator=self.emulator.stats(),
+        )
+        self.writer.stop()
+
+
+class _Pilot:
+    """A teleop client following a built-in route (pure pursuit on the simulator's pose).
+
+    It talks to the daemon exactly as the viewer does: commands over ZeroMQ to the ROUTER,
+    20 Hz; it stops commanding (enable 0) after ``duration_s`` or at the route's end.
+    """
+
+    def __init__(self, pub: str, router: str, drive_name: str, sim: _Simulator, duration_s: float):
+        from carslam.sim.drives import load_drive
+
+        self.pub, self.router = pub, router
+        self.drive = load_drive(drive_name, sim.model.car)
+        self.sim = sim
+        self.duration_s = duration_s
+        self.stop = threading.Event()
+        self.done = threading.Event()
+        self.commands = 0
+        self.rearms = 0
+        self._rearmed_at = -1
+        self.errors: list[BaseException] = []
+        self.thread = threading.Thread(target=self._run, name="demo-pilot", daemon=True)
+
+    def _run(self) -> None:
+        from carslam.transport.client import StreamClient
+
+        try:
+            with StreamClient(self.pub, self.router) as client:
+                t0 = self.sim.source.t_s
+                next_s = time.monotonic()
+                while not self.stop.is_set():
+                    t = self.sim.source.t_s - t0
+                    if t >= self.duration_s or self.drive.finished(t):
+                        break
+                    cmd = self.drive.command(t, self.sim.source.pose())
+                    enable = bool(cmd.enable) and not self._rearm_asked(client)
+                    client.send_command(
+                        throttle_pct=int(cmd.throttle_pct) if enable else 0,
+                        steering_pct=int(cmd.steering_pct) if enable else 0,
+                        enable=enable,
+                    )
+                    self.commands += 1
+                    next_s += PILOT_PERIOD_S
+                    while (wait := next_s - time.monotonic()) > 0:
+                        client.poll(wait)
+                for _ in range(5):  # stand: enable 0 (the deadman would do it in 250 ms)
+                    client.send_command(enable=False)
+                    client.poll(0.02)
+        except BaseException as exc:
+            self.errors.append(exc)
+        finally:
+            self.done.set()
+
+    def _rearm_asked(self, client: Any) -> bool:
+        """The daemon wants enable 0 then 1 (after an STM32 restart or its deadman)."""
+        diag = client.diag
+        if diag is None or diag.seq == self._rearmed_at:
+            return False
+        teleop = diag.data.get("teleop", {})
+        if teleop.get("rearm_required"):
+            self._rearmed_at = diag.seq
+            self.rearms += 1
+            return True
+        return False
+
+    def start(self) -> None:
+        self.thread.start()
+
+
+def _start_viewer(
+    pub: str, out: Path, duration_s: float, mode: str
+) -> subprocess.Popen[bytes] | None:
+    """The viewer: a window with a display, else headless into OUT/viewer.png (if it exists)."""
+    if mode == "off" or not _viewer_available():
+        return None
+    cmd = [sys.executable, "-m", "carslam.cli", "viewer", "--connect", pub, "--view-only"]
+    if mode == "headless" or (mode == "auto" and not _display_available()):
+        cmd += ["--headless", "--out", str(out / "viewer.png"), "--duration", f"{duration_s:.1f}"]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _accuracy(out: Path, record: Path) -> dict[str, Any]:
+    from carslam.evaluate.truth import evaluate_truth
+    from carslam.io.trajectory import read_trajectory_csv
+    from firmware_protocol.recording import Recording
+
+    t_est, est = read_trajectory_csv(out / "trajectory.csv")
+    truth = Recording.open(record).truth
+    if truth is None or len(truth) == 0 or len(t_est) == 0:
+        return {"error": "no trajectory or no truth"}
+    t_truth = np.asarray(truth["t"], dtype=np.float64)
+    poses = np.column_stack([truth["x"], truth["y"], truth["yaw"]]).astype(np.float64)
+    res = evaluate_truth(t_est, est, t_truth, poses)
+    return dict(res.__dict__)
+
+
+async def _end_to_end(
+    out: Path,
+    *,
+    world: str,
+    drive: str,
+    duration_s: float,
+    seed: int,
+    faults: FaultInjector | None,
+    viewer: str,
+    record: Path | None,
+    log: TextIO | None,
+) -> dict[str, Any]:
+    from carslam.config import config_from_mapping
+    from carslam.daemon import Daemon
+
+    out.mkdir(parents=True, exist_ok=True)
+    record = record if record is not None else out / "recording"
+    channel = f"carslam-demo-{os.getpid()}-{time.monotonic_ns()}"
+    port = _free_port_pair()
+    pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
+    cfg = config_from_mapping(
+        {
+            "can": {"interface": "virtual", "channel": channel},
+            "transport": {"pub_endpoint": pub, "router_endpoint": router, "teleop_enabled": True},
+            "daemon": {"save_period_s": 10.0, "seed": seed},
+        },
+        "demo",
+    )
+    say = (lambda text: (log.write(text + "\n"), log.flush())) if log is not None else None
+    if say:
+        say("demo: loading the SLAM kernels (the first run compiles them) ...")
+    host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    daemon = Daemon(cfg, bus=host_bus, serve=True, state_dir=out, notify=lambda **_k: False)
+    task = asyncio.create_task(daemon.run(), name="daemon")
+    sim: _Simulator | None = None
+    pilot: _Pilot | None = None
+    viewer_proc: subprocess.Popen[bytes] | None = None
+    t_start = time.monotonic()
+    try:
+        ready = asyncio.create_task(daemon.ready.wait())
+        await asyncio.wait({ready, task}, return_when=asyncio.FIRST_COMPLETED)
+        if task.done():
+            await task
+            raise CarslamError("the daemon stopped before it was ready")
+        sim = _Simulator(channel, world, seed, faults, record)
+        sim.start()
+        viewer_proc = _start_viewer(pub, out, duration_s + 3.0, viewer)
+        pilot = _Pilot(pub, router, drive, sim, duration_s)
+        pilot.start()
+        if say:
+            say(
+                f"demo: driving the '{drive}' route in the '{world}' world for up to "
+                f"{duration_s:.0f} s; streams on {pub} (carslam viewer --connect {pub})"
+            )
+        next_print = time.monotonic() + 1.0
+        while not pilot.done.is_set():
+            await asyncio.sleep(0.05)
+            if sim.errors:
+                raise sim.errors[0]
+            if say and time.monotonic() >= next_print:
+                next_print += 2.0
+                st = daemon.stats()
+                x, y, _ = sim.source.pose()
+                mx, my, _ = daemon.last_pose_map
+                say(
+                    f"  t={time.monotonic() - t_start:5.1f}s  {daemon.host_state.name:<8} "
+                    f"truth ({x:5.2f}, {y:5.2f})  slam ({mx:5.2f}, {my:5.2f}) [own frame]  "
+                    f"scans {st['can']['scans_complete']}+{st['can']['scans_partial']}  "
+                    f"processed {st['slam']['processed']}  particles {st['slam']['particles']}  "
+                    f"lost {st['can']['lost_frames']}  CPU {st['cpu_pct']:.0f}%"
+                )
+        await asyncio.sleep(1.0)  # let the car stop and the last scans through
+        sim.close()
+        await daemon.drain(timeout_s=60.0)
+        stats = daemon.stats()
+    finally:
+        if pilot is not None:
+            pilot.stop.set()
+        if sim is not None and sim.thread.is_alive():
+            sim.close()
+        daemon.request_stop()  # the final save writes map.* and trajectory.csv into OUT
+        try:
+            await asyncio.wait_for(asyncio.shield(task), 60)
+        finally:
+            host_bus.shutdown()
+            if viewer_proc is not None:
+                try:
+                    viewer_proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    viewer_proc.terminate()
+    assert sim is not None and pilot is not None
+    if pilot.errors:
+        raise pilot.errors[0]
+    accuracy = _accuracy(out, record)
+    summary: dict[str, Any] = {
+        "world": world,
+        "drive": drive,
+        "duration_s": round(time.monotonic() - t_start, 2),
+        "driven_s": round(sim.emulator.t_s, 2),
+        "out": str(out),
+        "files": sorted(p.name for p in out.iterdir() if p.is_file()),
+        "recording": str(record),
+        "teleop_commands": pilot.commands,
+        "pilot_rearms": pilot.rearms,
+        "collisions": len(sim.source.collisions),
+        "accuracy": accuracy,
+        "scans_complete": stats["can"]["scans_complete"],
+        "scans_partial": stats["can"]["scans_partial"],
+        "receive_stats": stats["can"],
+        "daemon": stats,
+        "viewer": ("none" if viewer_proc is None else f"exit {viewer_proc.returncode}"),
+    }
+    problems: list[str] = []
+    if "ate_rmse_m" not in accuracy:
+        problems.append(f"no accuracy: {accuracy.get('error')}")
+    elif accuracy["ate_rmse_m"] > MAX_ATE_RMSE_M:
+        problems.append(f"ATE RMSE {accuracy['ate_rmse_m']:.3f} m > {MAX_ATE_RMSE_M} m")
+    if stats["slam"]["processed"] == 0:
+        problems.append("SLAM processed no scan")
+    if faults is None and any(
+        stats["can"].get(k) for k in ("crc_errors", "dlc_errors", "duplicates", "lost_frames")
+    ):
+        problems.append("receive errors on a clean bus")
+    if faults is not None:
+        rep = faults.report()
+        summary["faults"] = rep
+        for key in CHECKED:
+            if rep["expected"][key] != stats["can"].get(key):
+                problems.append(
+                    f"daemon counted {key} {stats['can'].get(key)}, injected {rep['expected'][key]}"
+                )
+    summary["problems"] = problems
+    return summary
+
+
+def run_end_to_end(
+    out: Path = DEFAULT_OUT,
+    *,
+    world: str = "office",
+    drive: str = "office",
+    duration_s: float = 40.0,
+    seed: int = 0,
+    faults: FaultInjector | None = None,
+    viewer: str = "auto",
+    record: Path | None = None,
+    log: TextIO | None = None,
+) -> dict[str, Any]:
+    """Simulator + fake STM32 + daemon (+ viewer): drive, map, save, compare with the truth."""
+    return asyncio.run(
+        _end_to_end(
+            out,
+            world=world,
+            drive=drive,
+            duration_s=duration_s,
+            seed=seed,
+            faults=faults,
+            viewer=viewer,
+            record=record,
+            log=log,
+        )
+    )
+
+
+def print_end_to_end(summary: dict[str, Any], out: TextIO) -> None:
+    w = out.write
+    a = summary["accuracy"]
+    rx = summary["receive_stats"]
+    d = summary["daemon"]
+    w(
+        f"demo: drove {summary['driven_s']:.1f} s in the '{summary['world']}' world "
+        f"({summary['teleop_commands']} teleop commands over ZeroMQ, "
+        f"{summary['collisions']} collisions)\n"
+    )
+    w(
+        f"  CAN: {rx['frames']} frames, scans {rx['scans_complete']} complete / "
+        f"{rx['scans_partial']} partial / {rx['scans_dropped']} dropped, lost {rx['lost_frames']},"
+        f" CRC errors {rx['crc_errors']}\n"
+    )
+    w(
+        f"  SLAM: {d['slam']['scans']} scans, {d['slam']['processed']} processed, "
+        f"{d['slam']['particles']} particles, {d['daemon']['scans_dropped_queue']} dropped from "
+        f"the queue\n"
+    )
+    if "ate_rmse_m" in a:
+        w(
+            f"  accuracy vs the simulator's truth: ATE RMSE {a['ate_rmse_m']:.3f} m, mean "
+            f"position error {a['avg_position_error_m']:.3f} m, final "
+            f"{a['final_position_error_m']:.3f} m, mean yaw error "
+            f"{a['avg_yaw_error_deg']:.2f} deg\n"
+        )
+    out_dir = summary["out"]
+    w(f"  map: {out_dir}/map.png (ROS: {out_dir}/map.pgm + map.yaml)\n")
+    w(f"  trajectory: {out_dir}/trajectory.csv; recording: {summary['recording']}\n")
+    w(f"  replay it: carslam replay {summary['recording']} --out {out_dir}/replay\n")
+    if summary["problems"]:
+        for p in summary["problems"]:
+            w(f"  PROBLEM: {p}\n")
+    else:
+        w(
+            "  OK: the receive pipeline decoded the fake STM32 as expected; the map and the "
+            "trajectory match the truth\n"
+        )
+
+
+def _do_end_to_end(args: argparse.Namespace) -> int:
+    duration = 40.0 if args.duration is None else float(args.duration)
+    if not duration > 0:
+        raise ConfigError(f"--duration must be positive, got {duration}")
+    spec = parse_faults(args.faults)
+    faults = FaultInjector(spec, seed=args.seed) if spec else None
+    summary = run_end_to_end(
+        args.out,
+        world=args.world,
+        drive=args.drive,
+        duration_s=duration,
+        seed=args.seed,
+        faults=faults,
+        viewer=args.viewer,
+        record=args.record,
+        log=None if args.quiet else sys.stdout,
+    )
+    print_end_to_end(summary, sys.stdout)
+    if args.report is not None:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        args.report.write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
+    return 0 if not summary["problems"] else 1
