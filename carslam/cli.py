@@ -16,34 +16,50 @@ from collections.abc import Sequence
 from carslam import __version__
 from carslam.errors import CarslamError
 
-#: subcommand modules, in the order ``carslam --help`` lists them
-COMMANDS: tuple[str, ...] = (
-    "run",
-    "replay",
-    "map",
-    "eval",
-    "sim",
-    "fake_stm32",
-    "config",
-    "viewer",
-    "demo",
-)
+#: subcommand module -> the one line ``carslam --help`` shows.  Only the module of the command
+#: being run is imported (its parser, options and dependencies): ``carslam map`` does not load
+#: the simulator or python-can.
+COMMANDS: dict[str, str] = {
+    "run": "run the SLAM daemon (CAN in, ZeroMQ out, teleop back to the car)",
+    "replay": "feed a recorded drive through the daemon; write what `carslam map` writes",
+    "map": "build a map offline from a CARMEN log or a recorded drive",
+    "eval": "accuracy of a 'carslam map' run: Kümmerle relations and/or ground truth",
+    "sim": "simulate the car: a recorded drive offline, or the fake STM32's source live",
+    "fake_stm32": "the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
+    "config": "check a configuration file, or print the defaults",
+    "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
+    "demo": "simulator + fake STM32 + daemon end to end (make demo)",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _chosen_command(argv: Sequence[str] | None) -> str | None:
+    """The subcommand named on the command line (first word that is not an option)."""
+    for word in sys.argv[1:] if argv is None else argv:
+        if not word.startswith("-"):
+            return word.replace("-", "_")
+    return None
+
+
+def build_parser(
+    argv: Sequence[str] | None = None, *, load_all: bool = False
+) -> argparse.ArgumentParser:
+    """The parser; only the command chosen in ``argv`` (or all, with ``load_all``) is loaded."""
     parser = argparse.ArgumentParser(
         prog="carslam", description="Real-time 2-D SLAM for a small RC car."
     )
     parser.add_argument("--version", action="version", version=f"carslam {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(title="commands", metavar="COMMAND", required=True)
-    for name in COMMANDS:
+    chosen = _chosen_command(argv)
+    for name, summary in COMMANDS.items():
+        cli_name = name.replace("_", "-")
+        if not load_all and name != chosen:
+            sub.add_parser(cli_name, help=summary)
+            continue
         try:
             module = importlib.import_module(f"carslam.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"carslam.commands.{name}":
-                continue  # not built yet
-            broken = sub.add_parser(name.replace("_", "-"), help=f"(unavailable: {exc})")
+        except ImportError as exc:
+            broken = sub.add_parser(cli_name, help=f"(unavailable: {exc})")
             broken.set_defaults(func=lambda _a, e=exc: _unavailable(e))
             continue
         module.add_subparser(sub)
@@ -56,7 +72,7 @@ def _unavailable(exc: Exception) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

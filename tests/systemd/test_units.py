@@ -261,7 +261,7 @@ def test_exec_start_matches_the_cli_and_the_example_config_validates() -> None:
     assert argv[1:3] == ["run", "--config"]
     from carslam.cli import build_parser
 
-    args = build_parser().parse_args([*argv[1:3], str(UNIT_DIR / "carslam.toml")])
+    args = build_parser(argv[1:3]).parse_args([*argv[1:3], str(UNIT_DIR / "carslam.toml")])
     assert str(args.config).endswith("carslam.toml")
     # the file the unit points at is installed from systemd/carslam.toml: it must validate
     from carslam.config import load_config
