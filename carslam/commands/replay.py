@@ -267,7 +267,7 @@ def _truth_metrics(t_s: Any, traj: Any, truth: Any) -> dict[str, Any]:
         arr = np.asarray(truth, dtype=np.float64).reshape(-1, 4)
         t_truth, poses = arr[:, 0], arr[:, 1:]
     try:
-        return _jsonable(evaluate_truth(t_s, traj, t_truth, poses))  # type: ignore[no-any-return]
+        return _jsonable(evaluate_truth(t_s, traj, t_truth, poses))
     except InputError as exc:
         return {"error": str(exc)}
 
