@@ -89,6 +89,30 @@ class SlamConfig:
     match_tolerance: float = setting(
         1e-4, min=1e-7, max=0.1, doc="the fine search stops at a step below this (m, rad)"
     )
+    motion_outlier_sigma: float = setting(
+        4.0,
+        min=0.0,
+        max=1000.0,
+        doc="a match further than this many sigmas (Mahalanobis) from the motion prediction"
+        " inflates the motion prior to that distance: odometry that slipped or missed a fast"
+        " turn does not drag the pose half way back (0 = never)",
+    )
+    match_retry_yaw_rad: float = setting(
+        0.35,
+        min=0.0,
+        max=math.pi,
+        doc="a lost match (too few matched beams) is retried from the best start yaw within"
+        " +- this of the motion sample (fast turns; 0 = no retry)",
+    )
+    match_retry_fraction: float = setting(
+        0.5,
+        min=0.0,
+        max=1.0,
+        doc="a match is also retried when fewer than this fraction of the endpoints see a wall",
+    )
+    match_retry_yaw_step_rad: float = setting(
+        0.01, min=0.001, max=0.5, doc="spacing of the start yaws the retry scores"
+    )
     match_prior_xy_m: float = setting(
         0.0,
         min=0.0,

@@ -105,6 +105,10 @@ class SlamFilter:
             "processed": 0,
             "resamplings": 0,
             "match_failures": 0,
+            "match_failures_few_beams": 0,
+            "match_failures_far": 0,
+            "match_retries": 0,
+            "motion_outliers": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -283,6 +287,7 @@ class SlamFilter:
         result = MatchResult.empty(n)
         if prepared.points.shape[0] >= cfg.match_min_beams:
             extra_cpu = self._match_all(starts, prepared, result)
+            self._retry_lost(starts, prepared, result)
             new_poses, log_eta = self._proposal(
                 starts, prior_mean, delta, result, proposal_noise, prepared
             )
@@ -331,6 +336,47 @@ class SlamFilter:
         ]
         return float(sum(f.result() for f in futures))
 
+    def _retry_lost(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> None:
+        """Re-match grids whose match lost the walls: fewer than ``match_min_beams`` or than
+        ``match_retry_fraction`` of the endpoints matched.
+
+        Gauss-Newton captures a rotation error of only a degree or two at the far endpoints;
+        in a fast turn the odometry's yaw can be off by far more.  The retry scores the
+        observation likelihood at start yaws ``+-match_retry_yaw_rad`` (every
+        ``match_retry_yaw_step_rad``) around the motion sample and matches again from the best
+        one; the better of the two matches (likelihood) is kept.  Deterministic: no random
+        numbers are drawn.
+        """
+        cfg = self.config
+        if cfg.match_retry_yaw_rad <= 0.0:
+            return
+        floor = max(cfg.match_min_beams, cfg.match_retry_fraction * prepared.points.shape[0])
+        lost = np.flatnonzero(out.matched < floor)
+        if lost.size == 0:
+            return
+        k = math.floor(cfg.match_retry_yaw_rad / cfg.match_retry_yaw_step_rad)
+        offsets = np.arange(-k, k + 1) * cfg.match_retry_yaw_step_rad
+        trial = MatchResult.empty(self.n_particles)
+        for p in lost.tolist():
+            best_lik, best_yaw = -math.inf, 0.0
+            for off in offsets.tolist():
+                pose = starts[p].copy()
+                pose[2] += off
+                lik = self.matcher.loglik(self.maps, p, pose, prepared)
+                if lik > best_lik:
+                    best_lik, best_yaw = lik, off
+            retry = np.ascontiguousarray(starts.copy())
+            retry[p, 2] += best_yaw
+            self.matcher.match(self.maps, p, p + 1, retry, prepared, trial)
+            self._counters["match_retries"] += 1
+            if trial.matched[p] > out.matched[p] or (
+                trial.matched[p] == out.matched[p] and trial.loglik[p] > out.loglik[p]
+            ):
+                out.poses[p] = trial.poses[p]
+                out.info[p] = trial.info[p]
+                out.loglik[p] = trial.loglik[p]
+                out.matched[p] = trial.matched[p]
+
     def _proposal(
         self,
         starts: FloatArray,
@@ -361,6 +407,14 @@ class SlamFilter:
             & np.all(np.isfinite(modes), axis=1)
             & np.all(np.isfinite(result.info), axis=(1, 2))
         )
+        if cfg.motion_outlier_sigma > 0.0:
+            # odometry that disagrees with a good match by more than motion_outlier_sigma: the
+            # prior is inflated until the match is that far (a slip, a missed fast turn)
+            d2 = np.einsum("ni,nij,nj->n", d, info_m, d)
+            lim2 = cfg.motion_outlier_sigma**2
+            scale = np.where(ok & (d2 > lim2), lim2 / np.maximum(d2, 1e-300), 1.0)
+            info_m = info_m * scale[:, None, None]
+            self._counters["motion_outliers"] += int(np.sum(scale < 1.0))
         # product of the match Gaussian (mode, info / gain) and the prior (mean, info_m)
         cov = np.linalg.inv(np.where(ok[:, None, None], result.info / gain, 0.0) + info_m)
         cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
@@ -376,6 +430,12 @@ class SlamFilter:
         poses[:, 2] = wrap(poses[:, 2])
         mahalanobis2 = np.einsum("ni,nij,nj->n", d, info_m, d)
         log_eta = result.loglik / gain - 0.5 * mahalanobis2
+        self._counters["match_failures_few_beams"] += int(
+            np.sum(result.matched < cfg.match_min_beams)
+        )
+        self._counters["match_failures_far"] += int(
+            np.sum(~ok & (result.matched >= cfg.match_min_beams))
+        )
         for p in np.flatnonzero(~ok):
             # a failed match keeps the motion sample (GMapping does the same)
             self._counters["match_failures"] += 1

@@ -145,3 +145,26 @@ def test_config_is_validated_with_key_names() -> None:
     with pytest.raises(ConfigError, match=r"unknown key slam\.partcles"):
         build(SlamConfig, {"partcles": 3}, "slam")
     assert build(SlamConfig, {}, "slam") == SlamConfig()
+
+
+@pytest.mark.parametrize("retry", [True, False])
+def test_lost_match_in_a_fast_turn_is_retried_over_yaw(retry: bool) -> None:
+    """A 17 deg turn that odometry misses: Gauss-Newton alone locks onto a wrong yaw; the
+    yaw retry finds the turn, and the outlier rule keeps odometry from dragging it back."""
+    cfg = SlamConfig(particles=4, match_retry_yaw_rad=0.35 if retry else 0.0)
+    f = SlamFilter(cfg, seed=1)
+    segs = synth.room_segments()
+    start = np.array([0.0, -1.0, 0.0])
+    for k in range(3):
+        f.process(synth.make_scan(segs, start), OdometryPose(0.1 * k, 0.0, 0.0, 0.0))
+    turned = start + np.array([0.0, 0.0, 0.3])
+    u = f.process(synth.make_scan(segs, turned), OdometryPose(0.3, 0.0, 0.0, 0.0))
+    yaw_err = abs(float(u.pose[2]) - 0.3)
+    st = f.stats()
+    if retry:
+        assert st["match_retries"] >= 1
+        assert st["match_failures"] == 0
+        assert yaw_err < math.radians(0.5)
+    else:
+        assert st["match_retries"] == 0
+        assert yaw_err > math.radians(3.0)
