@@ -46,7 +46,7 @@ def cast(
     ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (u >= 0.0) & (u <= 1.0)
     r = np.where(ok, t, np.inf).min(axis=1)
     r[r > max_range] = np.inf
-    return r  # type: ignore[no-any-return]
+    return r  # type: ignore[no-any-return,unused-ignore]
 
 
 def make_scan(

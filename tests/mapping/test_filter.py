@@ -42,7 +42,7 @@ def _aligned_error(traj: list[tuple[int, np.ndarray]], truth: np.ndarray) -> np.
     est = np.array([p for _, p in traj])
     rel_est = between(np.tile(est[0], (len(est), 1)), est)
     rel_true = between(np.tile(truth[idx[0]], (len(idx), 1)), truth[idx])
-    return np.hypot(*(rel_est[:, :2] - rel_true[:, :2]).T)  # type: ignore[no-any-return]
+    return np.hypot(*(rel_est[:, :2] - rel_true[:, :2]).T)  # type: ignore[no-any-return,unused-ignore]
 
 
 CFG = SlamConfig(particles=6, match_beam_skip=1)
