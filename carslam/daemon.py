@@ -53,7 +53,6 @@ import math
 import os
 import shutil
 import signal
-import socket
 import tempfile
 import threading
 import time
@@ -75,6 +74,8 @@ from carslam.odometry.gateway import Gateway
 from carslam.sensor.types import LaserScan, OdometryPose
 from carslam.teleop import HeartbeatInfo, TeleopCommand, TeleopController
 from firmware_protocol import codec
+from firmware_protocol.bus import CanBusError
+from firmware_protocol.bus import open_bus as protocol_open_bus
 from firmware_protocol.frames import (
     DriveCmd,
     HostState,
@@ -309,43 +310,28 @@ def _load_notify() -> Callable[..., Any]:
 
 
 def open_bus(can_cfg: Any, *, channel: str | None = None, interface: str | None = None) -> Any:
-    """Open the configured python-can bus (``ignore_config=True``), set SO_RCVBUF."""
-    kwargs: dict[str, Any] = {
-        "interface": interface or can_cfg.interface,
-        "channel": channel or can_cfg.channel,
-        "ignore_config": True,
-    }
-    if kwargs["interface"] not in ("socketcan", "virtual"):
-        kwargs["bitrate"] = can_cfg.bitrate
-    try:
-        bus = can.Bus(**kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise DaemonError(
-            f"can.interface = {kwargs['interface']!r}, can.channel = {kwargs['channel']!r}: "
-            f"cannot open the bus: {exc}"
-        ) from None
-    set_receive_buffer(bus, can_cfg.receive_buffer_bytes)
-    return bus
+    """Open the configured bus with :func:`firmware_protocol.bus.open_bus`, set SO_RCVBUF.
 
-
-def set_receive_buffer(bus: Any, nbytes: int) -> int | None:
-    """Set SO_RCVBUF on a SocketCAN bus; return the size the kernel granted (None: n/a)."""
-    sock = getattr(bus, "socket", None)
-    if nbytes <= 0 or not isinstance(sock, socket.socket):
-        return None
+    ``ignore_config=True``, the hints for a missing SocketCAN or channel, and the warning that
+    names ``net.core.rmem_max`` when the kernel capped ``can.receive_buffer_bytes`` come from
+    there; its :class:`~firmware_protocol.bus.CanBusError` becomes a :class:`DaemonError`
+    naming the config keys.  ``bitrate`` is passed only to adapters (SocketCAN's is set by
+    ``ip link``); the receive buffer only to interfaces that have a socket (not ``virtual``).
+    """
+    iface = interface or can_cfg.interface
+    chan = channel or can_cfg.channel
+    nbytes = int(can_cfg.receive_buffer_bytes)
     try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
-        granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-    except OSError as exc:
-        log.warning("can.receive_buffer_bytes = %d: setsockopt failed: %s", nbytes, exc)
-        return None
-    if granted < nbytes:  # Linux reports double the value it uses; less means capped
-        log.warning(
-            "can.receive_buffer_bytes = %d but the kernel granted %d (raise net.core.rmem_max)",
-            nbytes,
-            granted,
+        return protocol_open_bus(
+            iface,
+            chan,
+            bitrate=None if iface in ("socketcan", "virtual") else int(can_cfg.bitrate),
+            receive_buffer_bytes=nbytes if nbytes > 0 and iface != "virtual" else None,
         )
-    return int(granted)
+    except CanBusError as exc:
+        raise DaemonError(
+            f"can.interface = {iface!r}, can.channel = {chan!r}: cannot open the bus: {exc}"
+        ) from exc
 
 
 # ---------------------------------------------------------------------------------- daemon

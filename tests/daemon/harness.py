@@ -76,7 +76,7 @@ class Harness:
             bus=self.host_bus,
             serve=self.serve,
             state_dir=self.tmp / "state",
-            notify=lambda **kw: self.notes.append(kw) or True,
+            notify=self._note,
             **self.daemon_kwargs,
         )
         self.task = asyncio.create_task(self.daemon.run())
@@ -86,6 +86,10 @@ class Harness:
         self.thread = threading.Thread(target=self._emulate, daemon=True)
         self.thread.start()
         return self
+
+    def _note(self, **kw: Any) -> bool:
+        self.notes.append(kw)
+        return True
 
     def _emulate(self) -> None:
         def on_received(msg: can.Message) -> None:
