@@ -252,6 +252,142 @@ class _Listener(can.Listener):
         self.daemon._on_receive_error(exc)
 
 
+class RotatingCandumpRecorder(can.Listener):
+    """The daemon's bus recording: candump ``-l`` lines, one channel, rotated by size.
+
+    Each line is :func:`firmware_protocol.recording.format_candump_line` with the recorder's
+    own ``channel`` (``keep_msg_channel=False``): one file is one bus, as docs/protocol.md
+    ("Recorded data sets") and ``candump -l`` have it -- no `` R``/`` T`` direction suffix,
+    error frames as ``CAN_ERR_FLAG | class`` with their 8 data bytes.  (python-can's
+    ``SizedRotatingLogger`` writes each message's own channel, a direction suffix, and error
+    frames without class or data.)  Lines stay in time order: a message stamped earlier than
+    the previous line (a frame sent while a received one was being handled) is written with
+    the previous timestamp and counted in ``timestamps_adjusted``.
+
+    When a line would take the file past ``max_bytes`` the file is closed and renamed the way
+    python-can names a rollover (``bus_2026-01-31T120000_#001.log`` for ``bus.log``), and a
+    fresh ``path`` is started.  A write that fails (disk full) is counted in ``errors``,
+    reported to ``on_error`` and never raised into the notifier.  Thread safe.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        max_bytes: int,
+        channel: str = "can0",
+        on_error: Callable[[Exception], None] | None = None,
+    ) -> None:
+        if max_bytes <= 0:
+            raise ValueError(f"max_bytes must be positive, got {max_bytes}")
+        self.path = Path(path)
+        self.max_bytes = int(max_bytes)
+        self.channel = channel
+        self.frames = 0
+        self.rollovers = 0
+        self.errors = 0
+        self.timestamps_adjusted = 0
+        self.rotated: list[Path] = []
+        self._on_error = on_error
+        self._lock = threading.Lock()
+        self._last_ts = 0.0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: Any = self.path.open("w", encoding="ascii", newline="\n")
+        self._size = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        from firmware_protocol.recording import format_candump_line
+
+        with self._lock:
+            if self._fh is None:
+                return
+            ts = float(msg.timestamp or 0.0)
+            if ts < self._last_ts:
+                self.timestamps_adjusted += 1
+                ts = self._last_ts
+            try:
+                line = format_candump_line(_stamped(msg, ts), self.channel, keep_msg_channel=False)
+                data = line + "\n"
+                if self._size and self._size + len(data) > self.max_bytes:
+                    self._rollover()
+                self._fh.write(data)
+            except (OSError, ValueError) as exc:
+                self._failed(exc)
+                return
+            self._last_ts = ts
+            self._size += len(data)
+            self.frames += 1
+
+    def _failed(self, exc: Exception) -> None:
+        self.errors += 1
+        if self.errors & (self.errors - 1) == 0:
+            log.warning("%s: recording failed (%d so far): %s", self.path, self.errors, exc)
+        if self._on_error is not None:
+            self._on_error(exc)
+
+    def rollover_name(self) -> Path:
+        """python-can's rollover name: ``<stem>_<local time>_#<count>.<suffixes>``."""
+        stamp = time.strftime("%Y-%m-%dT%H%M%S")
+        suffixes = "".join(self.path.suffixes[-2:])
+        stem = self.path.name.split(".")[0]
+        return self.path.parent / f"{stem}_{stamp}_#{self.rollovers + 1:03}{suffixes}"
+
+    def _rollover(self) -> None:
+        self._fh.close()
+        self._fh = None
+        dest = self.rollover_name()
+        os.replace(self.path, dest)
+        self.rollovers += 1
+        self.rotated.append(dest)
+        self._fh = self.path.open("w", encoding="ascii", newline="\n")
+        self._size = 0
+
+    def files(self) -> list[Path]:
+        """Every file written, oldest first (the rotated ones, then the current)."""
+        return [*self.rotated, self.path]
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path),
+            "channel": self.channel,
+            "frames": self.frames,
+            "rollovers": self.rollovers,
+            "errors": self.errors,
+            "timestamps_adjusted": self.timestamps_adjusted,
+        }
+
+    def stop(self) -> None:
+        with self._lock:
+            fh, self._fh = self._fh, None
+            if fh is not None:
+                fh.flush()
+                os.fsync(fh.fileno())
+                fh.close()
+
+
+def _stamped(msg: can.Message, timestamp: float) -> can.Message:
+    if msg.timestamp == timestamp:
+        return msg
+    return can.Message(
+        timestamp=timestamp,
+        arbitration_id=msg.arbitration_id,
+        is_extended_id=msg.is_extended_id,
+        is_remote_frame=msg.is_remote_frame,
+        is_error_frame=msg.is_error_frame,
+        is_fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+        error_state_indicator=msg.error_state_indicator,
+        dlc=msg.dlc,
+        data=msg.data,
+        check=False,
+    )
+
+
+def recording_channel(can_cfg: Any) -> str:
+    """The interface name a bus recording writes: ``can.channel`` on SocketCAN, else can0."""
+    return str(can_cfg.channel) if can_cfg.interface == "socketcan" else "can0"
+
+
 @dataclass
 class DaemonCounters:
     """The daemon's own counters (the receiver's are in ReceiveStats)."""
@@ -400,7 +536,7 @@ class Daemon:
         self._slam_busy_since: float | None = None  # monotonic
         self._slam_lock = threading.Lock()
         self._notifier: can.Notifier | None = None
-        self._recorder: Any = None
+        self._recorder: RotatingCandumpRecorder | None = None
         self.publisher: Any = None
         self.server: Any = None
         self._tx_counter: Counter[int] = Counter()
@@ -447,6 +583,9 @@ class Daemon:
     def _on_receive_error(self, exc: Exception) -> None:
         self.counters.receive_errors += 1
         log.error("CAN receive failed: %s", exc)
+
+    def _on_record_error(self, exc: Exception) -> None:
+        self.counters.record_errors += 1
 
     def _on_message(self, msg: can.Message) -> None:
         """Every CAN frame, on the event loop."""
@@ -600,13 +739,7 @@ class Daemon:
         self._tx_counter[fid] += 1
         self.counters.frames_sent += 1
         if self._recorder is not None:  # the recording holds both directions of the bus
-            msg.is_rx = False
-            msg.channel = self.config.can.channel
-            try:
-                self._recorder.on_message_received(msg)
-            except (OSError, ValueError) as exc:
-                self.counters.record_errors += 1
-                log.debug("recording a sent frame failed: %s", exc)
+            self._recorder.on_message_received(msg)
         return True
 
     async def _teleop_loop(self) -> None:
@@ -732,6 +865,8 @@ class Daemon:
             "loop_cores": self.loop_cores,
             "slam_budget_cores": getattr(getattr(self._slam, "budget", None), "cores", None),
         }
+        if self._recorder is not None:
+            out["recording"] = self._recorder.stats()
         if self.publisher is not None:
             out["transport"] = {"pub": self.publisher.diag()}
         if self.server is not None:
@@ -935,9 +1070,11 @@ class Daemon:
             cleanup.append(("CAN bus", self.bus.shutdown))
         rec_path = self.config.can.record_file(self.state_dir)
         if rec_path is not None:
-            rec_path.parent.mkdir(parents=True, exist_ok=True)
-            self._recorder = can.SizedRotatingLogger(
-                str(rec_path), max_bytes=self.config.can.record_max_bytes
+            self._recorder = RotatingCandumpRecorder(
+                rec_path,
+                max_bytes=self.config.can.record_max_bytes,
+                channel=recording_channel(self.config.can),
+                on_error=self._on_record_error,
             )
             cleanup.append(("bus recording", self._recorder.stop))
         if self.serve:
