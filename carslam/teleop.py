@@ -19,6 +19,11 @@ frames whose time has come (docs/protocol.md):
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
 
+DRIVE_CMD and HOST_HEARTBEAT keep a fixed grid from the first call; a deadline counts as met
+up to :data:`GRID_TOLERANCE_S` (0.1 ms) early, so a caller on an exact 20 ms tick grid (the
+simulator's clock) gets exactly one DRIVE_CMD per tick, a heartbeat every 5th and the AUX
+repeat every 25th, however the float times round.
+
 Commands older than the newest one seen (sequence number not increasing) are refused and
 counted, as are commands while teleop is disabled in the config.  Nothing here reads a clock or
 touches the bus: tests drive it with explicit times.  Frames come out with ``counter = 0``; the
@@ -101,6 +106,13 @@ class HeartbeatInfo:
     host_state: int = HostState.STARTING
     cpu_load_pct: float = 0.0
     particles: int = 0
+
+
+#: a deadline counts as met this long before it: far below any period (>= 5 ms) and any
+#: timing the firmware checks (its 200 ms deadman), far above the rounding error of float
+#: times (an epoch time in seconds has a resolution of 0.24 us), so a caller on an exact tick
+#: grid -- a simulated clock, or asyncio waking at the deadline -- never slips a whole tick
+GRID_TOLERANCE_S = 1e-4
 
 
 def _clamp(v: float, limit: int) -> int:
@@ -225,23 +237,27 @@ class TeleopController:
 
     # -- output -----------------------------------------------------------------------------
     def due(self, now_s: float) -> list[DriveCmd | AuxCmd | HostHeartbeat]:
-        """Every frame due at ``now_s`` (call at least every ``drive_period_s``)."""
+        """Every frame due at ``now_s`` (call at least every ``drive_period_s``).
+
+        A deadline is met by a call up to :data:`GRID_TOLERANCE_S` before it (see
+        :func:`_is_due`), so a caller on an exact tick grid never slips a tick by rounding.
+        """
         cfg = self.config
         c = self.counters
         out: list[DriveCmd | AuxCmd | HostHeartbeat] = []
-        if self._next_drive_s is None or now_s >= self._next_drive_s:
+        if _is_due(self._next_drive_s, now_s):
             drive = self.drive_frame(now_s)
             self._enabled_sent = bool(drive.enable)
             out.append(drive)
             c.drive_frames += 1
             self._next_drive_s = _next(self._next_drive_s, now_s, cfg.drive_period_s)
         aux = self.aux_frame()
-        if aux != self._aux_sent or self._next_aux_s is None or now_s >= self._next_aux_s:
+        if aux != self._aux_sent or _is_due(self._next_aux_s, now_s):
             out.append(aux)
             c.aux_frames += 1
             self._aux_sent = aux
             self._next_aux_s = now_s + cfg.aux_period_s
-        if self._next_hb_s is None or now_s >= self._next_hb_s:
+        if _is_due(self._next_hb_s, now_s):
             out.append(self.heartbeat_frame())
             c.heartbeat_frames += 1
             self._next_hb_s = _next(self._next_hb_s, now_s, cfg.heartbeat_period_s)
@@ -255,9 +271,21 @@ class TeleopController:
         return min(times) if times else 0.0
 
 
+def _is_due(deadline_s: float | None, now_s: float) -> bool:
+    """``now_s`` has reached ``deadline_s`` (None: nothing sent yet), within the tolerance."""
+    return deadline_s is None or now_s >= deadline_s - GRID_TOLERANCE_S
+
+
 def _next(prev_s: float | None, now_s: float, period_s: float) -> float:
-    """Next deadline on a fixed grid; if the loop fell behind, restart the grid from now."""
-    if prev_s is None:
+    """The deadline after ``prev_s``, which was met at ``now_s``.
+
+    On time or late: the fixed grid, ``prev_s + period_s``; if the loop fell a whole period
+    behind, the grid restarts from ``now_s`` (one frame, not a burst).  Met early (within
+    :data:`GRID_TOLERANCE_S`, i.e. a rounding error of the caller's clock): the grid moves to
+    ``now_s``, so a caller whose ticks are a rounding error shorter than the period (a
+    simulated clock summing 20 ms steps) stays on its ticks instead of drifting off them.
+    """
+    if prev_s is None or now_s < prev_s:
         return now_s + period_s
     nxt = prev_s + period_s
     return nxt if nxt > now_s else now_s + period_s

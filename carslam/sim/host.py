@@ -14,11 +14,10 @@ encodes them.  Offline (:mod:`carslam.sim.runner`) and online (:mod:`carslam.sim
 the same object; only the clock differs.
 
 Timing on the simulated clock: :meth:`TeleopController.due` keeps its DRIVE_CMD and
-HOST_HEARTBEAT deadlines on the grid of its first call, and the AUX_CMD repeat ``aux_period_s``
-after the last one.  On an exact 20 ms tick grid a deadline equal to a tick could fall a float
-rounding error after it and slip a whole tick, so the first call is made 5 ms early (every
-grid deadline then lies 5 ms before its tick) and the repeat period is 5 ms short of 500 ms
-(the repeat falls on the 25th tick, exactly 500 ms later).
+HOST_HEARTBEAT deadlines on the grid of its first call and repeats AUX_CMD ``aux_period_s``
+after the last one; a deadline counts as met a rounding error early
+(:data:`carslam.teleop.GRID_TOLERANCE_S`), so on the exact 20 ms tick grid every tick gets its
+DRIVE_CMD, every 5th its heartbeat and every 25th the AUX repeat.
 """
 
 from __future__ import annotations
@@ -45,13 +44,12 @@ from firmware_protocol.frames import (
 DRIVE_PERIOD_S = 0.020  #: DRIVE_CMD period; the host's loop runs at this tick
 HEARTBEAT_PERIOD_S = 0.100
 AUX_PERIOD_S = 0.500
-_MARGIN_S = 0.25 * DRIVE_PERIOD_S  #: 5 ms; see the module docstring
 
 #: the daemon's controller with the contract's periods; the sim's drives may use full range
 SIM_TELEOP = TeleopConfig(
     drive_period_s=DRIVE_PERIOD_S,
     heartbeat_period_s=HEARTBEAT_PERIOD_S,
-    aux_period_s=AUX_PERIOD_S - _MARGIN_S,
+    aux_period_s=AUX_PERIOD_S,
     max_throttle_pct=100,
     max_steering_pct=100,
 )
@@ -67,7 +65,6 @@ class SimHost:
         self.teleop = TeleopController(SIM_TELEOP, heartbeat=lambda: _RUNNING)
         self._seq = 0
         self._counters: dict[int, int] = {}
-        self._first = True
         self._driving = False  #: the last DRIVE_CMD had enable = 1
         self.rearms = 0  #: deadman trips / STM32 restarts answered with enable = 0
         self.last_command = DriveCommand(0, 0, False)
@@ -110,8 +107,7 @@ class SimHost:
             ),
             now_s,
         )
-        due = teleop.due(now_s - _MARGIN_S if self._first else now_s)
-        self._first = False
+        due = teleop.due(now_s)
         out: list[HostFrame] = []
         for frame in due:
             fid = type(frame).FRAME_ID

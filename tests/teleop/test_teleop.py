@@ -147,3 +147,40 @@ def test_firmware_deadman_while_driving_requires_rearm() -> None:
     ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.08)
     assert ctl.drive_frame(0.09).enable == 1
     assert ctl.counters.rearms == 1
+
+
+@pytest.mark.parametrize("t0", [0.0, 0.013, 1_765_500_000.0, 1_765_500_000.123])
+@pytest.mark.parametrize("accumulate", [False, True])
+def test_exact_tick_grid_never_slips_a_tick(t0: float, accumulate: bool) -> None:
+    """Called exactly every 20 ms (a simulated clock): one DRIVE_CMD per tick, a heartbeat
+    every 5th tick, the AUX repeat every 25th -- float rounding never pushes a deadline past
+    its tick (the ticks are t0 + k * 20 ms, or a running sum of 20 ms steps)."""
+    ctl = _ctl()
+    per_tick: list[list[type]] = []
+    t = t0
+    for k in range(3000):
+        if not accumulate:
+            t = t0 + k * 0.02
+        per_tick.append([type(f) for f in ctl.due(t)])
+        if accumulate:
+            t += 0.02
+    drive = [k for k, kinds in enumerate(per_tick) if DriveCmd in kinds]
+    hb = [k for k, kinds in enumerate(per_tick) if HostHeartbeat in kinds]
+    aux = [k for k, kinds in enumerate(per_tick) if AuxCmd in kinds]
+    assert drive == list(range(3000))
+    assert hb == list(range(0, 3000, 5))
+    assert aux == list(range(0, 3000, 25))
+    assert all(kinds.count(DriveCmd) == 1 for kinds in per_tick)
+
+
+def test_grid_tolerance_is_tiny_and_a_late_loop_restarts_the_grid() -> None:
+    ctl = _ctl()
+    assert [type(f) for f in ctl.due(10.0)] == [DriveCmd, AuxCmd, HostHeartbeat]
+    assert ctl.due(10.019) == []  # 1 ms early is early: nothing
+    assert [type(f) for f in ctl.due(10.02 - 1e-7)] == [DriveCmd]  # rounding-close: on time
+    assert ctl.next_due_s() == pytest.approx(10.04)
+    assert [type(f) for f in ctl.due(10.095)] == [DriveCmd]  # the loop stalled 55 ms
+    assert ctl.next_due_s() == pytest.approx(10.1)  # heartbeat still on its grid
+    assert [type(f) for f in ctl.due(10.1)] == [HostHeartbeat]
+    assert ctl.due(10.114) == []  # the drive grid restarted at 10.095: next at 10.115
+    assert [type(f) for f in ctl.due(10.115)] == [DriveCmd]
