@@ -31,11 +31,14 @@ process, on an in-process python-can ``virtual`` bus:
 - the fake STM32 (:class:`firmware_protocol.stm32.Stm32Emulator` with the built-in
   :class:`~firmware_protocol.source.CircleSource`) runs in real time in a thread
   (:func:`~firmware_protocol.stm32.run_on_bus`), optionally behind a fault injector;
-- the host side sends what the daemon will send -- DRIVE_CMD every 20 ms (enable = 0 for the
-  first 0.5 s and whenever the STM32 reports BOOT or FAILSAFE, so that it returns to IDLE;
-  otherwise the command that drives the circle),
-  HOST_HEARTBEAT at 10 Hz and AUX_CMD every 500 ms -- and decodes everything it receives
-  with :class:`firmware_protocol.receiver.FrameReceiver`, the pipeline every consumer uses.
+- the host side is the simulator's host, :class:`carslam.sim.host.SimHost` (the daemon's
+  :class:`~carslam.teleop.TeleopController` with the contract's periods, the one host-side
+  sender carslam has): every 20 ms it gets the circle command (enable = 0 for the first
+  0.5 s and until the STM32 reports IDLE or DRIVING after a BOOT or FAILSAFE) and sends what
+  the daemon sends -- DRIVE_CMD every 20 ms, HOST_HEARTBEAT at 10 Hz, AUX_CMD on change and
+  every 500 ms, numbered with their alive counters, with the daemon's re-arm rules -- and it
+  decodes everything it receives with :class:`firmware_protocol.receiver.FrameReceiver`, the
+  pipeline every consumer uses.
 
 Once a second it prints frames/s, the STM32 state, the last odometry in physical units, the
 scans reassembled and the receive statistics; at the end a summary, and with ``--faults`` a
@@ -62,25 +65,15 @@ import numpy as np
 
 from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_meta
 from carslam.errors import CarslamError, ConfigError
-from firmware_protocol.codec import encode
+from carslam.sim.drives import DriveCommand
+from carslam.sim.host import DRIVE_PERIOD_S, SimHost
 from firmware_protocol.faults import FaultInjector
-from firmware_protocol.frames import (
-    AuxCmd,
-    DriveCmd,
-    HostHeartbeat,
-    HostState,
-    Odometry,
-    Stm32State,
-    Stm32Status,
-)
+from firmware_protocol.frames import Odometry, Stm32State, Stm32Status
 from firmware_protocol.receiver import FrameEvent, FrameReceiver
 from firmware_protocol.scan import ReassembledScan
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import BusRunSummary, Stm32Emulator, run_on_bus
 
-DRIVE_PERIOD_S = 0.020
-HEARTBEAT_PERIOD_S = 0.100
-AUX_PERIOD_S = 0.500
 STAND_S = 0.5  #: enable = 0 this long first: BOOT -> IDLE
 #: receiver counters the demo compares with the fault injector's ``expected``
 CHECKED = ("crc_errors", "dlc_errors", "duplicates", "unknown_ids", "stm32_resets")
@@ -125,8 +118,9 @@ def add_subparser(subparsers: Any) -> None:
 
 @dataclass
 class HostSide:
-    """What the demo's host saw."""
+    """The demo's host: :class:`SimHost` sends, a :class:`FrameReceiver` decodes what it saw."""
 
+    sender: SimHost = field(default_factory=SimHost)
     receiver: FrameReceiver = field(default_factory=FrameReceiver)
     frames: int = 0
     sent: int = 0
@@ -138,8 +132,15 @@ class HostSide:
     distance_m: float = 0.0
     _last_pulses: int | None = None
 
+    def due(self, cmd: DriveCommand, now_s: float) -> list[can.Message]:
+        """The frames the host sends at ``now_s`` (call every 20 ms), stamped wall-clock."""
+        msgs = self.sender.messages(cmd, now_s, time.time())
+        self.sent += len(msgs)
+        return msgs
+
     def take(self, msg: can.Message) -> None:
         self.frames += 1
+        self.sender.observe(msg)  # BOOT / FAILSAFE: the re-arm (enable = 0 once)
         for ev in self.receiver.feed(msg):
             self._event(ev)
 
@@ -224,54 +225,35 @@ def run_demo(
             stop.set()
 
     host = HostSide()
-    counters = {DriveCmd: 0, HostHeartbeat: 0, AuxCmd: 0}
-    cpu0 = time.process_time()
-
-    def send(frame: DriveCmd | HostHeartbeat | AuxCmd) -> None:
-        msg = encode(frame, timestamp=time.time())
-        msg.is_rx = False
-        host_bus.send(msg)
-        host.sent += 1
-        if writer is not None:
-            writer(msg)
 
     th = threading.Thread(target=stm32_thread, name="fake-stm32", daemon=True)
     th.start()
     t_start = time.monotonic()
-    next_drive = next_hb = next_aux = 0.0
+    next_tick = 0.0
     next_print, frames_at_print = 1.0, 0
     try:
         while th.is_alive():
             t = time.monotonic() - t_start
-            if t >= next_drive:
-                # like the daemon: enable = 0 until the STM32 is IDLE (after boot, a reset
-                # or a FAILSAFE), then drive
+            if t >= next_tick:
+                # the client's side: stand until the STM32 is IDLE (after boot, a reset or a
+                # FAILSAFE), then drive the circle; SimHost adds the daemon's rules
                 st = host.last_status
                 ready = st is not None and st.state in (Stm32State.IDLE, Stm32State.DRIVING)
-                enable = int(t >= STAND_S and ready)
-                c = counters[DriveCmd]
-                send(DriveCmd(throttle=throttle, steering=steering, enable=enable, counter=c))
-                counters[DriveCmd] = (c + 1) % 16
-                next_drive += DRIVE_PERIOD_S
-            if t >= next_hb:
-                elapsed = max(t, 1e-3)
-                load = min(0xFFFF, int(1000 * (time.process_time() - cpu0) / elapsed))
-                c = counters[HostHeartbeat]
-                send(HostHeartbeat(host_state=HostState.RUNNING, cpu_load=load, counter=c))
-                counters[HostHeartbeat] = (c + 1) % 16
-                next_hb += HEARTBEAT_PERIOD_S
-            if t >= next_aux:
-                c = counters[AuxCmd]
-                send(AuxCmd(headlights=1, counter=c))
-                counters[AuxCmd] = (c + 1) % 16
-                next_aux += AUX_PERIOD_S
+                cmd = DriveCommand(throttle, steering, t >= STAND_S and ready)
+                for tx in host.due(cmd, next_tick):
+                    host_bus.send(tx)
+                    if writer is not None:
+                        writer(tx)
+                next_tick += DRIVE_PERIOD_S
+                if next_tick <= t:  # the loop stalled: one tick, not a burst
+                    next_tick = t + DRIVE_PERIOD_S
             if t >= next_print:
                 if out is not None:
                     out.write(_line(t, host.frames - frames_at_print, host) + "\n")
                     out.flush()
                 frames_at_print = host.frames
                 next_print += 1.0
-            wait = min(next_drive, next_hb, next_aux, next_print) - (time.monotonic() - t_start)
+            wait = min(next_tick, next_print) - (time.monotonic() - t_start)
             msg = host_bus.recv(timeout=max(0.0, min(wait, 0.01)))
             while msg is not None:
                 if writer is not None:
