@@ -19,7 +19,7 @@ from carslam.daemon import Daemon
 from firmware_protocol.frames import HostState
 
 
-class FailingBus(VirtualBus):  # type: ignore[misc]
+class FailingBus(VirtualBus):
     """A virtual bus whose sends fail like SocketCAN's ENOBUFS / no-ACK."""
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:

@@ -119,21 +119,24 @@ def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
                     )
                     await asyncio.sleep(0.05)
 
+            car = h.emulator.source
+            assert isinstance(car, CircleSource)
             await h.run_for(0.3)
             await client(0.1, enable=False)
             await client(0.8)
-            assert h.emulator.source.v_m_s > 0  # driving
+            assert car.v_m_s > 0  # driving
             real_send = d._send
-            d._send = lambda frame: False  # the daemon "stalls": nothing reaches the bus
+            # the daemon "stalls": nothing reaches the bus
+            d._send = lambda frame: False  # type: ignore[method-assign]
             await client(0.4)
-            d._send = real_send
+            d._send = real_send  # type: ignore[method-assign]
             await client(0.6)  # the client keeps asking to drive ...
             assert d.counters.firmware_deadman_trips == 1
             assert d.teleop.rearm_required
-            assert h.emulator.source.v_m_s == 0  # ... but the car stands
+            assert car.v_m_s == 0  # ... but the car stands
             await client(0.1, enable=False)  # re-arm
             await client(0.6)
-            assert h.emulator.source.v_m_s > 0
+            assert car.v_m_s > 0
             assert d.source.stm32.state_name == "DRIVING"
 
     asyncio.run(main())
