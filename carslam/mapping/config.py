@@ -90,12 +90,13 @@ class SlamConfig:
         1e-4, min=1e-7, max=0.1, doc="the fine search stops at a step below this (m, rad)"
     )
     motion_outlier_sigma: float = setting(
-        4.0,
+        0.0,
         min=0.0,
         max=1000.0,
         doc="a match further than this many sigmas (Mahalanobis) from the motion prediction"
         " inflates the motion prior to that distance: odometry that slipped or missed a fast"
-        " turn does not drag the pose half way back (0 = never)",
+        " turn does not drag the pose half way back (0 = never; 4 helped a stretch of ACES"
+        " but not the whole log)",
     )
     match_retry_yaw_rad: float = setting(
         0.35,

@@ -151,7 +151,9 @@ def test_config_is_validated_with_key_names() -> None:
 def test_lost_match_in_a_fast_turn_is_retried_over_yaw(retry: bool) -> None:
     """A 17 deg turn that odometry misses: Gauss-Newton alone locks onto a wrong yaw; the
     yaw retry finds the turn, and the outlier rule keeps odometry from dragging it back."""
-    cfg = SlamConfig(particles=4, match_retry_yaw_rad=0.35 if retry else 0.0)
+    cfg = SlamConfig(
+        particles=4, match_retry_yaw_rad=0.35 if retry else 0.0, motion_outlier_sigma=4.0
+    )
     f = SlamFilter(cfg, seed=1)
     segs = synth.room_segments()
     start = np.array([0.0, -1.0, 0.0])
