@@ -95,6 +95,7 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     env.update(CARSLAM_TEST_INTERFACE="socketcan", CARSLAM_TEST_CHANNEL="vcan0")
     argv = [sys.executable, "-m", "pytest", "-q", "--color=no", "-p", "no:cacheprovider"]
+    argv += ["-m", "not without_socketcan"]  # the guest has SocketCAN: those only skip there
     argv += ["-o", "junit_family=xunit2", f"--junitxml={junit}", f"--rootdir={REPO}"]
     argv += [str(m) for m in modules]
     with log.open("w", encoding="utf-8") as fh:

@@ -73,6 +73,7 @@ def test_os_errors_get_a_hint(monkeypatch, err: int, hint: str) -> None:
     assert isinstance(info.value.__cause__, OSError) and info.value.__cause__.errno == err
 
 
+@pytest.mark.without_socketcan
 def test_socketcan_on_this_machine_opens_or_explains() -> None:
     exc = _can_socket_error()
     if exc is None:
@@ -141,6 +142,7 @@ def test_receive_buffer_capped_by_rmem_max_warns(socket_bus: can.BusABC, caplog)
     assert f"receive_buffer_bytes = {4 * rmem_max} capped" in caplog.text
 
 
+@pytest.mark.without_socketcan
 def test_fake_stm32_without_socketcan_says_what_to_do(capsys) -> None:
     exc = _can_socket_error()
     if exc is None or exc.errno != errno.EAFNOSUPPORT:
