@@ -296,7 +296,7 @@ class RotatingCandumpRecorder(can.Listener):
         self._size = 0
 
     def on_message_received(self, msg: can.Message) -> None:
-        from firmware_protocol.recording import format_candump_line
+        from firmware_protocol.recording import format_candump_line, with_timestamp
 
         with self._lock:
             if self._fh is None:
@@ -306,7 +306,9 @@ class RotatingCandumpRecorder(can.Listener):
                 self.timestamps_adjusted += 1
                 ts = self._last_ts
             try:
-                line = format_candump_line(_stamped(msg, ts), self.channel, keep_msg_channel=False)
+                line = format_candump_line(
+                    with_timestamp(msg, ts), self.channel, keep_msg_channel=False
+                )
                 data = line + "\n"
                 if self._size and self._size + len(data) > self.max_bytes:
                     self._rollover()
@@ -363,24 +365,6 @@ class RotatingCandumpRecorder(can.Listener):
                 fh.flush()
                 os.fsync(fh.fileno())
                 fh.close()
-
-
-def _stamped(msg: can.Message, timestamp: float) -> can.Message:
-    if msg.timestamp == timestamp:
-        return msg
-    return can.Message(
-        timestamp=timestamp,
-        arbitration_id=msg.arbitration_id,
-        is_extended_id=msg.is_extended_id,
-        is_remote_frame=msg.is_remote_frame,
-        is_error_frame=msg.is_error_frame,
-        is_fd=msg.is_fd,
-        bitrate_switch=msg.bitrate_switch,
-        error_state_indicator=msg.error_state_indicator,
-        dlc=msg.dlc,
-        data=msg.data,
-        check=False,
-    )
 
 
 def recording_channel(can_cfg: Any) -> str:

@@ -76,6 +76,7 @@ __all__ = [
     "iter_messages",
     "parse_candump_line",
     "replay",
+    "with_timestamp",
     "write_messages",
 ]
 
@@ -543,7 +544,7 @@ class RecordingWriter(can.Listener):
                     )
                 self.timestamps_adjusted += 1
                 self.timestamps_adjusted_max_s = max(self.timestamps_adjusted_max_s, shift_s)
-                msg = _with_timestamp(msg, self._last_ts)
+                msg = with_timestamp(msg, self._last_ts)
             self._last_ts = msg.timestamp
             line = format_candump_line(msg, self.channel, keep_msg_channel=False)
             self._log_fh.write(line + "\n")
@@ -589,7 +590,10 @@ def _write_json(path: Path, doc: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _with_timestamp(msg: can.Message, timestamp: float) -> can.Message:
+def with_timestamp(msg: can.Message, timestamp: float) -> can.Message:
+    """``msg`` with ``timestamp`` (a copy of every field; ``msg`` itself when it already has it)."""
+    if msg.timestamp == timestamp:
+        return msg
     return can.Message(
         timestamp=timestamp,
         arbitration_id=msg.arbitration_id,
