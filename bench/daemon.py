@@ -48,24 +48,12 @@ import psutil
 import zmq
 
 from bench._report import table, write_json
+from carslam.transport.config import free_port_pair
 
 TARGET_P99_S = 0.050
 BUDGET_CORES = 0.5
 TARGET_READY_S = 3.0
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    while True:
-        with socket.socket() as a:
-            a.bind(("127.0.0.1", 0))
-            port = int(a.getsockname()[1])
-        with socket.socket() as b:
-            try:
-                b.bind(("127.0.0.1", port + 1))
-                return port
-            except OSError:
-                continue
 
 
 class _Stm32Thread:
@@ -159,7 +147,7 @@ async def _live(seconds: float, *, slam: dict[str, Any], serve: bool) -> dict[st
     from carslam.teleop import TeleopCommand
 
     channel = f"bench-daemon-{os.getpid()}-{time.monotonic_ns()}"
-    port = _free_port()
+    port = free_port_pair()
     pub = f"tcp://127.0.0.1:{port}"
     cfg = config_from_mapping(
         {
@@ -228,7 +216,7 @@ def _ready_time(cache_dir: Path, timeout_s: float = 600.0) -> float:
     sock.bind(str(sock_path))
     sock.settimeout(0.1)
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), NUMBA_CACHE_DIR=str(cache_dir))
-    port = _free_port()
+    port = free_port_pair()
     cfg = tmp / "c.toml"
     cfg.write_text(
         f'[transport]\npub_endpoint = "tcp://127.0.0.1:{port}"\n'

@@ -67,6 +67,7 @@ from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_
 from carslam.errors import CarslamError, ConfigError
 from carslam.sim.drives import DriveCommand
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
+from carslam.transport.config import free_port_pair
 from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import Odometry, Stm32State, Stm32Status
 from firmware_protocol.receiver import FrameEvent, FrameReceiver
@@ -375,22 +376,6 @@ PILOT_PERIOD_S = 0.05
 MAX_ATE_RMSE_M = 0.3
 
 
-def _free_port_pair() -> int:
-    """A TCP port p on 127.0.0.1 with p + 1 free too (PUB and ROUTER, the viewer's convention)."""
-    import socket
-
-    while True:
-        with socket.socket() as a:
-            a.bind(("127.0.0.1", 0))
-            port = int(a.getsockname()[1])
-        with socket.socket() as b:
-            try:
-                b.bind(("127.0.0.1", port + 1))
-            except OSError:
-                continue
-        return port
-
-
 def _display_available() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
@@ -573,7 +558,7 @@ async def _end_to_end(
     out.mkdir(parents=True, exist_ok=True)
     record = record if record is not None else out / "recording"
     channel = f"carslam-demo-{os.getpid()}-{time.monotonic_ns()}"
-    port = _free_port_pair()
+    port = free_port_pair()
     pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
     cfg = config_from_mapping(
         {

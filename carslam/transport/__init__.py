@@ -6,5 +6,6 @@
 - :mod:`~carslam.transport.mapstream` — dirty-tile map deltas and the clone-pattern assembler
 - :mod:`~carslam.transport.curve` — CurveZMQ keys, allow-list, the teleop loopback rule
 - :mod:`~carslam.transport.client` — ``StreamClient``: what the viewer connects with
-- :mod:`~carslam.transport.config` — ``TransportConfig``, the ``[transport]`` section
+- :mod:`~carslam.transport.config` — ``TransportConfig``, the ``[transport]`` section;
+  ``free_port_pair()`` for local runs
 """

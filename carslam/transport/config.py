@@ -16,6 +16,7 @@ daemon's working directory).  With teleop enabled on a non-loopback address, CUR
 
 from __future__ import annotations
 
+import socket
 from dataclasses import dataclass
 
 from carslam.config import setting
@@ -66,3 +67,21 @@ class TransportConfig:
         max=10.0,
         doc="a client driving holds control until silent this long (estop is always accepted)",
     )
+
+
+def free_port_pair() -> int:
+    """A TCP port p on 127.0.0.1 with p + 1 free too (PUB and ROUTER, the port convention above).
+
+    Both ports are only probed (bound and closed again), so another process may still take them
+    before the caller binds; for local demos, benchmarks and tests.
+    """
+    while True:
+        with socket.socket() as a:
+            a.bind(("127.0.0.1", 0))
+            port = int(a.getsockname()[1])
+        with socket.socket() as b:
+            try:
+                b.bind(("127.0.0.1", port + 1))
+            except OSError:
+                continue
+        return port
