@@ -30,6 +30,7 @@ import dataclasses
 import itertools
 import json
 import logging
+import math
 import resource
 import sys
 import time
@@ -162,23 +163,35 @@ def peak_rss_mb() -> float:
     return float(kib) / 1024.0
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any, *, nonfinite_as_none: bool = False) -> Any:
+    """``value`` as JSON-ready data (stats.json of ``carslam map`` and ``carslam replay``).
+
+    Dataclasses and ``as_dict()`` objects become dicts, tuples lists, numpy scalars and arrays
+    Python numbers and lists, paths strings; anything else unknown is written as ``str()``.
+    With ``nonfinite_as_none`` a non-finite Python float becomes ``None`` (strict JSON).
+    """
+
+    def conv(v: Any) -> Any:
+        return jsonable(v, nonfinite_as_none=nonfinite_as_none)
+
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+        return {k: conv(v) for k, v in dataclasses.asdict(value).items()}
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): conv(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [conv(v) for v in value]
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, Path):
         return str(value)
+    if nonfinite_as_none and isinstance(value, float) and not math.isfinite(value):
+        return None
     if value is None or isinstance(value, bool | int | float | str):
         return value
     if hasattr(value, "as_dict"):
-        return _jsonable(value.as_dict())
+        return conv(value.as_dict())
     return str(value)
 
 
@@ -226,7 +239,7 @@ def run_map(
         best = slam.best_trajectory()
         grid = slam.best_map()
         occ = grid.to_occupancy_int8()
-        filter_stats = _jsonable(slam.stats())
+        filter_stats = jsonable(slam.stats())
     finally:
         close = getattr(slam, "close", None)
         if callable(close):
@@ -263,7 +276,7 @@ def run_map(
         "map_resolution_m": float(grid.resolution_m),
         "map_origin_xy_m": list(origin),
         "filter_stats": filter_stats,
-        "slam_config": _jsonable(slam_config),
+        "slam_config": jsonable(slam_config),
     }
     (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
     return MapRun(out, t_s, trajectory, online, is_processed, stats)

@@ -93,24 +93,6 @@ def replay_config(
     )
 
 
-def _jsonable(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if value is None or isinstance(value, bool | int | float | str):
-        return value
-    return str(value)
-
-
 async def replay_drive(
     path: Path,
     out: Path,
@@ -123,7 +105,7 @@ async def replay_drive(
     """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
     import can
 
-    from carslam.commands.map import fill_trajectory, peak_rss_mb
+    from carslam.commands.map import fill_trajectory, jsonable, peak_rss_mb
     from carslam.daemon import Daemon
     from carslam.io.mapfiles import write_map, write_map_png
     from carslam.io.trajectory import write_trajectory_csv
@@ -245,10 +227,10 @@ async def replay_drive(
         ),
         "map_resolution_m": snap.resolution_m,
         "map_origin_xy_m": list(snap.origin_xy_m),
-        "filter_stats": _jsonable(snap.filter_stats),
-        "slam_config": _jsonable(cfg.slam),
+        "filter_stats": jsonable(snap.filter_stats, nonfinite_as_none=True),
+        "slam_config": jsonable(cfg.slam, nonfinite_as_none=True),
         "replay": {"speed": speed, "served": serve},
-        **{k: _jsonable(v) for k, v in stats.items()},
+        **{k: jsonable(v, nonfinite_as_none=True) for k, v in stats.items()},
     }
     if rec.truth is not None and len(rec.truth):
         doc["truth"] = _truth_metrics(snap.t_s, snap.trajectory, rec.truth)
@@ -257,6 +239,7 @@ async def replay_drive(
 
 
 def _truth_metrics(t_s: Any, traj: Any, truth: Any) -> dict[str, Any]:
+    from carslam.commands.map import jsonable
     from carslam.evaluate.truth import evaluate_truth
 
     names = truth.dtype.names or ()
@@ -267,7 +250,7 @@ def _truth_metrics(t_s: Any, traj: Any, truth: Any) -> dict[str, Any]:
         arr = np.asarray(truth, dtype=np.float64).reshape(-1, 4)
         t_truth, poses = arr[:, 0], arr[:, 1:]
     try:
-        return _jsonable(evaluate_truth(t_s, traj, t_truth, poses))
+        return jsonable(evaluate_truth(t_s, traj, t_truth, poses), nonfinite_as_none=True)
     except InputError as exc:
         return {"error": str(exc)}
 
