@@ -84,9 +84,14 @@ def _worker(
     from carslam.datasets import dataset_files
     from carslam.errors import CarslamError
     from carslam.io.inputs import open_input
+    from carslam.mapping.config import CAR_MOTION_NOISE
 
     out.mkdir(parents=True, exist_ok=True)
-    slam = slam_config_with(build(section_class("slam"), {}, "slam"), particles=particles)
+    # the real logs with the defaults (GMapping's motion noise for their wheel odometry); the
+    # simulator's drives with the car's configuration (its gyro + Hall odometry)
+    car = name.startswith("sim-")
+    overrides = CAR_MOTION_NOISE if car else {}
+    slam = slam_config_with(build(section_class("slam"), overrides, "slam"), particles=particles)
     relations: Path | None = None
     truth: Path | None = None
     if name in ("intel", "aces"):

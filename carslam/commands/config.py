@@ -23,6 +23,7 @@ from typing import Any
 
 from carslam.config import SECTIONS, CarslamConfig, build, load_config, section_class
 from carslam.errors import CarslamError
+from carslam.mapping.config import CAR_MOTION_NOISE
 
 
 def _toml_value(value: Any) -> str:
@@ -78,7 +79,7 @@ def defaults_toml() -> str:
 #: where the car's configuration differs from the defaults (systemd/carslam.toml)
 CAR_VALUES: dict[str, dict[str, Any]] = {
     "can": {"interface": "socketcan", "channel": "can0"},
-    "slam": {"cpu_budget_cores": 0.5},
+    "slam": {"cpu_budget_cores": 0.5, **CAR_MOTION_NOISE},
     "transport": {"pub_endpoint": "tcp://0.0.0.0:7700", "router_endpoint": "tcp://0.0.0.0:7701"},
 }
 
@@ -92,7 +93,10 @@ The reference car (docs/reference-car.md).  Calibrate gyro_scale and the wheel
 circumference with the model-discrepancy workflow before trusting long drives.""",
     "slam": """
 The particle filter.  cpu_budget_cores = 0.5 lets the budget pick the particle count so
-that the filter uses half a core of the i.MX6 while processing every scan.""",
+that the filter uses half a core of the i.MX6 while processing every scan.  The motion
+noise (srr, srt, str, stt and the floors) is set for the car's gyro + Hall odometry, far
+tighter than GMapping's defaults for wheel-odometry robots (carslam.mapping.config.
+CAR_MOTION_NOISE).""",
     "transport": """
 ZeroMQ.  Streams are readable from the network; teleop stays off until CURVE is set up:
   carslam viewer --keygen /etc/carslam/keys      (server + client key pairs)

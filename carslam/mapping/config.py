@@ -185,3 +185,21 @@ class SlamConfig:
             )
         if self.match_coarse_sigma_m < self.match_sigma_m:
             raise ValueError("match_coarse_sigma_m must not be smaller than match_sigma_m")
+
+
+#: Motion noise for the car's own odometry (gyro yaw + Hall-pulse distance, docs/reference-car.md).
+#: It is far more accurate than the wheel odometry of the Intel / ACES robots that the defaults
+#: (GMapping's) suit: with the defaults the filter trusts its scan matches more than this
+#: odometry and their small errors add up (the simulator's ``large`` world, noisy profile:
+#: 0.19 m average position error with the defaults, 0.075 m with these).  The car's example
+#: configuration (systemd/carslam.toml) and the benchmarks of recorded drives use these;
+#: re-tune them when calibration shows the real car's odometry is worse.
+CAR_MOTION_NOISE: dict[str, float] = {
+    "srr": 0.01,
+    "srt": 0.01,
+    "str": 0.01,
+    "stt": 0.01,
+    "motion_floor_xy_m": 0.001,
+    "motion_floor_yaw_rad": 0.0005,
+    "motion_outlier_sigma": 0.0,
+}
