@@ -24,8 +24,8 @@ import math
 import secrets
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -36,7 +36,7 @@ from carslam.sensor.types import LaserScan
 from carslam.transport import schema
 from carslam.transport.client import sync_context
 from carslam.transport.config import TransportConfig
-from carslam.transport.curve import AUTHENTICATORS, check_security
+from carslam.transport.curve import AUTHENTICATORS, ServerSecurity, check_security
 from carslam.transport.mapstream import MapState, MapTiler
 
 log = logging.getLogger(__name__)
@@ -47,6 +47,40 @@ def bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
         sock.bind(endpoint)
     except zmq.ZMQError as exc:
         raise TransportError(f"transport.{what} = {endpoint!r}: cannot bind: {exc}") from None
+
+
+_SocketT = TypeVar("_SocketT", bound="zmq.Socket[Any]")
+
+
+def open_bound(
+    ctx: zmq.Context[_SocketT],
+    kind: int,
+    options: Sequence[tuple[int, int]],
+    security: ServerSecurity | None,
+    endpoint: str,
+    what: str,
+) -> _SocketT:
+    """A ``kind`` socket with ``options`` set, CURVE applied (when ``security``), bound.
+
+    Takes a reference on the context's authenticator first (release it again with
+    ``AUTHENTICATORS.release(ctx)`` when done); if anything after that fails, the socket is
+    closed and the reference released before the error propagates.
+    """
+    if security is not None:
+        AUTHENTICATORS.acquire(ctx, security)
+    sock = ctx.socket(kind)
+    try:
+        for option, value in options:
+            sock.setsockopt(option, value)
+        if security is not None:
+            security.apply(sock)
+        bind(sock, endpoint, what)
+    except BaseException:
+        sock.close(0)
+        if security is not None:
+            AUTHENTICATORS.release(ctx)
+        raise
+    return sock
 
 
 class StreamPublisher:
@@ -78,21 +112,19 @@ class StreamPublisher:
         )
         self._ctx: zmq.Context[Any] = sync_context(ctx)
         self._security = check_security(config)
-        if self._security is not None:
-            AUTHENTICATORS.acquire(self._ctx, self._security)
-        sock = self._ctx.socket(zmq.XPUB)
-        try:
-            sock.setsockopt(zmq.SNDHWM, config.send_hwm)
-            sock.setsockopt(zmq.XPUB_NODROP, 1)
-            sock.setsockopt(zmq.LINGER, 0)
-            sock.setsockopt(zmq.MAXMSGSIZE, 4096)  # subscriptions only
-            if self._security is not None:
-                self._security.apply(sock)
-            bind(sock, config.pub_endpoint, "pub_endpoint")
-        except BaseException:
-            sock.close(0)
-            self._release()
-            raise
+        sock = open_bound(
+            self._ctx,
+            zmq.XPUB,
+            [
+                (zmq.SNDHWM, config.send_hwm),
+                (zmq.XPUB_NODROP, 1),
+                (zmq.LINGER, 0),
+                (zmq.MAXMSGSIZE, 4096),  # subscriptions only
+            ],
+            self._security,
+            config.pub_endpoint,
+            "pub_endpoint",
+        )
         self._sock = sock
         #: the bound endpoint (a ``tcp://host:*`` wildcard resolved to its port)
         self.endpoint: str = sock.getsockopt_string(zmq.LAST_ENDPOINT)

@@ -34,7 +34,7 @@ from carslam.transport import schema
 from carslam.transport.config import TransportConfig
 from carslam.transport.curve import AUTHENTICATORS, check_security
 from carslam.transport.mapstream import MapState, snapshot_message
-from carslam.transport.publisher import bind
+from carslam.transport.publisher import open_bound
 
 log = logging.getLogger(__name__)
 
@@ -163,22 +163,20 @@ class CommandServer:
             if isinstance(ctx, zmq.asyncio.Context)
             else zmq.asyncio.Context.shadow(ctx.underlying)
         )
-        if self._security is not None:
-            AUTHENTICATORS.acquire(self._ctx, self._security)
-        sock = self._ctx.socket(zmq.ROUTER)
-        try:
-            sock.setsockopt(zmq.LINGER, 0)
-            sock.setsockopt(zmq.MAXMSGSIZE, 2 * config.max_message_bytes + 4096)
-            # replies may be whole-map snapshots: a small queue bounds the memory they take
-            sock.setsockopt(zmq.SNDHWM, ROUTER_SNDHWM)
-            sock.setsockopt(zmq.RCVHWM, 1000)
-            if self._security is not None:
-                self._security.apply(sock)
-            bind(sock, config.router_endpoint, "router_endpoint")
-        except BaseException:
-            sock.close(0)
-            self._release()
-            raise
+        sock = open_bound(
+            self._ctx,
+            zmq.ROUTER,
+            [
+                (zmq.LINGER, 0),
+                (zmq.MAXMSGSIZE, 2 * config.max_message_bytes + 4096),
+                # replies may be whole-map snapshots: a small queue bounds the memory they take
+                (zmq.SNDHWM, ROUTER_SNDHWM),
+                (zmq.RCVHWM, 1000),
+            ],
+            self._security,
+            config.router_endpoint,
+            "router_endpoint",
+        )
         self._sock = sock
         #: the bound endpoint (a ``tcp://host:*`` wildcard resolved to its port)
         self.endpoint: str = sock.getsockopt_string(zmq.LAST_ENDPOINT)

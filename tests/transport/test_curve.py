@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from carslam.errors import ConfigError
+from carslam.errors import ConfigError, TransportError
 from carslam.transport import curve, schema
 from carslam.transport.client import StreamClient
 from carslam.transport.publisher import StreamPublisher
@@ -137,3 +139,14 @@ def test_authenticator_is_shared_and_released(ctx, keys) -> None:
     assert ctx.underlying not in curve.AUTHENTICATORS._auth
     with StreamPublisher(ctx, config):  # the ZAP endpoint can be bound again
         assert ctx.underlying in curve.AUTHENTICATORS._auth
+
+
+def test_a_failed_bind_closes_the_socket_and_releases_the_authenticator(ctx, keys) -> None:
+    config = _curve_config(keys)
+    with StreamPublisher(ctx, config) as pub:
+        for cls, key in ((StreamPublisher, "pub_endpoint"), (CommandServer, "router_endpoint")):
+            taken = dataclasses.replace(config, **{key: pub.endpoint})
+            with pytest.raises(TransportError, match=f"transport.{key} .*cannot bind"):
+                cls(ctx, taken)
+        assert ctx.underlying in curve.AUTHENTICATORS._auth
+    assert ctx.underlying not in curve.AUTHENTICATORS._auth
