@@ -62,9 +62,9 @@ def open_bound(
 ) -> _SocketT:
     """A ``kind`` socket with ``options`` set, CURVE applied (when ``security``), bound.
 
-    Takes a reference on the context's authenticator first (release it again with
-    ``AUTHENTICATORS.release(ctx)`` when done); if anything after that fails, the socket is
-    closed and the reference released before the error propagates.
+    Takes a reference on the context's authenticator first (:func:`close_bound` gives it back);
+    if anything after that fails, the socket is closed and the reference released before the
+    error propagates.
     """
     if security is not None:
         AUTHENTICATORS.acquire(ctx, security)
@@ -76,11 +76,18 @@ def open_bound(
             security.apply(sock)
         bind(sock, endpoint, what)
     except BaseException:
-        sock.close(0)
-        if security is not None:
-            AUTHENTICATORS.release(ctx)
+        close_bound(ctx, sock, security)
         raise
     return sock
+
+
+def close_bound(
+    ctx: zmq.Context[Any], sock: zmq.Socket[Any], security: ServerSecurity | None
+) -> None:
+    """Close a socket of :func:`open_bound` (no linger) and release its authenticator reference."""
+    sock.close(0)
+    if security is not None:
+        AUTHENTICATORS.release(ctx)
 
 
 class StreamPublisher:
@@ -277,16 +284,11 @@ class StreamPublisher:
                 "transport: not publishing %s (%s, %d so far): %s", topic, reason, n, detail
             )
 
-    def _release(self) -> None:
-        if self._security is not None:
-            AUTHENTICATORS.release(self._ctx)
-
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
-        self._sock.close(0)
-        self._release()
+        close_bound(self._ctx, self._sock, self._security)
 
     def __enter__(self) -> StreamPublisher:
         return self

@@ -32,9 +32,9 @@ import zmq.asyncio
 
 from carslam.transport import schema
 from carslam.transport.config import TransportConfig
-from carslam.transport.curve import AUTHENTICATORS, check_security
+from carslam.transport.curve import check_security
 from carslam.transport.mapstream import MapState, snapshot_message
-from carslam.transport.publisher import open_bound
+from carslam.transport.publisher import close_bound, open_bound
 
 log = logging.getLogger(__name__)
 
@@ -228,13 +228,8 @@ class CommandServer:
     async def __anext__(self) -> schema.TeleopCommand:
         return await self.recv()
 
-    def _release(self) -> None:
-        if self._security is not None:
-            AUTHENTICATORS.release(self._ctx)
-
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
-        self._sock.close(0)
-        self._release()
+        close_bound(self._ctx, self._sock, self._security)
