@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import zmq
 
@@ -32,6 +32,8 @@ from carslam.errors import TransportError
 from carslam.transport import schema
 from carslam.transport.curve import ClientSecurity
 from carslam.transport.mapstream import MapAssembler
+
+_MsgT = TypeVar("_MsgT")
 
 #: largest message a client accepts by default (a snapshot of a big map is a few MB)
 CLIENT_MAX_MESSAGE_BYTES = 64 << 20
@@ -158,14 +160,23 @@ class StreamClient:
             events = dict(self.poller.poll(0))
         return n
 
-    def _on_pub(self, data: bytes) -> None:
+    def _counted(self, decode: Callable[[], _MsgT]) -> _MsgT | None:
+        """``decode()``; a bad message is counted (``rejected_<reason>``) and gives ``None``, a
+        schema major-version mismatch is counted (``rejected_version``) and raised."""
         try:
-            msg = schema.decode_pub(data, max_bytes=self.max_message_bytes, where="daemon stream")
+            return decode()
         except schema.VersionMismatchError:
             self.stats["rejected_version"] += 1
             raise
         except schema.SchemaError as exc:
             self.stats[f"rejected_{exc.reason}"] += 1
+            return None
+
+    def _on_pub(self, data: bytes) -> None:
+        msg = self._counted(
+            lambda: schema.decode_pub(data, max_bytes=self.max_message_bytes, where="daemon stream")
+        )
+        if msg is None:
             return
         topic = msg.TYPE
         self.stats[f"received_{topic}"] += 1
@@ -186,18 +197,15 @@ class StreamClient:
             self.diag = msg
 
     def _on_reply(self, data: bytes) -> None:
-        try:
-            msg = schema.decode(
+        msg = self._counted(
+            lambda: schema.decode(
                 data,
                 max_bytes=self.max_message_bytes,
                 where="daemon reply",
                 allowed=("snapshot", "pong", "ack", "error"),
             )
-        except schema.VersionMismatchError:
-            self.stats["rejected_version"] += 1
-            raise
-        except schema.SchemaError as exc:
-            self.stats[f"rejected_{exc.reason}"] += 1
+        )
+        if msg is None:
             return
         if isinstance(msg, schema.SnapshotReply):
             pending = self._snapshot_pending
