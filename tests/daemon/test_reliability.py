@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import socket
 import sys
 import threading
 import time
@@ -24,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness import Harness, make_config
 
 from carslam.transport.client import StreamClient
+from carslam.transport.config import free_port_pair
 from carslam.transport.curve import client_security, generate_keys
 from firmware_protocol.frames import HostHeartbeat, HostState
 from firmware_protocol.source import CircleSource
@@ -31,20 +31,6 @@ from firmware_protocol.source import CircleSource
 pytestmark = pytest.mark.slow
 
 E2E_KEYS = ("crc_errors", "dlc_errors", "duplicates", "unknown_ids", "stm32_resets")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-    while True:  # PUB on port, ROUTER on port + 1: both must be free
-        with socket.socket() as a, socket.socket() as b:
-            try:
-                a.bind(("127.0.0.1", port))
-                b.bind(("127.0.0.1", port + 1))
-                return port
-            except OSError:
-                port += 2
 
 
 async def _settle(h: Harness) -> None:
@@ -164,7 +150,7 @@ def _drive_client(
 
 def test_client_vanishing_mid_teleop_throttle_zero_within_250_ms(tmp_path: Path) -> None:
     async def main() -> None:
-        port = free_port()
+        port = free_port_pair()
         pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
         cfg = make_config(
             transport={"pub_endpoint": pub, "router_endpoint": router, "teleop_enabled": True}
@@ -192,7 +178,7 @@ def test_client_vanishing_mid_teleop_throttle_zero_within_250_ms(tmp_path: Path)
 
 def test_slow_subscriber_does_not_stall_the_daemon(tmp_path: Path) -> None:
     async def main() -> None:
-        port = free_port()
+        port = free_port_pair()
         pub = f"tcp://127.0.0.1:{port}"
         cfg = make_config(
             transport={
@@ -233,7 +219,7 @@ def test_slow_subscriber_does_not_stall_the_daemon(tmp_path: Path) -> None:
 
 def test_malformed_and_oversized_zmq_requests_are_counted(tmp_path: Path) -> None:
     async def main() -> None:
-        port = free_port()
+        port = free_port_pair()
         router = f"tcp://127.0.0.1:{port + 1}"
         cfg = make_config(
             transport={
@@ -277,7 +263,7 @@ def test_unauthenticated_client_cannot_drive_with_curve(tmp_path: Path) -> None:
         keys = tmp_path / "keys"
         generate_keys(keys, ["server", "good"])
         generate_keys(tmp_path / "other", ["bad"])
-        port = free_port()
+        port = free_port_pair()
         pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
         good_pub = (keys / "good.key").read_text()
         allowed = next(ln.split('"')[1] for ln in good_pub.splitlines() if "public-key" in ln)
