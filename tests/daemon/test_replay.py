@@ -154,16 +154,14 @@ def test_replay_equals_carslam_map_on_the_same_drive(drive: Path, tmp_path: Path
 
 def test_replay_serves_the_live_streams(drive: Path, tmp_path: Path) -> None:
     import asyncio
-    import socket
     import time
 
     from carslam.commands.replay import replay_drive
     from carslam.config import load_config
     from carslam.transport.client import StreamClient
+    from carslam.transport.config import free_port_pair
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port_pair()
     pub = f"tcp://127.0.0.1:{port}"
 
     def watch() -> StreamClient:

@@ -13,9 +13,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from harness import Harness, make_config
-from test_reliability import free_port
 
 from carslam.transport.client import StreamClient
+from carslam.transport.config import free_port_pair
 
 pytestmark = pytest.mark.slow
 
@@ -38,7 +38,7 @@ def _watch(pub: str, router: str, seconds: float) -> tuple[StreamClient, list[fl
 
 def test_viewer_gets_pose_scan_map_and_diag(tmp_path: Path) -> None:
     async def main() -> None:
-        port = free_port()
+        port = free_port_pair()
         pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
         cfg = make_config(
             transport={"pub_endpoint": pub, "router_endpoint": router},
