@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from carslam.errors import InputError
 from carslam.io.carmen import (
     CarmenOptions,
     CarmenReader,
+    CarmenScan,
     classify_ranges,
     count_scans,
     flaser_angles,
@@ -198,19 +200,21 @@ def test_read_relations(tmp_path: Path) -> None:
         read_relations(_write(tmp_path, "# nothing\n", "empty.relations"))
 
 
+def _head(reader: CarmenReader, n: int) -> tuple[list[CarmenScan], np.ndarray, np.ndarray]:
+    """The first ``n`` scans of ``reader`` (read no further) and their bin statuses and ranges."""
+    scans = list(itertools.islice(reader, n))
+    st = np.concatenate([s.scan.status for s in scans])
+    r = np.concatenate([s.scan.ranges_m for s in scans])
+    return scans, st, r
+
+
 def test_intel_log_head(intel_dataset: tuple[Path, Path]) -> None:
     log_path, rel_path = intel_dataset
     reader = CarmenReader(log_path)
-    scans = []
-    for s in reader:
-        scans.append(s)
-        if len(scans) == 500:
-            break
+    scans, st, r = _head(reader, 500)
     assert all(s.scan.n_bins == 180 for s in scans)
     assert reader.params["robot_frontlaser_offset"] == "0.0"
     assert reader.stats["malformed_lines"] == 0
-    st = np.concatenate([s.scan.status for s in scans])
-    r = np.concatenate([s.scan.ranges_m for s in scans])
     assert np.all(r[st == BinStatus.NO_RETURN] == 81.83)
     assert np.all(r[st == BinStatus.HIT] < 30.0)
     assert scans[0].t_text == "976052857.337530"
@@ -221,13 +225,7 @@ def test_intel_log_head(intel_dataset: tuple[Path, Path]) -> None:
 def test_aces_log_head(aces_dataset: tuple[Path, Path]) -> None:
     log_path, rel_path = aces_dataset
     reader = CarmenReader(log_path)
-    scans = []
-    for s in reader:
-        scans.append(s)
-        if len(scans) == 500:
-            break
-    st = np.concatenate([s.scan.status for s in scans])
-    r = np.concatenate([s.scan.ranges_m for s in scans])
+    scans, st, r = _head(reader, 500)
     assert np.all(r[st == BinStatus.NO_RETURN] == 50.0)
     assert np.all(r[st == BinStatus.HIT] < 50.0)
     assert reader.params["simulator_num_readings"] == "180"
