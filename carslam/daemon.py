@@ -623,10 +623,12 @@ class Daemon:
 
     # ------------------------------------------------------------------ SLAM worker
 
-    def _slam_step(self, scan: LaserScan, odom: OdometryPose) -> Any:
-        """On the SLAM thread: one filter update."""
+    def _slam_step(
+        self, scan: LaserScan, odom: OdometryPose, on_pose: Callable[[Any], None] | None = None
+    ) -> Any:
+        """On the SLAM thread: one filter update (``on_pose``: the filter's early pose)."""
         with self._slam_lock:
-            return self._slam.process(scan, odom)
+            return self._slam.process(scan, odom, on_pose)
 
     def _map_step(self) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
         """On the SLAM thread: the best particle's map as published (int8 occupancy)."""
@@ -651,8 +653,19 @@ class Daemon:
         while True:
             scan, odom = await self._slam_q.get()
             self._slam_busy_since = time.monotonic()
+            # the scan goes out with its pose as soon as the filter knows it, before the map
+            # update: that is the scan-to-pose latency (bench/daemon.py)
+            early: list[tuple[float, float, float]] = []
+
+            def on_pose(pose: Any, scan: LaserScan = scan, early: list[Any] = early) -> None:
+                xyz = (float(pose[0]), float(pose[1]), float(pose[2]))
+                early.append(xyz)
+                loop.call_soon_threadsafe(self._publish_scan, scan, xyz)
+
             try:
-                upd = await loop.run_in_executor(self._slam_exec, self._slam_step, scan, odom)
+                upd = await loop.run_in_executor(
+                    self._slam_exec, self._slam_step, scan, odom, on_pose
+                )
             except Exception:
                 self.counters.slam_errors += 1
                 log.exception("SLAM update failed on scan %d", scan.source_index)
@@ -660,7 +673,7 @@ class Daemon:
             finally:
                 self._slam_busy_since = None
             self._slam_done += 1
-            self._on_slam_update(scan, odom, upd)
+            self._on_slam_update(scan, odom, upd, published=bool(early))
             if self._map_due():
                 self._last_map_pub = time.monotonic()
                 try:
@@ -672,7 +685,9 @@ class Daemon:
                     self.counters.slam_errors += 1
                     log.exception("map export failed")
 
-    def _on_slam_update(self, scan: LaserScan, odom: OdometryPose, upd: Any) -> None:
+    def _on_slam_update(
+        self, scan: LaserScan, odom: OdometryPose, upd: Any, *, published: bool = False
+    ) -> None:
         pose = tuple(float(v) for v in upd.pose)
         self._last_update = upd
         if upd.processed:
@@ -697,6 +712,10 @@ class Daemon:
             self._publish_pose(latest)
         for hook in self.on_scan_update:
             hook(scan, upd, self.now())
+        if not published:
+            self._publish_scan(scan, (pose[0], pose[1], pose[2]))
+
+    def _publish_scan(self, scan: LaserScan, pose: tuple[float, float, float]) -> None:
         if self.publisher is None:
             return
         try:

@@ -37,6 +37,7 @@ import itertools
 import math
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -126,8 +127,19 @@ class SlamFilter:
     def best_index(self) -> int:
         return int(np.argmax(self.log_weights))
 
-    def process(self, scan: LaserScan, odom: OdometryPose) -> SlamUpdate:
-        """Feed one scan with the odometry pose at its time; see the module docstring."""
+    def process(
+        self,
+        scan: LaserScan,
+        odom: OdometryPose,
+        on_pose: Callable[[FloatArray], None] | None = None,
+    ) -> SlamUpdate:
+        """Feed one scan with the odometry pose at its time; see the module docstring.
+
+        The pose reported for a processed scan is the most probable particle's once the scan's
+        weights are in (before resampling and the map update).  ``on_pose``, if given, is
+        called with it as soon as it is known, on the calling thread: a live consumer can
+        publish it without waiting for the map update (the daemon's scan-to-pose latency).
+        """
         cpu0 = time.thread_time()
         self._counters["scans"] += 1
         odom_xyz = odom.as_array()
@@ -150,11 +162,8 @@ class SlamFilter:
         if not self._should_process(scan.t_s):
             pose = compose(self.poses[self.best_index()], delta)
             return self._finish(cpu0, 0.0, processed=False, pose=pose, resampled=False)
-        extra, resampled = self._step(scan, odom_xyz, delta)
-        best = self.best_index()
-        return self._finish(
-            cpu0, extra, processed=True, pose=self.poses[best].copy(), resampled=resampled
-        )
+        extra, resampled, pose = self._step(scan, odom_xyz, delta, on_pose)
+        return self._finish(cpu0, extra, processed=True, pose=pose, resampled=resampled)
 
     def best_trajectory(self) -> list[tuple[int, FloatArray]]:
         """(scan.source_index, pose) of every processed scan on the best particle's ancestry."""
@@ -272,7 +281,13 @@ class SlamFilter:
             self.config.map_margin_m,
         )
 
-    def _step(self, scan: LaserScan, odom_xyz: FloatArray, delta: FloatArray) -> tuple[float, bool]:
+    def _step(
+        self,
+        scan: LaserScan,
+        odom_xyz: FloatArray,
+        delta: FloatArray,
+        on_pose: Callable[[FloatArray], None] | None,
+    ) -> tuple[float, bool, FloatArray]:
         cfg = self.config
         n = self.n_particles
         prepared = self._prepare(scan)
@@ -299,6 +314,9 @@ class SlamFilter:
         self.log_weights -= self.log_weights.max()
         weights = normalized(self.log_weights)
         self._neff = neff(weights)
+        best_pose = self.poses[int(np.argmax(self.log_weights))].copy()
+        if on_pose is not None:
+            on_pose(best_pose)
 
         parents = np.arange(n, dtype=np.int64)
         resampled = False
@@ -315,7 +333,7 @@ class SlamFilter:
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, parents, self.poses)
         self.tree.prune()
-        return extra_cpu, resampled
+        return extra_cpu, resampled, best_pose
 
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""

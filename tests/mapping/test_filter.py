@@ -170,3 +170,34 @@ def test_lost_match_in_a_fast_turn_is_retried_over_yaw(retry: bool) -> None:
     else:
         assert st["match_retries"] == 0
         assert yaw_err > math.radians(3.0)
+
+
+def test_early_pose_is_the_reported_pose_of_the_most_probable_particle() -> None:
+    """``on_pose`` fires once per processed scan, before the map update, with the pose that
+    ``process`` then reports: the particle of highest weight (also right after resampling)."""
+    rng = np.random.default_rng(5)
+    truth = synth.drive(30, turn_rad=0.03)
+    f = SlamFilter(SlamConfig(particles=8, match_beam_skip=1, resample_threshold=0.99), seed=2)
+    resampled = 0
+    for k in range(30):
+        scan = synth.make_scan(
+            synth.room_segments(), truth[k], n_bins=180, noise_m=0.01, rng=rng,
+            source_index=k, t_s=0.2 * k,
+        )  # fmt: skip
+        early: list[np.ndarray] = []
+        state: list[tuple[np.ndarray, np.ndarray]] = []
+
+        def on_pose(pose: np.ndarray, early: list = early, state: list = state) -> None:
+            early.append(pose.copy())
+            state.append((f.poses.copy(), f.log_weights.copy()))
+
+        upd = f.process(scan, synth.odom(truth[k], 0.2 * k), on_pose)
+        if k == 0:
+            assert early == []  # the first scan only starts the map
+            continue
+        assert len(early) == 1
+        np.testing.assert_array_equal(early[0], upd.pose)
+        poses, log_w = state[0]
+        np.testing.assert_array_equal(early[0], poses[int(np.argmax(log_w))])
+        resampled += upd.resampled
+    assert resampled > 0  # the case where argmax after resampling would be arbitrary was hit
