@@ -12,6 +12,11 @@ cost of a skipped scan and the fraction ``r`` of scans processed, and picks the 
 i.e. an average CPU load within the budget at the scan rate.  The filter applies the choice at
 resampling time (low-variance resampling may draw any number of particles).  A budget of 0
 disables the adaptation (the count stays ``particles``).
+
+The count may shrink at once but grows by at most ``max_growth`` (x2) per choice: the first
+scans of a run (an almost empty map, few matched beams) are cheaper than the ones that follow,
+and a model fitted to them alone would jump straight to ``particles_max`` and overrun the
+budget (and the scan period) many times over before the cost of the larger set is measured.
 """
 
 from __future__ import annotations
@@ -30,12 +35,15 @@ class ParticleBudget:
         n_max: int,
         n_initial: int,
         forgetting: float = 0.98,
+        max_growth: float = 2.0,
     ) -> None:
         self.cores = float(cores)
         self.scan_rate_hz = float(scan_rate_hz)
         self.n_min, self.n_max = int(n_min), int(n_max)
         self.n_initial = int(min(max(n_initial, n_min), n_max))
         self.forgetting = float(forgetting)
+        self.max_growth = float(max_growth)
+        self.last_n = self.n_initial  #: the count of the last recorded processed scan
         # exponentially weighted sums of 1, N, N^2, cpu, N * cpu over processed scans
         self._s = [0.0] * 5
         self.skip_cost_s = 0.0
@@ -61,6 +69,7 @@ class ParticleBudget:
             self.skip_cost_s += a * (cpu_s - self.skip_cost_s)
             return
         self.processed += 1
+        self.last_n = int(n_particles)
         f = self.forgetting
         n = float(n_particles)
         for i, v in enumerate((1.0, n, n * n, cpu_s, n * cpu_s)):
@@ -84,13 +93,15 @@ class ParticleBudget:
         """The particle count for the next resampling."""
         if not self.enabled or self.processed < 3:
             return self.n_initial
+        grown = self.max_growth * self.last_n
+        ceiling = self.n_max if grown >= self.n_max else max(self.n_min, math.floor(grown))
         a, b = self.cost_model()
         if b <= 0.0:
-            return self.n_max
+            return ceiling
         r = max(self.processed_fraction, 1e-3)
         allowed = (self.period_budget_s - (1.0 - r) * self.skip_cost_s) / r
         n = math.floor((allowed - a) / b)
-        return int(min(max(n, self.n_min), self.n_max))
+        return int(min(max(n, self.n_min), ceiling))
 
     def stats(self) -> dict[str, float]:
         a, b = self.cost_model()

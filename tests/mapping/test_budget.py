@@ -11,7 +11,9 @@ from . import synth
 
 
 def _fed(cores: float, fixed_s: float = 0.002, per_particle_s: float = 0.0005) -> ParticleBudget:
-    b = ParticleBudget(cores, scan_rate_hz=5.0, n_min=5, n_max=200, n_initial=30)
+    b = ParticleBudget(
+        cores, scan_rate_hz=5.0, n_min=5, n_max=200, n_initial=30, max_growth=float("inf")
+    )
     for k in range(60):
         n = 20 + (k % 3) * 10  # the count varied: the fixed part can be separated
         b.record(fixed_s + per_particle_s * n, n, processed=True)
@@ -32,7 +34,7 @@ def test_smaller_budget_fewer_particles() -> None:
 def test_clamped_and_skipped_scans_leave_room() -> None:
     assert _fed(0.001).choose() == 5  # below the minimum: clamped
     assert _fed(50.0).choose() == 200
-    b = ParticleBudget(0.1, scan_rate_hz=5.0, n_min=1, n_max=1000, n_initial=10)
+    b = ParticleBudget(0.1, 5.0, n_min=1, n_max=1000, n_initial=10, max_growth=float("inf"))
     for _ in range(200):
         b.record(0.0005 * 10, 10, processed=True)
         for _ in range(3):
@@ -41,6 +43,29 @@ def test_clamped_and_skipped_scans_leave_room() -> None:
     # a processed scan may take ~4 scan periods of budget
     assert b.choose() > 2.5 * (0.1 / 5.0) / 0.0005
     assert ParticleBudget(0.0, 5.0, 1, 10, 7).choose() == 7  # disabled: the initial count
+
+
+def test_growth_is_limited_per_choice_and_shrinking_is_not() -> None:
+    """Cheap first scans must not send the count straight to the maximum."""
+    b = ParticleBudget(0.5, scan_rate_hz=5.0, n_min=5, n_max=1000, n_initial=30)
+    for _ in range(5):
+        b.record(0.0001 * 30, 30, processed=True)  # an almost empty map: very cheap
+    assert b.choose() == 60  # the model alone would allow 1000
+    chosen = []
+    n = 30
+    for _ in range(20):
+        # the true cost: 1 ms per particle -> the budget allows 100
+        for _ in range(3):
+            b.record(0.001 * n, n, processed=True)
+        n = b.choose()
+        chosen.append(n)
+    # doubling at most, then settling onto the true allowance (the cheap start is forgotten)
+    assert chosen[0] == 60 and all(c2 <= 2 * c1 for c1, c2 in zip([30, *chosen], chosen))
+    assert max(chosen) <= 125 and 98 <= chosen[-1] <= 103, chosen
+    # a sudden rise in cost shrinks the count at once, not by halves
+    for _ in range(40):
+        b.record(0.01 * n, n, processed=True)
+    assert b.choose() <= 20  # from about 100 in one choice (halving would stop at 50)
 
 
 def test_filter_picks_fewer_particles_for_smaller_budget() -> None:
