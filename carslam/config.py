@@ -8,6 +8,11 @@ unknown sections and keys and out-of-range values *naming the key*, and returns 
 
     [slam]
     cpu_budget_cores = 0.5     # -> CarslamConfig.slam.cpu_budget_cores
+
+A setting declared with ``path=True`` (key files, the state directory) that is given as a
+relative path in a file is taken relative to *that file's* directory, not to the working
+directory of whoever starts the daemon (``carslam run --config ~/car/carslam.toml`` finds
+``keys/server.key_secret`` next to the file, wherever it is started from).
 """
 
 from __future__ import annotations
@@ -44,9 +49,14 @@ def setting(
     max: float | None = None,
     choices: tuple[Any, ...] | None = None,
     doc: str = "",
+    path: bool = False,
 ) -> Any:
-    """A dataclass field with validation metadata.  Mutable defaults (lists) become tuples."""
-    meta = {"min": min, "max": max, "choices": choices, "doc": doc}
+    """A dataclass field with validation metadata.  Mutable defaults (lists) become tuples.
+
+    ``path=True``: a file or directory; relative values read from a config file are resolved
+    against the file's directory (:func:`config_from_mapping`'s ``base_dir``).
+    """
+    meta = {"min": min, "max": max, "choices": choices, "doc": doc, "path": path}
     if isinstance(default, list):
         default = tuple(default)
     if dataclasses.is_dataclass(default) and isinstance(default, type):
@@ -155,7 +165,24 @@ class CarslamConfig:
     source: str = "<defaults>"
 
 
-def config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> CarslamConfig:
+def _resolve_paths(cls: type[Any], value: Mapping[str, Any], base_dir: Path) -> dict[str, Any]:
+    """``value`` with its relative ``path=True`` settings joined onto ``base_dir``."""
+    out = dict(value)
+    for f in dataclasses.fields(cls):
+        v = out.get(f.name)
+        if f.metadata.get("path") and isinstance(v, str) and v and not Path(v).is_absolute():
+            out[f.name] = str(base_dir / Path(v).expanduser())
+    return out
+
+
+def config_from_mapping(
+    data: Mapping[str, Any], source: str = "<mapping>", *, base_dir: Path | None = None
+) -> CarslamConfig:
+    """Validate ``data`` (parsed TOML) into a :class:`CarslamConfig`.
+
+    ``base_dir``: the directory relative ``path=True`` settings are taken relative to (the
+    config file's; ``None`` = as given, i.e. the working directory).
+    """
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
         raise ConfigError(
@@ -166,6 +193,8 @@ def config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> C
         value = data.get(name, {})
         if not isinstance(value, Mapping):
             raise ConfigError(f"{source}: [{name}] must be a table")
+        if base_dir is not None:
+            value = _resolve_paths(section_class(name), value, base_dir)
         try:
             sections[name] = build(section_class(name), value, name)
         except ConfigError as exc:
@@ -184,4 +213,4 @@ def load_config(path: str | Path | None = None) -> CarslamConfig:
         raise ConfigError(f"{p}: no such config file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return config_from_mapping(data, str(p))
+    return config_from_mapping(data, str(p), base_dir=p.expanduser().resolve().parent)

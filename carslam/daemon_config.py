@@ -19,7 +19,10 @@ class DaemonConfig:
     """Queues, rates, stall timeouts and persistence of ``carslam run``."""
 
     state_dir: str = setting(
-        "", doc="where maps/trajectories are saved; empty = $STATE_DIRECTORY or ./carslam-state"
+        "",
+        doc="where maps/trajectories are saved (relative = to the config file);"
+        " empty = $STATE_DIRECTORY or ./carslam-state",
+        path=True,
     )
     save_period_s: float = setting(
         30.0, min=0.0, max=86_400.0, doc="save map + trajectory this often (0 = only at exit)"

@@ -8,10 +8,11 @@
     curve_allowed_client_keys = ["rq:rM>}U?@Lns47E1%kR.o@n%FcmmsL/@{H8]yf7"]
     teleop_enabled = true
 
-Paths are used as given (absolute paths are recommended; a relative path is taken relative to the
-daemon's working directory).  With teleop enabled on a non-loopback address, CURVE is required:
-:func:`carslam.transport.curve.check_security` refuses to start otherwise.  The port convention
-(ROUTER = PUB port + 1) is what ``carslam viewer --connect`` assumes; see docs/transport.md.
+A relative key path in a config file is taken relative to that file's directory
+(:func:`carslam.config.load_config`).  With teleop enabled on a non-loopback address, CURVE is
+required: :func:`carslam.transport.curve.check_security` refuses to start otherwise.  The port
+convention (ROUTER = PUB port + 1) is what ``carslam viewer --connect`` assumes; see
+docs/transport.md.
 """
 
 from __future__ import annotations
@@ -33,13 +34,19 @@ class TransportConfig:
         "tcp://127.0.0.1:7701", doc="ROUTER socket (map snapshots, teleop); bind address"
     )
     curve_server_secret_key_file: str = setting(
-        "", doc="zmq.auth secret key file (.key_secret) of the server; empty = CURVE off"
+        "",
+        doc="zmq.auth secret key file (.key_secret) of the server; empty = CURVE off"
+        " (relative = to the config file)",
+        path=True,
     )
     curve_allowed_client_keys: tuple[str, ...] = setting(
         [], doc="Z85 public keys (40 characters) of the clients allowed to connect"
     )
     curve_allowed_clients_dir: str = setting(
-        "", doc="directory of client public key files (*.key, as zmq.auth writes them)"
+        "",
+        doc="directory of client public key files (*.key, as zmq.auth writes them;"
+        " relative = to the config file)",
+        path=True,
     )
     max_message_bytes: int = setting(
         1 << 20,

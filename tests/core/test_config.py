@@ -66,3 +66,51 @@ def test_values_are_converted_and_checked() -> None:
 def test_bad_values_name_the_key(mapping: dict[str, object], message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace(".", r"\.").replace("[", r"\[")):
         build(Example, mapping, "ex")
+
+
+def test_relative_paths_in_a_file_are_relative_to_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Key files and the state directory next to the TOML file are found from any cwd."""
+    from carslam.config import load_config
+    from carslam.transport.curve import generate_keys, server_security
+
+    car = tmp_path / "car"
+    generate_keys(car / "keys", ["server", "viewer"])
+    (car / "carslam.toml").write_text(
+        "[transport]\n"
+        'curve_server_secret_key_file = "keys/server.key_secret"\n'
+        'curve_allowed_clients_dir = "keys"\n'
+        "[daemon]\n"
+        'state_dir = "state"\n'
+        "[can]\n"
+        'record_path = "bus.log"\n',
+        encoding="utf-8",
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    cfg = load_config(Path("..") / "car" / "carslam.toml")
+    assert cfg.transport.curve_server_secret_key_file == str(car / "keys" / "server.key_secret")
+    assert cfg.transport.curve_allowed_clients_dir == str(car / "keys")
+    assert cfg.daemon.state_dir == str(car / "state")
+    # record_path is not a path=True setting: relative means inside the state directory
+    assert cfg.can.record_path == "bus.log"
+    security = server_security(cfg.transport)
+    assert security is not None and len(security.allowed) == 2
+
+
+def test_absolute_empty_and_mapping_paths_are_kept(tmp_path: Path) -> None:
+    from carslam.config import config_from_mapping, load_config
+
+    (tmp_path / "c.toml").write_text(
+        '[transport]\ncurve_server_secret_key_file = "/etc/carslam/server.key_secret"\n',
+        encoding="utf-8",
+    )
+    cfg = load_config(tmp_path / "c.toml")
+    assert cfg.transport.curve_server_secret_key_file == "/etc/carslam/server.key_secret"
+    assert cfg.transport.curve_allowed_clients_dir == ""
+    assert cfg.daemon.state_dir == ""
+    # a mapping with no file behind it: taken as given (the caller's working directory)
+    cfg = config_from_mapping({"daemon": {"state_dir": "rel"}})
+    assert cfg.daemon.state_dir == "rel"
