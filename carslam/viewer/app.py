@@ -114,12 +114,14 @@ def run_window(
             f"matplotlib backend {plt.get_backend()!r} cannot open a window: set MPLBACKEND "
             f"(e.g. TkAgg, QtAgg) or use --headless --out FILE.png"
         )
-    fig, ax = plt.subplots(figsize=(9, 9))
+    fig, (ax, text_ax) = plt.subplots(
+        2, 1, figsize=(9, 10.5), gridspec_kw={"height_ratios": (5, 1), "hspace": 0.08}
+    )
     title = f"carslam viewer  {client.pub_endpoint}"
     if fig.canvas.manager is not None:
         fig.canvas.manager.set_window_title(title)
     ax.set_title(HELP if teleop is not None else "view only", fontsize=8)
-    controller = WindowController(client, teleop, MapView(ax))
+    controller = WindowController(client, teleop, MapView(ax, text_ax=text_ax))
     t_end = None if duration_s is None else time.monotonic() + duration_s
     failure: list[BaseException] = []
 

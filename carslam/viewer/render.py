@@ -79,9 +79,13 @@ def status_lines(client: StreamClient, teleop: KeyboardTeleop | None = None) -> 
 
 
 class MapView:
-    """The artists of one viewer axes; :meth:`update` refreshes them from a client."""
+    """The artists of one viewer axes; :meth:`update` refreshes them from a client.
 
-    def __init__(self, ax: Any) -> None:
+    ``text_ax``: an axes of its own for the status text (below the map, so it never hides the
+    map); without one the text is drawn over the map's top-left corner.
+    """
+
+    def __init__(self, ax: Any, text_ax: Any = None) -> None:
         self.ax = ax
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
@@ -94,16 +98,21 @@ class MapView:
         (self.scan_points,) = ax.plot([], [], ".", color="red", ms=2.5)
         (self.heading,) = ax.plot([], [], "-", color="tab:green", lw=2.5)
         (self.robot,) = ax.plot([], [], "o", color="tab:green", ms=7)
-        self.text = ax.text(
+        if text_ax is not None:
+            text_ax.set_axis_off()
+        host = ax if text_ax is None else text_ax
+        self.text = host.text(
             0.01,
             0.99,
             "",
-            transform=ax.transAxes,
+            transform=host.transAxes,
             va="top",
             ha="left",
             family="monospace",
             fontsize=7,
-            bbox={"facecolor": "white", "alpha": 0.75, "edgecolor": "none"},
+            bbox=None
+            if text_ax is not None
+            else {"facecolor": "white", "alpha": 0.75, "edgecolor": "none"},
         )
         self._last_pose_seq = -1
 
@@ -159,10 +168,11 @@ def render_png(client: StreamClient, out: str | Path, *, title: str = "carslam")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(8, 8), dpi=110)
+    fig = Figure(figsize=(8, 9.6), dpi=110)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    view = MapView(ax)
+    grid = fig.add_gridspec(2, 1, height_ratios=(5, 1), hspace=0.08)
+    ax = fig.add_subplot(grid[0])
+    view = MapView(ax, text_ax=fig.add_subplot(grid[1]))
     view.update(client)
     ax.set_title(title, fontsize=9)
     path = Path(out)

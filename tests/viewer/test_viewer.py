@@ -115,6 +115,20 @@ def test_map_view_follows_growth(ctx, server_factory, tmp_path) -> None:
         np.testing.assert_array_equal(view.image.get_array(), map_image(bigger))
         png = render_png(client, tmp_path / "growth.png")
         assert png.stat().st_size > 1000
+        # with a panel of its own the status text never covers the map
+        fig = Figure(figsize=(8, 9.6))
+        FigureCanvasAgg(fig)
+        gs = fig.add_gridspec(2, 1, height_ratios=(5, 1))
+        panel = MapView(fig.add_subplot(gs[0]), text_ax=fig.add_subplot(gs[1]))
+        panel.update(client)
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        text_box = panel.text.get_window_extent(renderer)
+        map_box = panel.ax.get_window_extent(renderer)
+        assert "map " in panel.text.get_text() and text_box.height > 0
+        assert text_box.y1 <= map_box.y0, (text_box, map_box)
+        # overlaid (no panel), it sits inside the map axes
+        assert view.text.axes is view.ax
         client.close()
 
 
