@@ -136,9 +136,17 @@ class SlamFilter:
         """Feed one scan with the odometry pose at its time; see the module docstring.
 
         The pose reported for a processed scan is the most probable particle's once the scan's
-        weights are in (before resampling and the map update).  ``on_pose``, if given, is
-        called with it as soon as it is known, on the calling thread: a live consumer can
-        publish it without waiting for the map update (the daemon's scan-to-pose latency).
+        weights are in (before resampling and the map update).
+
+        ``on_pose``, if given, is called once per processed scan on the calling thread, as
+        early as possible, for a live consumer (the daemon's scan-to-pose latency): the
+        particle that was the most probable *before* this scan is matched first, on its own,
+        and its new pose (its proposal mean, or draw) is reported at once; then the whole set
+        is matched and weighted as usual, so the filter's result is exactly what it is without
+        ``on_pose``.  The early pose therefore costs one particle's match instead of all of
+        them, whatever the particle count; it differs from the returned pose only when this
+        scan's weights make another particle the most probable.  With one particle, or a scan
+        too sparse to match, ``on_pose`` gets the returned pose before the map update.
         """
         cpu0 = time.thread_time()
         self._counters["scans"] += 1
@@ -301,6 +309,9 @@ class SlamFilter:
         extra_cpu = 0.0
         result = MatchResult.empty(n)
         if prepared.points.shape[0] >= cfg.match_min_beams:
+            if on_pose is not None and n > 1:
+                on_pose(self._lead_pose(starts, prior_mean, delta, proposal_noise, prepared))
+                on_pose = None
             extra_cpu = self._match_all(starts, prepared, result)
             self._retry_lost(starts, prepared, result)
             new_poses, log_eta = self._proposal(
@@ -335,6 +346,31 @@ class SlamFilter:
         self.tree.prune()
         return extra_cpu, resampled, best_pose
 
+    def _lead_pose(
+        self,
+        starts: FloatArray,
+        prior_mean: FloatArray,
+        delta: FloatArray,
+        noise: FloatArray,
+        prepared: PreparedScan,
+    ) -> FloatArray:
+        """The new pose of the most probable particle, matched on its own (see ``process``).
+
+        Works on a scratch result and counts nothing: the full round that follows matches
+        this particle again (deterministically, to the same pose), so the filter's state and
+        counters are the same as without the early pose.
+        """
+        lead = self.best_index()
+        scratch = MatchResult.empty(self.n_particles)
+        self.matcher.match(
+            self.maps, lead, lead + 1, np.ascontiguousarray(starts), prepared, scratch
+        )
+        self._retry_lost(starts, prepared, scratch, rows=[lead], count=False)
+        poses, _ = self._proposal(
+            starts, prior_mean, delta, scratch, noise, prepared, rows=np.array([lead])
+        )
+        return poses[0].copy()
+
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""
         n = starts.shape[0]
@@ -354,7 +390,14 @@ class SlamFilter:
         ]
         return float(sum(f.result() for f in futures))
 
-    def _retry_lost(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> None:
+    def _retry_lost(
+        self,
+        starts: FloatArray,
+        prepared: PreparedScan,
+        out: MatchResult,
+        rows: list[int] | None = None,
+        count: bool = True,
+    ) -> None:
         """Re-match grids whose match lost the walls: fewer than ``match_min_beams`` or than
         ``match_retry_fraction`` of the endpoints matched.
 
@@ -363,13 +406,16 @@ class SlamFilter:
         observation likelihood at start yaws ``+-match_retry_yaw_rad`` (every
         ``match_retry_yaw_step_rad``) around the motion sample and matches again from the best
         one; the better of the two matches (likelihood) is kept.  Deterministic: no random
-        numbers are drawn.
+        numbers are drawn.  ``rows``: only these grids (default all); ``count``: add to the
+        ``match_retries`` counter.
         """
         cfg = self.config
         if cfg.match_retry_yaw_rad <= 0.0:
             return
         floor = max(cfg.match_min_beams, cfg.match_retry_fraction * prepared.points.shape[0])
         lost = np.flatnonzero(out.matched < floor)
+        if rows is not None:
+            lost = np.intersect1d(lost, np.asarray(rows, dtype=np.int64))
         if lost.size == 0:
             return
         k = math.floor(cfg.match_retry_yaw_rad / cfg.match_retry_yaw_step_rad)
@@ -386,7 +432,7 @@ class SlamFilter:
             retry = np.ascontiguousarray(starts.copy())
             retry[p, 2] += best_yaw
             self.matcher.match(self.maps, p, p + 1, retry, prepared, trial)
-            self._counters["match_retries"] += 1
+            self._counters["match_retries"] += int(count)
             if trial.matched[p] > out.matched[p] or (
                 trial.matched[p] == out.matched[p] and trial.loglik[p] > out.loglik[p]
             ):
@@ -403,10 +449,21 @@ class SlamFilter:
         result: MatchResult,
         noise: FloatArray,
         prepared: PreparedScan,
+        rows: npt.NDArray[np.int64] | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """New poses and log weight increments from the match results (all particles at once)."""
+        """New poses and log weight increments from the match results (all particles at once).
+
+        ``rows``: only these particles (results in that order) and no counters touched.
+        """
         cfg = self.config
         gain = cfg.likelihood_gain
+        count = rows is None
+        index = np.arange(starts.shape[0]) if rows is None else rows
+        if rows is not None:
+            starts, prior_mean, noise = starts[rows], prior_mean[rows], noise[rows]
+            result = MatchResult(
+                result.poses[rows], result.info[rows], result.loglik[rows], result.matched[rows]
+            )
         n = starts.shape[0]
         # motion prior: R diag(sigma^2) R^T, its information R diag(1/sigma^2) R^T
         sig2 = np.maximum(self.motion.sigmas(delta), self._floor) ** 2
@@ -432,7 +489,7 @@ class SlamFilter:
             lim2 = cfg.motion_outlier_sigma**2
             scale = np.where(ok & (d2 > lim2), lim2 / np.maximum(d2, 1e-300), 1.0)
             info_m = info_m * scale[:, None, None]
-            self._counters["motion_outliers"] += int(np.sum(scale < 1.0))
+            self._counters["motion_outliers"] += int(np.sum(scale < 1.0)) * count
         # product of the match Gaussian (mode, info / gain) and the prior (mean, info_m)
         cov = np.linalg.inv(np.where(ok[:, None, None], result.info / gain, 0.0) + info_m)
         cov = 0.5 * (cov + np.transpose(cov, (0, 2, 1)))
@@ -448,17 +505,19 @@ class SlamFilter:
         poses[:, 2] = wrap(poses[:, 2])
         mahalanobis2 = np.einsum("ni,nij,nj->n", d, info_m, d)
         log_eta = result.loglik / gain - 0.5 * mahalanobis2
-        self._counters["match_failures_few_beams"] += int(
-            np.sum(result.matched < cfg.match_min_beams)
-        )
-        self._counters["match_failures_far"] += int(
-            np.sum(~ok & (result.matched >= cfg.match_min_beams))
-        )
+        if count:
+            self._counters["match_failures_few_beams"] += int(
+                np.sum(result.matched < cfg.match_min_beams)
+            )
+            self._counters["match_failures_far"] += int(
+                np.sum(~ok & (result.matched >= cfg.match_min_beams))
+            )
+            self._counters["match_failures"] += int(np.sum(~ok))
         for p in np.flatnonzero(~ok):
             # a failed match keeps the motion sample (GMapping does the same)
-            self._counters["match_failures"] += 1
             poses[p] = starts[p]
-            log_eta[p] = self.matcher.loglik(self.maps, int(p), starts[p], prepared) / gain
+            grid = int(index[p])
+            log_eta[p] = self.matcher.loglik(self.maps, grid, starts[p], prepared) / gain
         return poses, log_eta
 
     def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> None:

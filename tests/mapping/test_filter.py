@@ -172,12 +172,25 @@ def test_lost_match_in_a_fast_turn_is_retried_over_yaw(retry: bool) -> None:
         assert yaw_err > math.radians(3.0)
 
 
-def test_early_pose_is_the_reported_pose_of_the_most_probable_particle() -> None:
-    """``on_pose`` fires once per processed scan, before the map update, with the pose that
-    ``process`` then reports: the particle of highest weight (also right after resampling)."""
+def test_early_pose_is_the_lead_particles_pose_and_changes_nothing() -> None:
+    """``on_pose`` fires once per processed scan, before the full round, with the new pose of
+    the particle that was the most probable before the scan -- exactly the pose the full round
+    gives that particle -- and the filter's results are the same as without ``on_pose``."""
+
+    class Recording(SlamFilter):
+        full: list[np.ndarray]
+
+        def _proposal(self, *args, rows=None, **kw):  # type: ignore[no-untyped-def]
+            poses, log_eta = super()._proposal(*args, rows=rows, **kw)
+            if rows is None:
+                self.full.append(poses.copy())
+            return poses, log_eta
+
     rng = np.random.default_rng(5)
     truth = synth.drive(30, turn_rad=0.03)
-    f = SlamFilter(SlamConfig(particles=8, match_beam_skip=1, resample_threshold=0.99), seed=2)
+    cfg = SlamConfig(particles=8, match_beam_skip=1, resample_threshold=0.99)
+    f, plain = Recording(cfg, seed=2), SlamFilter(cfg, seed=2)
+    f.full = []
     resampled = 0
     for k in range(30):
         scan = synth.make_scan(
@@ -185,19 +198,31 @@ def test_early_pose_is_the_reported_pose_of_the_most_probable_particle() -> None
             source_index=k, t_s=0.2 * k,
         )  # fmt: skip
         early: list[np.ndarray] = []
-        state: list[tuple[np.ndarray, np.ndarray]] = []
+        leads: list[int] = []
 
-        def on_pose(pose: np.ndarray, early: list = early, state: list = state) -> None:
+        def on_pose(pose: np.ndarray, early: list = early, leads: list = leads) -> None:
             early.append(pose.copy())
-            state.append((f.poses.copy(), f.log_weights.copy()))
+            leads.append(int(np.argmax(f.log_weights)))  # still the weights before this scan
 
+        f.full.clear()
         upd = f.process(scan, synth.odom(truth[k], 0.2 * k), on_pose)
+        ref = plain.process(scan, synth.odom(truth[k], 0.2 * k))
+        np.testing.assert_array_equal(upd.pose, ref.pose)
+        assert upd.resampled == ref.resampled and upd.n_particles == ref.n_particles
         if k == 0:
             assert early == []  # the first scan only starts the map
             continue
-        assert len(early) == 1
-        np.testing.assert_array_equal(early[0], upd.pose)
-        poses, log_w = state[0]
-        np.testing.assert_array_equal(early[0], poses[int(np.argmax(log_w))])
+        assert len(early) == 1 and len(f.full) == 1
+        np.testing.assert_array_equal(early[0], f.full[0][leads[0]])
         resampled += upd.resampled
-    assert resampled > 0  # the case where argmax after resampling would be arbitrary was hit
+    assert resampled > 0
+    st, ref_st = f.stats(), plain.stats()
+    for key in ("match_failures", "match_retries", "motion_outliers", "resamplings", "processed"):
+        assert st[key] == ref_st[key], key
+    np.testing.assert_array_equal(
+        np.array([p for _, p in f.best_trajectory()]),
+        np.array([p for _, p in plain.best_trajectory()]),
+    )
+    np.testing.assert_array_equal(
+        f.best_map().to_occupancy_int8(), plain.best_map().to_occupancy_int8()
+    )
