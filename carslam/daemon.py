@@ -653,14 +653,20 @@ class Daemon:
         while True:
             scan, odom = await self._slam_q.get()
             self._slam_busy_since = time.monotonic()
-            # the scan goes out with its pose as soon as the filter knows it, before the map
-            # update: that is the scan-to-pose latency (bench/daemon.py)
+            # the scan goes out with its pose as soon as the filter knows it (the lead
+            # particle's, matched first; SlamFilter.process), and the 50 Hz pose stream is
+            # re-anchored on it: that is the scan-to-pose latency (bench/daemon.py)
             early: list[tuple[float, float, float]] = []
 
-            def on_pose(pose: Any, scan: LaserScan = scan, early: list[Any] = early) -> None:
+            def on_pose(
+                pose: Any,
+                scan: LaserScan = scan,
+                odom: OdometryPose = odom,
+                early: list[Any] = early,
+            ) -> None:
                 xyz = (float(pose[0]), float(pose[1]), float(pose[2]))
                 early.append(xyz)
-                loop.call_soon_threadsafe(self._publish_scan, scan, xyz)
+                loop.call_soon_threadsafe(self._early_pose, scan, odom, xyz)
 
             try:
                 upd = await loop.run_in_executor(
@@ -684,6 +690,15 @@ class Daemon:
                 except Exception:
                     self.counters.slam_errors += 1
                     log.exception("map export failed")
+
+    def _early_pose(
+        self, scan: LaserScan, odom: OdometryPose, pose: tuple[float, float, float]
+    ) -> None:
+        """On the loop: the filter's early pose of ``scan`` -- publish the scan with it and
+        anchor the pose stream on it until the full update replaces it."""
+        self._anchor_map = pose
+        self._anchor_odom = odom
+        self._publish_scan(scan, pose)
 
     def _on_slam_update(
         self, scan: LaserScan, odom: OdometryPose, upd: Any, *, published: bool = False
