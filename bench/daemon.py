@@ -5,9 +5,11 @@ its circle) in real time on a ``virtual`` bus, in this process:
 
 Both live runs use the car's SLAM configuration: ``cpu_budget_cores = 0.5``,
 ``temporal_update_s = 0`` (every scan through the filter), ``threads = --threads`` (2).  The
-filter's per-scan CPU (about budget / scan rate = 91 ms) bounds the latency: the p99 target
-needs it spread over >= 2 kernel threads.  On a machine shared with other loads the numbers
-include their contention (the load average is recorded).
+filter's per-scan CPU is about budget / scan rate = 91 ms; the pose does not wait for all of
+it: the previously most probable particle is matched first and its pose published at once
+(:meth:`carslam.mapping.SlamFilter.process`), so the latency is one particle's match plus the
+wait for the previous scan's round when that overran the scan period.  On a machine shared
+with other loads the numbers include their contention (the load average is recorded).
 
 ``latency``
     From the moment the fake STM32 sends a revolution's *last* frame (its trailer) to the
