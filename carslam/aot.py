@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,8 +216,11 @@ def build(
         )
     try:
         import numba
-        import numba.pycc.compiler as pycc_compiler
-        from numba.pycc import CC
+
+        with warnings.catch_warnings():  # pycc is "pending deprecation" since numba 0.57
+            warnings.filterwarnings("ignore", message=".*pycc.*")
+            import numba.pycc.compiler as pycc_compiler
+            from numba.pycc import CC
     except ImportError as exc:
         raise BuildError(f"numba's ahead-of-time compiler is not available: {exc}") from exc
     spec = EXPORTS[module_name]

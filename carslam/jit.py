@@ -276,7 +276,8 @@ def find_aot(module_name: str, source: bytes) -> tuple[ModuleType | None, Path |
                 continue
             why = stale_reason(found, want)
             if why is None:
-                return ext, path, f"{path}: stamp matches"
+                skipped = f" (skipped: {' | '.join(reasons)})" if reasons else ""
+                return ext, path, f"{path}: stamp matches{skipped}"
             reasons.append(f"{path}: {why}")
     if not reasons:
         where = ", ".join(str(d) for d in aot_dirs(module_name)) or "nowhere"
@@ -337,17 +338,17 @@ def _choose_backend(module_name: str) -> ModuleKernels:
 
 
 def backend(module_name: str) -> str:
-    """The backend of a kernel module: "aot", "jit" or "python" ("jit" if it has no kernels
-    yet; importing the module decides)."""
+    """The backend of a kernel module: "aot", "jit" or "python"; "none" while it has no
+    kernels (importing the module decides)."""
     state = _MODULES.get(module_name)
-    return state.backend if state is not None else "jit"
+    return state.backend if state is not None else "none"
 
 
 def backend_info(module_name: str) -> dict[str, Any]:
     """Backend, reason and AOT module path of a kernel module (for stats and ``status``)."""
     state = _MODULES.get(module_name)
     if state is None:
-        return {"backend": "jit", "reason": "module not imported", "path": None}
+        return {"backend": "none", "reason": "module not imported", "path": None}
     path = str(state.extension_path) if state.extension_path is not None else None
     return {"backend": state.backend, "reason": state.reason, "path": path}
 

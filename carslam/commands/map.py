@@ -20,7 +20,9 @@ odometry pose the input gives for it.  Written into ``DIR``:
     ``scans``, ``processed_scans``, ``particles``, ``cpu_s_total`` (sum of the filter's
     per-scan CPU time), ``cpu_ms_per_processed_scan``, ``peak_rss_mb`` (``ru_maxrss`` of this
     process), ``resamplings``, and: ``wall_s``, ``seed``, ``input``, ``input_stats`` (lines
-    read, malformed lines, ...), ``neff_min``/``neff_mean``, ``filter_stats``, ``slam_config``.
+    read, malformed lines, ...), ``neff_min``/``neff_mean``, ``filter_stats``, ``slam_config``,
+    ``kernel_backend`` (``"aot"``, ``"jit"`` or ``"python"``: where the SLAM kernels ran from,
+    :mod:`carslam.jit`).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from typing import Any, Protocol
 import numpy as np
 import numpy.typing as npt
 
+from carslam import jit
 from carslam.config import build, load_config, section_class
 from carslam.errors import ConfigError, InputError
 from carslam.evaluate.relations import relative_poses
@@ -56,6 +59,9 @@ from carslam.sensor.types import LaserScan, OdometryPose
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
+
+#: the module whose kernel backend stats.json reports
+KERNELS_MODULE = "carslam.mapping.kernels"
 
 
 class FilterLike(Protocol):
@@ -277,6 +283,7 @@ def run_map(
         "map_origin_xy_m": list(origin),
         "filter_stats": filter_stats,
         "slam_config": jsonable(slam_config),
+        "kernel_backend": jit.backend(KERNELS_MODULE),
     }
     (out / "stats.json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")
     return MapRun(out, t_s, trajectory, online, is_processed, stats)
