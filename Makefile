@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil bookworm armhf clean
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil bookworm armhf clean kernels kernels-if-needed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -14,20 +14,33 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-demo: $(STAMP)
+# The SLAM kernels compiled ahead of time (python -m carslam.aot; docs/slam.md "Kernel
+# backends"): carslam/mapping/_kernels_aot.*.so, so that mapping needs no numba/LLVM at run time
+# (~100 MB less RSS).  `kernels-if-needed` rebuilds only when the module is missing or stale
+# (kernels.py or numba/numpy changed); a failed build (no C compiler...) only warns: the
+# kernels are then JIT-compiled as before.
+AOT_WARNING := echo "make: WARNING: the AOT kernels were not built; numba JIT-compiles them instead"
+
+kernels: $(STAMP)
+	$(PY) -m carslam.aot build || $(AOT_WARNING)
+
+kernels-if-needed: $(STAMP)
+	@$(PY) -m carslam.aot build --if-needed || $(AOT_WARNING)
+
+demo: kernels-if-needed
 	$(VENV)/bin/carslam demo
 
-test: $(STAMP)
+test: kernels-if-needed
 	$(PY) -m pytest -m "not bench"
 
-test-fast: $(STAMP)
+test-fast: kernels-if-needed
 	$(PY) -m pytest -m "not slow and not hil and not bench"
 
-bench: $(STAMP)
+bench: kernels-if-needed
 	$(PY) -m bench
 
 # SLAM accuracy/CPU/memory table on the real logs and the simulator's worlds (takes minutes).
-bench-slam: $(STAMP)
+bench-slam: kernels-if-needed
 	$(PY) -m bench slam
 
 lint: $(STAMP)
@@ -50,7 +63,7 @@ check-c: $(STAMP)
 	$(PY) tools/gen_c.py --check
 
 # A quick offline simulator run of the office world, with its plot.
-sim: $(STAMP)
+sim: kernels-if-needed
 	$(VENV)/bin/carslam sim --world office --offline --record out/sim-office --plot out/sim-office.png
 
 # Hardware-in-the-loop tests on a real SocketCAN vcan0 inside a User-Mode Linux guest.
@@ -69,3 +82,4 @@ armhf: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -f carslam/mapping/_kernels_aot*.so carslam/mapping/_kernels_aot*.pyd

@@ -32,9 +32,7 @@ import contextlib
 import importlib
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -44,7 +42,10 @@ from typing import Any
 
 DEFAULT_MODULE = "carslam.mapping.kernels"
 
-#: numba types of the kernels' arguments (C-contiguous arrays, as the filter passes them)
+#: numba types of the kernels' arguments (C-contiguous arrays, as the filter passes them).
+#: Every kernel that Python code calls must be listed in EXPORTS (a test checks the callers in
+#: carslam/): any other kernel is JIT-compiled when called, which loads numba (~100 MB).  An
+#: export the module does not define (yet) is skipped by the build.
 TILES = "float32[:, :, :, ::1]"
 TABLE = "int32[:, ::1]"
 TABLES = "int32[:, :, ::1]"
@@ -105,6 +106,13 @@ EXPORTS: dict[str, AotModule] = {
                 ),
             ),
             "low_variance_indices": KernelExport(I64_1D, (F64_1D, I64, F64)),
+            "capture_search": KernelExport(
+                F64,
+                (
+                    *(TILES, TABLE, I64, I64, I64, F64_1D, F64_2D, F64_2D, F64_1D),
+                    *(F64, F64, F64, F64, F64_1D),
+                ),
+            ),
         },
     ),
 }
@@ -174,6 +182,8 @@ print(json.dumps({{"info": info, "numba": "numba" in sys.modules, "ok": ok}}))
 def verify(module_name: str, out_dir: Path) -> dict[str, Any]:
     """Import ``module_name`` in a fresh interpreter with only ``out_dir`` searched and
     ``CARSLAM_KERNELS=aot``; the result must say: AOT, the module in ``out_dir``, no numba."""
+    import subprocess
+
     from carslam.jit import ENV_AOT_DIR, ENV_BACKEND
 
     env = dict(os.environ)
@@ -201,6 +211,8 @@ def build(
     Must run in a process that has not imported the kernels with the AOT backend (the CLI is
     one): the exported functions are compiled from the module's numba dispatchers.
     """
+    import tempfile
+
     from carslam import jit
 
     if module_name not in EXPORTS:
@@ -238,8 +250,10 @@ def build(
         cc.target_cpu = getattr(numba.config, "CPU_NAME", None) or "host"
         cc.verbose = verbose
         for name, export in spec.kernels.items():
-            dispatcher = getattr(module, name, None)
-            py_func = getattr(dispatcher, "py_func", None)
+            if not hasattr(module, name):
+                print(f"carslam.aot: note: {module_name} defines no {name}; not exported")
+                continue
+            py_func = getattr(getattr(module, name), "py_func", None)
             if py_func is None:
                 raise BuildError(f"{module_name}.{name} is not a numba kernel (EXPORTS is stale)")
             cc.export(name, export.signature())(py_func)
@@ -288,6 +302,8 @@ def status(module_name: str = DEFAULT_MODULE) -> dict[str, Any]:
 
 def _fresh(module_name: str) -> dict[str, Any]:
     """``status`` in a fresh interpreter (this one may have imported the kernels already)."""
+    import subprocess
+
     code = f"import json, carslam.aot as a; print(json.dumps(a.status({module_name!r})))"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     if proc.returncode != 0:

@@ -12,9 +12,10 @@ a module needs neither numba nor LLVM at run time, which is what keeps ``carslam
 daemon small: importing numba and linking cached kernels costs ~130 MB of RSS, the AOT module a
 few MB.  When the first kernel of such a module is decorated, :func:`kernel` looks for the
 module (``$CARSLAM_AOT_DIR`` first, then next to the kernels' source) and uses it only if its
-embedded stamp matches: the SHA-256 of the kernels' source file, the exported signatures, the
-numba and numpy versions and the machine (see :func:`expected_stamp`); a stale module is ignored
-with one warning, and the module's kernels are JIT-compiled as always.  The exported kernels
+embedded stamp matches: a fingerprint (CRC-32 + Adler-32) of the kernels' source file, the
+exported signatures, the numba and numpy versions and the CPU model (:func:`expected_stamp`);
+a stale module is ignored with one warning, and the module's kernels are JIT-compiled as
+always.  The exported kernels
 become :class:`AotKernel` objects that check their arguments against the exported signature
 (dtype, ndim, layout, scalar kinds) and hand any call that does not fit to a JIT twin compiled on
 demand, so a call never gets a result the JIT would not give.  Helper kernels that are not
@@ -31,9 +32,7 @@ the pure-Python twins are exercised.  The backend of a module is :func:`backend`
 from __future__ import annotations
 
 import functools
-import hashlib
 import importlib.machinery
-import importlib.metadata
 import importlib.util
 import logging
 import os
@@ -41,6 +40,7 @@ import platform
 import re
 import sys
 import threading
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,7 +61,7 @@ ENV_BACKEND = "CARSLAM_KERNELS"
 ENV_AOT_DIR = "CARSLAM_AOT_DIR"
 BACKENDS = ("auto", "jit", "aot")
 #: version of the stamp layout below; a module built with another one is stale
-AOT_FORMAT = 1
+AOT_FORMAT = 2
 #: the AOT module's ``aot_stamp(k)`` returns field k of the stamp, in this order
 STAMP_FIELDS = ("format", "source", "exports", "numba", "numpy", "machine")
 
@@ -70,8 +70,14 @@ STAMP_FIELDS = ("format", "source", "exports", "numba", "numpy", "machine")
 
 
 def hash63(data: bytes) -> int:
-    """The first 63 bits of SHA-256(data): a non-negative int64 fingerprint."""
-    return int.from_bytes(hashlib.sha256(data).digest()[:8], "big") >> 1
+    """A non-negative int64 fingerprint of ``data``: CRC-32 and Adler-32 (with the length).
+
+    Not cryptographic - it tells an edited source from the one a module was built from.
+    (``hashlib`` is avoided: it loads OpenSSL, ~3.5 MB of RSS, into every process.)
+    """
+    crc = zlib.crc32(data)
+    adler = zlib.adler32(data, len(data) & 0xFFFF)
+    return ((crc << 32) | adler) >> 1
 
 
 def pack_version(version: str | None) -> int:
@@ -86,10 +92,32 @@ def pack_version(version: str | None) -> int:
 
 
 def dist_version(name: str) -> str | None:
-    """Installed version of distribution ``name`` (without importing it), None if absent."""
+    """Installed version of package ``name`` (without importing it), None if absent.
+
+    Read from the name of its ``<name>-<version>.dist-info`` / ``.egg-info`` next to the
+    package (pip and Debian both install one); ``importlib.metadata`` (~3 MB of imports) only
+    if there is none.
+    """
     try:
-        return importlib.metadata.version(name)
-    except importlib.metadata.PackageNotFoundError:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is None or spec.origin is None:
+        return None
+    site = Path(spec.origin).resolve().parent.parent
+    try:
+        entries = sorted(e.name for e in site.iterdir())
+    except OSError:
+        entries = []
+    for entry in entries:
+        for suffix in (".dist-info", ".egg-info"):
+            if entry.lower().startswith(name.lower() + "-") and entry.endswith(suffix):
+                return entry[len(name) + 1 : -len(suffix)].split("-")[0]
+    from importlib import metadata
+
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
         return None
 
 
@@ -453,6 +481,13 @@ class LazyKernel:
         return self._state.jit_dispatcher(self.py_func.__name__)
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if not self._state._jit:
+            log.warning(
+                "%s.%s is not in the AOT module (carslam.aot.EXPORTS): JIT-compiling the "
+                "module's kernels for it, which loads numba",
+                self._state.name,
+                self.py_func.__name__,
+            )
         return self.jit(*args, **kwargs)
 
     def __repr__(self) -> str:

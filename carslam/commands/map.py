@@ -245,11 +245,16 @@ def run_map(
         best = slam.best_trajectory()
         grid = slam.best_map()
         occ = grid.to_occupancy_int8()
+        # only the int8 map is written: the float32 grid goes before the files are made
+        resolution_m = float(grid.resolution_m)
+        origin = tuple(float(v) for v in grid.origin_xy_m)
+        del grid
         filter_stats = jsonable(slam.stats())
     finally:
         close = getattr(slam, "close", None)
         if callable(close):
             close()
+    del slam  # the filter's grids go before the files are written (peak memory)
     table = rows.array()
     t_s = table[:, 0].copy()
     odom_arr = table[:, 1:4].copy()
@@ -257,11 +262,11 @@ def run_map(
     del rows, table
     neff_arr = neffs.array()[:, 0]
     trajectory, is_processed = fill_trajectory(odom_arr, best, n)
+    del best
     write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
     write_trajectory_csv(out / "online.csv", t_s, online)
-    origin = tuple(float(v) for v in grid.origin_xy_m)
-    write_map(out, occ, float(grid.resolution_m), origin)
-    write_map_png(out / "map.png", occ, float(grid.resolution_m), origin, trajectory[:, :2])
+    write_map(out, occ, resolution_m, origin)
+    write_map_png(out / "map.png", occ, resolution_m, origin, trajectory[:, :2])
     wall_s = time.perf_counter() - wall0
     stats: dict[str, Any] = {
         "scans": n,
@@ -279,7 +284,7 @@ def run_map(
         "neff_min": float(neff_arr.min()) if neff_arr.size else None,
         "neff_mean": float(np.mean(neff_arr)) if neff_arr.size else None,
         "map_cells": [int(occ.shape[1]), int(occ.shape[0])],
-        "map_resolution_m": float(grid.resolution_m),
+        "map_resolution_m": resolution_m,
         "map_origin_xy_m": list(origin),
         "filter_stats": filter_stats,
         "slam_config": jsonable(slam_config),

@@ -47,6 +47,8 @@ SAVE_FREE_MAX = 25
 OCCUPIED_THRESH = 0.65
 FREE_THRESH = 0.196
 
+#: uncompressed PNG bytes deflated at a time
+PNG_BAND_BYTES = 1 << 18
 PATH_RGB = (220, 30, 30)
 START_RGB = (0, 170, 0)
 END_RGB = (30, 60, 230)
@@ -272,14 +274,23 @@ def encode_png(img: npt.ArrayLike) -> bytes:
     if h == 0 or w == 0:
         raise ValueError("PNG image must not be empty")
     rows = a.reshape(h, w * channels)
-    raw = np.empty((h, w * channels + 1), dtype=np.uint8)
-    raw[:, 0] = 0  # filter type None
-    raw[:, 1:] = rows
+    # the scanlines (filter byte 0 = None + pixels) are deflated in bands of rows, so no copy
+    # of the whole image is made; deflate's output does not depend on how its input is split
+    deflate = zlib.compressobj(6)
+    parts = []
+    band = max(1, PNG_BAND_BYTES // (w * channels + 1))
+    for lo in range(0, h, band):
+        block = rows[lo : lo + band]
+        raw = np.empty((block.shape[0], w * channels + 1), dtype=np.uint8)
+        raw[:, 0] = 0  # filter type None
+        raw[:, 1:] = block
+        parts.append(deflate.compress(raw.tobytes()))
+    parts.append(deflate.flush())
     ihdr = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
     return (
         b"\x89PNG\r\n\x1a\n"
         + _chunk(b"IHDR", ihdr)
-        + _chunk(b"IDAT", zlib.compress(raw.tobytes(), 6))
+        + _chunk(b"IDAT", b"".join(parts))
         + _chunk(b"IEND", b"")
     )
 

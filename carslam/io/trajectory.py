@@ -20,6 +20,8 @@ import numpy.typing as npt
 from carslam.errors import InputError
 
 COLUMNS = ("t", "x", "y", "yaw")
+#: rows formatted at a time by :func:`write_trajectory_csv`
+_BLOCK_ROWS = 4096
 
 
 def format_time(t_s: float) -> str:
@@ -38,12 +40,18 @@ def write_trajectory_csv(
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     if len(t_s) != poses.shape[0]:
         raise ValueError(f"{len(t_s)} times but {poses.shape[0]} poses")
-    lines = [",".join(COLUMNS)]
-    lines += [
-        f"{format_time(float(t))},{x:.6f},{y:.6f},{yaw:.7f}"
-        for t, (x, y, yaw) in zip(_floats(t_s), poses.tolist())
-    ]
-    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with p.open("w", encoding="utf-8", newline="\n") as f:
+        f.write(",".join(COLUMNS) + "\n")
+        # in blocks of rows: no list of Python floats and strings for a whole long log
+        for lo in range(0, poses.shape[0], _BLOCK_ROWS):
+            block = poses[lo : lo + _BLOCK_ROWS].tolist()
+            times = _floats(t_s[lo : lo + _BLOCK_ROWS])
+            f.write(
+                "".join(
+                    f"{format_time(t)},{x:.6f},{y:.6f},{yaw:.7f}\n"
+                    for t, (x, y, yaw) in zip(times, block)
+                )
+            )
     return p
 
 

@@ -35,6 +35,9 @@ from carslam.mapping import kernels
 
 FloatArray = npt.NDArray[np.float64]
 
+#: rows per band when a grid is converted for export (bounds the temporaries)
+EXPORT_ROWS = 256
+
 
 @dataclass(frozen=True, eq=False)
 class OccupancyGrid:
@@ -64,15 +67,20 @@ class OccupancyGrid:
         ``occupied_threshold`` (0.25).  So that ROS tools with map_server's defaults
         (``occupied_thresh`` 0.65, ``free_thresh`` 0.196) show the same walls, the ratio is
         remapped piecewise linearly: ``[0, threshold] -> [0, 65]``, ``[threshold, 1] ->
-        [65, 100]`` (monotone; 0 stays 0, 1 stays 100).
+        [65, 100]`` (monotone; 0 stays 0, 1 stays 100).  Computed in bands of
+        :data:`EXPORT_ROWS` rows, so the float64 temporaries stay small on a large map.
         """
         p = self.probability
         out = np.full(p.shape, -1, dtype=np.int8)
-        known = np.isfinite(p)
         thr = min(max(self.occupied_threshold, 1e-6), 1.0 - 1e-6)
-        v = p[known].astype(np.float64)
-        scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
-        out[known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(np.int8)
+        for r in range(0, p.shape[0], EXPORT_ROWS):
+            band = p[r : r + EXPORT_ROWS]
+            known = np.isfinite(band)
+            v = band[known].astype(np.float64)
+            scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
+            out[r : r + EXPORT_ROWS][known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(
+                np.int8
+            )
         return out
 
     def to_trinary_int8(self) -> npt.NDArray[np.int8]:
@@ -342,47 +350,49 @@ class TileMaps:
             )
         return out, self.tx0 * t, self.ty0 * t
 
-    def _channels(
-        self, particle: int, channels: tuple[int, ...]
-    ) -> tuple[npt.NDArray[np.float32], int, int]:
-        """(cells[channel, rows, cols], cx0, cy0) of the particle's observed tiles only: the
-        bounding box of its non-empty table entries, ``channels`` only (the export of a large
-        map then costs two float32 planes of the observed area, not the whole table x 4)."""
+    def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
+        """The particle's map cropped to the observed cells.
+
+        Built tile by tile: a first pass finds the bounding box of the cells with visits, a
+        second divides hits by visits straight into the cropped float32 array, so the export
+        of a large map costs that array and nothing of the size of the whole table.
+        """
         table = self.tables[particle]
         t = self.tile_cells
-        ti, tj = np.nonzero(table >= 0)
-        if ti.size == 0:
-            return np.zeros((len(channels), 0, 0), dtype=np.float32), 0, 0
-        i0, j0 = int(ti.min()), int(tj.min())
-        ni, nj = int(ti.max()) - i0 + 1, int(tj.max()) - j0 + 1
-        out = np.zeros((len(channels), ni * t, nj * t), dtype=np.float32)
-        chan = list(channels)
-        for i, j in zip(ti.tolist(), tj.tolist()):
-            r, c = (i - i0) * t, (j - j0) * t
-            out[:, r : r + t, c : c + t] = self.tiles[table[i, j], chan]
-        return out, (self.tx0 + j0) * t, (self.ty0 + i0) * t
-
-    def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
-        """The particle's map cropped to the observed cells."""
-        cells, cx0, cy0 = self._channels(particle, (kernels.HITS, kernels.VISITS))
-        visits = cells[1]
-        known = visits > 0
-        if not known.any():
+        tiles = [
+            (i, j, int(table[i, j])) for i, j in zip(*(a.tolist() for a in np.nonzero(table >= 0)))
+        ]
+        r0 = c0 = math.inf
+        r1 = c1 = -math.inf
+        for i, j, tile in tiles:
+            known = self.tiles[tile, kernels.VISITS] > 0
+            rows = np.flatnonzero(known.any(axis=1))
+            if rows.size == 0:
+                continue
+            cols = np.flatnonzero(known.any(axis=0))
+            r0, r1 = min(r0, i * t + int(rows[0])), max(r1, i * t + int(rows[-1]) + 1)
+            c0, c1 = min(c0, j * t + int(cols[0])), max(c1, j * t + int(cols[-1]) + 1)
+        if r0 == math.inf:
             return OccupancyGrid(
                 origin_xy_m=(0.0, 0.0),
                 resolution_m=self.res,
                 probability=np.full((0, 0), np.nan, dtype=np.float32),
                 occupied_threshold=occupied_threshold,
             )
-        rows = np.flatnonzero(known.any(axis=1))
-        cols = np.flatnonzero(known.any(axis=0))
-        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-        hits = cells[0, r0:r1, c0:c1]
-        v = visits[r0:r1, c0:c1]
-        prob = np.full(v.shape, np.nan, dtype=np.float32)
-        np.divide(hits, v, out=prob, where=v > 0)
+        r0, r1, c0, c1 = int(r0), int(r1), int(c0), int(c1)
+        prob = np.full((r1 - r0, c1 - c0), np.nan, dtype=np.float32)
+        for i, j, tile in tiles:
+            # the part of tile (i, j) inside the crop, in tile and in crop coordinates
+            a, b = max(r0 - i * t, 0), min(r1 - i * t, t)
+            c, d = max(c0 - j * t, 0), min(c1 - j * t, t)
+            if a >= b or c >= d:
+                continue
+            v = self.tiles[tile, kernels.VISITS, a:b, c:d]
+            h = self.tiles[tile, kernels.HITS, a:b, c:d]
+            ra, ca = i * t + a - r0, j * t + c - c0
+            np.divide(h, v, out=prob[ra : ra + b - a, ca : ca + d - c], where=v > 0)
         return OccupancyGrid(
-            origin_xy_m=((cx0 + c0) * self.res, (cy0 + r0) * self.res),
+            origin_xy_m=((self.tx0 * t + c0) * self.res, (self.ty0 * t + r0) * self.res),
             resolution_m=self.res,
             probability=prob,
             occupied_threshold=occupied_threshold,

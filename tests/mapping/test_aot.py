@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -105,14 +106,40 @@ def test_stamp_pieces() -> None:
     assert "format" in str(jit.stale_reason((99, *want[1:]), want))
 
 
-def test_exports_cover_the_kernels_python_calls() -> None:
-    """Every exported kernel exists in the module with the exported arity."""
+def test_exports_match_the_kernels() -> None:
+    """Every exported kernel the module defines has the exported arity."""
     spec = aot.EXPORTS[MODULE]
     for name, export in spec.kernels.items():
-        func = getattr(kernels, name).py_func
-        assert func.__code__.co_argcount == len(export.args), name
         for a in export.args:
             jit.arg_check(a)  # parseable by the run-time check
+        if not hasattr(kernels, name):
+            continue  # exported ahead of its kernel: the build skips it
+        func = getattr(kernels, name).py_func
+        assert func.__code__.co_argcount == len(export.args), name
+
+
+def test_every_kernel_python_calls_is_exported() -> None:
+    """A kernel called from Python code outside kernels.py but not exported would be
+    JIT-compiled with the AOT backend, loading numba (~100 MB) after all."""
+    defined = set(jit._MODULES[MODULE].functions)
+    exported = set(aot.EXPORTS[MODULE].kernels)
+    called: dict[str, str] = {}
+    for path in sorted((REPO / "carslam").rglob("*.py")):
+        if path.name == "kernels.py":
+            continue
+        for name in re.findall(r"\bkernels\.([A-Za-z_]\w*)\(", path.read_text("utf-8")):
+            called.setdefault(name, str(path.relative_to(REPO)))
+    assert called, "no kernel calls found: the pattern is stale"
+    missing = {n: where for n, where in called.items() if n in defined and n not in exported}
+    assert not missing, f"kernels called from Python but not in carslam.aot.EXPORTS: {missing}"
+
+
+def test_dist_version_without_importlib_metadata() -> None:
+    from importlib import metadata
+
+    for name in ("numba", "numpy"):
+        assert jit.dist_version(name) == metadata.version(name)
+    assert jit.dist_version("no_such_package_here") is None
 
 
 def test_bad_backend_value_is_named() -> None:
@@ -218,6 +245,16 @@ def test_aot_equals_jit_on_random_inputs(aot_module: ModuleType, seed: int) -> N
         args = (maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, starts[p].copy(),
                 prep.points, prep.dirs, params)  # fmt: skip
         assert aot_module.pose_loglik(*args) == _jit("pose_loglik")(*args)
+    if hasattr(aot_module, "capture_search"):  # the loop-closure search, where it exists
+        for p in range(2):
+            pair = []
+            for fn in (aot_module.capture_search, _jit("capture_search")):
+                out_pose = np.zeros(3)
+                lik = fn(maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift,
+                         starts[p].copy(), prep.points, prep.dirs, params, 0.2, 0.1, 0.05,
+                         0.025, out_pose)  # fmt: skip
+                pair.append((lik, out_pose.tolist()))
+            assert pair[0] == pair[1]
     # the map update, from the same state, into two copies (the pool must grow: capacity 2)
     grids = []
     poses = np.ascontiguousarray(truth[4] + rng.normal(0.0, [0.02, 0.02, 0.01], (3, 3)))

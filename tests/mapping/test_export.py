@@ -1,0 +1,87 @@
+"""The map export (TileMaps.occupancy_grid, OccupancyGrid.to_occupancy_int8) is computed tile by
+tile and in row bands to keep its memory small; it must equal, bit for bit, the plain
+definition over the dense grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from carslam.mapping import grid as grid_module
+from carslam.mapping import kernels
+from carslam.mapping.config import SlamConfig
+from carslam.mapping.grid import OccupancyGrid, TileMaps
+from carslam.mapping.scanmatch import prepare_scan
+
+from . import synth
+
+
+def _reference_grid(maps: TileMaps, particle: int, threshold: float) -> OccupancyGrid:
+    """The definition: the dense grid, cropped to the cells with visits, hits / visits."""
+    cells, cx0, cy0 = maps.dense(particle)
+    hits, visits = cells[..., kernels.HITS], cells[..., kernels.VISITS]
+    known = visits > 0
+    rows, cols = np.flatnonzero(known.any(axis=1)), np.flatnonzero(known.any(axis=0))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    v = visits[r0:r1, c0:c1]
+    prob = np.full(v.shape, np.nan, dtype=np.float32)
+    np.divide(hits[r0:r1, c0:c1], v, out=prob, where=v > 0)
+    origin = ((cx0 + c0) * maps.res, (cy0 + r0) * maps.res)
+    return OccupancyGrid(origin, maps.res, prob, threshold)
+
+
+def _reference_int8(g: OccupancyGrid) -> np.ndarray:
+    p = g.probability
+    out = np.full(p.shape, -1, dtype=np.int8)
+    known = np.isfinite(p)
+    thr = min(max(g.occupied_threshold, 1e-6), 1.0 - 1e-6)
+    v = p[known].astype(np.float64)
+    scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
+    out[known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(np.int8)
+    return out
+
+
+def _maps(tile_cells: int, seed: int) -> TileMaps:
+    rng = np.random.default_rng(seed)
+    cfg = SlamConfig(tile_cells=tile_cells)
+    maps = TileMaps(2, cfg.resolution_m, cfg.tile_cells, capacity=4)
+    maps.ensure_covers(-6, -5, 6, 5, 2.0)  # more table than observed cells
+    segs = synth.room_segments()
+    for k, pose in enumerate(synth.drive(6, turn_rad=0.3)):
+        scan = synth.make_scan(segs, pose, n_bins=200, max_range=4.0 + k, noise_m=0.01, rng=rng)
+        prep = prepare_scan(scan, cfg)
+        poses = pose + rng.normal(0.0, [0.02, 0.02, 0.01], (2, 3))
+        maps.integrate(np.ascontiguousarray(poses), prep.origin, prep.ends, prep.is_hit)
+    return maps
+
+
+@pytest.mark.parametrize("tile_cells", [8, 16, 32])
+@pytest.mark.parametrize("band_rows", [1, 7, 256])
+def test_export_equals_the_dense_definition(
+    tile_cells: int, band_rows: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(grid_module, "EXPORT_ROWS", band_rows)
+    maps = _maps(tile_cells, tile_cells + band_rows)
+    for p in range(2):
+        got = maps.occupancy_grid(p, 0.3)
+        want = _reference_grid(maps, p, 0.3)
+        assert got.origin_xy_m == want.origin_xy_m
+        assert got.resolution_m == want.resolution_m and got.occupied_threshold == 0.3
+        assert got.probability.dtype == np.float32 and got.probability.flags.c_contiguous
+        np.testing.assert_array_equal(got.probability, want.probability)  # NaN where unknown
+        assert np.isnan(got.probability).any() and np.isfinite(got.probability).any()
+        np.testing.assert_array_equal(got.to_occupancy_int8(), _reference_int8(want))
+        # the crop is tight: every border row and column has a known cell
+        known = np.isfinite(got.probability)
+        assert known[0].any() and known[-1].any() and known[:, 0].any() and known[:, -1].any()
+
+
+def test_export_of_an_unobserved_grid_is_empty() -> None:
+    maps = TileMaps(1, 0.05, 16)
+    assert maps.occupancy_grid(0).shape == (0, 0)  # no table at all
+    maps.ensure_covers(-1, -1, 1, 1, 0.0)
+    maps.tables[0, 0, 0] = 0  # a tile in the table, but no cell of it visited
+    maps.recount()
+    g = maps.occupancy_grid(0)
+    assert g.shape == (0, 0) and g.origin_xy_m == (0.0, 0.0)
+    assert g.to_occupancy_int8().shape == (0, 0)
