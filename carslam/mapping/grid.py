@@ -134,6 +134,34 @@ class TilePool:
         self._mm = mmap.mmap(-1, capacity * self.tile_bytes, flags=private)
         return self._view(self._mm, capacity)
 
+    def release(self, free_tiles: npt.NDArray[np.integer]) -> int:
+        """Give the memory of unused tiles back to the system; returns the bytes released.
+
+        ``madvise(MADV_DONTNEED)`` on the whole pages inside runs of consecutive free tiles: the
+        pages read as zeros afterwards and cost no RAM until written again (a tile is cleared
+        or overwritten when it is allocated anyway).  A no-op without mmap/madvise support.
+        """
+        mm = self._mm
+        advise = getattr(mmap, "MADV_DONTNEED", None)
+        if mm is None or advise is None or not hasattr(mm, "madvise") or len(free_tiles) == 0:
+            return 0
+        idx = np.sort(np.asarray(free_tiles, dtype=np.int64))
+        breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+        starts = np.concatenate([idx[:1], idx[breaks]])
+        ends = np.concatenate([idx[breaks - 1], idx[-1:]]) + 1
+        page = mmap.PAGESIZE
+        released = 0
+        for lo, hi in zip(starts.tolist(), ends.tolist()):
+            a = -(-lo * self.tile_bytes // page) * page  # first whole page of the run
+            b = hi * self.tile_bytes // page * page
+            if b > a:
+                try:
+                    mm.madvise(advise, a, b - a)
+                except OSError:
+                    return released
+                released += b - a
+        return released
+
     def grow(self, capacity: int) -> npt.NDArray[np.float32]:
         """Enlarge to ``capacity`` tiles (new tiles are zero); returns the new ``array``."""
         old = self.capacity
@@ -326,8 +354,9 @@ class TileMaps:
 
     def recount(self) -> None:
         """Recompute reference counts from the tables and rebuild the free stack."""
-        used = self.tables[self.tables >= 0]
-        counts = np.bincount(used, minlength=self.capacity).astype(np.int32)
+        # bincount of tile + 1 (bin 0 = the -1 entries): no boolean gather of the tables
+        binned = np.bincount(self.tables.reshape(-1) + 1, minlength=self.capacity + 1)
+        counts = binned[1:].astype(np.int32)
         self.refcount = counts
         free = np.flatnonzero(counts == 0)[::-1].astype(np.int32)
         self.free_stack = np.concatenate(
@@ -357,6 +386,7 @@ class TileMaps:
         second divides hits by visits straight into the cropped float32 array, so the export
         of a large map costs that array and nothing of the size of the whole table.
         """
+        self.pool.release(self.free_stack[: int(self.free_top[0])])
         table = self.tables[particle]
         t = self.tile_cells
         tiles = [

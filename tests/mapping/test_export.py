@@ -85,3 +85,29 @@ def test_export_of_an_unobserved_grid_is_empty() -> None:
     g = maps.occupancy_grid(0)
     assert g.shape == (0, 0) and g.origin_xy_m == (0.0, 0.0)
     assert g.to_occupancy_int8().shape == (0, 0)
+
+
+def test_export_gives_free_tiles_back_and_they_work_again() -> None:
+    """The export releases the pages of free tiles (madvise); reused, they start from zero."""
+    import mmap
+
+    maps = _maps(32, 5)
+    maps.reindex(np.array([0, 0]))  # particle 1's private tiles become free
+    free = maps.free_stack[: int(maps.free_top[0])].copy()
+    assert free.size > 0
+    maps.tiles[free] = 7.0  # garbage in free tiles (as after earlier use)
+    released = maps.pool.release(free)
+    if hasattr(mmap, "MADV_DONTNEED") and maps.pool._mm is not None:
+        assert released >= maps.tile_bytes  # whole pages of at least one run of free tiles
+        assert not maps.tiles[free].any()  # private anonymous pages read back as zeros
+    before = maps.occupancy_grid(0).probability.copy()
+    rng = np.random.default_rng(1)
+    cfg = SlamConfig(tile_cells=32)
+    scan = synth.make_scan(synth.room_segments(), np.array([0.5, 0.2, 0.3]), n_bins=120, rng=rng)
+    prep = prepare_scan(scan, cfg)
+    maps.integrate(
+        np.array([[0.5, 0.2, 0.3], [0.5, 0.2, 0.3]]), prep.origin, prep.ends, prep.is_hit
+    )
+    a, b = maps.occupancy_grid(0), maps.occupancy_grid(1)
+    np.testing.assert_array_equal(a.probability, b.probability)  # same history, same map
+    assert a.probability.shape >= before.shape

@@ -19,6 +19,12 @@ armhf under emulation):
 5. the compatibility smoke run (tools/bookworm/smoke.py: a ``carslam.jit.kernel`` function and
    a short SLAM run) from a scratch directory, so that it imports the *installed* package.
 
+Between 3 and 4, when a C compiler is found, the ahead-of-time SLAM kernels are built with the
+venv's numba 0.56 (``python -m carslam.aot build --out <cache>/aot``, as on the car) and the
+tests and the smoke run use them (``CARSLAM_AOT_DIR``); the smoke run's SLAM stage must then
+report the ``aot`` backend.  Without a compiler the build is reported as skipped and
+everything runs on the JIT.
+
     python tools/bookworm/check.py [--json out.json] [--fresh]
 
 The venv is cached in ``$CARSLAM_BOOKWORM_CACHE`` (default ``~/.cache/carslam/bookworm``) and
@@ -56,7 +62,11 @@ DEBIAN_DISTS = {
 }
 REQUIRED_FROM_DEBIAN = ("numba", "numpy")  # the point of the check
 PIP_REQUIREMENTS = ("cantools>=39,<40.5", "pytest>=7", "hypothesis>=6.60")
-KERNEL_TEST_GLOBS = ("tests/mapping/test_kernels*.py", "tests/sim/test_kernels*.py")
+KERNEL_TEST_GLOBS = (
+    "tests/mapping/test_kernels*.py",
+    "tests/mapping/test_aot*.py",
+    "tests/sim/test_kernels*.py",
+)
 STAMP = "carslam-bookworm.json"
 
 
@@ -137,7 +147,9 @@ def install_project(venv: Path) -> None:
     py = venv / "bin" / "python"
     constraints = venv / "debian-constraints.txt"
     pip = [str(py), "-m", "pip", "--disable-pip-version-check", "install", "-q", "--no-deps"]
-    skip = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "*.nbi", "*.nbc")
+    skip = shutil.ignore_patterns(
+        "__pycache__", "*.pyc", "*.egg-info", "*.nbi", "*.nbc", "_kernels_aot*", ".aot-*"
+    )
     with tempfile.TemporaryDirectory(prefix="carslam-src.") as src:
         for name in PROJECT_FILES:
             path = REPO / name
@@ -158,13 +170,43 @@ def _junit_counts(path: Path) -> dict[str, int]:
     return counts
 
 
+def build_aot(venv: Path, env: dict[str, str], scratch: str) -> dict[str, Any]:
+    """Build the AOT kernels with the venv's numba into ``<cache>/aot`` (from ``scratch``, so
+    the installed package is compiled); ``{"exit": 0, "dir": ...}`` when it worked."""
+    compiler = next((c for c in ("cc", "gcc") if shutil.which(c)), None)
+    if compiler is None:
+        return {"skipped": "no C compiler (cc/gcc): the kernels run on the JIT"}
+    out = cache_dir() / "aot"
+    py = venv / "bin" / "python"
+    t0 = time.monotonic()
+    proc = subprocess.run(
+        [str(py), "-m", "carslam.aot", "build", "--out", str(out)],
+        cwd=scratch,
+        env=env,
+        text=True,
+        capture_output=True,
+        check=False,
+    )
+    info: dict[str, Any] = {"exit": proc.returncode, "s": round(time.monotonic() - t0, 1)}
+    if proc.returncode == 0:
+        info["dir"] = str(out)
+    else:
+        info["output"] = (proc.stdout + proc.stderr)[-3000:]
+    return info
+
+
 def run_checks(venv: Path) -> dict[str, Any]:
     py = venv / "bin" / "python"
     result: dict[str, Any] = {}
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env["NUMBA_CACHE_DIR"] = str(cache_dir() / "numba-cache")
     env["PYTHONDONTWRITEBYTECODE"] = "1"
+    for name in ("CARSLAM_KERNELS", "CARSLAM_AOT_DIR"):
+        env.pop(name, None)
     with tempfile.TemporaryDirectory(prefix="carslam-bookworm.") as scratch:
+        result["aot_build"] = build_aot(venv, env, scratch)
+        if "dir" in result["aot_build"]:
+            env["CARSLAM_AOT_DIR"] = result["aot_build"]["dir"]
         files = kernel_tests()
         result["kernel_test_files"] = [str(p.relative_to(REPO)) for p in files]
         if files:
@@ -220,6 +262,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = {"venv": str(venv), "venv_info": info, **run_checks(venv)}
     result["total_s"] = round(time.monotonic() - t0, 1)
     ok = result.get("kernel_tests_exit", 0) in (0, 5) and result["smoke_exit"] == 0
+    if "dir" in result.get("aot_build", {}):  # built: the SLAM run must have used it
+        slam = [r for r in result.get("smoke", {}).get("results", []) if r.get("stage") == "slam"]
+        ok = ok and bool(slam) and slam[0].get("kernel_backend") == "aot"
+    elif result.get("aot_build", {}).get("exit"):  # a compiler, but the build failed
+        ok = False
     result["ok"] = ok
     text = json.dumps(result, indent=2)
     if args.json:

@@ -12,8 +12,9 @@ Stages:
    numpy error model) compiles, runs, and releases the GIL (two threads run it at once);
 3. ``slam``: ``carslam.mapping.filter.SlamFilter`` maps a synthetic 8 m x 6 m room from 360-bin
    scans while the robot drives 1 m forward with slightly wrong odometry, and must end within
-   0.15 m / 3 degrees of the true pose.  Skipped (not failed) while the SLAM package lacks the
-   filter.
+   0.15 m / 3 degrees of the true pose, and reports the SLAM kernels' backend (``aot`` when
+   ``$CARSLAM_AOT_DIR`` or the package holds a fresh AOT module, else ``jit``).  Skipped (not
+   failed) while the SLAM package lacks the filter.
 
 ``--versions-only`` prints only stage 1 (as the single line).
 """
@@ -150,6 +151,9 @@ def slam_stage(n_scans: int = 21, particles: int = 8) -> dict[str, Any]:
         assert upd is not None
         pose = [float(v) for v in upd.pose]
     elapsed_s = time.perf_counter() - t0
+    from carslam import jit
+
+    backend = jit.backend_info("carslam.mapping.kernels")
     travelled_m = (n_scans - 1) * step_m
     err_m = math.hypot(pose[0] - travelled_m, pose[1])
     ok = err_m < 0.15 and abs(pose[2]) < math.radians(3.0)
@@ -162,6 +166,8 @@ def slam_stage(n_scans: int = 21, particles: int = 8) -> dict[str, Any]:
         "true_pose": [travelled_m, 0.0, 0.0],
         "error_m": round(err_m, 4),
         "elapsed_s": round(elapsed_s, 2),
+        "kernel_backend": backend["backend"],
+        "kernel_backend_reason": backend["reason"],
     }
 
 
