@@ -153,6 +153,45 @@ class SlamConfig:
     proposal_sampling: bool = setting(
         False, doc="draw the pose from the proposal Gaussian (else take its mean, as GMapping)"
     )
+    # -- loop closure ----------------------------------------------------------------------
+    loop_search_every: int = setting(
+        2,
+        min=0,
+        max=10000,
+        doc="every this many processed scans the most probable particle's scan is searched"
+        " exhaustively over +-loop_search_radius_m / +-loop_search_yaw_rad in its own grid"
+        " (0 = never): a loop that drifted beyond the matcher's capture range closes",
+    )
+    loop_search_radius_m: float = setting(
+        1.0, min=0.05, max=5.0, doc="half width of the loop-closure search, translation"
+    )
+    loop_search_step_m: float = setting(
+        0.1, min=0.01, max=1.0, doc="grid spacing of the loop-closure search, translation"
+    )
+    loop_search_yaw_rad: float = setting(
+        0.07, min=0.0, max=math.pi, doc="half width of the loop-closure search, rotation"
+    )
+    loop_search_yaw_step_rad: float = setting(
+        0.0175, min=0.001, max=0.5, doc="grid spacing of the loop-closure search, rotation"
+    )
+    loop_search_beam_stride: int = setting(
+        4, min=1, max=64, doc="the loop-closure search scores every n-th matched endpoint"
+    )
+    loop_search_margin: float = setting(
+        6.0,
+        min=0.0,
+        max=1e6,
+        doc="a loop closure is taken when the match from the search's best pose beats the"
+        " particle's own match by this much log-likelihood / likelihood_gain, with no fewer"
+        " matched endpoints",
+    )
+    loop_search_confirm: int = setting(
+        2,
+        min=1,
+        max=100,
+        doc="a loop closure is taken when this many consecutive searches found the same"
+        " correction (within two grid steps)",
+    )
     # -- update thresholds ---------------------------------------------------------------
     linear_update_m: float = setting(
         0.0, min=0.0, max=100.0, doc="process a scan after this much travel (0 = every scan)"

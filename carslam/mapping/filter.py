@@ -17,6 +17,11 @@ passed; with all thresholds 0 every scan is processed), runs one filter step:
    ``likelihood_gain``) and the motion prior; the new pose is its mean, or a draw from it with
    ``proposal_sampling``.  A failed match (too few matched beams, or too far from the motion
    prior) falls back to the motion sample, as in GMapping;
+   Every ``loop_search_every`` processed scans the most probable particle's scan is also
+   searched exhaustively over a metre and a few degrees of its own grid
+   (:func:`carslam.mapping.kernels.capture_search`); a clearly better match there is a loop
+   closure beyond the matcher's capture range, and every particle is moved by that one rigid
+   correction before the matching is repeated (:meth:`SlamFilter._loop_closure`);
 3. weight: ``log w += log p(z | x, m) / likelihood_gain - d_M^2 / 2`` with ``d_M`` the
    Mahalanobis distance of the pose from the motion prediction;
 4. selective resampling: low-variance, when ``Neff < resample_threshold * N``; the particle
@@ -98,6 +103,9 @@ class SlamFilter:
         self._proc_t_s = 0.0
         self._travel_m = 0.0
         self._turn_rad = 0.0
+        self._since_search = 0  # processed scans since the last loop-closure search
+        #: the corrections of the last consecutive searches that found a loop closure
+        self._lc_candidates: list[FloatArray] = []
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -110,6 +118,9 @@ class SlamFilter:
             "match_failures_far": 0,
             "match_retries": 0,
             "motion_outliers": 0,
+            "loop_searches": 0,
+            "loop_candidates": 0,
+            "loop_closures": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -314,6 +325,15 @@ class SlamFilter:
                 on_pose = None
             extra_cpu = self._match_all(starts, prepared, result)
             self._retry_lost(starts, prepared, result)
+            shift = self._loop_closure(starts, prepared, result)
+            if shift is not None:
+                # every particle moves by the same rigid correction (weights unchanged), and
+                # is matched again from there
+                self.poses = compose(shift, self.poses)
+                prior_mean = compose(shift, prior_mean)
+                starts = compose(shift, starts)
+                extra_cpu += self._match_all(starts, prepared, result)
+                self._retry_lost(starts, prepared, result)
             new_poses, log_eta = self._proposal(
                 starts, prior_mean, delta, result, proposal_noise, prepared
             )
@@ -370,6 +390,72 @@ class SlamFilter:
             starts, prior_mean, delta, scratch, noise, prepared, rows=np.array([lead])
         )
         return poses[0].copy()
+
+    def _loop_closure(
+        self, starts: FloatArray, prepared: PreparedScan, result: MatchResult
+    ) -> FloatArray | None:
+        """Every ``loop_search_every`` processed scans: look for a loop closure beyond the
+        matcher's capture range; the map-frame correction ``T`` (``x -> T (+) x``) or None.
+
+        Gauss-Newton captures a few decimetres; after a long loop the drift can be a metre,
+        and the particles' lineages have long since coalesced, so no particle holds the right
+        hypothesis (more particles or rarer resampling do not change that on loops of
+        thousands of scans).  The most probable particle's scan is scored on a grid of poses
+        around its match (:func:`kernels.capture_search`, every ``loop_search_beam_stride``-th
+        endpoint) and matched again from the best one; if that match explains the scan
+        clearly better (log-likelihood / gain by ``loop_search_margin``, no fewer matched
+        endpoints) it is a candidate, taken as the loop closure once ``loop_search_confirm``
+        consecutive searches found the same correction (within two grid steps): a real loop
+        closure persists while the robot moves, a chance alignment rarely does.
+        Deterministic: no random numbers.
+        """
+        cfg = self.config
+        if cfg.loop_search_every <= 0:
+            return None
+        self._since_search += 1
+        if self._since_search < cfg.loop_search_every:
+            return None
+        self._since_search = 0
+        self._counters["loop_searches"] += 1
+        # consecutive: a search that finds no closure ends the chain of candidates
+        pending, self._lc_candidates = self._lc_candidates, []
+        b = self.best_index()
+        if result.matched[b] < cfg.match_min_beams:
+            return None
+        found, _ = self.matcher.capture(self.maps, b, result.poses[b], prepared)
+        move = between(result.poses[b], found)
+        if (
+            math.hypot(move[0], move[1]) <= 1.5 * cfg.loop_search_step_m
+            and abs(move[2]) <= 1.5 * cfg.loop_search_yaw_step_rad
+        ):
+            return None  # the match is (near) the best pose: nothing to close
+        retry = np.ascontiguousarray(starts.copy())
+        retry[b] = compose(found, between(result.poses[b], starts[b]))
+        trial = MatchResult.empty(self.n_particles)
+        self.matcher.match(self.maps, b, b + 1, retry, prepared, trial)
+        gain = cfg.likelihood_gain
+        if not (
+            trial.matched[b] >= result.matched[b]
+            and (trial.loglik[b] - result.loglik[b]) / gain > cfg.loop_search_margin
+        ):
+            return None
+        # T with T (+) mode_old = mode_new
+        shift = compose(trial.poses[b], between(result.poses[b], np.zeros(3)))
+        # the same correction: both move the robot's pose to within two grid steps
+        diffs = [between(compose(c, result.poses[b]), trial.poses[b]) for c in pending]
+        agree = [
+            c
+            for c, dd in zip(pending, diffs)
+            if math.hypot(dd[0], dd[1]) <= 2.0 * cfg.loop_search_step_m
+            and abs(float(dd[2])) <= 2.0 * cfg.loop_search_yaw_step_rad
+        ]
+        self._lc_candidates = [*agree, shift]
+        if len(self._lc_candidates) < cfg.loop_search_confirm:
+            self._counters["loop_candidates"] += 1
+            return None
+        self._lc_candidates = []
+        self._counters["loop_closures"] += 1
+        return shift
 
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""

@@ -31,6 +31,11 @@ almost constant, so the fit behaves like point-to-line ICP; it is solved by Gaus
 observation log-likelihood that enters the particle weight is GMapping's: per endpoint
 ``-d^2 / 2 sigma_l^2`` with ``d`` the distance to the nearest valid mean endpoint, clipped at
 ``likelihood_null_m``.
+
+Loop-closure search (:func:`capture_search`).  Gauss-Newton only captures a few decimetres; the
+search scores that likelihood on a regular grid of poses (a metre and a few degrees around the
+match, every few endpoints) - a brute-force correlative search in the manner of E. Olson,
+"Real-time correlative scan matching", ICRA 2009, without the multi-resolution bound.
 """
 
 from __future__ import annotations
@@ -485,6 +490,48 @@ def match_particles(
         out_matched[p] = matched
 
 
+@kernel
+def capture_search(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    params: FloatArray,
+    radius_m: float,
+    step_m: float,
+    yaw_rad: float,
+    yaw_step_rad: float,
+    out_pose: FloatArray,
+) -> float:
+    """Exhaustive search of :func:`pose_loglik` on a grid of poses around ``pose``.
+
+    The grid is ``pose + (i step_m, j step_m, k yaw_step_rad)`` for ``|i|, |j| <=
+    floor(radius_m / step_m)``, ``|k| <= floor(yaw_rad / yaw_step_rad)`` (map frame).  Writes
+    the best pose to ``out_pose`` and returns its log-likelihood; ``pose`` itself is scored
+    first and only a strictly better pose replaces it (then yaw, x, y in increasing order).
+    """
+    kxy = math.floor(radius_m / step_m + 1e-9)
+    kt = math.floor(yaw_rad / yaw_step_rad + 1e-9) if yaw_step_rad > 0.0 else 0
+    trial = np.empty(3)
+    out_pose[:] = pose
+    best, _ = pose_loglik(tiles, table, tx0, ty0, shift, pose, points, dirs, params)
+    for k in range(-kt, kt + 1):
+        trial[2] = pose[2] + k * yaw_step_rad
+        for i in range(-kxy, kxy + 1):
+            trial[0] = pose[0] + i * step_m
+            for j in range(-kxy, kxy + 1):
+                trial[1] = pose[1] + j * step_m
+                lik, _ = pose_loglik(tiles, table, tx0, ty0, shift, trial, points, dirs, params)
+                if lik > best:
+                    best = lik
+                    out_pose[:] = trial
+    return best
+
+
 # -- map update ---------------------------------------------------------------------------------
 
 
@@ -883,6 +930,39 @@ def match_particles_py(
             tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params
         )
     return poses, infos, lik, matched
+
+
+def capture_search_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: np.ndarray,
+    points: np.ndarray,
+    dirs: np.ndarray,
+    params: np.ndarray,
+    radius_m: float,
+    step_m: float,
+    yaw_rad: float,
+    yaw_step_rad: float,
+) -> tuple[np.ndarray, float]:
+    """Twin of :func:`capture_search`: ``(best pose, its log-likelihood)``."""
+    kxy = math.floor(radius_m / step_m + 1e-9)
+    kt = math.floor(yaw_rad / yaw_step_rad + 1e-9) if yaw_step_rad > 0.0 else 0
+    args = (points, dirs, params)
+    best_pose = np.array(pose, dtype=np.float64)
+    best = pose_loglik_py(tiles, table, tx0, ty0, shift, best_pose, *args)[0]
+    for k in range(-kt, kt + 1):
+        for i in range(-kxy, kxy + 1):
+            for j in range(-kxy, kxy + 1):
+                trial = np.array(
+                    [pose[0] + i * step_m, pose[1] + j * step_m, pose[2] + k * yaw_step_rad]
+                )
+                lik = pose_loglik_py(tiles, table, tx0, ty0, shift, trial, *args)[0]
+                if lik > best:
+                    best, best_pose = lik, trial
+    return best_pose, float(best)
 
 
 def bresenham_py(x0: int, y0: int, x1: int, y1: int) -> list[tuple[int, int]]:

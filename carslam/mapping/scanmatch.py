@@ -154,6 +154,7 @@ class ScanMatcher:
 
     def __init__(self, config: SlamConfig) -> None:
         self.params = matcher_params(config)
+        self.config = config
 
     def match(
         self,
@@ -200,3 +201,30 @@ class ScanMatcher:
             self.params,
         )
         return float(lik)
+
+    def capture(
+        self, maps: TileMaps, row: int, pose: FloatArray, scan: PreparedScan
+    ) -> tuple[FloatArray, float]:
+        """The best pose on the loop-closure search grid around ``pose`` in grid ``row`` (every
+        ``loop_search_beam_stride``-th endpoint; see :func:`kernels.capture_search`) and its
+        log-likelihood on those endpoints."""
+        cfg = self.config
+        stride = cfg.loop_search_beam_stride
+        out = np.zeros(3)
+        lik = kernels.capture_search(
+            maps.tiles,
+            maps.tables[row],
+            maps.tx0,
+            maps.ty0,
+            maps.shift,
+            np.asarray(pose, dtype=np.float64),
+            np.ascontiguousarray(scan.points[::stride]),
+            np.ascontiguousarray(scan.dirs[::stride]),
+            self.params,
+            cfg.loop_search_radius_m,
+            cfg.loop_search_step_m,
+            cfg.loop_search_yaw_rad,
+            cfg.loop_search_yaw_step_rad,
+            out,
+        )
+        return out, float(lik)

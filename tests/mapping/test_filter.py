@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -226,3 +227,40 @@ def test_early_pose_is_the_lead_particles_pose_and_changes_nothing() -> None:
     np.testing.assert_array_equal(
         f.best_map().to_occupancy_int8(), plain.best_map().to_occupancy_int8()
     )
+
+
+@pytest.mark.parametrize("search", [True, False])
+def test_loop_closure_search_recovers_a_drift_beyond_capture(search: bool) -> None:
+    """The robot stands still while its odometry slips 0.85 m (as drift accumulated over a
+    long loop looks when the robot is back in known space), with the matcher's capture stage
+    off so that Gauss-Newton alone cannot reach it: the loop-closure search finds the mapped
+    walls again (a candidate, confirmed by the next search); without it the pose stays off."""
+    cfg = SlamConfig(particles=4, loop_search_every=1 if search else 0, match_coarse_iterations=0)
+    f = SlamFilter(cfg, seed=2)
+    segs = synth.room_segments()
+    truth = np.array([0.5, -0.8, 0.3])
+    rng = np.random.default_rng(4)
+    for k in range(20):
+        scan = synth.make_scan(segs, truth, noise_m=0.005, rng=rng, source_index=k)
+        f.process(scan, OdometryPose(0.2 * k, 0.0, 0.0, 0.0))
+    slip = np.array([0.75, -0.4, math.radians(2.0)])
+    for k in range(20, 26):
+        scan = synth.make_scan(segs, truth, noise_m=0.005, rng=rng, source_index=k)
+        u = f.process(scan, OdometryPose(0.2 * k, *slip))
+    err = math.hypot(*u.pose[:2])  # the map frame is the robot's first (true) pose
+    st = f.stats()
+    if search:
+        assert st["loop_candidates"] >= 1 and st["loop_closures"] == 1
+        assert err < 0.02
+        assert abs(u.pose[2]) < math.radians(0.5)
+    else:
+        assert st["loop_closures"] == 0 and st["loop_searches"] == 0
+        assert err > 0.2
+
+
+def test_no_loop_closure_on_a_good_track() -> None:
+    """Searching at every scan on the synthetic loop finds nothing to close."""
+    f, _, _ = _run(dataclasses.replace(CFG, loop_search_every=1))
+    st = f.stats()
+    assert st["loop_searches"] > 50
+    assert st["loop_closures"] == 0

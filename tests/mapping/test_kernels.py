@@ -201,3 +201,35 @@ def test_kernels_are_compiled_nogil() -> None:
             assert k.targetoptions.get("nogil") is True
             assert k.targetoptions.get("parallel", False) is False
     assert math.isfinite(float(kernels.N_PARAMS))
+
+
+@pytest.mark.parametrize("tile_cells", [8, 32])
+def test_capture_search_matches_twin(tile_cells: int) -> None:
+    cfg, maps, segs, truth = _built_maps(tile_cells=tile_cells)
+    params = matcher_params(cfg)
+    rng = np.random.default_rng(3)
+    prep = prepare_scan(synth.make_scan(segs, truth[2], n_bins=60), cfg)
+    grid = (0.2, 0.1, 0.02, 0.01)  # +-2 steps in x and y, +-2 in yaw: 125 poses
+    for trial in range(4):
+        p = trial % maps.n_particles
+        pose = truth[2] + rng.normal(0.0, [0.15, 0.15, 0.02])
+        if trial == 3:
+            pose = np.array([50.0, 50.0, 0.0])  # outside the map: nothing beats the start
+        out = np.zeros(3)
+        got = kernels.capture_search(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params, *grid, out,
+        )  # fmt: skip
+        want_pose, want = kernels.capture_search_py(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params, *grid,
+        )  # fmt: skip
+        assert got == pytest.approx(want, rel=1e-6, abs=1e-6)
+        np.testing.assert_allclose(out, want_pose, atol=1e-12)
+        start_lik = kernels.pose_loglik_py(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params,
+        )[0]  # fmt: skip
+        assert got >= start_lik - 1e-9
+        if trial == 3:
+            np.testing.assert_array_equal(out, pose)

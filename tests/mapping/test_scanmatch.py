@@ -139,3 +139,26 @@ def test_no_returns_do_not_erase_a_wall(hits_first: int) -> None:
     erased, _, _ = maps.dense(0)
     occ = erased[..., kernels.HITS] / np.maximum(erased[..., kernels.VISITS], 1e-9)
     assert np.all(occ[wall] < 0.1)
+
+
+def test_capture_search_finds_a_pose_beyond_the_matchers_reach() -> None:
+    """0.6 m and 3 deg off: Gauss-Newton alone stays off; the loop-closure search's best
+    pose, matched again, is on the truth."""
+    cfg = SlamConfig()
+    maps = _mapped_room(cfg)
+    matcher = ScanMatcher(cfg)
+    truth = np.array([0.7, -0.4, 0.6])
+    rng = np.random.default_rng(2)
+    prep = prepare_scan(synth.make_scan(synth.room_segments(), truth, noise_m=0.01, rng=rng), cfg)
+    start = truth + np.array([0.6, -0.35, math.radians(3.0)])
+    local = MatchResult.empty(1)
+    matcher.match(maps, 0, 1, start[None, :], prep, local)
+    assert math.hypot(*(local.poses[0, :2] - truth[:2])) > 0.2
+    found, lik = matcher.capture(maps, 0, local.poses[0], prep)
+    assert lik > matcher.loglik(maps, 0, local.poses[0], prep) / 4  # (scored on 1/4 of points)
+    assert math.hypot(*(found[:2] - truth[:2])) < 0.1
+    again = MatchResult.empty(1)
+    matcher.match(maps, 0, 1, found[None, :], prep, again)
+    assert math.hypot(*(again.poses[0, :2] - truth[:2])) < 0.01
+    assert abs(again.poses[0, 2] - truth[2]) < math.radians(0.3)
+    assert again.loglik[0] > local.loglik[0]
