@@ -233,3 +233,21 @@ def test_capture_search_matches_twin(tile_cells: int) -> None:
         assert got >= start_lik - 1e-9
         if trial == 3:
             np.testing.assert_array_equal(out, pose)
+
+
+def test_bounded_loglik_is_pose_loglik_or_gives_up() -> None:
+    """The loop-closure search's bound: the same sum as pose_loglik, or -inf at or below it."""
+    cfg, maps, segs, truth = _built_maps()
+    params = matcher_params(cfg)
+    rng = np.random.default_rng(5)
+    prep = prepare_scan(synth.make_scan(segs, truth[1], n_bins=90), cfg)
+    for _ in range(8):
+        pose = truth[1] + rng.normal(0.0, [0.1, 0.1, 0.03])
+        args = (maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, pose)
+        want = kernels.pose_loglik_py(*args, prep.points, prep.dirs, params)[0]
+        got = kernels._loglik_above(*args, prep.points, prep.dirs, params, -math.inf)
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-9)
+        assert kernels._loglik_above(*args, prep.points, prep.dirs, params, want - 1.0) == got
+        assert kernels._loglik_above(*args, prep.points, prep.dirs, params, want + 1e-6) == (
+            -math.inf
+        )
