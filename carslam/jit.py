@@ -320,7 +320,7 @@ def _module_state(module_name: str) -> ModuleKernels:
             state = _choose_backend(module_name)
             _MODULES[module_name] = state
             module = sys.modules.get(module_name)
-            if module is not None:
+            if module is not None and module_name.startswith("carslam."):
                 module.BACKEND = state.backend  # type: ignore[attr-defined]
         return state
 
