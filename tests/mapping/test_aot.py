@@ -114,7 +114,8 @@ def test_exports_match_the_kernels() -> None:
             jit.arg_check(a)  # parseable by the run-time check
         if not hasattr(kernels, name):
             continue  # exported ahead of its kernel: the build skips it
-        func = getattr(kernels, name).py_func
+        k = getattr(kernels, name)
+        func = getattr(k, "py_func", k)  # a plain function under NUMBA_DISABLE_JIT=1
         assert func.__code__.co_argcount == len(export.args), name
 
 
