@@ -12,14 +12,17 @@
 #   user-mode-linux  linux.uml + the can/can-raw/vcan modules: a real SocketCAN vcan0 (tests/hil)
 #   kmod             insmod, to load those modules inside the guest
 #   iproute2         `ip link add type vcan`
-#   gcc, libc6-dev   build tools/uml/xstate_shim.c (the UML XSAVE-size shim)
+#   gcc, libc6-dev   build tools/uml/xstate_shim.c (the UML XSAVE-size shim) and link the
+#                    ahead-of-time SLAM kernels (python -m carslam.aot build)
+#   g++              numba >= 0.60 compiles a C++ runtime file into the AOT module
+#   python3-dev      Python.h for the AOT module built with Debian's numba (tools/bookworm)
 #   systemd          systemd-analyze verify/security (tests/systemd)
 #   python3-*        Debian's own numba 0.56 / numpy 1.24 / pyzmq 24 / psutil 5.9 / python-can
 #                    4.1 / msgpack for the bookworm compatibility run (tools/bookworm)
 set -euo pipefail
 
 PKGS=(
-  can-utils user-mode-linux kmod iproute2 gcc libc6-dev systemd
+  can-utils user-mode-linux kmod iproute2 gcc g++ libc6-dev python3-dev systemd
   python3 python3-venv python3-numba python3-numpy python3-zmq python3-psutil python3-can
   python3-msgpack
 )

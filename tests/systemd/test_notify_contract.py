@@ -7,7 +7,9 @@ main process (``NotifyAccess=main``: the kernel's SCM_CREDENTIALS say who sent i
 ``WATCHDOG=1`` well within ``WATCHDOG_USEC``, and answer SIGTERM with ``STOPPING=1`` and exit 0
 in time.  The second start must be READY sooner than the first: its kernels come from the
 cache instead of being compiled again, which is what ``CacheDirectory=`` +
-``NUMBA_CACHE_DIR`` in systemd/carslam.service are for.
+``NUMBA_CACHE_DIR`` in systemd/carslam.service are for.  That is the JIT path
+(``CARSLAM_KERNELS=jit``); with the ahead-of-time kernels built (``python -m carslam.aot
+build``) a start compiles nothing and writes nothing into the cache.
 """
 
 from __future__ import annotations
@@ -70,10 +72,13 @@ def _recv(sock: socket.socket) -> tuple[int, str] | None:
     return pid, data.decode("utf-8", "replace")
 
 
-def run_daemon(sock_path: str, sock: socket.socket, state: Path, cache: Path) -> Run:
+def run_daemon(
+    sock_path: str, sock: socket.socket, state: Path, cache: Path, kernels: str = "jit"
+) -> Run:
     carslam = Path(sys.executable).with_name("carslam")
     env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC=str(WATCHDOG_USEC))
     env["NUMBA_CACHE_DIR"] = str(cache)
+    env["CARSLAM_KERNELS"] = kernels
     # as systemd: WATCHDOG_PID is the main process's pid (exec keeps the shell's)
     argv = [str(carslam), "run", "--interface", "virtual", "--channel", f"notify-{os.getpid()}"]
     argv += ["--state-dir", str(state)]
@@ -133,3 +138,25 @@ def test_ready_watchdog_stopping_and_a_warm_restart(notify_socket, tmp_path: Pat
     print(f"READY after {runs[0].ready_s:.1f} s (cold cache), {runs[1].ready_s:.1f} s (warm)")
     assert any(cache.rglob("*.nbi")), "the kernels were not cached in NUMBA_CACHE_DIR"
     assert runs[1].ready_s < runs[0].ready_s
+
+
+@pytest.mark.slow
+def test_ahead_of_time_kernels_start_without_compiling(notify_socket, tmp_path: Path) -> None:
+    """With the AOT module built and current, ``carslam run`` is READY without numba compiling
+    (or caching) anything, and keeps the watchdog and SIGTERM contract."""
+    import carslam.mapping.kernels  # noqa: F401  (importing it chooses the backend)
+    from carslam.jit import backend_info
+
+    if shutil.which("carslam", path=str(Path(sys.executable).parent)) is None:
+        pytest.skip("the carslam entry point is not installed in this venv")
+    info = backend_info("carslam.mapping.kernels")
+    if info["backend"] != "aot":
+        pytest.skip(f"no usable AOT kernels (`make kernels`): {info['reason']}")
+    path, sock = notify_socket
+    cache = tmp_path / "numba-cache"
+    run = run_daemon(path, sock, tmp_path / "state", cache, kernels="aot")
+    where = f"{run.messages}"
+    assert run.ready_s > 0, f"no READY=1 within {START_TIMEOUT_S} s; {where}"
+    assert [t for t in run.times("WATCHDOG=1") if t >= run.ready_s], where
+    assert run.exit_code == 0 and run.times("STOPPING=1"), where
+    assert not any(cache.rglob("*.nbi")), "a kernel was JIT-compiled despite the AOT module"
