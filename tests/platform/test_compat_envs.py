@@ -58,6 +58,9 @@ def test_kernels_and_slam_smoke_on_debian_bookworm_packages(tmp_path: Path) -> N
     if report["kernel_test_files"]:
         counts = report["kernel_tests"]
         assert counts["tests"] > 0 and counts["failures"] == counts["errors"] == 0
+    # the rest of the fast suite (codec, receiver, transport, daemon) on the old versions
+    suite = report["suite_tests"]
+    assert suite["tests"] > 300 and suite["failures"] == suite["errors"] == 0, suite
     stages = {r["stage"]: r for r in report["smoke"]["results"]}
     assert stages["kernel"]["ok"]
     assert stages["slam"]["ok"]

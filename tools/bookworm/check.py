@@ -16,7 +16,11 @@ armhf under emulation):
 4. the kernel tests (``tests/mapping/test_kernels*.py``, ``tests/sim/test_kernels*.py``:
    whichever exist) from the checkout, as every test run does, with their own
    ``NUMBA_CACHE_DIR`` (numba 0.56 and the dev venv's numba must not share cache files);
-5. the compatibility smoke run (tools/bookworm/smoke.py: a ``carslam.jit.kernel`` function and
+5. the rest of the fast test suite (``-m "not slow and not hil and not bench"``: the CAN
+   codec and receiver on python-can 4.1 and cantools 40, the transport on pyzmq 24 and
+   msgpack 1.0, the daemon on all of them; the viewer's tests skip without matplotlib, which
+   the car does not need);
+6. the compatibility smoke run (tools/bookworm/smoke.py: a ``carslam.jit.kernel`` function and
    a short SLAM run) from a scratch directory, so that it imports the *installed* package.
 
 Between 3 and 4, when a C compiler is found, the ahead-of-time SLAM kernels are built with the
@@ -195,6 +199,10 @@ def build_aot(venv: Path, env: dict[str, str], scratch: str) -> dict[str, Any]:
     return info
 
 
+def pytest_cmd(py: Path) -> list[str]:
+    return [str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
+
+
 def run_checks(venv: Path) -> dict[str, Any]:
     py = venv / "bin" / "python"
     result: dict[str, Any] = {}
@@ -212,9 +220,8 @@ def run_checks(venv: Path) -> dict[str, Any]:
         if files:
             junit = Path(scratch) / "kernels.xml"
             t0 = time.monotonic()
-            pytest = [str(py), "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
             proc = subprocess.run(
-                [*pytest, f"--junitxml={junit}", *map(str, files)],
+                [*pytest_cmd(py), f"--junitxml={junit}", *map(str, files)],
                 cwd=REPO,  # as in every test run: the tests import helpers as tests.<area>
                 env=env,
                 text=True,
@@ -226,6 +233,28 @@ def run_checks(venv: Path) -> dict[str, Any]:
             result["kernel_tests"] = _junit_counts(junit)
             if proc.returncode not in (0, 5):
                 result["kernel_tests_output"] = proc.stdout[-4000:] + proc.stderr[-2000:]
+        junit = Path(scratch) / "suite.xml"
+        t0 = time.monotonic()
+        proc = subprocess.run(
+            [
+                *pytest_cmd(py),
+                f"--junitxml={junit}",
+                "-m",
+                "not slow and not hil and not bench",
+                *(f"--ignore={p.relative_to(REPO)}" for p in files),
+                "tests",
+            ],
+            cwd=REPO,
+            env=env,
+            text=True,
+            capture_output=True,
+            check=False,
+        )
+        result["suite_tests_s"] = round(time.monotonic() - t0, 1)
+        result["suite_tests_exit"] = proc.returncode
+        result["suite_tests"] = _junit_counts(junit)
+        if proc.returncode != 0:
+            result["suite_tests_output"] = proc.stdout[-4000:] + proc.stderr[-2000:]
         t0 = time.monotonic()
         smoke = subprocess.run(
             [str(py), str(HERE / "smoke.py")],
@@ -261,7 +290,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     result = {"venv": str(venv), "venv_info": info, **run_checks(venv)}
     result["total_s"] = round(time.monotonic() - t0, 1)
-    ok = result.get("kernel_tests_exit", 0) in (0, 5) and result["smoke_exit"] == 0
+    ok = (
+        result.get("kernel_tests_exit", 0) in (0, 5)
+        and result["suite_tests_exit"] == 0
+        and result["smoke_exit"] == 0
+    )
     if "dir" in result.get("aot_build", {}):  # built: the SLAM run must have used it
         slam = [r for r in result.get("smoke", {}).get("results", []) if r.get("stage") == "slam"]
         ok = ok and bool(slam) and slam[0].get("kernel_backend") == "aot"
