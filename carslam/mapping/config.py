@@ -163,7 +163,7 @@ class SlamConfig:
         " (0 = never): a loop that drifted beyond the matcher's capture range closes",
     )
     loop_search_radius_m: float = setting(
-        1.0, min=0.05, max=5.0, doc="half width of the loop-closure search, translation"
+        1.6, min=0.05, max=5.0, doc="half width of the loop-closure search, translation"
     )
     loop_search_step_m: float = setting(
         0.1, min=0.01, max=1.0, doc="grid spacing of the loop-closure search, translation"
