@@ -18,7 +18,7 @@ passed; with all thresholds 0 every scan is processed), runs one filter step:
    ``proposal_sampling``.  A failed match (too few matched beams, or too far from the motion
    prior) falls back to the motion sample, as in GMapping;
    Every ``loop_search_every`` processed scans the most probable particle's scan is also
-   searched exhaustively over a metre and a few degrees of its own grid
+   searched exhaustively over +-1.6 m and +-4 deg (the defaults) of its own grid
    (:func:`carslam.mapping.kernels.capture_search`); a clearly better match there is a loop
    closure beyond the matcher's capture range, and every particle is moved by that one rigid
    correction before the matching is repeated (:meth:`SlamFilter._loop_closure`);
@@ -397,7 +397,7 @@ class SlamFilter:
         """Every ``loop_search_every`` processed scans: look for a loop closure beyond the
         matcher's capture range; the map-frame correction ``T`` (``x -> T (+) x``) or None.
 
-        Gauss-Newton captures a few decimetres; after a long loop the drift can be a metre,
+        Gauss-Newton captures a few decimetres; after a long loop the drift can be a metre or more,
         and the particles' lineages have long since coalesced, so no particle holds the right
         hypothesis (more particles or rarer resampling do not change that on loops of
         thousands of scans).  The most probable particle's scan is scored on a grid of poses

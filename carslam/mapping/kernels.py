@@ -33,9 +33,10 @@ observation log-likelihood that enters the particle weight is GMapping's: per en
 ``likelihood_null_m``.
 
 Loop-closure search (:func:`capture_search`).  Gauss-Newton only captures a few decimetres; the
-search scores that likelihood on a regular grid of poses (a metre and a few degrees around the
+search scores that likelihood on a regular grid of poses (+-1.6 m and +-4 deg around the
 match, every few endpoints) - a brute-force correlative search in the manner of E. Olson,
-"Real-time correlative scan matching", ICRA 2009, without the multi-resolution bound.
+"Real-time correlative scan matching", ICRA 2009, bounded by the partial sums instead of
+Olson's multi-resolution tables.
 """
 
 from __future__ import annotations
