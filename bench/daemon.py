@@ -22,9 +22,10 @@ with other loads the numbers include their contention (the load average is recor
     ``cpu_budget_cores = 0.5``.  Target: within the budget +-10 % (0.45..0.55 core) and no scan
     backlog (no scan dropped from the SLAM queue, queue empty at the end).
 ``ready``
-    ``carslam run`` started as systemd does (``NOTIFY_SOCKET``) until it sends ``READY=1``: once
-    with an empty numba cache (cold: the kernels compile) and once more with it (warm).
-    Target (warm): <= 3 s.
+    ``carslam run`` started as systemd does (``NOTIFY_SOCKET``) until it sends ``READY=1``: on
+    the JIT (``CARSLAM_KERNELS=jit``) once with an empty numba cache (cold: the kernels
+    compile) and once more with it (warm), and, when they are built, on the ahead-of-time
+    kernels (nothing to compile).  Target (warm): <= 3 s.
 
     python -m bench.daemon [--seconds 30] [--skip-ready] [--skip-cpu] [--skip-latency]
 """
@@ -210,14 +211,16 @@ async def _live(seconds: float, *, slam: dict[str, Any], serve: bool) -> dict[st
     }
 
 
-def _ready_time(cache_dir: Path, timeout_s: float = 600.0) -> float:
-    """Seconds from starting ``carslam run`` to its READY=1 (NUMBA_CACHE_DIR=cache_dir)."""
+def _ready_time(cache_dir: Path, kernels: str = "jit", timeout_s: float = 600.0) -> float:
+    """Seconds from starting ``carslam run`` to its READY=1 (NUMBA_CACHE_DIR=cache_dir,
+    CARSLAM_KERNELS=kernels)."""
     tmp = Path(tempfile.mkdtemp(prefix="carslam-ready-"))
     sock_path = tmp / "notify.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(sock_path))
     sock.settimeout(0.1)
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), NUMBA_CACHE_DIR=str(cache_dir))
+    env["CARSLAM_KERNELS"] = kernels
     port = free_port_pair()
     cfg = tmp / "c.toml"
     cfg.write_text(
@@ -334,8 +337,18 @@ def main(argv: Sequence[str]) -> int:
         payload["ready"] = {"cold_s": cold, "warm_s": warm}
         passed = warm <= TARGET_READY_S
         ok &= passed
-        rows.append(_row("start -> READY=1, cold numba cache", cold, "s", "", ""))
-        rows.append(_row("start -> READY=1, warm numba cache", warm, "s", "<= 3", passed))
+        rows.append(_row("start -> READY=1, JIT, cold numba cache", cold, "s", "", ""))
+        rows.append(_row("start -> READY=1, JIT, warm numba cache", warm, "s", "<= 3", passed))
+        import carslam.mapping.kernels  # noqa: F401  (importing it chooses the backend)
+        from carslam.jit import backend_info
+
+        info = backend_info("carslam.mapping.kernels")
+        if info["backend"] == "aot":
+            aot = _ready_time(Path(tempfile.mkdtemp(prefix="carslam-numba-")), kernels="aot")
+            payload["ready"]["aot_s"] = aot
+            rows.append(_row("start -> READY=1, AOT kernels", aot, "s", "<= 3", aot <= 3.0))
+        else:
+            payload["ready"]["aot"] = info["reason"]
     payload["load_average_after"] = list(os.getloadavg())
     print(table(rows, ["measure", "value", "unit", "target", "ok"]))
     print(
