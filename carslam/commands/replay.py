@@ -105,7 +105,8 @@ async def replay_drive(
     """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
     import can
 
-    from carslam.commands.map import fill_trajectory, jsonable, peak_rss_mb
+    from carslam import jit
+    from carslam.commands.map import KERNELS_MODULE, fill_trajectory, jsonable, peak_rss_mb
     from carslam.daemon import Daemon
     from carslam.io.mapfiles import write_map, write_map_png
     from carslam.io.trajectory import write_trajectory_csv
@@ -229,6 +230,7 @@ async def replay_drive(
         "map_origin_xy_m": list(snap.origin_xy_m),
         "filter_stats": jsonable(snap.filter_stats, nonfinite_as_none=True),
         "slam_config": jsonable(cfg.slam, nonfinite_as_none=True),
+        "kernel_backend": jit.backend(KERNELS_MODULE),
         "replay": {"speed": speed, "served": serve},
         **{k: jsonable(v, nonfinite_as_none=True) for k, v in stats.items()},
     }
