@@ -4,7 +4,11 @@ The fake STM32 sends for 3 s on ``vcan0`` while two independent can-utils receiv
 the way an engineer would check a bus by hand:
 
 - ``candump -l vcan0``: the candump log file (the format of recorded drives' ``can.log``);
-- ``candump vcan0 | python -m cantools decode dbc/carslam.dbc``: decoded by our DBC.
+- ``candump vcan0``: candump's screen output, afterwards fed to
+  ``python -m cantools decode dbc/carslam.dbc`` (decoded by our DBC).  Decoding after the
+  capture, not through a pipe while it runs: the Python decoder is slower than the bus in the
+  one-CPU guest, candump then blocks on the full pipe with frames still queued on its socket,
+  and stopping it discards them.
 
 Both get an 8 MiB receive buffer (``candump -r``), so a capture starved of CPU for a few seconds
 loses nothing (with the default ~278-frame buffer it does, on a loaded machine).
@@ -120,16 +124,9 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     # machine, the single guest CPU) must not drop frames -- see guest_rcvbuf.py
     rcvbuf = ["-r", str(CAPTURE_RCVBUF_BYTES)]
     logger = subprocess.Popen(["candump", *rcvbuf, "-l", CHANNEL], cwd=out)
-    dump = subprocess.Popen(["candump", *rcvbuf, CHANNEL], stdout=subprocess.PIPE)
-    decoded_path = out / "decoded.txt"
-    with decoded_path.open("wb") as decoded_file:
-        decoder = subprocess.Popen(
-            [sys.executable, "-m", "cantools", "decode", str(DBC)],
-            stdin=dump.stdout,
-            stdout=decoded_file,
-        )
-    assert dump.stdout is not None
-    dump.stdout.close()  # the decoder owns the pipe now
+    screen_path = out / "candump.txt"
+    with screen_path.open("wb") as screen_file:
+        dump = subprocess.Popen(["candump", *rcvbuf, CHANNEL], stdout=screen_file)
     _wait_for_receivers(2)  # both candump sockets bound before the first frame
     carslam = Path(sys.executable).with_name("carslam")
     t0 = time.monotonic()
@@ -145,8 +142,17 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     time.sleep(0.3)
     for proc in (logger, dump):
         proc.send_signal(signal.SIGINT)
-    for proc in (logger, dump, decoder):
+    for proc in (logger, dump):
         proc.wait(timeout=60)
+    decoded_path = out / "decoded.txt"
+    with screen_path.open("rb") as screen_file, decoded_path.open("wb") as decoded_file:
+        subprocess.run(
+            [sys.executable, "-m", "cantools", "decode", str(DBC)],
+            stdin=screen_file,
+            stdout=decoded_file,
+            timeout=300,
+            check=True,
+        )
     logs = sorted(out.glob("candump-*.log"))
     assert len(logs) == 1, f"candump -l wrote {logs}"
     with can.CanutilsLogReader(str(logs[0])) as reader:

@@ -18,7 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from stm32_helpers import open_bus, unique_channel
+from stm32_helpers import INTERFACE, RECORDERS, CandumpRecorder, open_bus, unique_channel
 
 
 @pytest.fixture
@@ -26,8 +26,12 @@ def bus_pair() -> Iterator[tuple[can.BusABC, can.BusABC]]:
     """(stm32_side, host_side): two buses that see each other's frames."""
     channel = unique_channel()
     a, b = open_bus(channel), open_bus(channel)
+    if INTERFACE == "socketcan":
+        RECORDERS[id(b)] = CandumpRecorder(channel)
     try:
         yield a, b
     finally:
+        if (recorder := RECORDERS.pop(id(b), None)) is not None:
+            recorder.close()
         a.shutdown()
         b.shutdown()

@@ -4,13 +4,18 @@ from __future__ import annotations
 
 import itertools
 import os
+import signal
+import subprocess
+import tempfile
+import time
 from collections.abc import Callable
+from pathlib import Path
 
 import can
 
 from firmware_protocol.bus import open_bus as protocol_open_bus
 from firmware_protocol.codec import encode
-from firmware_protocol.frames import DriveCmd
+from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat
 from firmware_protocol.stm32 import Stm32Emulator
 
 #: bus-level tests: ``virtual`` normally, ``socketcan`` with CARSLAM_TEST_INTERFACE=socketcan
@@ -61,3 +66,75 @@ def run(
             if fields is not None:
                 emu.handle(host.cmd(t, **fields))
     return out
+
+
+#: identifiers only the host sends (a host-side receiver drops them: its own frames)
+HOST_IDS = frozenset({DriveCmd.FRAME_ID, AuxCmd.FRAME_ID, HostHeartbeat.FRAME_ID})
+
+
+def _raw_receivers(channel: str) -> int:
+    """CAN_RAW sockets bound to ``channel`` that receive every frame (-1: no procfs view)."""
+    try:
+        rows = [line.split() for line in Path("/proc/net/can/rcvlist_all").read_text().splitlines()]
+    except OSError:
+        return -1
+    return sum(1 for r in rows if len(r) >= 7 and r[0] == channel and r[-1] == "raw")
+
+
+class CandumpRecorder:
+    """The host side's receiver on SocketCAN: ``candump -L`` in a process of its own.
+
+    In the one-CPU User-Mode-Linux guest a SocketCAN receive through python-can costs about a
+    millisecond a frame, so a host side reading the fake STM32's ~780 frames/s in the very
+    process that runs the emulator starves it, and its frames go out late.  candump (C, its own
+    process) keeps up, as it does for an engineer checking a bus by hand.  Started before the
+    emulator (it records everything from then on, like the host's bus queue on ``virtual``);
+    :meth:`messages` stops it once the bus has been quiet for ``quiet_s`` and returns what it
+    saw, without the host's own frames (a python-can bus does not receive its own sends).
+    """
+
+    def __init__(self, channel: str, rcvbuf_bytes: int = 8 * 1024 * 1024) -> None:
+        self.channel = channel
+        self._dir = tempfile.TemporaryDirectory(prefix="candump-")
+        self.path = Path(self._dir.name) / "candump.log"
+        before = _raw_receivers(channel)
+        with self.path.open("wb") as fh:
+            self._proc = subprocess.Popen(
+                ["candump", "-r", str(rcvbuf_bytes), "-L", channel], stdout=fh
+            )
+        deadline = time.monotonic() + 20.0
+        while (count := _raw_receivers(channel)) <= before:
+            if count < 0:  # no procfs view: give candump time to bind instead
+                time.sleep(1.0)
+                break
+            assert self._proc.poll() is None, f"candump exited with {self._proc.returncode}"
+            assert time.monotonic() < deadline, "candump did not bind its socket"
+            time.sleep(0.02)
+
+    def messages(self, quiet_s: float = 0.3, timeout_s: float = 30.0) -> list[can.Message]:
+        """Stop candump after ``quiet_s`` without its log growing; the frames it logged."""
+        deadline = time.monotonic() + timeout_s
+        size, since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            now_size = self.path.stat().st_size
+            if now_size != size:
+                size, since = now_size, time.monotonic()
+            elif time.monotonic() - since >= quiet_s:
+                break
+            time.sleep(0.05)
+        self.close()
+        with can.CanutilsLogReader(str(self.path)) as reader:
+            return [m for m in reader if m.arbitration_id not in HOST_IDS]
+
+    def close(self) -> None:
+        if self._proc.poll() is None:
+            self._proc.send_signal(signal.SIGINT)
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+
+
+#: the SocketCAN host buses' recorders (``bus_pair`` starts one per test), by ``id(bus)``
+RECORDERS: dict[int, CandumpRecorder] = {}

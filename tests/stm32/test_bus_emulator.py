@@ -14,6 +14,7 @@ from contextlib import contextmanager
 
 import can
 import pytest
+from stm32_helpers import RECORDERS
 
 from firmware_protocol.codec import decode, encode
 from firmware_protocol.e2e import e2e_crc
@@ -55,7 +56,12 @@ def running(
 def host_loop(
     bus: can.BusABC, until_s: float, command: Callable[[float], dict[str, int] | None]
 ) -> list[can.Message]:
-    """Receive everything until ``until_s``; send ``command(t)`` every 20 ms."""
+    """Receive everything until ``until_s``; send ``command(t)`` every 20 ms.
+
+    On SocketCAN the frames are those the bus's candump recorder saw (see
+    :class:`stm32_helpers.CandumpRecorder`); this loop then only sends the commands.
+    """
+    recorder = RECORDERS.get(id(bus))
     got: list[can.Message] = []
     t_start = time.monotonic()
     next_cmd = 0.0
@@ -67,9 +73,14 @@ def host_loop(
                 bus.send(encode(DriveCmd(counter=counter, **fields)))
                 counter = (counter + 1) % 16
             next_cmd += 0.02
+        if recorder is not None:
+            time.sleep(max(0.0, min(next_cmd, until_s) - t))
+            continue
         m = bus.recv(timeout=max(0.0, min(0.005, next_cmd - t)))
         if m is not None:
             got.append(m)
+    if recorder is not None:
+        return recorder.messages()
     while (m := bus.recv(timeout=0.05)) is not None:
         got.append(m)
     return got
@@ -108,10 +119,16 @@ def test_real_time_rates_counters_and_commands(bus_pair: tuple[can.BusABC, can.B
         if m.arbitration_id in last:
             assert f.counter == (last[m.arbitration_id] + 1) % 16
         last[m.arbitration_id] = f.counter
-    # the schedule does not drift: odometry tick vs arrival time
+    # the schedule does not drift: each odometry frame's lateness = its arrival minus its place
+    # in the schedule (the STM32 tick, the most punctual frame as origin).  A stalled loop may
+    # send late for a while (a loaded machine, the one-CPU guest) but then sends the backlog at
+    # once: the last quarter of the frames is on time again.  A loop that slips (sleeping a
+    # fixed period after each send, say) never recovers.
     odo = [(m.timestamp, decode(m)) for m in got if m.arbitration_id == Odometry.FRAME_ID]
-    span_ticks = (odo[-1][1].tick_ms - odo[0][1].tick_ms) % 2048
-    assert abs((odo[-1][0] - odo[0][0]) * 1000 - span_ticks) < 150  # (a loaded machine)
+    tick0 = odo[0][1].tick_ms
+    offset_ms = [(t - odo[0][0]) * 1000.0 - (f.tick_ms - tick0) % 2048 for t, f in odo]
+    lateness_ms = sorted(x - min(offset_ms) for x in offset_ms[-len(offset_ms) // 4 :])
+    assert lateness_ms[len(lateness_ms) // 2] < 100, lateness_ms
     st = statuses(got)
     assert st[0].state == Stm32State.BOOT and st[-1].state == Stm32State.DRIVING
     assert emu.rx_valid["DRIVE_CMD"] == pytest.approx(100, abs=6)  # 2 s at 50 Hz
