@@ -106,6 +106,25 @@ def pose_loglik(
     where ``d`` is the distance to the nearest valid wall point in the 3x3 cells around the
     endpoint.
     """
+    return _loglik_bounded(tiles, table, tx0, ty0, shift, pose, points, dirs, params, -math.inf)
+
+
+@kernel
+def _loglik_bounded(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    params: FloatArray,
+    floor: float,
+) -> tuple[float, int]:
+    """:func:`pose_loglik`, given up (log-likelihood -inf) as soon as the partial sum drops to
+    ``floor`` or below: every endpoint's term is <= 0, so the pose cannot beat ``floor`` any
+    more (exact, the bound of the loop-closure search; ``floor = -inf`` never gives up)."""
     res = params[P_RES]
     fullness = params[P_FULLNESS]
     two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
@@ -162,81 +181,11 @@ def pose_loglik(
         if best < null2:
             matched += 1
         total -= best / two_s2
+        if total <= floor:
+            return -math.inf, matched
     return total, matched
 
 
-@kernel
-def _loglik_above(
-    tiles: npt.NDArray[np.float32],
-    table: npt.NDArray[np.int32],
-    tx0: int,
-    ty0: int,
-    shift: int,
-    pose: FloatArray,
-    points: FloatArray,
-    dirs: FloatArray,
-    params: FloatArray,
-    floor: float,
-) -> float:
-    """:func:`pose_loglik`'s log-likelihood, but given up (returning -inf) as soon as the
-    partial sum drops to ``floor`` or below: every endpoint's term is <= 0, so the pose cannot
-    beat ``floor`` any more (exact, the bound of the loop-closure search)."""
-    res = params[P_RES]
-    fullness = params[P_FULLNESS]
-    two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
-    null2 = params[P_LIK_NULL] ** 2
-    mask = (1 << shift) - 1
-    nty = table.shape[0]
-    ntx = table.shape[1]
-    c = math.cos(pose[2])
-    s = math.sin(pose[2])
-    total = 0.0
-    for k in range(points.shape[0]):
-        ex = pose[0] + c * points[k, 0] - s * points[k, 1]
-        ey = pose[1] + s * points[k, 0] + c * points[k, 1]
-        ux = c * dirs[k, 0] - s * dirs[k, 1]
-        uy = s * dirs[k, 0] + c * dirs[k, 1]
-        cx = math.floor(ex / res)
-        cy = math.floor(ey / res)
-        fx = math.floor((ex - ux * res) / res)
-        fy = math.floor((ey - uy * res) / res)
-        best = null2
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                x = cx + dx
-                y = cy + dy
-                ti = (y >> shift) - ty0
-                tj = (x >> shift) - tx0
-                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
-                    continue
-                tile = table[ti, tj]
-                if tile < 0:
-                    continue
-                cr = y & mask
-                cq = x & mask
-                hits = tiles[tile, HITS, cr, cq]
-                if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
-                    continue
-                # GMapping's free-cell test: the cell one step back is not occupied
-                x2 = fx + dx
-                y2 = fy + dy
-                ti = (y2 >> shift) - ty0
-                tj = (x2 >> shift) - tx0
-                if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
-                    tile2 = table[ti, tj]
-                    if tile2 >= 0:
-                        v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
-                        if v2 > 0.0 and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2:
-                            continue
-                mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
-                my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
-                d2 = (ex - mx) ** 2 + (ey - my) ** 2
-                if d2 < best:
-                    best = d2
-        total -= best / two_s2
-        if total <= floor:
-            return -math.inf
-    return total
 
 
 # -- scan matching ------------------------------------------------------------------------------
@@ -602,7 +551,7 @@ def capture_search(
             trial[0] = pose[0] + i * step_m
             for j in range(-kxy, kxy + 1):
                 trial[1] = pose[1] + j * step_m
-                lik = _loglik_above(
+                lik, _ = _loglik_bounded(
                     tiles, table, tx0, ty0, shift, trial, points, dirs, params, best
                 )
                 if lik > best:

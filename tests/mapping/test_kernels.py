@@ -244,10 +244,12 @@ def test_bounded_loglik_is_pose_loglik_or_gives_up() -> None:
     for _ in range(8):
         pose = truth[1] + rng.normal(0.0, [0.1, 0.1, 0.03])
         args = (maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, pose)
-        want = kernels.pose_loglik_py(*args, prep.points, prep.dirs, params)[0]
-        got = kernels._loglik_above(*args, prep.points, prep.dirs, params, -math.inf)
-        assert got == pytest.approx(want, rel=1e-9, abs=1e-9)
-        assert kernels._loglik_above(*args, prep.points, prep.dirs, params, want - 1.0) == got
-        assert kernels._loglik_above(*args, prep.points, prep.dirs, params, want + 1e-6) == (
-            -math.inf
-        )
+        want, want_matched = kernels.pose_loglik_py(*args, prep.points, prep.dirs, params)
+
+        def bounded(floor: float) -> tuple[float, int]:
+            return kernels._loglik_bounded(*args, prep.points, prep.dirs, params, floor)
+
+        got, matched = bounded(-math.inf)
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-9) and matched == want_matched
+        assert bounded(want - 1.0) == (got, matched)
+        assert bounded(want + 1e-6)[0] == -math.inf
