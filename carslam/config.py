@@ -37,7 +37,7 @@ SECTIONS: dict[str, str] = {
     "odometry": "carslam.odometry.config:OdometryConfig",
     "slam": "carslam.mapping.config:SlamConfig",
     "transport": "carslam.transport.config:TransportConfig",
-    "teleop": "carslam.teleop:TeleopConfig",
+    "teleop": "carslam.teleop_config:TeleopConfig",
     "daemon": "carslam.daemon_config:DaemonConfig",
 }
 

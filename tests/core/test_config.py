@@ -114,3 +114,21 @@ def test_absolute_empty_and_mapping_paths_are_kept(tmp_path: Path) -> None:
     # a mapping with no file behind it: taken as given (the caller's working directory)
     cfg = config_from_mapping({"daemon": {"state_dir": "rel"}})
     assert cfg.daemon.state_dir == "rel"
+
+
+def test_reading_a_config_does_not_import_the_can_stack(tmp_path: Path) -> None:
+    """``carslam map --config`` reads every section; that must not load python-can, cantools and
+    the DBC (~30 MB of RSS on a run whose memory is measured)."""
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[slam]\nparticles = 12\n[teleop]\nenabled = false\n[odometry]\n")
+    code = (
+        "import sys; from carslam.config import load_config; "
+        f"c = load_config({str(cfg)!r}); assert c.slam.particles == 12; "
+        "heavy = ('can', 'cantools', 'firmware_protocol.codec'); "
+        "print(sorted(m for m in heavy if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
