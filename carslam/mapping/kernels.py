@@ -186,8 +186,6 @@ def _loglik_bounded(
     return total, matched
 
 
-
-
 # -- scan matching ------------------------------------------------------------------------------
 
 
