@@ -246,7 +246,7 @@ def test_bounded_loglik_is_pose_loglik_or_gives_up() -> None:
         args = (maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, pose)
         want, want_matched = kernels.pose_loglik_py(*args, prep.points, prep.dirs, params)
 
-        def bounded(floor: float) -> tuple[float, int]:
+        def bounded(floor: float, args: tuple = args) -> tuple[float, int]:
             return kernels._loglik_bounded(*args, prep.points, prep.dirs, params, floor)
 
         got, matched = bounded(-math.inf)
