@@ -192,6 +192,14 @@ class SlamConfig:
         doc="a loop closure is taken when this many consecutive searches found the same"
         " correction (within two grid steps)",
     )
+    loop_closure_spread_scans: int = setting(
+        120,
+        min=0,
+        max=100000,
+        doc="the reported trajectory takes each loop closure's correction in equal steps over"
+        " this many processed scans before it, instead of as one jump (0 = a jump; the"
+        " particles' maps are not changed)",
+    )
     # -- update thresholds ---------------------------------------------------------------
     linear_update_m: float = setting(
         0.0, min=0.0, max=100.0, doc="process a scan after this much travel (0 = every scan)"

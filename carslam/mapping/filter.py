@@ -53,7 +53,7 @@ import numpy.typing as npt
 from carslam.mapping.budget import ParticleBudget
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import OccupancyGrid, TileMaps
-from carslam.mapping.motion import MotionModel, between, compose, wrap
+from carslam.mapping.motion import MotionModel, between, compose, fraction, wrap
 from carslam.mapping.resample import low_variance, neff, normalized
 from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
 from carslam.mapping.tree import TrajectoryTree
@@ -106,6 +106,8 @@ class SlamFilter:
         self._since_search = 0  # processed scans since the last loop-closure search
         #: the corrections of the last consecutive searches that found a loop closure
         self._lc_candidates: list[FloatArray] = []
+        #: (source_index of the scan, correction) of every loop closure taken
+        self._closures: list[tuple[int, FloatArray]] = []
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -185,10 +187,17 @@ class SlamFilter:
         return self._finish(cpu0, extra, processed=True, pose=pose, resampled=resampled)
 
     def best_trajectory(self) -> list[tuple[int, FloatArray]]:
-        """(scan.source_index, pose) of every processed scan on the best particle's ancestry."""
+        """(scan.source_index, pose) of every processed scan on the best particle's ancestry.
+
+        A loop closure moves every particle by one rigid correction; the poses before it stay
+        where they were, so the path jumps there.  With ``loop_closure_spread_scans`` = K the
+        correction is spread over the K processed scans before the closure instead
+        (:func:`spread_closures`), as a pose graph would distribute it along the path.
+        """
         if len(self.tree) == 0:
             return []
-        return self.tree.path(self.best_index())
+        path = self.tree.path(self.best_index())
+        return spread_closures(path, self._closures, self.config.loop_closure_spread_scans)
 
     def trajectory(self) -> list[tuple[int, FloatArray]]:
         """Alias of :meth:`best_trajectory` (the name docs/architecture.md uses)."""
@@ -327,6 +336,7 @@ class SlamFilter:
             self._retry_lost(starts, prepared, result)
             shift = self._loop_closure(starts, prepared, result)
             if shift is not None:
+                self._closures.append((scan.source_index, shift))
                 # every particle moves by the same rigid correction (weights unchanged), and
                 # is matched again from there
                 self.poses = compose(shift, self.poses)
@@ -626,3 +636,30 @@ class SlamFilter:
         follow = np.array([leader_of[a] for a in parents.tolist()], dtype=np.int64)
         self.maps.tables = np.ascontiguousarray(self.maps.tables[follow])
         self.maps.recount()
+
+
+def spread_closures(
+    path: list[tuple[int, FloatArray]], closures: list[tuple[int, FloatArray]], spread_scans: int
+) -> list[tuple[int, FloatArray]]:
+    """``path`` with each loop closure's correction spread over the ``spread_scans`` poses
+    before it.
+
+    ``closures`` are ``(source_index, T)``: from that scan on the path is in the corrected
+    frame (``x -> T (+) x``).  The k-th of the K poses before it is moved by the part k / (K + 1)
+    of ``T`` (:func:`~carslam.mapping.motion.fraction`), so the path reaches the corrected
+    frame in K + 1 equal steps instead of one jump; earlier poses keep their place.  Closures are
+    applied in time order; one whose scan is not on the path (e.g. a pruned lineage) is skipped.
+    """
+    if spread_scans <= 0 or not closures:
+        return path
+    index = {source: k for k, (source, _) in enumerate(path)}
+    poses = [pose.copy() for _, pose in path]
+    for source, shift in closures:
+        k = index.get(source)
+        if k is None:
+            continue
+        first = max(0, k - spread_scans)
+        for j in range(first, k):
+            alpha = (j - (k - spread_scans) + 1) / (spread_scans + 1)
+            poses[j] = compose(fraction(shift, alpha), poses[j])
+    return [(source, pose) for (source, _), pose in zip(path, poses)]

@@ -17,6 +17,8 @@ drawn by the caller (one seeded ``np.random.Generator`` for the whole filter).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -51,6 +53,33 @@ def between(a: FloatArray, b: FloatArray) -> FloatArray:
     out[..., 1] = -s * dx + c * dy
     out[..., 2] = wrap(b[..., 2] - a[..., 2])
     return out
+
+
+def fraction(t: FloatArray, alpha: float) -> FloatArray:
+    """The part ``alpha`` in [0, 1] of the rigid motion ``t`` (x, y, yaw): ``exp(alpha log t)``.
+
+    Screw interpolation in SE(2): every point moves along the arc about ``t``'s centre of
+    rotation, so ``fraction(t, 1) == t`` and ``fraction(t, 0)`` is the identity whatever the
+    centre's distance (a rotation about the map origin applied to a pose far from it does not
+    become a long linear jump).
+    """
+    x, y, yaw = (float(v) for v in np.asarray(t, dtype=np.float64))
+    yaw = float(wrap(yaw))
+    a = alpha * yaw
+    if abs(a) < 1e-12:
+        return np.array([alpha * x, alpha * y, a])
+    # log: the twist u with V(yaw) u = (x, y); exp: V(alpha yaw) (alpha u)
+    u = np.linalg.solve(_v_matrix(yaw), np.array([x, y]))
+    moved = _v_matrix(a) @ (alpha * u)
+    return np.array([moved[0], moved[1], a])
+
+
+def _v_matrix(yaw: float) -> FloatArray:
+    """SE(2)'s ``V``: the translation of ``exp((u, yaw))`` is ``V(yaw) u`` (V(0) = I)."""
+    if abs(yaw) < 1e-12:
+        return np.eye(2)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[s, -(1.0 - c)], [1.0 - c, s]]) / yaw
 
 
 class MotionModel:

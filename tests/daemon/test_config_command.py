@@ -95,3 +95,6 @@ def test_example_command_is_the_example_file(capsys: pytest.CaptureFixture[str])
         keys = {f.name for f in dataclasses.fields(section_class(name))}
         assert set(data[name]) == keys
     assert "# car: default 0.0" in text  # slam.cpu_budget_cores
+    # the shipped example is this output (regenerate: carslam config example > systemd/...)
+    shipped = (REPO / "systemd" / "carslam.toml").read_text(encoding="utf-8")
+    assert shipped == text, "systemd/carslam.toml is stale: carslam config example > it"

@@ -11,6 +11,7 @@ import pytest
 from carslam.config import build
 from carslam.errors import ConfigError
 from carslam.mapping import SlamConfig, SlamFilter
+from carslam.mapping.filter import spread_closures
 from carslam.mapping.motion import between, compose
 from carslam.sensor.types import BinStatus, LaserScan, OdometryPose
 
@@ -253,9 +254,38 @@ def test_loop_closure_search_recovers_a_drift_beyond_capture(search: bool) -> No
         assert st["loop_candidates"] >= 1 and st["loop_closures"] == 1
         assert err < 0.02
         assert abs(u.pose[2]) < math.radians(0.5)
+        # the reported path jumps at the closure; with a spread it walks there in steps
+        raw = f.best_trajectory()
+        assert _largest_step(raw) > 0.3
+        f.config = dataclasses.replace(cfg, loop_closure_spread_scans=4)
+        spread = f.best_trajectory()
+        assert _largest_step(spread) < 0.9 * _largest_step(raw)
+        ((closed_at, _),) = f._closures
+        for (source, a), (_, b) in zip(raw, spread):
+            moved = float(np.abs(a - b).max())
+            assert (moved > 1e-3) == (closed_at - 4 <= source < closed_at), source
     else:
         assert st["loop_closures"] == 0 and st["loop_searches"] == 0
         assert err > 0.2
+
+
+def _largest_step(path: list[tuple[int, np.ndarray]]) -> float:
+    xy = np.array([p[:2] for _, p in path])
+    return float(np.hypot(*np.diff(xy, axis=0).T).max())
+
+
+def test_spread_closures_walks_to_the_corrected_frame() -> None:
+    path = [(10 + k, np.array([0.1 * k, 0.0, 0.0])) for k in range(12)]
+    shift = np.array([0.0, 0.5, 0.0])  # from source 18 on, the path is 0.5 m further left
+    path = [(s, p + shift if s >= 18 else p) for s, p in path]
+    out = spread_closures(path, [(18, shift), (99, shift)], 4)  # (99: not on the path)
+    assert [s for s, _ in out] == [s for s, _ in path]
+    y = [float(p[1]) for _, p in out]
+    np.testing.assert_allclose(y, [0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.5, 0.5, 0.5])
+    assert spread_closures(path, [(18, shift)], 0) is path
+    # a closure closer to the start than the spread: the same steps, cut at the first pose
+    near = spread_closures(path, [(11, shift)], 4)
+    np.testing.assert_allclose(near[0][1], path[0][1] + [0, 0.4, 0])
 
 
 def test_no_loop_closure_on_a_good_track() -> None:

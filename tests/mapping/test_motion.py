@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carslam.mapping.motion import MotionModel, between, compose, wrap
+from carslam.mapping.motion import MotionModel, between, compose, fraction, wrap
 
 
 def test_compose_between_roundtrip() -> None:
@@ -14,6 +14,21 @@ def test_compose_between_roundtrip() -> None:
     b = rng.uniform(-5, 5, (50, 3))
     np.testing.assert_allclose(compose(a, between(a, b))[:, :2], b[:, :2], atol=1e-12)
     np.testing.assert_allclose(wrap(compose(a, between(a, b))[:, 2] - b[:, 2]), 0.0, atol=1e-12)
+
+
+def test_fraction_is_the_screw_interpolation() -> None:
+    rng = np.random.default_rng(3)
+    for t in [*rng.uniform(-3, 3, (20, 3)), np.array([2.0, -1.0, 0.0]), np.array([0, 0, 1.0])]:
+        np.testing.assert_allclose(fraction(t, 1.0), t, atol=1e-12)
+        np.testing.assert_allclose(fraction(t, 0.0), 0.0, atol=1e-12)
+        # two halves make the whole; a third thrice too
+        np.testing.assert_allclose(compose(fraction(t, 0.5), fraction(t, 0.5)), t, atol=1e-9)
+        third = fraction(t, 1 / 3)
+        np.testing.assert_allclose(compose(third, compose(third, third)), t, atol=1e-9)
+    # a rotation about a centre far away moves a nearby point along the arc, a part at a time
+    t = compose(np.array([100.0, 0.0, 0.0]), compose(np.array([0, 0, 0.01]), [-100.0, 0, 0]))
+    step = compose(fraction(t, 0.1), np.zeros(3))
+    assert np.hypot(*step[:2]) == pytest.approx(0.1 * 100.0 * 0.01, rel=1e-3)
 
 
 def test_sigmas_are_gmapping_formula() -> None:
