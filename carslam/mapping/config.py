@@ -23,7 +23,7 @@ class SlamConfig:
     # -- grid -------------------------------------------------------------------------------
     resolution_m: float = setting(0.05, min=0.01, max=0.5, doc="cell size of the grids")
     tile_cells: int = setting(
-        32, choices=(8, 16, 32, 64, 128), doc="cells per side of a copy-on-write map tile"
+        16, choices=(8, 16, 32, 64, 128), doc="cells per side of a copy-on-write map tile"
     )
     map_margin_m: float = setting(
         4.0, min=0.0, max=100.0, doc="extra room added on each side when the map grows"
