@@ -32,6 +32,6 @@ def bus_pair() -> Iterator[tuple[can.BusABC, can.BusABC]]:
         yield a, b
     finally:
         if (recorder := RECORDERS.pop(id(b), None)) is not None:
-            recorder.close()
+            recorder.cleanup()
         a.shutdown()
         b.shutdown()

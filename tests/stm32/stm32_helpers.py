@@ -126,7 +126,13 @@ class CandumpRecorder:
         with can.CanutilsLogReader(str(self.path)) as reader:
             return [m for m in reader if m.arbitration_id not in HOST_IDS]
 
+    def cleanup(self) -> None:
+        """Stop candump and remove its log."""
+        self.close()
+        self._dir.cleanup()
+
     def close(self) -> None:
+        """Stop candump (its log stays for :meth:`messages`)."""
         if self._proc.poll() is None:
             self._proc.send_signal(signal.SIGINT)
             try:
