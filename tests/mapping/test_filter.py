@@ -236,7 +236,12 @@ def test_loop_closure_search_recovers_a_drift_beyond_capture(search: bool) -> No
     long loop looks when the robot is back in known space), with the matcher's capture stage
     off so that Gauss-Newton alone cannot reach it: the loop-closure search finds the mapped
     walls again (a candidate, confirmed by the next search); without it the pose stays off."""
-    cfg = SlamConfig(particles=4, loop_search_every=1 if search else 0, match_coarse_iterations=0)
+    cfg = SlamConfig(
+        particles=4,
+        loop_search_every=1 if search else 0,
+        match_coarse_iterations=0,
+        loop_closure_spread_scans=0,
+    )
     f = SlamFilter(cfg, seed=2)
     segs = synth.room_segments()
     truth = np.array([0.5, -0.8, 0.3])
