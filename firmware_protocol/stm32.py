@@ -631,6 +631,10 @@ class BusRunSummary:
         }
 
 
+#: a received frame's bus timestamp is its arrival time if it is at most this old (wall clock)
+RX_STAMP_WINDOW_S = 1.0
+
+
 def run_on_bus(
     bus: can.BusABC,
     emulator: Stm32Emulator,
@@ -642,13 +646,19 @@ def run_on_bus(
     on_tick: Callable[[], None] | None = None,
     send_timeout_s: float = 0.005,
     max_wait_s: float = 0.02,
+    late_s: float = 0.05,
 ) -> BusRunSummary:
     """Run ``emulator`` in real time on ``bus`` until ``stop`` is set or ``duration_s``.
 
     Frames are sent when their emulator time comes due on a monotonic clock started here (so
     the schedule never drifts; a late loop sends the backlog at once).  Between sends it waits
     in ``bus.recv`` for host frames, which it hands to :meth:`Stm32Emulator.handle` stamped
-    with the monotonic emulator time of their arrival.  Message timestamps are wall-clock
+    with the emulator time of their arrival: the bus's receive timestamp where that is on the
+    wall clock (virtual, SocketCAN: within the last :data:`RX_STAMP_WINDOW_S`), else the time
+    the loop took them.  A loop that was held up (``late_s`` or more behind) first takes the
+    frames that arrived meanwhile, before it advances: the firmware's receive interrupt would
+    have taken them when they came, so a stall of this process is not a host that fell silent
+    (no false deadman).  Message timestamps are wall-clock
     (``emulator.t0`` is set so that ``t0 + t_s`` is ``time.time()``).  A frame the bus refuses
     (transmit buffer full: ENOBUFS on SocketCAN) is dropped after ``send_timeout_s`` and
     counted in ``send_errors``, as the firmware's full mailbox would; a failing ``recv`` is
@@ -668,6 +678,21 @@ def run_on_bus(
 
     def now_s() -> float:
         return time.monotonic() - clock0
+
+    def arrival_s(msg: can.Message) -> float:
+        now = now_s()
+        stamped = msg.timestamp - emulator.t0
+        return stamped if now - RX_STAMP_WINDOW_S <= stamped <= now else now
+
+    def receive(timeout_s: float) -> None:
+        nonlocal received
+        msg = bus.recv(timeout=timeout_s)
+        while msg is not None:
+            received += 1
+            if on_received is not None:
+                on_received(msg)
+            emulator.handle(msg, t_s=arrival_s(msg))
+            msg = bus.recv(timeout=0.0)
 
     def send_all(msgs: list[can.Message]) -> None:
         nonlocal sent, errors, max_late
@@ -692,18 +717,18 @@ def run_on_bus(
         if on_tick is not None:
             on_tick()
         t = min(now_s(), end_s)
+        if t - emulator.t_s >= late_s:  # held up: what arrived meanwhile acts first
+            try:
+                receive(0.0)
+            except can.CanError as exc:
+                receive_errors += 1
+                log.debug("receive failed: %s", exc)
         send_all(emulator.advance(t))
         if t >= end_s:
             break
         wait = max(0.0, min(min(emulator.next_due_s(), end_s) - now_s(), max_wait_s))
         try:
-            msg = bus.recv(timeout=wait)
-            while msg is not None:
-                received += 1
-                if on_received is not None:
-                    on_received(msg)
-                emulator.handle(msg, t_s=now_s())
-                msg = bus.recv(timeout=0.0)
+            receive(wait)
         except can.CanError as exc:  # e.g. the interface went down: keep the schedule
             receive_errors += 1
             log.debug("receive failed: %s", exc)

@@ -153,6 +153,28 @@ def test_deadman_over_the_bus(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
     assert all(f.fault_flags & 0x08 for _t, f in st if f.state == Stm32State.FAILSAFE)
 
 
+def test_a_stalled_loop_takes_the_commands_that_came_meanwhile(
+    bus_pair: tuple[can.BusABC, can.BusABC],
+) -> None:
+    """The emulator's process stalls for 0.4 s (twice the 200 ms deadman) while the host goes on
+    commanding every 20 ms: the commands were on the bus in time (a firmware's receive
+    interrupt takes them as they come), so the deadman must not trip."""
+    stm32, host = bus_pair
+    emu = Stm32Emulator(CircleSource(), lidar=False)
+    stalled: list[float] = []
+
+    def stall_once() -> None:
+        if not stalled and emu.t_s > 0.6:
+            stalled.append(emu.t_s)
+            time.sleep(0.4)
+
+    with running(stm32, emu, 1.5, on_tick=stall_once) as result:
+        got = host_loop(host, 1.6, lambda t: {"throttle": 10, "enable": int(t > 0.1)})
+    assert stalled and result["summary"].max_lateness_s > 0.3
+    assert emu.deadman_trips == 0
+    assert statuses(got)[-1].state == Stm32State.DRIVING
+
+
 def test_bad_host_frames_on_the_bus_are_dropped(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
     stm32, host = bus_pair
     emu = Stm32Emulator(CircleSource(), lidar=False)
