@@ -534,7 +534,9 @@ class Daemon:
         self._started_s = 0.0
         self._last_map_pub = -math.inf
         self._cpu_pct = 0.0
-        self.loop_cores: float | None = None  #: CPU of the event loop thread, cores (EMA)
+        #: CPU of the event loop thread and of the map exports on the SLAM thread, cores (EMA)
+        self.loop_cores: float | None = None
+        self._map_cpu_s = 0.0  #: thread CPU of the map exports so far (not the filter's own)
         self._loop_ticks = 0
         self._slam_done = 0
         self.errors: list[BaseException] = []
@@ -631,11 +633,18 @@ class Daemon:
             return self._slam.process(scan, odom, on_pose)
 
     def _map_step(self) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
-        """On the SLAM thread: the best particle's map as published (int8 occupancy)."""
-        with self._slam_lock:
-            g = self._slam.best_map()
-            origin = (float(g.origin_xy_m[0]), float(g.origin_xy_m[1]))
-            return g.to_occupancy_int8(), origin, float(g.resolution_m)
+        """On the SLAM thread: the best particle's map as published (int8 occupancy).
+
+        Its CPU is counted with the event loop's (:meth:`_share_budget`): the filter's budget
+        measures only its own updates."""
+        cpu0 = time.thread_time()
+        try:
+            with self._slam_lock:
+                g = self._slam.best_map()
+                origin = (float(g.origin_xy_m[0]), float(g.origin_xy_m[1]))
+                return g.to_occupancy_int8(), origin, float(g.resolution_m)
+        finally:
+            self._map_cpu_s += time.thread_time() - cpu0
 
     def _map_due(self) -> bool:
         """A map is due; it waits while scans are queued (their poses are more urgent),
@@ -897,7 +906,7 @@ class Daemon:
 
         proc = psutil.Process()
         proc.cpu_percent(None)
-        loop_cpu0, loop_wall0 = time.thread_time(), time.monotonic()
+        loop_cpu0, loop_wall0 = time.thread_time() + self._map_cpu_s, time.monotonic()
         wd_period = self._watchdog_period()
         next_diag = next_wd = time.monotonic()
         last_ticks = -1
@@ -912,7 +921,7 @@ class Daemon:
             if mono >= next_diag:
                 next_diag = mono + self.dcfg.diag_period_s
                 self._cpu_pct = float(proc.cpu_percent(None))
-                loop_cpu, wall = time.thread_time(), time.monotonic()
+                loop_cpu, wall = time.thread_time() + self._map_cpu_s, time.monotonic()
                 self._share_budget((loop_cpu - loop_cpu0) / max(wall - loop_wall0, 1e-3))
                 loop_cpu0, loop_wall0 = loop_cpu, wall
                 if self.publisher is not None:
@@ -932,9 +941,11 @@ class Daemon:
     def _share_budget(self, loop_cores: float) -> None:
         """Give the filter what the event loop leaves of ``[slam] cpu_budget_cores``.
 
-        The loop (CAN decoding, odometry, collation, ZeroMQ, teleop) costs about a tenth of a
-        core at the car's 840 frames/s; with ``daemon.budget_covers_daemon`` the whole daemon,
-        not just the filter, stays within the budget.  Smoothed; the filter keeps >= 1/4.
+        The loop (CAN decoding, odometry, collation, ZeroMQ, teleop) and the map exports for
+        the ``map`` stream (on the SLAM thread, outside the filter's own measure) cost about a
+        tenth of a core at the car's 840 frames/s; with ``daemon.budget_covers_daemon`` the
+        whole daemon, not just the filter, stays within the budget.  Smoothed; the filter
+        keeps >= 1/4.
         """
         self.loop_cores = (
             loop_cores if self.loop_cores is None else (0.7 * self.loop_cores + 0.3 * loop_cores)
