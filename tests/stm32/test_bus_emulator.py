@@ -14,7 +14,7 @@ from contextlib import contextmanager
 
 import can
 import pytest
-from stm32_helpers import RECORDERS
+from stm32_helpers import INTERFACE, RECORDERS
 
 from firmware_protocol.codec import decode, encode
 from firmware_protocol.e2e import e2e_crc
@@ -95,9 +95,18 @@ def statuses(msgs: list[can.Message]) -> list[Stm32Status]:
 
 
 def test_real_time_rates_counters_and_commands(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
+    """Rates, counters, CRCs, the schedule and the commands, in real time.
+
+    On SocketCAN (the one-CPU UML guest) without the lidar: there the emulator at the full
+    lidar rate (~780 frames/s) takes about 90 % of the guest's CPU inside this process, so a
+    slow moment of the machine makes it late for seconds.  The lidar's real-time stream on
+    SocketCAN is checked by tests/hil/guest_capture.py (``carslam fake-stm32`` in its own
+    process, captured with candump).
+    """
     stm32, host = bus_pair
     src = CircleSource(seed=1)
-    emu = Stm32Emulator(src)
+    lidar = INTERFACE != "socketcan"
+    emu = Stm32Emulator(src, lidar=lidar)
     with running(stm32, emu, 2.0) as result:
         got = host_loop(
             host, 2.2, lambda t: {"throttle": 15, "steering": 32, "enable": int(t > 0.3)}
@@ -107,8 +116,11 @@ def test_real_time_rates_counters_and_commands(bus_pair: tuple[can.BusABC, can.B
     assert summary.frames_sent == len(got) and summary.send_errors == 0
     assert ids[Odometry.FRAME_ID] == pytest.approx(200, abs=3)
     assert ids[Stm32Status.FRAME_ID] == pytest.approx(20, abs=1)
-    assert ids[LidarScanHeader.FRAME_ID] == pytest.approx(11, abs=1)
-    assert ids[LidarSegment.FRAME_ID] == pytest.approx(11 * 120, abs=130)
+    if lidar:
+        assert ids[LidarScanHeader.FRAME_ID] == pytest.approx(11, abs=1)
+        assert ids[LidarSegment.FRAME_ID] == pytest.approx(11 * 120, abs=130)
+    else:
+        assert not {LidarScanHeader.FRAME_ID, LidarSegment.FRAME_ID} & set(ids)
     # alive counters of every E2E frame continue without a gap, CRCs are right
     last: dict[int, int] = {}
     for m in got:
