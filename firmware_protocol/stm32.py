@@ -684,15 +684,22 @@ def run_on_bus(
         stamped = msg.timestamp - emulator.t0
         return stamped if now - RX_STAMP_WINDOW_S <= stamped <= now else now
 
-    def receive(timeout_s: float) -> None:
-        nonlocal received
-        msg = bus.recv(timeout=timeout_s)
-        while msg is not None:
-            received += 1
-            if on_received is not None:
-                on_received(msg)
-            emulator.handle(msg, t_s=arrival_s(msg))
-            msg = bus.recv(timeout=0.0)
+    def receive(timeout_s: float) -> bool:
+        """Take what the bus has (waiting up to ``timeout_s``); False if ``recv`` failed."""
+        nonlocal received, receive_errors
+        try:
+            msg = bus.recv(timeout=timeout_s)
+            while msg is not None:
+                received += 1
+                if on_received is not None:
+                    on_received(msg)
+                emulator.handle(msg, t_s=arrival_s(msg))
+                msg = bus.recv(timeout=0.0)
+        except can.CanError as exc:  # e.g. the interface went down: keep the schedule
+            receive_errors += 1
+            log.debug("receive failed: %s", exc)
+            return False
+        return True
 
     def send_all(msgs: list[can.Message]) -> None:
         nonlocal sent, errors, max_late
@@ -718,20 +725,12 @@ def run_on_bus(
             on_tick()
         t = min(now_s(), end_s)
         if t - emulator.t_s >= late_s:  # held up: what arrived meanwhile acts first
-            try:
-                receive(0.0)
-            except can.CanError as exc:
-                receive_errors += 1
-                log.debug("receive failed: %s", exc)
+            receive(0.0)
         send_all(emulator.advance(t))
         if t >= end_s:
             break
         wait = max(0.0, min(min(emulator.next_due_s(), end_s) - now_s(), max_wait_s))
-        try:
-            receive(wait)
-        except can.CanError as exc:  # e.g. the interface went down: keep the schedule
-            receive_errors += 1
-            log.debug("receive failed: %s", exc)
+        if not receive(wait):
             stop.wait(wait)
     send_all(emulator.flush())
     return BusRunSummary(emulator.t_s, sent, errors, received, max_late, receive_errors)
