@@ -44,6 +44,9 @@ DURATION_S = 3.0
 CAPTURE_RCVBUF_BYTES = 8 * 1024 * 1024
 pytestmark = pytest.mark.hil
 
+sys.path.insert(0, str(REPO / "tests" / "stm32"))
+from stm32_helpers import wait_for_raw_receivers  # noqa: E402  (the SocketCAN harness's)
+
 if not os.path.exists(f"/sys/class/net/{CHANNEL}") and os.environ.get("CARSLAM_UML_GUEST") != "1":
     pytest.skip(
         f"no {CHANNEL} here: run in a guest, python tools/uml/umlcan.py -- pytest {__file__}",
@@ -93,26 +96,6 @@ class Capture:
     stderr: str
 
 
-def _raw_receivers() -> int:
-    """CAN_RAW sockets receiving everything on CHANNEL (the kernel's receive lists)."""
-    try:
-        with open("/proc/net/can/rcvlist_all", encoding="ascii") as fh:
-            rows = [line.split() for line in fh]
-    except FileNotFoundError:
-        return -1
-    return sum(1 for r in rows if len(r) >= 7 and r[0] == CHANNEL and r[-1] == "raw")
-
-
-def _wait_for_receivers(n: int, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while (count := _raw_receivers()) < n:
-        if count < 0:  # no procfs view: give the receivers time instead
-            time.sleep(1.0)
-            return
-        assert time.monotonic() < deadline, f"only {count} of {n} candump sockets bound"
-        time.sleep(0.05)
-
-
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     if importlib.util.find_spec("carslam.commands.fake_stm32") is None:
@@ -127,7 +110,7 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Capture:
     screen_path = out / "candump.txt"
     with screen_path.open("wb") as screen_file:
         dump = subprocess.Popen(["candump", *rcvbuf, CHANNEL], stdout=screen_file)
-    _wait_for_receivers(2)  # both candump sockets bound before the first frame
+    wait_for_raw_receivers(CHANNEL, 2)  # both candump sockets bound before the first frame
     carslam = Path(sys.executable).with_name("carslam")
     t0 = time.monotonic()
     argv = ["fake-stm32", "--interface", "socketcan", "--channel", CHANNEL]

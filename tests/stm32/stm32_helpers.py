@@ -72,13 +72,33 @@ def run(
 HOST_IDS = frozenset({DriveCmd.FRAME_ID, AuxCmd.FRAME_ID, HostHeartbeat.FRAME_ID})
 
 
-def _raw_receivers(channel: str) -> int:
-    """CAN_RAW sockets bound to ``channel`` that receive every frame (-1: no procfs view)."""
+def raw_receivers(channel: str) -> int:
+    """CAN_RAW sockets bound to ``channel`` that receive every frame (the kernel's receive
+    lists; -1: no procfs view)."""
     try:
         rows = [line.split() for line in Path("/proc/net/can/rcvlist_all").read_text().splitlines()]
     except OSError:
         return -1
     return sum(1 for r in rows if len(r) >= 7 and r[0] == channel and r[-1] == "raw")
+
+
+def wait_for_raw_receivers(
+    channel: str,
+    n: int,
+    timeout_s: float = 20.0,
+    alive: Callable[[], bool] | None = None,
+) -> None:
+    """Wait until ``n`` CAN_RAW receivers are bound to ``channel`` (receivers started in other
+    processes, e.g. candump, must be listening before the first frame); ``alive()`` false
+    means the receiver died first.  Without a procfs view it gives them a second instead."""
+    deadline = time.monotonic() + timeout_s
+    while (count := raw_receivers(channel)) < n:
+        if count < 0:
+            time.sleep(1.0)
+            return
+        assert alive is None or alive(), f"a receiver on {channel} exited before it bound"
+        assert time.monotonic() < deadline, f"only {count} of {n} receivers bound on {channel}"
+        time.sleep(0.02)
 
 
 class CandumpRecorder:
@@ -97,19 +117,12 @@ class CandumpRecorder:
         self.channel = channel
         self._dir = tempfile.TemporaryDirectory(prefix="candump-")
         self.path = Path(self._dir.name) / "candump.log"
-        before = _raw_receivers(channel)
+        before = raw_receivers(channel)
         with self.path.open("wb") as fh:
             self._proc = subprocess.Popen(
                 ["candump", "-r", str(rcvbuf_bytes), "-L", channel], stdout=fh
             )
-        deadline = time.monotonic() + 20.0
-        while (count := _raw_receivers(channel)) <= before:
-            if count < 0:  # no procfs view: give candump time to bind instead
-                time.sleep(1.0)
-                break
-            assert self._proc.poll() is None, f"candump exited with {self._proc.returncode}"
-            assert time.monotonic() < deadline, "candump did not bind its socket"
-            time.sleep(0.02)
+        wait_for_raw_receivers(channel, before + 1, alive=lambda: self._proc.poll() is None)
 
     def messages(self, quiet_s: float = 0.3, timeout_s: float = 30.0) -> list[can.Message]:
         """Stop candump after ``quiet_s`` without its log growing; the frames it logged."""
