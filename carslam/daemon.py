@@ -906,7 +906,7 @@ class Daemon:
 
         proc = psutil.Process()
         proc.cpu_percent(None)
-        loop_cpu0, loop_wall0 = time.thread_time() + self._map_cpu_s, time.monotonic()
+        loop_cpu0, loop_wall0 = self._loop_share_cpu_s(), time.monotonic()
         wd_period = self._watchdog_period()
         next_diag = next_wd = time.monotonic()
         last_ticks = -1
@@ -921,7 +921,7 @@ class Daemon:
             if mono >= next_diag:
                 next_diag = mono + self.dcfg.diag_period_s
                 self._cpu_pct = float(proc.cpu_percent(None))
-                loop_cpu, wall = time.thread_time() + self._map_cpu_s, time.monotonic()
+                loop_cpu, wall = self._loop_share_cpu_s(), time.monotonic()
                 self._share_budget((loop_cpu - loop_cpu0) / max(wall - loop_wall0, 1e-3))
                 loop_cpu0, loop_wall0 = loop_cpu, wall
                 if self.publisher is not None:
@@ -937,6 +937,11 @@ class Daemon:
                     self._notify(WATCHDOG=1)
                 last_ticks = self._loop_ticks
                 last_slam_done = self._slam_done
+
+    def _loop_share_cpu_s(self) -> float:
+        """On the loop: CPU so far of what the filter's budget does not measure (this thread's
+        and the map exports')."""
+        return time.thread_time() + self._map_cpu_s
 
     def _share_budget(self, loop_cores: float) -> None:
         """Give the filter what the event loop leaves of ``[slam] cpu_budget_cores``.
