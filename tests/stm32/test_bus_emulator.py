@@ -54,9 +54,14 @@ def running(
 
 
 def host_loop(
-    bus: can.BusABC, until_s: float, command: Callable[[float], dict[str, int] | None]
+    bus: can.BusABC,
+    until_s: float,
+    command: Callable[[float], dict[str, int] | None],
+    sent_at: list[float] | None = None,
 ) -> list[can.Message]:
     """Receive everything until ``until_s``; send ``command(t)`` every 20 ms.
+
+    ``sent_at`` collects each command's send time on the bus timestamps' clock (wall time).
 
     On SocketCAN the frames are those the bus's candump recorder saw (see
     :class:`stm32_helpers.CandumpRecorder`); this loop then only sends the commands.
@@ -71,6 +76,8 @@ def host_loop(
             fields = command(t)
             if fields is not None:
                 bus.send(encode(DriveCmd(counter=counter, **fields)))
+                if sent_at is not None:
+                    sent_at.append(time.time())
                 counter = (counter + 1) % 16
             next_cmd += 0.02
         if recorder is not None:
@@ -150,17 +157,22 @@ def test_real_time_rates_counters_and_commands(bus_pair: tuple[can.BusABC, can.B
 def test_deadman_over_the_bus(bus_pair: tuple[can.BusABC, can.BusABC]) -> None:
     stm32, host = bus_pair
     emu = Stm32Emulator(CircleSource(), lidar=False)
+    sent_at: list[float] = []
     with running(stm32, emu, 1.5):
         # commands for 0.6 s, then silence
         got = host_loop(
-            host, 1.6, lambda t: {"throttle": 10, "enable": int(t > 0.1)} if t < 0.6 else None
+            host,
+            1.6,
+            lambda t: {"throttle": 10, "enable": int(t > 0.1)} if t < 0.6 else None,
+            sent_at,
         )
     st = [(m.timestamp, decode(m)) for m in got if m.arbitration_id == Stm32Status.FRAME_ID]
-    t0 = got[0].timestamp
-    driving = [t - t0 for t, f in st if f.state == Stm32State.DRIVING]
-    failsafe = [t - t0 for t, f in st if f.state == Stm32State.FAILSAFE]
+    last_cmd = sent_at[-1]
+    driving = [t for t, f in st if f.state == Stm32State.DRIVING]
+    failsafe = [t - last_cmd for t, f in st if f.state == Stm32State.FAILSAFE]
     assert driving and failsafe
-    assert 0.6 + 0.2 - 0.05 <= failsafe[0] <= 0.6 + 0.2 + 0.3  # next STATUS after the trip
+    # the deadman trips 200 ms after the last command; the next STATUS (10 Hz) says so
+    assert 0.2 - 0.05 <= failsafe[0] <= 0.2 + 0.1 + 0.2
     assert emu.deadman_trips == 1
     assert all(f.fault_flags & 0x08 for _t, f in st if f.state == Stm32State.FAILSAFE)
 
@@ -224,21 +236,64 @@ def test_faults_on_the_bus_are_what_the_report_says(
     assert boots and boots[-1].counter < 8  # counters restarted at the reset
 
 
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    got = []
+    while (m := bus.recv(timeout=0.2)) is not None:
+        got.append(m)
+    return got
+
+
 def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) -> None:
+    """Every frame, unchanged, in order, and never ahead of the recording's schedule.
+
+    The schedule is checked on the receiver's bus timestamps: frame i must not arrive before
+    (recorded_i - recorded_0) / speed after the first.  Whether a replay keeps up with 784
+    frames/s depends on the host (the one-CPU UML guest does not), so lateness is checked by
+    :func:`test_replay_keeps_the_speed_factor` on a sparse stream.
+    """
     emu = Stm32Emulator(CircleSource(), t0=50.0)
     with RecordingWriter(tmp_path) as rec:
         for m in emu.advance(0.5):
             rec(m)
     tx, rx = bus_pair
+    recorded = list(Recording.open(tmp_path))
     t0 = time.monotonic()
     sent = replay(Recording.open(tmp_path), tx, speed=2.0)
     elapsed = time.monotonic() - t0
-    got = []
-    while (m := rx.recv(timeout=0.2)) is not None:
-        got.append(m)
-    assert sent == len(got) == rec.count
-    assert 0.2 <= elapsed < 0.6
-    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in Recording.open(tmp_path)]
+    got = _drain(rx)
+    assert sent == len(got) == rec.count == len(recorded)
+    assert [bytes(m.data) for m in got] == [bytes(m.data) for m in recorded]
+    span_s = (recorded[-1].timestamp - recorded[0].timestamp) / 2.0
+    assert elapsed >= span_s - 0.01
+    early = [
+        (g.timestamp - got[0].timestamp) - (r.timestamp - recorded[0].timestamp) / 2.0
+        for g, r in zip(got, recorded, strict=True)
+    ]
+    assert min(early) > -0.005, f"a frame went out {-min(early) * 1000:.1f} ms early"
+
+
+def test_replay_keeps_the_speed_factor(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) -> None:
+    """STATUS only (10 Hz, ``only=``), 2 s at speed 4: 0.5 s on the bus, none early or late."""
+    emu = Stm32Emulator(CircleSource(), t0=50.0)
+    with RecordingWriter(tmp_path) as rec:
+        for m in emu.advance(2.0):
+            rec(m)
+    tx, rx = bus_pair
+
+    def is_status(m: can.Message) -> bool:
+        return m.arbitration_id == Stm32Status.FRAME_ID
+
+    recorded = [m for m in Recording.open(tmp_path) if is_status(m)]
+    sent = replay(Recording.open(tmp_path), tx, speed=4.0, only=is_status)
+    got = _drain(rx)
+    assert sent == len(got) == len(recorded) >= 20
+    offsets = [
+        (g.timestamp - got[0].timestamp) - (r.timestamp - recorded[0].timestamp) / 4.0
+        for g, r in zip(got, recorded, strict=True)
+    ]
+    assert min(offsets) > -0.005  # never early
+    assert sorted(offsets)[len(offsets) // 2] < 0.02  # on time (median), so not speed 2
+    assert offsets[-1] < 0.25  # and no drift
 
 
 def test_live_recording_is_one_bus_in_time_order(
