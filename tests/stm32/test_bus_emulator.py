@@ -246,10 +246,10 @@ def _drain(bus: can.BusABC) -> list[can.Message]:
 def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) -> None:
     """Every frame, unchanged, in order, and never ahead of the recording's schedule.
 
-    The schedule is checked on the receiver's bus timestamps: frame i must not arrive before
-    (recorded_i - recorded_0) / speed after the first.  Whether a replay keeps up with 784
-    frames/s depends on the host (the one-CPU UML guest does not), so lateness is checked by
-    :func:`test_replay_keeps_the_speed_factor` on a sparse stream.
+    The schedule is checked on the receiver's bus timestamps (wall clock): frame i must not
+    arrive before (recorded_i - recorded_0) / speed after the replay started.  Whether a replay
+    keeps up with 784 frames/s depends on the host (the one-CPU UML guest does not), so
+    lateness is checked by :func:`test_replay_keeps_the_speed_factor` on a sparse stream.
     """
     emu = Stm32Emulator(CircleSource(), t0=50.0)
     with RecordingWriter(tmp_path) as rec:
@@ -257,7 +257,7 @@ def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) 
             rec(m)
     tx, rx = bus_pair
     recorded = list(Recording.open(tmp_path))
-    t0 = time.monotonic()
+    t0, wall0 = time.monotonic(), time.time()
     sent = replay(Recording.open(tmp_path), tx, speed=2.0)
     elapsed = time.monotonic() - t0
     got = _drain(rx)
@@ -265,11 +265,11 @@ def test_replay_onto_the_bus(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) 
     assert [bytes(m.data) for m in got] == [bytes(m.data) for m in recorded]
     span_s = (recorded[-1].timestamp - recorded[0].timestamp) / 2.0
     assert elapsed >= span_s - 0.01
-    early = [
-        (g.timestamp - got[0].timestamp) - (r.timestamp - recorded[0].timestamp) / 2.0
+    lateness = [
+        (g.timestamp - wall0) - (r.timestamp - recorded[0].timestamp) / 2.0
         for g, r in zip(got, recorded, strict=True)
     ]
-    assert min(early) > -0.005, f"a frame went out {-min(early) * 1000:.1f} ms early"
+    assert min(lateness) > -0.002, f"a frame went out {-min(lateness) * 1000:.1f} ms early"
 
 
 def test_replay_keeps_the_speed_factor(bus_pair: tuple[can.BusABC, can.BusABC], tmp_path) -> None:
@@ -284,16 +284,21 @@ def test_replay_keeps_the_speed_factor(bus_pair: tuple[can.BusABC, can.BusABC], 
         return m.arbitration_id == Stm32Status.FRAME_ID
 
     recorded = [m for m in Recording.open(tmp_path) if is_status(m)]
+    wall0 = time.time()
     sent = replay(Recording.open(tmp_path), tx, speed=4.0, only=is_status)
     got = _drain(rx)
     assert sent == len(got) == len(recorded) >= 20
-    offsets = [
-        (g.timestamp - got[0].timestamp) - (r.timestamp - recorded[0].timestamp) / 4.0
-        for g, r in zip(got, recorded, strict=True)
-    ]
-    assert min(offsets) > -0.005  # never early
-    assert sorted(offsets)[len(offsets) // 2] < 0.02  # on time (median), so not speed 2
-    assert offsets[-1] < 0.25  # and no drift
+
+    def lateness(origin: float) -> list[float]:
+        return [
+            (g.timestamp - origin) - (r.timestamp - recorded[0].timestamp) / 4.0
+            for g, r in zip(got, recorded, strict=True)
+        ]
+
+    assert min(lateness(wall0)) > -0.002  # never before its time
+    on_time = lateness(got[0].timestamp)  # the first frame's start-up cost aside
+    assert sorted(on_time)[len(on_time) // 2] < 0.02  # on time (median), so not speed 2
+    assert on_time[-1] < 0.25  # and no drift
 
 
 def test_live_recording_is_one_bus_in_time_order(
