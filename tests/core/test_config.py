@@ -118,7 +118,7 @@ def test_absolute_empty_and_mapping_paths_are_kept(tmp_path: Path) -> None:
 
 def test_reading_a_config_does_not_import_the_can_stack(tmp_path: Path) -> None:
     """``carslam map --config`` reads every section; that must not load python-can, cantools and
-    the DBC (~30 MB of RSS on a run whose memory is measured)."""
+    the DBC (~30 MB in a bare interpreter, 11 MB of a map run's measured peak RSS)."""
     import subprocess
     import sys
 

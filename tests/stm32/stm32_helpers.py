@@ -15,8 +15,8 @@ import can
 
 from firmware_protocol.bus import open_bus as protocol_open_bus
 from firmware_protocol.codec import encode
-from firmware_protocol.frames import AuxCmd, DriveCmd, HostHeartbeat
-from firmware_protocol.stm32 import Stm32Emulator
+from firmware_protocol.frames import DriveCmd
+from firmware_protocol.stm32 import HOST_IDS, Stm32Emulator
 
 #: bus-level tests: ``virtual`` normally, ``socketcan`` with CARSLAM_TEST_INTERFACE=socketcan
 INTERFACE = os.environ.get("CARSLAM_TEST_INTERFACE", "virtual")
@@ -66,10 +66,6 @@ def run(
             if fields is not None:
                 emu.handle(host.cmd(t, **fields))
     return out
-
-
-#: identifiers only the host sends (a host-side receiver drops them: its own frames)
-HOST_IDS = frozenset({DriveCmd.FRAME_ID, AuxCmd.FRAME_ID, HostHeartbeat.FRAME_ID})
 
 
 def raw_receivers(channel: str) -> int:
