@@ -25,3 +25,7 @@ class TransportError(CarslamError):
 
 class SimulationError(CarslamError):
     """The simulator was asked for something it cannot do (unknown world, effect, drive...)."""
+
+
+class DaemonError(CarslamError):
+    """The daemon cannot start or run (the message says what and where)."""

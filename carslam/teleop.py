@@ -43,11 +43,20 @@ __all__ = ["HeartbeatInfo", "TeleopCommand", "TeleopConfig", "TeleopController"]
 
 @dataclass(frozen=True)
 class TeleopCommand:
-    """What a client asks for (the transport's validated command has the same fields)."""
+    """A drive + auxiliary command from a client: the one type, from the wire to the controller.
+
+    It is also the ROUTER request ``teleop`` of the wire schema
+    (:mod:`carslam.transport.schema` decodes it and checks the ranges; docs/transport.md).
+    Field names follow the DRIVE_CMD / AUX_CMD signals of docs/protocol.md; percentages are
+    -100..100 (steering positive = left; the controller rounds and clamps them), buzzer 0 off,
+    1 on, 2 beep.  ``client`` says who sent it, for the per-client sequence check: the
+    transport's server fills it in (hex of the ZeroMQ routing id; with CURVE the client's Z85
+    public key); it is not on the wire.
+    """
 
     seq: int
-    throttle_pct: float = 0.0
-    steering_pct: float = 0.0
+    throttle_pct: float = 0
+    steering_pct: float = 0
     enable: bool = False
     estop: bool = False
     headlights: bool = False
@@ -56,7 +65,9 @@ class TeleopCommand:
     indicator_right: bool = False
     hazard: bool = False
     buzzer: int = 0
-    client: str = ""  #: who sent it (for the per-client sequence check)
+    client: str = ""
+
+    TYPE = "teleop"  #: the wire schema's message type
 
 
 @dataclass

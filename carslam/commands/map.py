@@ -36,10 +36,9 @@ import math
 import resource
 import sys
 import time
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -47,14 +46,16 @@ import numpy.typing as npt
 from carslam import jit
 from carslam.config import build, load_config, section_class
 from carslam.errors import ConfigError, InputError
-from carslam.evaluate.relations import relative_poses
-from carslam.evaluate.truth import compose
 from carslam.io.carmen import CarmenOptions
 from carslam.io.inputs import MapInput, open_input, with_index
 from carslam.io.mapfiles import write_map, write_map_png
 from carslam.io.trajectory import write_trajectory_csv
+from carslam.mapping.api import (
+    FilterFactory,
+    default_filter_factory,
+    fill_trajectory,
+)
 from carslam.progress import Progress
-from carslam.sensor.types import LaserScan, OdometryPose
 
 log = logging.getLogger(__name__)
 
@@ -62,32 +63,6 @@ FloatArray = npt.NDArray[np.float64]
 
 #: the module whose kernel backend stats.json reports
 KERNELS_MODULE = "carslam.mapping.kernels"
-
-
-class FilterLike(Protocol):
-    """The part of ``SlamFilter`` that ``carslam map`` uses (docs/architecture.md).
-
-    ``process`` returns an update with ``processed``, ``pose`` (x, y, yaw), ``n_particles``,
-    ``neff``, ``resampled`` and ``cpu_s``; ``best_map`` a grid with ``to_occupancy_int8()``,
-    ``origin_xy_m`` and ``resolution_m``; ``close()`` is called at the end if it exists.
-    """
-
-    def process(self, scan: LaserScan, odom: OdometryPose) -> Any: ...
-
-    def best_trajectory(self) -> Sequence[tuple[int, Any]]: ...
-
-    def best_map(self) -> Any: ...
-
-    def stats(self) -> Any: ...
-
-
-FilterFactory = Callable[[Any, int], FilterLike]
-
-
-def default_filter_factory(config: Any, seed: int) -> FilterLike:
-    from carslam.mapping.filter import SlamFilter
-
-    return SlamFilter(config, seed=seed)  # type: ignore[no-any-return,unused-ignore]
 
 
 def slam_config_with(config: Any, *, particles: int | None = None) -> Any:
@@ -113,33 +88,6 @@ class MapRun:
     online: FloatArray  #: (n, 3) live poses
     processed: npt.NDArray[np.bool_]
     stats: dict[str, Any] = field(default_factory=dict)
-
-
-def fill_trajectory(
-    odom: FloatArray, best: Sequence[tuple[int, Any]], n: int
-) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
-    """Full (n, 3) trajectory from the processed scans' poses, odometry carried between them.
-
-    ``best`` is ``[(source_index, pose)]``; returns ``(poses, is_processed)``.  Without any
-    processed scan the odometry itself (relative to the first scan) is returned.
-    """
-    odom = np.asarray(odom, dtype=np.float64).reshape(-1, 3)
-    known = np.zeros(n, dtype=bool)
-    poses = np.zeros((n, 3))
-    for idx, pose in best:
-        i = int(idx)
-        if not 0 <= i < n:
-            raise InputError(f"the filter reported a pose for scan {i}, but there are {n} scans")
-        poses[i] = np.asarray(pose, dtype=np.float64).reshape(3)
-        known[i] = True
-    rows = np.flatnonzero(known)
-    if rows.size == 0:
-        return relative_poses(np.repeat(odom[:1], n, axis=0), odom), known
-    k = np.searchsorted(rows, np.arange(n), side="right") - 1
-    anchor = rows[np.maximum(k, 0)]
-    out = compose(poses[anchor], relative_poses(odom[anchor], odom))
-    out[known] = poses[known]
-    return out, known
 
 
 class _Rows:

@@ -228,6 +228,22 @@ class SlamFilter:
         out.update(self.budget.stats())
         return out
 
+    @property
+    def cpu_budget_cores(self) -> float:
+        """The CPU budget in force, cores (0 = no budget: the configured particle count)."""
+        return self.budget.cores
+
+    def set_cpu_budget(self, cores: float) -> float | None:
+        """Give the next scans ``cores`` of CPU instead of ``[slam] cpu_budget_cores``.
+
+        Only with a budget (``cpu_budget_cores > 0``); returns the budget now in force, or
+        None without one.  Safe from another thread: the filter reads the value once per scan.
+        """
+        if not self.budget.enabled:
+            return None
+        self.budget.cores = float(cores)
+        return self.budget.cores
+
     def close(self) -> None:
         """Stop the kernel threads (if any)."""
         if self._pool is not None:

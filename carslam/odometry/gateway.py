@@ -23,7 +23,7 @@ import can
 
 from carslam.odometry.config import OdometryConfig
 from carslam.odometry.fusion import OdometryFusion
-from carslam.sensor.can_source import CanSource
+from carslam.sensor.can_source import CanSource, Stm32Info
 from carslam.sensor.collate import OrderedMultiQueue, Released
 from carslam.sensor.config import CanConfig
 from carslam.sensor.types import LaserScan, OdometryPose
@@ -128,6 +128,18 @@ class Gateway:
 
     def scans_waiting(self) -> int:
         return self.collator.depth("scan")
+
+    def stm32_state(self) -> Stm32Info:
+        """The STM32 as last heard: state, faults, restarts seen (``resets``)."""
+        return self.source.stm32
+
+    def status_frames(self) -> int:
+        """STATUS frames received so far."""
+        return self.source.counters.status_frames
+
+    def latest_pose(self) -> OdometryPose | None:
+        """The newest fused odometry pose (None before the first ODOMETRY frame)."""
+        return self.fusion.latest
 
     # ------------------------------------------------------------------ internals
     def _count_error_frame(self, msg: can.Message) -> None:

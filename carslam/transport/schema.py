@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from carslam.errors import TransportError
+from carslam.teleop import TeleopCommand
 
 #: the schema version this code speaks: (major, minor)
 SCHEMA_VERSION: tuple[int, int] = (1, 0)
@@ -159,31 +160,6 @@ class DiagMsg:
     data: Mapping[str, Any] = field(default_factory=dict)
 
     TYPE = "diag"
-
-
-@dataclass(frozen=True)
-class TeleopCommand:
-    """A drive + auxiliary command from a client (ROUTER request ``teleop``).
-
-    Field names follow the DRIVE_CMD / AUX_CMD signals of docs/protocol.md; percentages are
-    -100..100 (steering positive = left), buzzer 0 off, 1 on, 2 beep.  ``client`` is filled in
-    by the server (hex of the ZeroMQ routing id; with CURVE the client's Z85 public key).
-    """
-
-    seq: int
-    throttle_pct: int = 0
-    steering_pct: int = 0
-    enable: bool = False
-    estop: bool = False
-    headlights: bool = False
-    brake_light: bool = False
-    indicator_left: bool = False
-    indicator_right: bool = False
-    hazard: bool = False
-    buzzer: int = 0
-    client: str = ""
-
-    TYPE = "teleop"
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ command's ``client`` is the client's Z85 public key.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import time
 from collections import Counter, OrderedDict
@@ -106,7 +107,7 @@ class CommandHandler:
         if free:
             self.controller, self._controller_t_s = client, now
         self.stats["accepted"] += 1
-        accepted = schema.TeleopCommand(**{**cmd.__dict__, "client": client})
+        accepted = dataclasses.replace(cmd, client=client)
         return schema.encode(schema.AckReply(cmd.seq, True)), accepted
 
     def _remember(self, client: str, seq: int) -> None:

@@ -74,7 +74,7 @@ def test_teleop_drives_and_deadman_stops_within_250_ms(tmp_path: Path) -> None:
             vanished = loop.time()
             await h.run_for(0.6)
             d = h.daemon
-            assert d.fusion.distance_m > 0.3  # the car drove
+            assert d.gateway.fusion.distance_m > 0.3  # the car drove
             assert d.teleop.counters.deadman_trips == 1
         drives = h.drive_frames()
         # the fake STM32 stamps arrivals on the same monotonic clock as loop.time()
@@ -125,11 +125,11 @@ def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
             await client(0.1, enable=False)
             await client(0.8)
             assert car.v_m_s > 0  # driving
-            real_send = d._send
+            real_send = d.tx.send
             # the daemon "stalls": nothing reaches the bus
-            d._send = lambda frame: False  # type: ignore[method-assign]
+            d.tx.send = lambda frame: False  # type: ignore[method-assign]
             await client(0.4)
-            d._send = real_send  # type: ignore[method-assign]
+            d.tx.send = real_send  # type: ignore[method-assign]
             await client(0.6)  # the client keeps asking to drive ...
             assert d.counters.firmware_deadman_trips == 1
             assert d.teleop.rearm_required
@@ -137,7 +137,7 @@ def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
             await client(0.1, enable=False)  # re-arm
             await client(0.6)
             assert car.v_m_s > 0
-            assert d.source.stm32.state_name == "DRIVING"
+            assert d.gateway.stm32_state().state_name == "DRIVING"
 
     asyncio.run(main())
 
