@@ -11,7 +11,8 @@ bit and every caller's results must stay reproducible:
 - arrays (``numpy``; ``(3,)`` or ``(..., 3)``, broadcasting): :func:`wrap`, :func:`compose`,
   :func:`between`, :func:`interpolate`, :func:`invert`;
 - plain floats (``math``; the daemon's and the odometry's per-sample path, no array
-  overhead): :func:`wrap_angle`, :func:`compose_pose`, :func:`between_pose`.
+  overhead): :func:`wrap_angle`, :func:`compose_pose`, :func:`between_pose`,
+  :func:`interpolate_pose`.
 
 :func:`wrap_angle_atan2` is the other convention, ``(-pi, pi]`` via ``atan2``, that the
 simulator's vehicle model uses for its true heading (the two differ exactly at +-pi).
@@ -36,6 +37,7 @@ __all__ = [
     "compose",
     "compose_pose",
     "interpolate",
+    "interpolate_pose",
     "invert",
     "wrap",
     "wrap_angle",
@@ -67,6 +69,13 @@ def between_pose(a: Pose, b: Pose) -> Pose:
     dx, dy = b[0] - a[0], b[1] - a[1]
     c, s = math.cos(a[2]), math.sin(a[2])
     return (c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2]))
+
+
+def interpolate_pose(a: Pose, b: Pose, f: float) -> Pose:
+    """The pose ``f`` of the way from ``a`` to ``b``: position linearly, yaw along the
+    shorter arc (plain floats; :func:`interpolate` for arrays)."""
+    dyaw = wrap_angle(b[2] - a[2])
+    return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]), wrap_angle(a[2] + f * dyaw))
 
 
 # ---------------------------------------------------------------------------------- arrays

@@ -36,27 +36,17 @@ import numpy.typing as npt
 
 from carslam.errors import InputError
 from carslam.io.carmen import Relations
+from carslam.transform import between
+from carslam.transform import wrap as wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
-
-
-def wrap_angle(a: FloatArray | float) -> FloatArray:
-    """Angles wrapped to [-pi, pi)."""
-    return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
 
 
 def relative_poses(p1: FloatArray, p2: FloatArray) -> FloatArray:
     """``p1^-1 (+) p2`` row by row for (n, 3) arrays of (x, y, yaw)."""
     p1 = np.asarray(p1, dtype=np.float64).reshape(-1, 3)
     p2 = np.asarray(p2, dtype=np.float64).reshape(-1, 3)
-    dx = p2[:, 0] - p1[:, 0]
-    dy = p2[:, 1] - p1[:, 1]
-    c, s = np.cos(p1[:, 2]), np.sin(p1[:, 2])
-    out = np.empty_like(p1)
-    out[:, 0] = c * dx + s * dy
-    out[:, 1] = -s * dx + c * dy
-    out[:, 2] = wrap_angle(p2[:, 2] - p1[:, 2])
-    return out
+    return between(p1, p2)
 
 
 @dataclass(frozen=True)

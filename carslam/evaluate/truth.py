@@ -30,28 +30,10 @@ import numpy as np
 import numpy.typing as npt
 
 from carslam.errors import InputError
-from carslam.evaluate.relations import wrap_angle
+from carslam.transform import compose, invert
+from carslam.transform import wrap as wrap_angle
 
 FloatArray = npt.NDArray[np.float64]
-
-
-def compose(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a (+) b`` for (3,) or (n, 3) poses (broadcasting)."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
-
-
-def invert(a: FloatArray) -> FloatArray:
-    """``a^-1`` for (3,) or (n, 3) poses."""
-    a = np.asarray(a, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    x = -(c * a[..., 0] + s * a[..., 1])
-    y = s * a[..., 0] - c * a[..., 1]
-    return np.stack([x, y, wrap_angle(-a[..., 2])], axis=-1)
 
 
 def interpolate_poses(

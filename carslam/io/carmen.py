@@ -56,6 +56,7 @@ import numpy.typing as npt
 from carslam.config import setting
 from carslam.errors import InputError
 from carslam.sensor.types import BinStatus, LaserScan, OdometryPose
+from carslam.transform import between_pose
 
 log = logging.getLogger(__name__)
 
@@ -88,10 +89,6 @@ class CarmenScan:
     t_text: str  #: the ipc_timestamp exactly as written in the log
     line_no: int  #: 1-based line number in the file
     message: str  #: "FLASER" or "ROBOTLASER1"
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
 def flaser_angles(n: int) -> tuple[float, float]:
@@ -312,9 +309,7 @@ class CarmenReader:
         if res <= 0.0:
             raise _MalformedLineError(f"angular resolution {res} must be positive")
         # mount = robot pose^-1 (+) laser pose
-        dx, dy = lx - rx, ly - ry
-        c, s = math.cos(rth), math.sin(rth)
-        mount = (c * dx + s * dy, -s * dx + c * dy, _wrap(lth - rth))
+        mount = between_pose((rx, ry, rth), (lx, ly, lth))
         opts = self.options
         no_return_at = opts.max_usable_range_m
         if max_range > 0.0:

@@ -14,8 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from carslam.errors import InputError
-from carslam.evaluate.relations import relative_poses
-from carslam.evaluate.truth import compose
+from carslam.transform import between, compose
 
 if TYPE_CHECKING:
     from carslam.sensor.types import LaserScan, OdometryPose
@@ -110,9 +109,9 @@ def fill_trajectory(
         known[i] = True
     rows = np.flatnonzero(known)
     if rows.size == 0:
-        return relative_poses(np.repeat(odom[:1], n, axis=0), odom), known
+        return between(np.repeat(odom[:1], n, axis=0), odom), known
     k = np.searchsorted(rows, np.arange(n), side="right") - 1
     anchor = rows[np.maximum(k, 0)]
-    out = compose(poses[anchor], relative_poses(odom[anchor], odom))
+    out = compose(poses[anchor], between(odom[anchor], odom))
     out[known] = poses[known]
     return out, known

@@ -53,11 +53,12 @@ import numpy.typing as npt
 from carslam.mapping.budget import ParticleBudget
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import OccupancyGrid, TileMaps
-from carslam.mapping.motion import MotionModel, between, compose, fraction, wrap
+from carslam.mapping.motion import MotionModel, fraction
 from carslam.mapping.resample import low_variance, neff, normalized
 from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
 from carslam.mapping.tree import TrajectoryTree
 from carslam.sensor.types import LaserScan, OdometryPose
+from carslam.transform import between, compose, wrap
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -22,37 +22,9 @@ import math
 import numpy as np
 import numpy.typing as npt
 
+from carslam.transform import compose, wrap
+
 FloatArray = npt.NDArray[np.float64]
-
-
-def wrap(a: FloatArray | float) -> FloatArray:
-    """Angles wrapped to [-pi, pi)."""
-    return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
-
-
-def compose(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a (+) b`` for poses (..., 3): b expressed in a's frame, moved to a's parent frame."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
-    out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    out[..., 2] = wrap(a[..., 2] + b[..., 2])
-    return out
-
-
-def between(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a^-1 (+) b``: pose b expressed in the frame of pose a."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
-    out[..., 2] = wrap(b[..., 2] - a[..., 2])
-    return out
 
 
 def fraction(t: FloatArray, alpha: float) -> FloatArray:

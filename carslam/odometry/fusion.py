@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from carslam.odometry.config import OdometryConfig
 from carslam.sensor.can_source import OdometrySample
 from carslam.sensor.types import OdometryPose
+from carslam.transform import interpolate_pose, wrap_angle
 
 
 @dataclass
@@ -58,11 +59,6 @@ class OdometryCounters:
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
-
-
-def wrap_angle(a_rad: float) -> float:
-    """Angle in [-pi, pi)."""
-    return (a_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class OdometryFusion:
@@ -247,12 +243,5 @@ class OdometryFusion:
         a, b = self._hist[i - 1], self._hist[i]
         span = b.t_s - a.t_s
         f = 0.0 if span <= 0 else (t_s - a.t_s) / span
-        dyaw = wrap_angle(b.yaw_rad - a.yaw_rad)
-        return OdometryPose(
-            t_s,
-            a.x_m + f * (b.x_m - a.x_m),
-            a.y_m + f * (b.y_m - a.y_m),
-            wrap_angle(a.yaw_rad + f * dyaw),
-            a.v_m_s + f * (b.v_m_s - a.v_m_s),
-            b.yaw_rate_rad_s,
-        )
+        x, y, yaw = interpolate_pose((a.x_m, a.y_m, a.yaw_rad), (b.x_m, b.y_m, b.yaw_rad), f)
+        return OdometryPose(t_s, x, y, yaw, a.v_m_s + f * (b.v_m_s - a.v_m_s), b.yaw_rate_rad_s)

@@ -24,6 +24,7 @@ from carslam.sim import kernels
 from carslam.sim.effects import Terms
 from carslam.sim.model import CarParams
 from carslam.sim.world import World
+from carslam.transform import wrap_angle_atan2
 
 DT_S = 0.001  #: integration step, s (the grid)
 HISTORY_STEPS = 8192  #: ring of past poses (8.192 s)
@@ -150,7 +151,7 @@ class Vehicle:
     def pose(self) -> tuple[float, float, float]:
         """(x_m, y_m, yaw_rad) now; yaw wrapped to (-pi, pi]."""
         s = self.state
-        return float(s[0]), float(s[1]), _wrap(float(s[2]))
+        return float(s[0]), float(s[1]), wrap_angle_atan2(float(s[2]))
 
     def check_history(self, t_first_s: float, t_last_s: float) -> None:
         """Refuse times the pose ring does not hold (newer than the state or > 8 s old)."""
@@ -180,7 +181,3 @@ class Vehicle:
         a = self.hist[i0 % HISTORY_STEPS, :3]
         b = self.hist[i1 % HISTORY_STEPS, :3]
         return a + (b - a) * frac[:, None]
-
-
-def _wrap(angle_rad: float) -> float:
-    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))

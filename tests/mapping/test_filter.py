@@ -12,8 +12,8 @@ from carslam.config import build
 from carslam.errors import ConfigError
 from carslam.mapping import SlamConfig, SlamFilter
 from carslam.mapping.filter import spread_closures
-from carslam.mapping.motion import between, compose
 from carslam.sensor.types import BinStatus, LaserScan, OdometryPose
+from carslam.transform import between, compose
 
 from . import synth
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carslam.mapping.motion import MotionModel, between, compose, fraction, wrap
+from carslam.mapping.motion import MotionModel, fraction
+from carslam.transform import between, compose, wrap
 
 
 def test_compose_between_roundtrip() -> None:
