@@ -51,7 +51,8 @@ import psutil
 import zmq
 
 from bench._report import table, write_json
-from carslam.transport.config import free_port_pair
+from carslam.transport.config import free_port_pair, local_endpoints
+from firmware_protocol.bus import open_bus
 
 TARGET_P99_S = 0.050
 BUDGET_CORES = 0.5
@@ -66,7 +67,7 @@ class _Stm32Thread:
         from firmware_protocol.source import CircleSource
         from firmware_protocol.stm32 import Stm32Emulator
 
-        self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self.bus = open_bus("virtual", channel)
         self.source = CircleSource(mode="circle", seed=5)
         self.emulator = Stm32Emulator(self.source)
         self.stop = threading.Event()
@@ -151,17 +152,17 @@ async def _live(seconds: float, *, slam: dict[str, Any], serve: bool) -> dict[st
 
     channel = f"bench-daemon-{os.getpid()}-{time.monotonic_ns()}"
     port = free_port_pair()
-    pub = f"tcp://127.0.0.1:{port}"
+    pub, router = local_endpoints(port)
     cfg = config_from_mapping(
         {
             "can": {"interface": "virtual", "channel": channel},
             "slam": slam,
-            "transport": {"pub_endpoint": pub, "router_endpoint": f"tcp://127.0.0.1:{port + 1}"},
+            "transport": {"pub_endpoint": pub, "router_endpoint": router},
             "daemon": {"save_period_s": 0.0},
         },
         "bench",
     )
-    host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    host_bus = open_bus("virtual", channel)
     state = Path(tempfile.mkdtemp(prefix="carslam-bench-"))
     daemon = Daemon(cfg, bus=host_bus, serve=serve, state_dir=state, save_on_exit=False)
     task = asyncio.create_task(daemon.run())
@@ -221,11 +222,10 @@ def _ready_time(cache_dir: Path, kernels: str = "jit", timeout_s: float = 600.0)
     sock.settimeout(0.1)
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path), NUMBA_CACHE_DIR=str(cache_dir))
     env["CARSLAM_KERNELS"] = kernels
-    port = free_port_pair()
+    pub, router = local_endpoints(free_port_pair())
     cfg = tmp / "c.toml"
     cfg.write_text(
-        f'[transport]\npub_endpoint = "tcp://127.0.0.1:{port}"\n'
-        f'router_endpoint = "tcp://127.0.0.1:{port + 1}"\n',
+        f'[transport]\npub_endpoint = "{pub}"\nrouter_endpoint = "{router}"\n',
         encoding="utf-8",
     )
     cmd = [sys.executable, "-m", "carslam.cli", "run", "--config", str(cfg)]

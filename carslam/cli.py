@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 from carslam import __version__
 from carslam.errors import CarslamError
+from firmware_protocol.errors import ProtocolError
 
 #: subcommand module -> the one line ``carslam --help`` shows.  Only the module of the command
 #: being run is imported (its parser, options and dependencies): ``carslam map`` does not load
@@ -78,7 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except CarslamError as exc:
+    except (CarslamError, ProtocolError) as exc:  # e.g. firmware_protocol.bus.CanBusError
         print(f"carslam: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -65,15 +65,17 @@ import numpy as np
 
 from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_meta
 from carslam.errors import CarslamError, ConfigError
+from carslam.io.meta import WALL_CLOCK
 from carslam.sim.drives import DriveCommand
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
-from carslam.transport.config import free_port_pair
+from carslam.transport.config import free_port_pair, local_endpoints
+from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import Odometry, Stm32State, Stm32Status
 from firmware_protocol.receiver import FrameEvent, FrameReceiver
 from firmware_protocol.scan import ReassembledScan
 from firmware_protocol.source import CircleSource
-from firmware_protocol.stm32 import BusRunSummary, Stm32Emulator, run_on_bus
+from firmware_protocol.stm32 import PERIOD_10US_5_5HZ, BusRunSummary, Stm32Emulator, run_on_bus
 
 STAND_S = 0.5  #: enable = 0 this long first: BOOT -> IDLE
 #: receiver counters the demo compares with the fault injector's ``expected``
@@ -209,8 +211,8 @@ def run_demo(
     emulator = Stm32Emulator(source, faults=faults)
     channel = f"carslam-demo-{os.getpid()}-{time.monotonic_ns()}"
     writer = open_recording(record, source.world(), meta or {}) if record else None
-    stm32_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    stm32_bus = open_bus("virtual", channel)
+    host_bus = open_bus("virtual", channel)
     if writer is not None:
         truth = writer
         emulator.on_odometry = lambda t_s: truth.write_truth(emulator.t0 + t_s, *source.pose())
@@ -349,13 +351,12 @@ def _do_demo(args: argparse.Namespace) -> int:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     spec = parse_faults(args.faults)
     faults = FaultInjector(spec, seed=args.seed) if spec else None
-    meta_args = argparse.Namespace(source="circle", seed=args.seed, n_bins=360)
     summary = run_demo(
         args.duration,
         faults=faults,
         seed=args.seed,
         record=args.record,
-        meta=recording_meta(meta_args, spec),
+        meta=recording_meta("circle", args.seed, 360, PERIOD_10US_5_5HZ, spec),
         out=None if args.quiet else sys.stdout,
     )
     print_summary(summary, sys.stdout)
@@ -398,7 +399,7 @@ class _Simulator:
         record: Path,
     ) -> None:
         from carslam.sim.model import resolve_model
-        from carslam.sim.runner import recording_meta as sim_meta
+        from carslam.sim.runner import sim_meta
         from carslam.sim.source import SimSource
         from carslam.sim.world import load_world
         from firmware_protocol.recording import RecordingWriter
@@ -408,15 +409,21 @@ class _Simulator:
         self.source = SimSource(self.world, self.model, None, seed)
         self.emulator = Stm32Emulator(self.source, faults=faults)
         self.source.lidar.period_s = self.emulator.period_s
-        meta = sim_meta(self.source, "teleop", self.emulator.n_bins, self.emulator.period_10us)
-        meta["clock"] = "wall clock (time.time()) of the bus"
+        meta = sim_meta(
+            self.source,
+            "teleop",
+            self.emulator.n_bins,
+            self.emulator.period_10us,
+            command="demo",
+            clock=WALL_CLOCK,
+        )
         self.writer = RecordingWriter(record, world=self.world.to_json_dict(), meta=meta)
         writer = self.writer
         emulator = self.emulator
         self.source.truth_listener = lambda t, x, y, yaw: writer.write_truth(
             emulator.t0 + t, x, y, yaw
         )
-        self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self.bus = open_bus("virtual", channel)
         self.stop = threading.Event()
         self.summary: BusRunSummary | None = None
         self.errors: list[BaseException] = []
@@ -559,7 +566,7 @@ async def _end_to_end(
     record = record if record is not None else out / "recording"
     channel = f"carslam-demo-{os.getpid()}-{time.monotonic_ns()}"
     port = free_port_pair()
-    pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
+    pub, router = local_endpoints(port)
     cfg = config_from_mapping(
         {
             "can": {"interface": "virtual", "channel": channel},
@@ -571,7 +578,7 @@ async def _end_to_end(
     say = (lambda text: (log.write(text + "\n"), log.flush())) if log is not None else None
     if say:
         say("demo: loading the SLAM kernels (the first run compiles them) ...")
-    host_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    host_bus = open_bus("virtual", channel)
     daemon = Daemon(cfg, bus=host_bus, serve=True, state_dir=out, notify=lambda **_k: False)
     task = asyncio.create_task(daemon.run(), name="daemon")
     sim: _Simulator | None = None

@@ -32,32 +32,17 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import can
-
-from carslam import __version__
-from carslam.errors import CarslamError, ConfigError, InputError
-from firmware_protocol.bus import CanBusError
-from firmware_protocol.bus import open_bus as protocol_open_bus
+from carslam.errors import ConfigError, InputError
+from carslam.io.meta import emulator_meta
+from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
 from firmware_protocol.recording import RecordingWriter
-from firmware_protocol.source import LIDAR_MOUNT_X_M, WHEELBASE_M, CircleSource
+from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
 log = logging.getLogger(__name__)
 
 INTERFACES = ("virtual", "socketcan")
-
-
-class BusOpenError(CarslamError):
-    """A CAN interface could not be opened; the message names interface and channel."""
-
-
-def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
-    """:func:`firmware_protocol.bus.open_bus`, its :class:`CanBusError` as a BusOpenError."""
-    try:
-        return protocol_open_bus(interface, channel, bitrate=bitrate)
-    except CanBusError as exc:
-        raise BusOpenError(str(exc)) from exc
 
 
 def parse_faults(text: str | None) -> FaultSpec | None:
@@ -138,18 +123,16 @@ def make_source(kind: str, seed: int, noise: bool) -> CircleSource:
     return CircleSource(mode=kind, seed=seed, noise=noise)
 
 
-def recording_meta(args: argparse.Namespace, spec: FaultSpec | None) -> dict[str, Any]:
-    return {
-        "source": f"carslam fake-stm32 {__version__}",
-        "firmware": "fake-stm32 (firmware_protocol.stm32)",
-        "protocol_version": 1,
-        "sensor_source": args.source,
-        "seed": args.seed,
-        "faults": str(spec) if spec else "",
-        "wheelbase_m": WHEELBASE_M,
-        "lidar_mount": [LIDAR_MOUNT_X_M, 0.0, 0.0],
-        "n_bins": args.n_bins,
-    }
+def recording_meta(
+    sensor_source: str, seed: int, n_bins: int, period_10us: int, spec: FaultSpec | None
+) -> dict[str, Any]:
+    """``meta.json`` of a fake-stm32 recording (:func:`carslam.io.meta.recording_meta`)."""
+    meta = emulator_meta(
+        "fake-stm32", sensor_source, seed=seed, n_bins=n_bins, period_10us=period_10us
+    )
+    if spec:
+        meta["faults"] = {"spec": str(spec)}
+    return meta
 
 
 def _do_fake_stm32(args: argparse.Namespace) -> int:
@@ -164,7 +147,11 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     stop = threading.Event()
     resets: list[bool] = []
     writer = (
-        open_recording(args.record, source.world(), recording_meta(args, spec))
+        open_recording(
+            args.record,
+            source.world(),
+            recording_meta(args.source, args.seed, args.n_bins, emulator.period_10us, spec),
+        )
         if args.record
         else None
     )
@@ -181,7 +168,7 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
         while resets:
             emulator.reset(watchdog=resets.pop(0))
 
-    bus = open_bus(args.interface, args.channel, args.bitrate)
+    bus = open_bus(args.interface, args.channel, bitrate=args.bitrate)
     try:
         with _signals(stop, resets):
             if not args.quiet:
@@ -203,6 +190,9 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
         if writer is not None:
+            writer.meta["emulator"] = emulator.stats()
+            if faults is not None:
+                writer.meta["faults"] = {"spec": str(spec), "report": faults.report()}
             writer.stop()
     report = {
         "interface": args.interface,

@@ -55,10 +55,12 @@ def _merged(obj: Any, over: dict[str, Any], name: str) -> Any:
 
 def router_for(pub_endpoint: str) -> str:
     """``tcp://HOST:PORT`` -> ``tcp://HOST:PORT+1`` (the transport's port convention)."""
-    head, sep, port = pub_endpoint.rpartition(":")
-    if not sep or not port.isdigit() or not head.startswith("tcp://"):
-        raise ConfigError(f"--serve {pub_endpoint!r}: expected tcp://HOST:PORT")
-    return f"{head}:{int(port) + 1}"
+    from carslam.transport.config import router_endpoint_for
+
+    try:
+        return router_endpoint_for(pub_endpoint)
+    except ValueError as exc:
+        raise ConfigError(f"--serve {pub_endpoint!r}: {exc}") from None
 
 
 def replay_config(
@@ -103,14 +105,13 @@ async def replay_drive(
     progress: bool | None = None,
 ) -> dict[str, Any]:
     """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
-    import can
-
     from carslam import jit
     from carslam.commands.map import KERNELS_MODULE, fill_trajectory, jsonable, peak_rss_mb
     from carslam.daemon import Daemon
     from carslam.io.mapfiles import write_map, write_map_png
     from carslam.io.trajectory import write_trajectory_csv
     from carslam.progress import Progress
+    from firmware_protocol.bus import open_bus
     from firmware_protocol.recording import Recording, RecordingError
 
     if speed is not None and not (speed > 0 and math.isfinite(speed)):
@@ -127,10 +128,8 @@ async def replay_drive(
     )
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    daemon_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    feed_bus = can.Bus(
-        interface="virtual", channel=channel, ignore_config=True, preserve_timestamps=True
-    )
+    daemon_bus = open_bus("virtual", channel)
+    feed_bus = open_bus("virtual", channel, preserve_timestamps=True)
     daemon = Daemon(
         cfg,
         bus=daemon_bus,

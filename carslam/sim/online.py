@@ -24,10 +24,11 @@ from typing import Any
 import can
 import numpy as np
 
+from carslam.io.meta import WALL_CLOCK
 from carslam.sim.drives import AnyDrive
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
 from carslam.sim.model import CarModel
-from carslam.sim.runner import check_duration, fault_injector, recording_meta
+from carslam.sim.runner import check_duration, fault_injector, sim_meta
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
 from firmware_protocol.recording import RecordingWriter
@@ -99,10 +100,13 @@ def run_online(
     emulator = Stm32Emulator(source, faults=injector, period_10us=source.lidar.period_10us)
     truth: list[tuple[float, float, float, float]] = []
     writer: RecordingWriter | None = None
-    meta = recording_meta(
-        source, drive.name if drive else "live", emulator.n_bins, emulator.period_10us
+    meta = sim_meta(
+        source,
+        drive.name if drive else "live",
+        emulator.n_bins,
+        emulator.period_10us,
+        clock=WALL_CLOCK,
     )
-    meta["clock"] = "wall clock (time.time()) of the bus"
     if record_dir is not None:
         writer = RecordingWriter(Path(record_dir), world=world.to_json_dict(), meta=meta)
 

@@ -30,8 +30,8 @@ from typing import Any
 import can
 import numpy as np
 
-from carslam import __version__
 from carslam.errors import SimulationError
+from carslam.io.meta import SIM_CLOCK, recording_meta
 from carslam.progress import Progress
 from carslam.sim.drives import AnyDrive
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
@@ -121,29 +121,37 @@ def _schedule(duration_s: float, lidar_off_s: float | None = None) -> tuple[np.n
     return t[order], kind[order]
 
 
-def recording_meta(
-    source: SimSource, drive_name: str, n_bins: int, period_10us: int
+def sim_meta(
+    source: SimSource,
+    drive_name: str,
+    n_bins: int,
+    period_10us: int,
+    *,
+    command: str = "sim",
+    clock: str = SIM_CLOCK,
 ) -> dict[str, Any]:
+    """``meta.json`` of a simulated drive (:func:`carslam.io.meta.recording_meta`'s keys)."""
     car, model = source.car, source.model
     desc = model.describe()
-    return {
-        "generator": f"carslam {__version__} sim",
-        "firmware_version": "carslam-sim",
-        "wheelbase_m": car.wheelbase_m,
-        "rear_track_m": car.rear_track_m,
-        "pulse_m": car.pulse_m,
-        "lidar_mount": list(car.lidar_mount),
-        "lidar_n_bins": n_bins,
-        "lidar_period_10us": period_10us,
-        "profile": desc["profile"],
-        "car": desc["car"],
-        "effects": desc["effects"],
-        "model_toml": model.to_toml(),
-        "seed": source.seed,
-        "world": source.world.name,
-        "drive": drive_name,
-        "clock": "seconds of simulation time since the STM32 booted (t0 = 0)",
-    }
+    return recording_meta(
+        command,
+        firmware_version="carslam-sim",
+        sensor_source="sim",
+        wheelbase_m=car.wheelbase_m,
+        lidar_mount=car.lidar_mount,
+        lidar_n_bins=n_bins,
+        lidar_period_10us=period_10us,
+        seed=source.seed,
+        clock=clock,
+        rear_track_m=car.rear_track_m,
+        pulse_m=car.pulse_m,
+        profile=desc["profile"],
+        car=desc["car"],
+        effects=desc["effects"],
+        model_toml=model.to_toml(),
+        world=source.world.name,
+        drive=drive_name,
+    )
 
 
 def run_offline(
@@ -189,7 +197,7 @@ def run_offline(
             lidar_off_s = last * period_s + last_bin_s
     times, kinds = _schedule(end_s, lidar_off_s)
     host = SimHost()
-    meta = recording_meta(source, drive.name, n_bins, emulator.period_10us)
+    meta = sim_meta(source, drive.name, n_bins, emulator.period_10us)
     writer = (
         RecordingWriter(Path(out_dir), world=world.to_json_dict(), meta=meta)
         if out_dir is not None

@@ -30,6 +30,7 @@ import zmq
 
 from carslam.errors import TransportError
 from carslam.transport import schema
+from carslam.transport.config import router_endpoint_for
 from carslam.transport.curve import ClientSecurity
 from carslam.transport.mapstream import MapAssembler
 
@@ -54,10 +55,10 @@ def derive_endpoints(base: str) -> tuple[str, str]:
     if not sep or not rest:
         raise TransportError(f"--connect {base!r}: expected tcp://HOST:PORT or ipc://PATH")
     if scheme == "tcp":
-        host, colon, port = rest.rpartition(":")
-        if not colon or not port.isdigit() or not 0 < int(port) < 65535:
-            raise TransportError(f"--connect {base!r}: expected tcp://HOST:PORT (PORT < 65535)")
-        return f"tcp://{host}:{port}", f"tcp://{host}:{int(port) + 1}"
+        try:
+            return base, router_endpoint_for(base)
+        except ValueError as exc:
+            raise TransportError(f"--connect {base!r}: {exc}") from None
     if scheme in ("ipc", "inproc"):
         return f"{base}.pub", f"{base}.router"
     raise TransportError(f"--connect {base!r}: unsupported transport {scheme!r}")

@@ -76,6 +76,28 @@ class TransportConfig:
     )
 
 
+#: the port convention: the ROUTER listens on the PUB socket's port + this
+ROUTER_PORT_OFFSET = 1
+
+
+def router_endpoint_for(pub_endpoint: str) -> str:
+    """``tcp://HOST:PORT`` (the PUB socket) -> ``tcp://HOST:PORT+1`` (its ROUTER).
+
+    Raises ValueError for anything else (the caller names the option in its error)."""
+    head, sep, port = pub_endpoint.rpartition(":")
+    if not sep or not head.startswith("tcp://") or len(head) <= len("tcp://"):
+        raise ValueError("expected tcp://HOST:PORT")
+    if not port.isdigit() or not 0 < int(port) < 65536 - ROUTER_PORT_OFFSET:
+        raise ValueError(f"expected tcp://HOST:PORT (PORT < {65536 - ROUTER_PORT_OFFSET})")
+    return f"{head}:{int(port) + ROUTER_PORT_OFFSET}"
+
+
+def local_endpoints(port: int) -> tuple[str, str]:
+    """(PUB, ROUTER) endpoints on 127.0.0.1 for ``port`` (e.g. :func:`free_port_pair`'s)."""
+    pub = f"tcp://127.0.0.1:{port}"
+    return pub, router_endpoint_for(pub)
+
+
 def free_port_pair() -> int:
     """A TCP port p on 127.0.0.1 with p + 1 free too (PUB and ROUTER, the port convention above).
 
@@ -88,7 +110,7 @@ def free_port_pair() -> int:
             port = int(a.getsockname()[1])
         with socket.socket() as b:
             try:
-                b.bind(("127.0.0.1", port + 1))
+                b.bind(("127.0.0.1", port + ROUTER_PORT_OFFSET))
             except OSError:
                 continue
         return port

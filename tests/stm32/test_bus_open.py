@@ -17,8 +17,7 @@ import can
 import pytest
 from stm32_helpers import CHANNEL, INTERFACE, unique_channel
 
-from carslam.commands.fake_stm32 import BusOpenError
-from carslam.commands.fake_stm32 import open_bus as cli_open_bus
+from carslam.cli import main as cli_main
 from firmware_protocol import bus as busmod
 from firmware_protocol.bus import CanBusError, open_bus, receive_buffer_size, set_receive_buffer
 from firmware_protocol.errors import ProtocolError
@@ -84,10 +83,14 @@ def test_socketcan_on_this_machine_opens_or_explains() -> None:
         assert "this kernel has no SocketCAN" in str(info.value)
 
 
-def test_fake_stm32_command_turns_it_into_a_carslam_error() -> None:
-    with pytest.raises(BusOpenError, match="no usable interface") as info:
-        cli_open_bus("nosuch", "can0")
-    assert isinstance(info.value.__cause__, CanBusError)
+def test_a_bus_that_cannot_open_is_a_clear_command_line_error(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # no SocketCAN in this kernel, or no such interface: either way firmware_protocol's
+    # CanBusError, printed by the command line like every carslam error
+    assert cli_main(["fake-stm32", "--interface", "socketcan", "--channel", "nosuchcan7"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("carslam: error: cannot open socketcan channel 'nosuchcan7'")
 
 
 def test_receive_buffer_must_be_positive() -> None:

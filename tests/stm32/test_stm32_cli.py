@@ -52,7 +52,7 @@ def test_runs_for_its_duration_and_reports(
     recording = Recording.open(rec)
     msgs = list(recording.messages())
     assert len(msgs) == sent and recording.errors.count == 0
-    assert recording.meta["faults"] == "drop=0.05,dup=0.02,unknown=0.01"
+    assert recording.meta["faults"]["spec"] == "drop=0.05,dup=0.02,unknown=0.01"
     assert recording.world is not None and len(recording.world["walls"]) == 8
     assert recording.truth is not None
     assert len(recording.truth) == doc["faults"]["frames_in"]["ODOMETRY"]
