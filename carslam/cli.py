@@ -15,7 +15,6 @@ from collections.abc import Sequence
 
 from carslam import __version__
 from carslam.errors import CarslamError
-from firmware_protocol.errors import ProtocolError
 
 #: subcommand module -> the one line ``carslam --help`` shows.  Only the module of the command
 #: being run is imported (its parser, options and dependencies): ``carslam map`` does not load
@@ -72,6 +71,17 @@ def _unavailable(exc: Exception) -> int:
     return 2
 
 
+def _is_user_error(exc: BaseException) -> bool:
+    """A carslam error or a firmware_protocol one (e.g. ``CanBusError``): printed, exit 2.
+
+    firmware_protocol's exception tree is looked up only if a command loaded it, so that the
+    command line imports nothing of the CAN stack for commands that do not use it."""
+    if isinstance(exc, CarslamError):
+        return True
+    errors = sys.modules.get("firmware_protocol.errors")
+    return errors is not None and isinstance(exc, errors.ProtocolError)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(argv)
     args = parser.parse_args(argv)
@@ -79,7 +89,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except (CarslamError, ProtocolError) as exc:  # e.g. firmware_protocol.bus.CanBusError
+    except Exception as exc:
+        if not _is_user_error(exc):
+            raise
         print(f"carslam: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
