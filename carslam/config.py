@@ -147,6 +147,26 @@ def build(cls: type[T], mapping: Mapping[str, Any] | None = None, where: str = "
     return obj
 
 
+def with_values(section: T, where: str, values: Mapping[str, Any]) -> T:
+    """``section`` (one frozen settings object) with ``values`` replaced, validated as if the
+    whole section had been read from a file (``where`` names it in errors: ``"can"``)."""
+    merged = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}  # type: ignore[arg-type]
+    merged.update(values)
+    return build(type(section), merged, where)
+
+
+def replace_sections(config: CarslamConfig, **sections: Mapping[str, Any]) -> CarslamConfig:
+    """``config`` with keys of some sections replaced and re-validated (:func:`with_values`):
+    ``replace_sections(config, can={"channel": "vcan1"}, daemon={"state_dir": "/tmp/s"})``.
+    An empty mapping leaves its section as it is."""
+    changed = {
+        name: with_values(getattr(config, name), name, values)
+        for name, values in sections.items()
+        if values
+    }
+    return dataclasses.replace(config, **changed) if changed else config
+
+
 def section_class(name: str) -> type[Any]:
     module, _, cls = SECTIONS[name].partition(":")
     return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return,unused-ignore]

@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from carslam import jit
-from carslam.config import build, load_config, section_class
+from carslam.config import build, load_config, section_class, with_values
 from carslam.errors import ConfigError, InputError
 from carslam.io.carmen import CarmenOptions
 from carslam.io.inputs import MapInput, open_input, with_index
@@ -69,13 +69,12 @@ def slam_config_with(config: Any, *, particles: int | None = None) -> Any:
     """``config`` with ``particles`` replaced (widening particles_min/max if needed), validated."""
     if particles is None:
         return config
-    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    values["particles"] = particles
-    if "particles_max" in values:
-        values["particles_max"] = max(values["particles_max"], particles)
-    if "particles_min" in values:
-        values["particles_min"] = min(values["particles_min"], particles)
-    return build(type(config), values, "slam")
+    values: dict[str, Any] = {"particles": particles}
+    if hasattr(config, "particles_max"):
+        values["particles_max"] = max(config.particles_max, particles)
+    if hasattr(config, "particles_min"):
+        values["particles_min"] = min(config.particles_min, particles)
+    return with_values(config, "slam", values)
 
 
 @dataclass

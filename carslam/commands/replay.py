@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import itertools
 import json
 import logging
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from carslam.config import CarslamConfig, build, load_config
+from carslam.config import CarslamConfig, load_config, replace_sections
 from carslam.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
@@ -45,12 +44,6 @@ log = logging.getLogger(__name__)
 _unique = itertools.count()
 #: frames the feeder may be ahead of the daemon
 WINDOW = 64
-
-
-def _merged(obj: Any, over: dict[str, Any], name: str) -> Any:
-    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-    values.update(over)
-    return build(type(obj), values, name)
 
 
 def router_for(pub_endpoint: str) -> str:
@@ -87,12 +80,7 @@ def replay_config(
     transport_over: dict[str, Any] = {"teleop_enabled": False}
     if serve:
         transport_over.update(pub_endpoint=serve, router_endpoint=router_for(serve))
-    return dataclasses.replace(
-        config,
-        can=_merged(config.can, can_over, "can"),
-        daemon=_merged(config.daemon, daemon_over, "daemon"),
-        transport=_merged(config.transport, transport_over, "transport"),
-    )
+    return replace_sections(config, can=can_over, daemon=daemon_over, transport=transport_over)
 
 
 async def replay_drive(

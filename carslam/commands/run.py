@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
 
-from carslam.config import CarslamConfig, build, load_config
+from carslam.config import CarslamConfig, load_config, replace_sections
 
 log = logging.getLogger(__name__)
 
@@ -31,19 +30,7 @@ def with_overrides(config: CarslamConfig, args: argparse.Namespace) -> CarslamCo
     daemon_over: dict[str, Any] = {}
     if args.state_dir:
         daemon_over["state_dir"] = str(args.state_dir)
-    if not can_over and not daemon_over:
-        return config
-
-    def merged(obj: Any, over: dict[str, Any], name: str) -> Any:
-        values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-        values.update(over)
-        return build(type(obj), values, name)
-
-    return dataclasses.replace(
-        config,
-        can=merged(config.can, can_over, "can"),
-        daemon=merged(config.daemon, daemon_over, "daemon"),
-    )
+    return replace_sections(config, can=can_over, daemon=daemon_over)
 
 
 def add_subparser(subparsers: Any) -> None:

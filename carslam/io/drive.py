@@ -25,14 +25,13 @@ A malformed ``can.log`` line is skipped and counted (``input_stats.log_errors``)
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from carslam.config import build, section_class
+from carslam.config import build, section_class, with_values
 from carslam.errors import ConfigError, InputError
 from carslam.io.inputs import with_index
 from carslam.odometry.gateway import Gateway
@@ -57,14 +56,13 @@ def _mount_from_meta(can_cfg: Any, meta: dict[str, Any], where: Path) -> Any:
         or not all(isinstance(v, int | float) and math.isfinite(v) for v in mount)
     ):
         raise InputError(f"{where}: lidar_mount must be [x_m, y_m, yaw_rad], got {mount!r}")
-    values = {f.name: getattr(can_cfg, f.name) for f in dataclasses.fields(can_cfg)}
-    values.update(
-        lidar_mount_x_m=float(mount[0]),
-        lidar_mount_y_m=float(mount[1]),
-        lidar_mount_yaw_rad=float(mount[2]),
-    )
+    values = {
+        "lidar_mount_x_m": float(mount[0]),
+        "lidar_mount_y_m": float(mount[1]),
+        "lidar_mount_yaw_rad": float(mount[2]),
+    }
     try:
-        return build(type(can_cfg), values, "can")
+        return with_values(can_cfg, "can", values)
     except ConfigError as exc:
         raise InputError(f"{where}: lidar_mount: {exc}") from None
 

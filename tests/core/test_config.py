@@ -132,3 +132,19 @@ def test_reading_a_config_does_not_import_the_can_stack(tmp_path: Path) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_replace_sections_revalidates_and_keeps_the_rest() -> None:
+    from carslam.config import config_from_mapping, replace_sections, with_values
+
+    cfg = config_from_mapping({"can": {"channel": "vcan3"}}, "<t>")
+    assert replace_sections(cfg, can={}, daemon={}) is cfg
+    new = replace_sections(cfg, can={"interface": "virtual"}, daemon={"seed": 5})
+    assert (new.can.interface, new.can.channel, new.daemon.seed) == ("virtual", "vcan3", 5)
+    assert new.slam is cfg.slam and new.can is not cfg.can
+    with pytest.raises(ConfigError, match=r"can\.bitrate"):
+        replace_sections(cfg, can={"bitrate": -1})
+    with pytest.raises(ConfigError, match=r"unknown key daemon\.nope"):
+        replace_sections(cfg, daemon={"nope": 1})
+    slam = with_values(cfg.slam, "slam", {"particles": 7})
+    assert slam.particles == 7 and type(slam) is type(cfg.slam)
