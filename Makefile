@@ -16,7 +16,7 @@ venv: $(STAMP)
 
 # The SLAM kernels compiled ahead of time (python -m carslam.aot; docs/slam.md "Kernel
 # backends"): carslam/mapping/_kernels_aot.*.so, so that mapping needs no numba/LLVM at run time
-# (~100 MB less RSS).  `kernels-if-needed` rebuilds only when the module is missing or stale
+# (docs/slam.md, Memory).  `kernels-if-needed` rebuilds only when the module is missing or stale
 # (kernels.py or numba/numpy changed); a failed build (no C compiler...) only warns: the
 # kernels are then JIT-compiled as before.
 AOT_WARNING := echo "make: WARNING: the AOT kernels were not built; numba JIT-compiles them instead"

@@ -6,7 +6,7 @@ signatures the filter calls them with) with numba's ``pycc`` into
 ``_kernels_aot.<python-abi>.so``, by default next to ``kernels.py`` (a build artifact, not in
 git) or in ``$CARSLAM_AOT_DIR``.  :func:`carslam.jit.kernel` then takes the kernels from that
 module when its stamp matches (kernels source hash, signatures, numba/numpy versions, CPU
-model), so that neither numba nor LLVM is loaded: ``import numba`` alone is ~90 MB of RSS.
+model), so that neither numba nor LLVM is loaded (what that saves: docs/slam.md, **Memory**).
 ``python -m carslam.aot status`` says which backend the kernels would use and why.
 
 Same code as the JIT.  The helper kernels are compiled into the exported ones exactly as the
@@ -44,7 +44,7 @@ DEFAULT_MODULE = "carslam.mapping.kernels"
 
 #: numba types of the kernels' arguments (C-contiguous arrays, as the filter passes them).
 #: Every kernel that Python code calls must be listed in EXPORTS (a test checks the callers in
-#: carslam/): any other kernel is JIT-compiled when called, which loads numba (~100 MB).  An
+#: carslam/): any other kernel is JIT-compiled when called, which loads numba.  An
 #: export the module does not define (yet) is skipped by the build.
 TILES = "float32[:, :, :, ::1]"
 TABLE = "int32[:, ::1]"

@@ -5,22 +5,22 @@ Every kernel is declared with :func:`kernel`: ``cache=True`` (a restart does not
 numpy error model.  ``parallel=True`` is never used: numba does not support it on 32-bit ARM, the
 car's i.MX6.  Kernels must stay compatible with numba 0.56 / numpy 1.24 (Debian bookworm).
 
-Backends.  A kernel module listed in :data:`carslam.aot.EXPORTS` (the SLAM core,
+Backends. A kernel module listed in :data:`carslam.aot.EXPORTS` (the SLAM core,
 ``carslam.mapping.kernels``) can also run from an extension module compiled ahead of time by
-``python -m carslam.aot build`` (numba's ``pycc``, with the same flags, the GIL released).  Such
+``python -m carslam.aot build`` (numba's ``pycc``, with the same flags, the GIL released). Such
 a module needs neither numba nor LLVM at run time, which is what keeps ``carslam map`` and the
-daemon small: importing numba and linking cached kernels costs ~130 MB of RSS, the AOT module a
-few MB.  When the first kernel of such a module is decorated, :func:`kernel` looks for the
-module (``$CARSLAM_AOT_DIR`` first, then next to the kernels' source) and uses it only if its
-embedded stamp matches: a fingerprint (CRC-32 + Adler-32) of the kernels' source file, the
-exported signatures, the numba and numpy versions and the CPU model (:func:`expected_stamp`);
-a stale module is ignored with one warning, and the module's kernels are JIT-compiled as
-always.  The exported kernels
-become :class:`AotKernel` objects that check their arguments against the exported signature
-(dtype, ndim, layout, scalar kinds) and hand any call that does not fit to a JIT twin compiled on
-demand, so a call never gets a result the JIT would not give.  Helper kernels that are not
+daemon small: importing numba and linking cached kernels costs far more memory than the AOT
+module (measured in docs/slam.md, "Kernel backends", **Memory**). When the first kernel of such
+a module is decorated, :func:`kernel` looks for the module (``$CARSLAM_AOT_DIR`` first, then
+next to the kernels' source) and uses it only if its embedded stamp matches: a fingerprint
+(CRC-32 + Adler-32) of the kernels' source file, the exported signatures, the numba and numpy
+versions and the CPU model (:func:`expected_stamp`); a stale module is ignored with one warning,
+and the module's kernels are JIT-compiled as always. The exported kernels become
+:class:`AotKernel` objects that check their arguments against the exported signature (dtype,
+ndim, layout, scalar kinds) and hand any call that does not fit to a JIT twin compiled on
+demand, so a call never gets a result the JIT would not give. Helper kernels that are not
 exported (called only from other kernels) become :class:`LazyKernel` objects, compiled only if
-Python code calls them.  Nothing imports numba unless a kernel is JIT-compiled.
+Python code calls them. Nothing imports numba unless a kernel is JIT-compiled.
 
 ``CARSLAM_KERNELS`` chooses: ``auto`` (default: AOT when a fresh module is found), ``jit``
 (never AOT) or ``aot`` (AOT or an ImportError saying why).  With ``NUMBA_DISABLE_JIT=1`` the

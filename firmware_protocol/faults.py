@@ -10,38 +10,10 @@ SPEC strings (``carslam fake-stm32 --faults SPEC``; items separated by commas)::
 
     drop=0.05,crc=0.01,dup=0.01,reorder=0.02,dlc=0.01,unknown=0.01,silence=2.0@10.0,reset@20.0
 
-``KIND=P[/TARGET]``
-    random: each eligible frame (of TARGET) gets this fault with probability P.  The random
-    kinds are mutually exclusive per frame (one uniform draw chooses at most one), so their
-    probabilities must add up to at most 1.
-``KIND@T[/TARGET]``
-    exact: the first eligible frame sent at or after emulator time T seconds gets the fault
-    (give the item several times for several frames).
-``silence=D@T[/TARGET]``
-    no frames (of TARGET) are sent from T to T + D seconds: a stalled lidar
-    (``silence=2@10/lidar``), a stalled odometry stream, or the whole board gone quiet.
-``reset@T`` / ``wdreset@T``
-    the STM32 resets at T (``wdreset``: by its watchdog, so STATUS then carries fault bit
-    watchdog_reset).  The emulator performs it; the injector schedules and counts it.
-
-KIND is one of
-
-=========  =============================================================  ==================
-kind       what happens to the frame                                      eligible frames
-=========  =============================================================  ==================
-drop       not sent                                                        all
-crc        CRC byte XORed with a random non-zero byte                      E2E frames
-dlc        cut to a random DLC 0..7                                        all
-dup        sent twice                                                      all
-reorder    held back and sent after the next LIDAR_SEGMENT of its scan     LIDAR_SEGMENT
-corrupt    one random bit of one range flipped (trailer checksum fails)    LIDAR_SEGMENT
-unknown    followed by an extra frame with an identifier the protocol      all
-           does not use (0x300..0x7FF, 8 random bytes); drawn separately
-=========  =============================================================  ==================
-
-TARGET narrows the eligible frames: ``all`` (default), ``e2e``, ``odometry``, ``status``,
-``lidar`` (header, segments, trailer), ``header``, ``segment``, ``trailer``, or an identifier
-such as ``0x100``.
+The grammar (``KIND=P[/TARGET]``, ``KIND@T[/TARGET]``, ``silence=D@T[/TARGET]``,
+``reset@T`` / ``wdreset@T``), the kinds with the frames each applies to and the targets are
+specified in one place, docs/fake-stm32.md "Fault SPEC"; :meth:`FaultSpec.parse` implements
+it and refuses anything else naming the item.
 
 The report
 ----------
