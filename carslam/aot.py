@@ -40,6 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from carslam.errors import CarslamError
+
 DEFAULT_MODULE = "carslam.mapping.kernels"
 
 #: numba types of the kernels' arguments (C-contiguous arrays, as the filter passes them).
@@ -59,7 +61,7 @@ I64 = "int64"
 F64 = "float64"
 
 
-class BuildError(RuntimeError):
+class BuildError(CarslamError, RuntimeError):
     """The AOT module could not be built (the JIT path keeps working)."""
 
 

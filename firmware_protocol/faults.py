@@ -66,6 +66,7 @@ from typing import Any
 import can
 import numpy as np
 
+from firmware_protocol.errors import ProtocolError
 from firmware_protocol.frames import FRAME_CLASS_BY_ID, LidarScanHeader, LidarSegment
 
 __all__ = ["RANDOM_KINDS", "TARGETS", "FaultInjector", "FaultSpec", "FaultSpecError"]
@@ -92,7 +93,7 @@ TARGETS: dict[str, frozenset[int] | None] = {
 UNKNOWN_ID_RANGE = (0x300, 0x7FF)
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(ProtocolError, ValueError):
     """A fault SPEC string is malformed; the message names the item."""
 
 

@@ -62,6 +62,8 @@ import can
 import numpy as np
 import numpy.typing as npt
 
+from firmware_protocol.errors import ProtocolError
+
 __all__ = [
     "CAN_LOG",
     "META_JSON",
@@ -100,7 +102,7 @@ CAN_ERR_DLC = 8
 TRUTH_DTYPE = np.dtype([("t", "f8"), ("x", "f8"), ("y", "f8"), ("yaw", "f8")])
 
 
-class RecordingError(ValueError):
+class RecordingError(ProtocolError, ValueError):
     """A recording file is malformed; the message names the file and, if known, the line."""
 
     def __init__(self, path: Path | str, line: int | None, reason: str) -> None:

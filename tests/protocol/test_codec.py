@@ -209,14 +209,26 @@ def test_layout_lookup() -> None:
         codec.layout(0x7FF)
 
 
-def test_package_imports_nothing_from_carslam() -> None:
-    import subprocess
-    import sys
+def test_no_module_of_the_package_imports_carslam_even_lazily() -> None:
+    """Every module of firmware_protocol, every import statement in it (also the ones inside
+    functions, which an import-time check cannot see): none names carslam.  The run-time
+    check in a fresh interpreter is tests/recording/test_layering.py."""
+    import ast
+    from pathlib import Path
 
-    code = (
-        "import sys, firmware_protocol, firmware_protocol.receiver, firmware_protocol.scan; "
-        "bad = sorted(m for m in sys.modules if m == 'carslam' or m.startswith('carslam.')); "
-        "print(bad); raise SystemExit(1 if bad else 0)"
-    )
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert done.returncode == 0, done.stdout + done.stderr
+    import firmware_protocol
+
+    root = Path(firmware_protocol.__file__).parent
+    files = sorted(root.rglob("*.py"))
+    assert {"codec.py", "receiver.py", "bus.py", "stm32.py", "faults.py"} <= {f.name for f in files}
+    bad = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text("utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            else:
+                continue
+            bad += [f"{path.name}:{node.lineno} {n}" for n in names if n.split(".")[0] == "carslam"]
+    assert bad == []
