@@ -5,7 +5,7 @@ Every kernel is declared with :func:`kernel`: ``cache=True`` (a restart does not
 numpy error model.  ``parallel=True`` is never used: numba does not support it on 32-bit ARM, the
 car's i.MX6.  Kernels must stay compatible with numba 0.56 / numpy 1.24 (Debian bookworm).
 
-Backends. A kernel module listed in :data:`carslam.aot.EXPORTS` (the SLAM core,
+Backends. A kernel module listed in :data:`carslam.mapping.signatures.EXPORTS` (the SLAM core,
 ``carslam.mapping.kernels``) can also run from an extension module compiled ahead of time by
 ``python -m carslam.aot build`` (numba's ``pycc``, with the same flags, the GIL released). Such
 a module needs neither numba nor LLVM at run time, which is what keeps ``carslam map`` and the
@@ -145,7 +145,7 @@ def machine_fingerprint() -> int:
 
 def exports_text(module_name: str) -> str:
     """The exported signatures of ``module_name`` as text (hashed into the stamp)."""
-    from carslam.aot import EXPORTS
+    from carslam.mapping.signatures import EXPORTS
 
     spec = EXPORTS[module_name]
     lines = [spec.extension]
@@ -215,7 +215,7 @@ def _import_numba() -> Any:
     return numba
 
 
-def _jit_disabled() -> bool:
+def jit_disabled() -> bool:
     return os.environ.get("NUMBA_DISABLE_JIT", "0").strip() not in ("", "0")
 
 
@@ -288,7 +288,7 @@ def stale_reason(found: tuple[int, ...], want: tuple[int, ...]) -> str | None:
 
 def find_aot(module_name: str, source: bytes) -> tuple[ModuleType | None, Path | None, str]:
     """The fresh AOT module of ``module_name``, its path and why; ``(None, None, reason)``."""
-    from carslam.aot import EXPORTS
+    from carslam.mapping.signatures import EXPORTS
 
     spec = EXPORTS[module_name]
     want = expected_stamp(module_name, source)
@@ -326,9 +326,9 @@ def _module_state(module_name: str) -> ModuleKernels:
 
 
 def _choose_backend(module_name: str) -> ModuleKernels:
-    from carslam.aot import EXPORTS
+    from carslam.mapping.signatures import EXPORTS
 
-    if _jit_disabled():
+    if jit_disabled():
         return ModuleKernels(module_name, "python", "NUMBA_DISABLE_JIT is set")
     requested = requested_backend()
     if module_name not in EXPORTS:
@@ -423,7 +423,7 @@ class AotKernel:
     go to a JIT twin (with one warning), so results never depend on the backend."""
 
     def __init__(self, state: ModuleKernels, func: FunctionType, aot: Callable[..., Any]):
-        from carslam.aot import EXPORTS
+        from carslam.mapping.signatures import EXPORTS
 
         sig = EXPORTS[state.name].kernels[func.__name__]
         self._state = state
@@ -483,8 +483,8 @@ class LazyKernel:
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if not self._state._jit:
             log.warning(
-                "%s.%s is not in the AOT module (carslam.aot.EXPORTS): JIT-compiling the "
-                "module's kernels for it, which loads numba",
+                "%s.%s is not in the AOT module (carslam.mapping.signatures.EXPORTS): "
+                "JIT-compiling the module's kernels for it, which loads numba",
                 self._state.name,
                 self.py_func.__name__,
             )
@@ -501,7 +501,7 @@ def kernel(func: F) -> F:
         raise TypeError(f"kernel: {func!r} is not a plain function")
     state.functions[func.__name__] = func
     if state.backend == "aot":
-        from carslam.aot import EXPORTS
+        from carslam.mapping.signatures import EXPORTS
 
         aot = getattr(state.extension, func.__name__, None)
         if aot is not None and func.__name__ in EXPORTS[state.name].kernels:

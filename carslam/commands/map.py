@@ -47,7 +47,7 @@ from carslam import jit
 from carslam.config import build, load_config, section_class, with_values
 from carslam.errors import ConfigError, InputError
 from carslam.io.carmen import CarmenOptions
-from carslam.io.inputs import MapInput, open_input, with_index
+from carslam.io.inputs import MapInput, open_input
 from carslam.io.mapfiles import write_map, write_map_png
 from carslam.io.trajectory import write_trajectory_csv
 from carslam.mapping.api import (
@@ -176,7 +176,7 @@ def run_map(
     try:
         with Progress(total, "mapping", enabled=progress) as bar:
             for i, (scan, odom) in enumerate(itertools.islice(source, max_scans)):
-                upd = slam.process(with_index(scan, i), odom)
+                upd = slam.process(scan.with_index(i), odom)
                 x, y, yaw = (float(v) for v in upd.pose)
                 rows.append(scan.t_s, odom.x_m, odom.y_m, odom.yaw_rad, x, y, yaw)
                 cpu_s_total += float(upd.cpu_s)

@@ -33,7 +33,6 @@ from typing import Any
 
 from carslam.config import build, section_class, with_values
 from carslam.errors import ConfigError, InputError
-from carslam.io.inputs import with_index
 from carslam.odometry.gateway import Gateway
 from carslam.sensor.types import LaserScan, OdometryPose
 from firmware_protocol.frames import LidarScanHeader
@@ -110,10 +109,10 @@ class DriveInput:
                 now_s = max(gateway.newest_frame_s, float(msg.timestamp or 0.0))
                 _, ready = gateway.feed(msg, now_s)
                 for scan, odom in ready:
-                    yield with_index(scan, index), odom
+                    yield scan.with_index(index), odom
                     index += 1
             for scan, odom in gateway.finish():
-                yield with_index(scan, index), odom
+                yield scan.with_index(index), odom
                 index += 1
         except RecordingError as exc:
             raise InputError(str(exc)) from None

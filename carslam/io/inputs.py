@@ -14,7 +14,6 @@ progress bar and :meth:`stats` describing what was read and skipped.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Protocol
@@ -68,13 +67,6 @@ class CarmenInput:
             "problems": list(self.reader.problems),
             "params": dict(self.reader.params),
         }
-
-
-def with_index(scan: LaserScan, index: int) -> LaserScan:
-    """``scan`` with ``source_index = index`` (a copy only if it differs)."""
-    if scan.source_index == index:
-        return scan
-    return dataclasses.replace(scan, source_index=index)
 
 
 def resolve_input_path(spec: str | Path) -> Path:

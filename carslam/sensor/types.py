@@ -9,6 +9,7 @@ lost; ignore the bin completely).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -54,6 +55,12 @@ class LaserScan:
         return self.angle_min_rad + self.angle_increment_rad * np.arange(
             self.n_bins, dtype=np.float64
         )
+
+    def with_index(self, index: int) -> LaserScan:
+        """This scan with ``source_index = index`` (a copy only if it differs)."""
+        if self.source_index == index:
+            return self
+        return dataclasses.replace(self, source_index=index)
 
 
 @dataclass(frozen=True)
