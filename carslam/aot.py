@@ -34,7 +34,6 @@ import json
 import os
 import sys
 import time
-import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -50,6 +49,24 @@ EXPORTS = signatures.EXPORTS
 
 class BuildError(CarslamError, RuntimeError):
     """The AOT module could not be built (the JIT path keeps working)."""
+
+
+#: the numba releases the AOT build (numba.pycc) is tested with: [low, high); the same range
+#: as pyproject.toml's dependency.  pycc is deprecated: a numba outside it is not built with
+TESTED_NUMBA = ("0.56.4", "0.69")
+
+
+def check_numba_version(version: str | None) -> None:
+    """Refuse (BuildError naming the range) a numba outside :data:`TESTED_NUMBA`."""
+    from carslam.jit import pack_version
+
+    low, high = TESTED_NUMBA
+    got = pack_version(version)
+    if got < 0 or not pack_version(low) <= got < pack_version(high):
+        raise BuildError(
+            f"numba {version or '(not installed)'} is outside the range the AOT build is tested"
+            f" with (>={low}, <{high}); the kernels stay JIT-compiled"
+        )
 
 
 def default_out_dir(module_file: str | Path) -> Path:
@@ -160,13 +177,14 @@ def build(
             f"{module_name} was already imported with the {jit.backend(module_name)} backend;"
             " build in a fresh process (python -m carslam.aot build)"
         )
+    check_numba_version(jit.dist_version("numba"))
     try:
         import numba
 
-        with warnings.catch_warnings():  # pycc is "pending deprecation" since numba 0.57
-            warnings.filterwarnings("ignore", message=".*pycc.*")
-            import numba.pycc.compiler as pycc_compiler
-            from numba.pycc import CC
+        # pycc is "pending deprecation" since numba 0.57: its warning is left visible, so that
+        # the release that removes pycc is seen coming (TESTED_NUMBA bounds the builds)
+        import numba.pycc.compiler as pycc_compiler
+        from numba.pycc import CC
     except ImportError as exc:
         raise BuildError(f"numba's ahead-of-time compiler is not available: {exc}") from exc
     spec = EXPORTS[module_name]

@@ -418,3 +418,16 @@ def test_map_with_aot_imports_no_numba_and_equals_jit(aot_dir: Path, tmp_path: P
         outs[backend] = out
     for name in ("trajectory.csv", "online.csv", "map.pgm"):
         assert (outs["aot"] / name).read_bytes() == (outs["jit"] / name).read_bytes(), name
+
+
+def test_numba_range_of_the_build_is_pinned() -> None:
+    import tomllib
+
+    for ok in ("0.56.4", "0.57.1", "0.68.1"):
+        aot.check_numba_version(ok)
+    for bad in ("0.56.3", "0.69.0", "1.0.0", None):
+        with pytest.raises(aot.BuildError, match=r"outside the range .*>=0\.56\.4, <0\.69"):
+            aot.check_numba_version(bad)
+    project = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())
+    low, high = aot.TESTED_NUMBA
+    assert f"numba>={low},<{high}" in project["project"]["dependencies"]
