@@ -12,13 +12,15 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from carslam import __version__
 from carslam.errors import CarslamError
 
-#: subcommand module -> the one line ``carslam --help`` shows.  Only the module of the command
-#: being run is imported (its parser, options and dependencies): ``carslam map`` does not load
-#: the simulator or python-can.
+#: subcommand module -> the one line ``carslam --help`` shows, written only here (the modules'
+#: ``add_subparser`` get it filled in).  Only the module of the command being run is imported
+#: (its parser, options and dependencies): ``carslam map`` does not load the simulator or
+#: python-can.
 COMMANDS: dict[str, str] = {
     "run": "run the SLAM daemon (CAN in, ZeroMQ out, teleop back to the car)",
     "replay": "feed a recorded drive through the daemon; write what `carslam map` writes",
@@ -28,7 +30,7 @@ COMMANDS: dict[str, str] = {
     "fake_stm32": "the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
     "config": "check a configuration file, or print the defaults",
     "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
-    "demo": "simulator + fake STM32 + daemon end to end (make demo)",
+    "demo": "simulator + fake STM32 + daemon + viewer end to end (make demo): drive, map, compare",
 }
 
 
@@ -62,8 +64,24 @@ def build_parser(
             broken = sub.add_parser(cli_name, help=f"(unavailable: {exc})")
             broken.set_defaults(func=lambda _a, e=exc: _unavailable(e))
             continue
-        module.add_subparser(sub)
+        module.add_subparser(_WithHelp(sub, summary))
     return parser
+
+
+class _WithHelp:
+    """The subparsers object a command module registers on, with its ``help`` from COMMANDS."""
+
+    def __init__(self, subparsers: Any, summary: str) -> None:
+        self._subparsers = subparsers
+        self._summary = summary
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        if "help" in kwargs:
+            raise TypeError(f"carslam {name}: its one-line help is written in cli.COMMANDS")
+        parser: argparse.ArgumentParser = self._subparsers.add_parser(
+            name, help=self._summary, **kwargs
+        )
+        return parser
 
 
 def _unavailable(exc: Exception) -> int:

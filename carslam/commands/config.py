@@ -196,7 +196,6 @@ def check_file(path: Path) -> CarslamConfig:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "config",
-        help="check a configuration file, or print the defaults",
         description="Validate carslam TOML configuration files.",
     )
     sub = p.add_subparsers(title="actions", metavar="ACTION", required=True)

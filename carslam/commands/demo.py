@@ -85,7 +85,6 @@ CHECKED = ("crc_errors", "dlc_errors", "duplicates", "unknown_ids", "stm32_reset
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "demo",
-        help="simulator + fake STM32 + daemon + viewer: drive, map, compare with the truth",
         description=__doc__.split("\n\n")[0] if __doc__ else None,
     )
     p.add_argument(

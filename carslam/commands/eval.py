@@ -106,7 +106,6 @@ def run_eval(
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "eval",
-        help="accuracy of a 'carslam map' run: Kümmerle relations and/or ground truth",
         description=(
             "Evaluate DIR/trajectory.csv against a relations file (Kümmerle et al. 2009:"
             " mean +- std of the translational / rotational relative-pose errors) and/or a"

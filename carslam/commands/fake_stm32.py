@@ -65,7 +65,6 @@ def open_recording(path: Path, world: dict[str, Any], meta: dict[str, Any]) -> R
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "fake-stm32",
-        help="the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
         description=(
             "Run the fake STM32 in real time on a CAN bus: ODOMETRY 100 Hz, lidar 5.5 Hz in "
             "segments, STATUS 10 Hz; it obeys DRIVE_CMD like the firmware (BOOT until the "

@@ -260,7 +260,6 @@ def summary(run: MapRun) -> str:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "map",
-        help="build a map offline from a CARMEN log or a recorded drive",
         description=(
             "Run the SLAM filter over every scan of INPUT (a CARMEN .clf log, a recorded drive"
             " folder, or the data-set names 'intel' / 'aces') and write trajectory.csv,"

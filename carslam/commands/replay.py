@@ -264,7 +264,6 @@ def _count_lines(path: Path) -> int:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "replay",
-        help="feed a recorded drive through the daemon; write what `carslam map` writes",
         description=(
             "Replay a recorded drive folder (can.log [+ world.json, truth.csv, meta.json])"
             " through the daemon on a virtual bus and write trajectory.csv, online.csv,"

@@ -36,7 +36,6 @@ def with_overrides(config: CarslamConfig, args: argparse.Namespace) -> CarslamCo
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "run",
-        help="run the SLAM daemon (CAN in, ZeroMQ out, teleop back to the car)",
         description=(
             "Run the carslam daemon until SIGTERM/SIGINT.  Reads the TOML configuration"
             " (see `carslam config defaults`); saves map and trajectory into the state"

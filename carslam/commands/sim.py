@@ -50,7 +50,6 @@ examples:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "sim",
-        help="simulate the car: a recorded drive offline, or the fake STM32's source live",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

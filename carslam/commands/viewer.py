@@ -25,7 +25,6 @@ DEFAULT_CONNECT = "tcp://127.0.0.1:7700"
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "viewer",
-        help="show map/pose/scan/diag of a running daemon and drive the car",
         description=(__doc__ or "").replace("``", ""),
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="keys: arrows/WASD drive, space estop, e enable, l lights, h hazard, b buzzer",
