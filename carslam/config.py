@@ -25,9 +25,17 @@ import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from carslam.errors import ConfigError
+
+if TYPE_CHECKING:  # the section modules import this one; reading a config loads them lazily
+    from carslam.daemon_config import DaemonConfig
+    from carslam.mapping.config import SlamConfig
+    from carslam.odometry.config import OdometryConfig
+    from carslam.sensor.config import CanConfig
+    from carslam.teleop_config import TeleopConfig
+    from carslam.transport.config import TransportConfig
 
 T = TypeVar("T")
 
@@ -176,12 +184,12 @@ def section_class(name: str) -> type[Any]:
 class CarslamConfig:
     """The whole configuration: one frozen object per component, nothing else."""
 
-    can: Any
-    odometry: Any
-    slam: Any
-    transport: Any
-    teleop: Any
-    daemon: Any
+    can: CanConfig
+    odometry: OdometryConfig
+    slam: SlamConfig
+    transport: TransportConfig
+    teleop: TeleopConfig
+    daemon: DaemonConfig
     source: str = "<defaults>"
 
 

@@ -38,7 +38,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -57,6 +57,9 @@ from carslam.mapping.api import (
 )
 from carslam.progress import Progress
 
+if TYPE_CHECKING:
+    from carslam.mapping.config import SlamConfig
+
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
@@ -65,7 +68,7 @@ FloatArray = npt.NDArray[np.float64]
 KERNELS_MODULE = "carslam.mapping.kernels"
 
 
-def slam_config_with(config: Any, *, particles: int | None = None) -> Any:
+def slam_config_with(config: SlamConfig, *, particles: int | None = None) -> SlamConfig:
     """``config`` with ``particles`` replaced (widening particles_min/max if needed), validated."""
     if particles is None:
         return config
@@ -151,7 +154,7 @@ def jsonable(value: Any, *, nonfinite_as_none: bool = False) -> Any:
 def run_map(
     source: MapInput,
     out_dir: str | Path,
-    slam_config: Any,
+    slam_config: SlamConfig,
     *,
     seed: int = 0,
     max_scans: int | None = None,

@@ -31,21 +31,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from carslam.config import build, section_class, with_values
+from carslam.config import CarslamConfig, build, with_values
+from carslam.daemon_config import DaemonConfig
 from carslam.errors import ConfigError, InputError
+from carslam.odometry.config import OdometryConfig
 from carslam.odometry.gateway import Gateway
+from carslam.sensor.config import CanConfig
 from carslam.sensor.types import LaserScan, OdometryPose
 from firmware_protocol.frames import LidarScanHeader
 from firmware_protocol.recording import Recording, RecordingError
 
 
-def _section(config: Any, name: str) -> Any:
-    if config is not None:
-        return getattr(config, name)
-    return build(section_class(name), {}, name)
-
-
-def _mount_from_meta(can_cfg: Any, meta: dict[str, Any], where: Path) -> Any:
+def _mount_from_meta(can_cfg: CanConfig, meta: dict[str, Any], where: Path) -> CanConfig:
     mount = meta.get("lidar_mount")
     if mount is None:
         return can_cfg
@@ -71,18 +68,22 @@ class DriveInput:
 
     kind = "drive"
 
-    def __init__(self, path: Path, config: Any = None) -> None:
+    def __init__(self, path: Path, config: CarslamConfig | None = None) -> None:
         self.path = Path(path)
         try:
             self.recording = Recording.open(self.path)
         except RecordingError as exc:
             raise InputError(str(exc)) from None
-        can_cfg = _section(config, "can")
-        if config is None:
-            can_cfg = _mount_from_meta(can_cfg, self.recording.meta, self.path / "meta.json")
+        if config is None:  # the defaults, with the lidar mount the recording states
+            can_cfg = _mount_from_meta(
+                build(CanConfig, {}, "can"), self.recording.meta, self.path / "meta.json"
+            )
+            odometry_cfg = build(OdometryConfig, {}, "odometry")
+            daemon = build(DaemonConfig, {}, "daemon")
+        else:
+            can_cfg, odometry_cfg, daemon = config.can, config.odometry, config.daemon
         self.can_config = can_cfg
-        self.odometry_config = _section(config, "odometry")
-        daemon = _section(config, "daemon")
+        self.odometry_config = odometry_cfg
         self.odometry_timeout_s = float(daemon.odometry_timeout_s)
         self.scan_queue_size = int(daemon.scan_queue_size)
         self._stats: dict[str, Any] = {"format": "drive"}

@@ -16,12 +16,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from carslam.datasets import dataset_files
 from carslam.errors import InputError
 from carslam.io.carmen import CarmenOptions, CarmenReader, count_scans
 from carslam.sensor.types import LaserScan, OdometryPose
+
+if TYPE_CHECKING:
+    from carslam.config import CarslamConfig
 
 DATASET_NAMES = ("intel", "aces")
 
@@ -83,7 +86,7 @@ def open_input(
     spec: str | Path,
     *,
     carmen: CarmenOptions | None = None,
-    drive_config: Any = None,
+    drive_config: CarslamConfig | None = None,
 ) -> MapInput:
     """Open a CARMEN log, a recorded drive folder or a data-set name for mapping.
 

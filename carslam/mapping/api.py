@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from carslam.errors import InputError
+from carslam.mapping.config import SlamConfig
 from carslam.transform import between, compose
 
 if TYPE_CHECKING:
@@ -80,10 +81,10 @@ class FilterLike(Protocol):
     def close(self) -> None: ...
 
 
-FilterFactory = Callable[[Any, int], FilterLike]
+FilterFactory = Callable[[SlamConfig, int], FilterLike]
 
 
-def default_filter_factory(config: Any, seed: int) -> FilterLike:
+def default_filter_factory(config: SlamConfig, seed: int) -> FilterLike:
     """:class:`carslam.mapping.filter.SlamFilter` ``(config, seed=seed)`` (imports the kernels)."""
     from carslam.mapping.filter import SlamFilter
 
