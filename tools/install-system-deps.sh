@@ -4,7 +4,8 @@
 # and only then is `apt-get update` run (once) and the missing packages installed.
 #
 #   tools/install-system-deps.sh            # the test suite's packages
-#   tools/install-system-deps.sh --armhf    # ... plus qemu-user-static + debootstrap (tools/armhf)
+#   tools/install-system-deps.sh --armhf    # ... plus qemu-user-static, debootstrap and the
+#                                           #     armhf cross gcc (tools/armhf)
 #   tools/install-system-deps.sh --check    # only list what is missing; exit 1 if anything is
 #
 # What each package is for:
@@ -26,7 +27,7 @@ PKGS=(
   python3 python3-venv python3-numba python3-numpy python3-zmq python3-psutil python3-can
   python3-msgpack
 )
-ARMHF_PKGS=(qemu-user-static debootstrap binutils)
+ARMHF_PKGS=(qemu-user-static debootstrap binutils gcc-arm-linux-gnueabihf)
 
 check_only=0
 for arg in "$@"; do

@@ -71,6 +71,9 @@ DEBIAN_PACKAGES = (
     "python3-psutil",
     "python3-can",
     "python3-msgpack",
+    # the AOT kernel build: distutils for numba.pycc, the armhf Python headers (pyconfig.h)
+    "python3-distutils",
+    "libpython3.11-dev",
 )
 #: pure-Python (or armv7l-wheel) packages, pinned: cantools < 40.5 still accepts Debian's
 #: python-can 4.1; pytest/hypothesis run the kernel tests
@@ -103,6 +106,8 @@ PIP_PLATFORM = (
 KERNEL_TEST_GLOBS = ("tests/mapping/test_kernels*.py", "tests/sim/test_kernels*.py")
 SMOKE = REPO / "tools" / "bookworm" / "smoke.py"
 STAMP = "carslam-armhf.json"
+#: the host's cross compiler the emulated AOT build calls (no armhf code runs a compiler)
+CROSS_CC = "arm-linux-gnueabihf-gcc"
 HOST_TOOLS = {
     "debootstrap": "debootstrap",
     "qemu-arm-static": "qemu-user-static",
@@ -164,11 +169,11 @@ class Steps:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
 
-    def run(self, name: str, func: Callable[..., T], *args: Any) -> T:
+    def run(self, name: str, func: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         t0 = time.monotonic()
         print(f"armhf: {name} ...", file=sys.stderr, flush=True)
         try:
-            return func(*args)
+            return func(*args, **kwargs)
         finally:
             self.seconds[name] = round(time.monotonic() - t0, 1)
             print(f"armhf: {name} {self.seconds[name]:.1f} s", file=sys.stderr, flush=True)
@@ -287,8 +292,11 @@ def build(rebuild: bool = False) -> dict[str, object]:
     root = rootfs_dir()
     stamp = root / STAMP
     if stamp.is_file() and not rebuild:
-        print(f"armhf: {root} is built (--rebuild to redo it)", file=sys.stderr)
-        return dict(json.loads(stamp.read_text()))
+        built = dict(json.loads(stamp.read_text()))
+        if _same_packages(built):
+            print(f"armhf: {root} is built (--rebuild to redo it)", file=sys.stderr)
+            return built
+        print(f"armhf: {root} was built with other packages: rebuilding", file=sys.stderr)
     _check_host_tools()
     if os.geteuid() != 0:
         raise ArmhfError("building the rootfs needs root (debootstrap creates device nodes)")
@@ -308,11 +316,53 @@ def build(rebuild: bool = False) -> dict[str, object]:
         "build_steps_s": steps.seconds,
         "build_total_s": round(sum(steps.seconds.values()), 1),
         "pip_packages": list(PIP_PACKAGES),
+        "debian_packages": list(DEBIAN_PACKAGES),
     }
     (partial / STAMP).write_text(json.dumps(info, indent=2) + "\n")
     shutil.rmtree(root, ignore_errors=True)
     partial.rename(root)
     return info
+
+
+def _same_packages(info: dict[str, object]) -> bool:
+    """A cached rootfs is reused only if it was built with today's package lists."""
+    return info.get("pip_packages") == list(PIP_PACKAGES) and info.get("debian_packages") == list(
+        DEBIAN_PACKAGES
+    )
+
+
+#: the C compiler the emulated numba.pycc runs: the host's cross gcc, with each absolute path
+#: the armhf Python names (its headers, numpy's, numba's C sources) taken from the rootfs when
+#: the rootfs has it -- a native compiler would otherwise read the host's x86 files
+CC_WRAPPER = """#!/bin/sh
+R='{root}'
+for a in "$@"; do
+  shift
+  case "$a" in
+    -I/*) p=${{a#-I}}; [ -e "$R$p" ] && a="-I$R$p" ;;
+    -L/*) p=${{a#-L}}; [ -e "$R$p" ] && a="-L$R$p" ;;
+    /*) [ -e "$R$a" ] && a="$R$a" ;;
+  esac
+  set -- "$@" "$a"
+done
+exec {cc} -idirafter "$R/usr/include" "$@"
+"""
+
+
+def aot_env(root: Path, aot_dir: Path) -> dict[str, str]:
+    """Environment of the emulated AOT build and of the runs that load its module."""
+    cc = shutil.which(CROSS_CC)
+    if cc is None:
+        raise ArmhfError(f"{CROSS_CC} not found; run tools/install-system-deps.sh --armhf")
+    aot_dir.mkdir(parents=True, exist_ok=True)
+    wrapper = aot_dir / "armhf-cc"
+    wrapper.write_text(CC_WRAPPER.format(root=root, cc=cc))
+    wrapper.chmod(0o755)
+    return {
+        "CC": str(wrapper),
+        "LDSHARED": f"{wrapper} -shared",
+        "CARSLAM_AOT_DIR": str(aot_dir),
+    }
 
 
 def guest_env(root: Path) -> dict[str, str]:
@@ -332,8 +382,14 @@ def guest_env(root: Path) -> dict[str, str]:
     }
 
 
-def python(args: Sequence[str], *, cwd: Path = REPO, capture: bool = False) -> int | str:
-    """Run the armhf python3 with ``args`` under qemu-arm-static."""
+def python(
+    args: Sequence[str],
+    *,
+    cwd: Path = REPO,
+    capture: bool = False,
+    env: dict[str, str] | None = None,
+) -> int | str:
+    """Run the armhf python3 with ``args`` under qemu-arm-static (``env``: extra variables)."""
     root = rootfs_dir()
     if not (root / STAMP).is_file():
         raise ArmhfError(f"no armhf rootfs at {root}: run `python tools/armhf/armhf.py build`")
@@ -341,12 +397,13 @@ def python(args: Sequence[str], *, cwd: Path = REPO, capture: bool = False) -> i
     if qemu is None:
         raise ArmhfError("qemu-arm-static not found; run tools/install-system-deps.sh --armhf")
     cmd = [qemu, str(root / "usr" / "bin" / "python3.11"), *args]
+    full_env = {**guest_env(root), **(env or {})}
     if capture:
-        proc = subprocess.run(cmd, env=guest_env(root), cwd=cwd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, env=full_env, cwd=cwd, capture_output=True, text=True)
         if proc.returncode != 0:
             raise ArmhfError(f"armhf python {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
         return proc.stdout
-    return subprocess.run(cmd, env=guest_env(root), cwd=cwd, check=False).returncode
+    return subprocess.run(cmd, env=full_env, cwd=cwd, check=False).returncode
 
 
 def versions() -> dict[str, object]:
@@ -370,16 +427,37 @@ def test(json_out: Path | None = None) -> int:
     else:
         print(f"armhf: no kernel tests match {', '.join(KERNEL_TEST_GLOBS)}", file=sys.stderr)
     rc_smoke = int(steps.run("SLAM smoke", python, [str(SMOKE)]))
+    # the AOT kernels, built by Debian's numba 0.56 for the Cortex-A9, then the same kernel
+    # tests and smoke run on them (CARSLAM_KERNELS=aot: a missing or stale module fails)
+    aot = {**aot_env(rootfs_dir(), cache_dir() / "aot"), "CARSLAM_KERNELS": "aot"}
+    build_env = {k: v for k, v in aot.items() if k != "CARSLAM_KERNELS"}
+    out_dir = ["--out", aot["CARSLAM_AOT_DIR"]]
+    build_args = ["-m", "carslam.aot", "build", *out_dir]
+    rc_aot = int(steps.run("AOT build", python, build_args, env=build_env))
+    rc_aot_tests = rc_aot_smoke = -1
+    if rc_aot == 0:
+        if files:
+            args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
+            run = [*args, *map(str, files)]
+            rc_aot_tests = int(steps.run("kernel tests (AOT)", python, run, env=aot))
+            rc_aot_tests = 0 if rc_aot_tests == 5 else rc_aot_tests
+        else:
+            rc_aot_tests = 0
+        rc_aot_smoke = int(steps.run("SLAM smoke (AOT)", python, [str(SMOKE)], env=aot))
     result = {
         "versions": info,
         "kernel_test_files": [str(p.relative_to(REPO)) for p in files],
         "kernel_tests_exit": rc_tests,
         "smoke_exit": rc_smoke,
+        "aot_build_exit": rc_aot,
+        "aot_kernel_tests_exit": rc_aot_tests,
+        "aot_smoke_exit": rc_aot_smoke,
         "steps_s": steps.seconds,
     }
     if json_out:
         json_out.write_text(json.dumps(result, indent=2) + "\n")
-    return 0 if rc_tests == 0 and rc_smoke == 0 else 1
+    codes = (rc_tests, rc_smoke, rc_aot, rc_aot_tests, rc_aot_smoke)
+    return 0 if all(c == 0 for c in codes) else 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
