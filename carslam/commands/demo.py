@@ -58,17 +58,18 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import can
 import numpy as np
 
-from carslam.commands.fake_stm32 import open_recording, parse_faults, recording_meta
 from carslam.errors import CarslamError, ConfigError
-from carslam.io.meta import WALL_CLOCK
-from carslam.sim.drives import DriveCommand
+from carslam.io.meta import emulator_meta, open_recording
+from carslam.sim.drives import DriveCommand, load_drive
 from carslam.sim.host import DRIVE_PERIOD_S, SimHost
+from carslam.sim.runner import fault_injector
 from carslam.transport.config import free_port_pair, local_endpoints
+from carslam.transport.pilot import ScriptedPilot
 from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import Odometry, Stm32State, Stm32Status
@@ -76,6 +77,9 @@ from firmware_protocol.receiver import FrameEvent, FrameReceiver
 from firmware_protocol.scan import ReassembledScan
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import PERIOD_10US_5_5HZ, BusRunSummary, Stm32Emulator, run_on_bus
+
+if TYPE_CHECKING:
+    from carslam.sim.source import SimSource
 
 STAND_S = 0.5  #: enable = 0 this long first: BOOT -> IDLE
 #: receiver counters the demo compares with the fault injector's ``expected``
@@ -348,14 +352,17 @@ def _do_demo(args: argparse.Namespace) -> int:
         args.duration = 10.0
     if not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
-    spec = parse_faults(args.faults)
-    faults = FaultInjector(spec, seed=args.seed) if spec else None
+    faults = fault_injector(args.faults, args.seed)
+    meta = emulator_meta(
+        "demo", "circle", seed=args.seed, n_bins=360, period_10us=PERIOD_10US_5_5HZ,
+        faults=args.faults or None,
+    )  # fmt: skip
     summary = run_demo(
         args.duration,
         faults=faults,
         seed=args.seed,
         record=args.record,
-        meta=recording_meta("circle", args.seed, 360, PERIOD_10US_5_5HZ, spec),
+        meta=meta,
         out=None if args.quiet else sys.stdout,
     )
     print_summary(summary, sys.stdout)
@@ -371,7 +378,6 @@ def _do_demo(args: argparse.Namespace) -> int:
 #: where the end-to-end demo writes by default
 DEFAULT_OUT = Path("out/demo")
 #: the pilot's command period (the viewer sends at >= 20 Hz too)
-PILOT_PERIOD_S = 0.05
 #: accuracy the end-to-end demo must reach against the simulator's truth (ATE RMSE, m)
 MAX_ATE_RMSE_M = 0.3
 
@@ -387,7 +393,9 @@ def _viewer_available() -> bool:
 
 
 class _Simulator:
-    """The simulated car behind the fake STM32, in real time, recorded (both directions)."""
+    """The simulated car behind the fake STM32 on the bus, in real time, recorded (both
+    directions): :func:`carslam.sim.online.run_online` on a thread, with the daemon as the host.
+    """
 
     def __init__(
         self,
@@ -398,125 +406,61 @@ class _Simulator:
         record: Path,
     ) -> None:
         from carslam.sim.model import resolve_model
-        from carslam.sim.runner import sim_meta
-        from carslam.sim.source import SimSource
         from carslam.sim.world import load_world
-        from firmware_protocol.recording import RecordingWriter
 
         self.world = load_world(world_name)
         self.model = resolve_model(profile="noisy")
-        self.source = SimSource(self.world, self.model, None, seed)
-        self.emulator = Stm32Emulator(self.source, faults=faults)
-        self.source.lidar.period_s = self.emulator.period_s
-        meta = sim_meta(
-            self.source,
-            "teleop",
-            self.emulator.n_bins,
-            self.emulator.period_10us,
-            command="demo",
-            clock=WALL_CLOCK,
-        )
-        self.writer = RecordingWriter(record, world=self.world.to_json_dict(), meta=meta)
-        writer = self.writer
-        emulator = self.emulator
-        self.source.truth_listener = lambda t, x, y, yaw: writer.write_truth(
-            emulator.t0 + t, x, y, yaw
-        )
-        self.bus = open_bus("virtual", channel)
+        self.channel, self.seed, self.faults, self.record = channel, seed, faults, record
+        self.source: SimSource | None = None
+        self.emulator: Stm32Emulator | None = None
         self.stop = threading.Event()
-        self.summary: BusRunSummary | None = None
+        self.started = threading.Event()
+        self.summary: dict[str, Any] | None = None
         self.errors: list[BaseException] = []
         self.thread = threading.Thread(target=self._run, name="demo-sim", daemon=True)
 
+    def _on_start(self, source: SimSource, emulator: Stm32Emulator) -> None:
+        self.source, self.emulator = source, emulator
+        self.started.set()
+
     def _run(self) -> None:
+        from carslam.sim.online import run_online
+
         try:
-            self.summary = run_on_bus(
-                self.bus, self.emulator, self.stop, on_sent=self.writer, on_received=self.writer
+            self.summary = run_online(
+                self.world,
+                self.model,
+                None,
+                bus_factory=lambda: open_bus("virtual", self.channel),
+                stop=self.stop,
+                seed=self.seed,
+                record_dir=self.record,
+                faults=self.faults,
+                on_start=self._on_start,
+                drive_name="teleop",
+                command="demo",
             )
         except BaseException as exc:  # reported by the main thread
             self.errors.append(exc)
+        finally:
+            self.started.set()
 
     def start(self) -> None:
         self.thread.start()
+        self.started.wait(60.0)
+        if self.errors:
+            raise self.errors[0]
+        if self.source is None:
+            raise CarslamError("the simulator did not start")
+
+    def state(self) -> tuple[float, tuple[float, float, float]]:
+        """The car's simulation time and true pose (what the pilot steers by)."""
+        assert self.source is not None
+        return self.source.t_s, self.source.pose()
 
     def close(self) -> None:
         self.stop.set()
         self.thread.join(timeout=5)
-        self.bus.shutdown()
-        self.writer.meta.update(
-            duration_s=round(self.emulator.t_s, 3),
-            collisions=[c.__dict__ for c in self.source.collisions],
-            emulator=self.emulator.stats(),
-        )
-        self.writer.stop()
-
-
-class _Pilot:
-    """A teleop client following a built-in route (pure pursuit on the simulator's pose).
-
-    It talks to the daemon exactly as the viewer does: commands over ZeroMQ to the ROUTER,
-    20 Hz; it stops commanding (enable 0) after ``duration_s`` or at the route's end.
-    """
-
-    def __init__(self, pub: str, router: str, drive_name: str, sim: _Simulator, duration_s: float):
-        from carslam.sim.drives import load_drive
-
-        self.pub, self.router = pub, router
-        self.drive = load_drive(drive_name, sim.model.car)
-        self.sim = sim
-        self.duration_s = duration_s
-        self.stop = threading.Event()
-        self.done = threading.Event()
-        self.commands = 0
-        self.rearms = 0
-        self._rearmed_at = -1
-        self.errors: list[BaseException] = []
-        self.thread = threading.Thread(target=self._run, name="demo-pilot", daemon=True)
-
-    def _run(self) -> None:
-        from carslam.transport.client import StreamClient
-
-        try:
-            with StreamClient(self.pub, self.router) as client:
-                t0 = self.sim.source.t_s
-                next_s = time.monotonic()
-                while not self.stop.is_set():
-                    t = self.sim.source.t_s - t0
-                    if t >= self.duration_s or self.drive.finished(t):
-                        break
-                    cmd = self.drive.command(t, self.sim.source.pose())
-                    enable = bool(cmd.enable) and not self._rearm_asked(client)
-                    client.send_command(
-                        throttle_pct=int(cmd.throttle_pct) if enable else 0,
-                        steering_pct=int(cmd.steering_pct) if enable else 0,
-                        enable=enable,
-                    )
-                    self.commands += 1
-                    next_s += PILOT_PERIOD_S
-                    while (wait := next_s - time.monotonic()) > 0:
-                        client.poll(wait)
-                for _ in range(5):  # stand: enable 0 (the deadman would do it in 250 ms)
-                    client.send_command(enable=False)
-                    client.poll(0.02)
-        except BaseException as exc:
-            self.errors.append(exc)
-        finally:
-            self.done.set()
-
-    def _rearm_asked(self, client: Any) -> bool:
-        """The daemon wants enable 0 then 1 (after an STM32 restart or its deadman)."""
-        diag = client.diag
-        if diag is None or diag.seq == self._rearmed_at:
-            return False
-        teleop = diag.data.get("teleop", {})
-        if teleop.get("rearm_required"):
-            self._rearmed_at = diag.seq
-            self.rearms += 1
-            return True
-        return False
-
-    def start(self) -> None:
-        self.thread.start()
 
 
 def _start_viewer(
@@ -581,7 +525,7 @@ async def _end_to_end(
     daemon = Daemon(cfg, bus=host_bus, serve=True, state_dir=out, notify=lambda **_k: False)
     task = asyncio.create_task(daemon.run(), name="daemon")
     sim: _Simulator | None = None
-    pilot: _Pilot | None = None
+    pilot: ScriptedPilot | None = None
     viewer_proc: subprocess.Popen[bytes] | None = None
     t_start = time.monotonic()
     try:
@@ -593,7 +537,8 @@ async def _end_to_end(
         sim = _Simulator(channel, world, seed, faults, record)
         sim.start()
         viewer_proc = _start_viewer(pub, out, duration_s + 3.0, viewer)
-        pilot = _Pilot(pub, router, drive, sim, duration_s)
+        route = load_drive(drive, sim.model.car)
+        pilot = ScriptedPilot(pub, router, route, sim.state, duration_s)
         pilot.start()
         if say:
             say(
@@ -608,7 +553,7 @@ async def _end_to_end(
             if say and time.monotonic() >= next_print:
                 next_print += 2.0
                 st = daemon.stats()
-                x, y, _ = sim.source.pose()
+                _, (x, y, _) = sim.state()
                 mx, my, _ = daemon.last_pose_map
                 say(
                     f"  t={time.monotonic() - t_start:5.1f}s  {daemon.host_state.name:<8} "
@@ -637,6 +582,7 @@ async def _end_to_end(
                 except subprocess.TimeoutExpired:
                     viewer_proc.terminate()
     assert sim is not None and pilot is not None
+    assert sim.source is not None and sim.emulator is not None
     if pilot.errors:
         raise pilot.errors[0]
     accuracy = _accuracy(out, record)
@@ -754,8 +700,7 @@ def _do_end_to_end(args: argparse.Namespace) -> int:
     duration = 40.0 if args.duration is None else float(args.duration)
     if not duration > 0:
         raise ConfigError(f"--duration must be positive, got {duration}")
-    spec = parse_faults(args.faults)
-    faults = FaultInjector(spec, seed=args.seed) if spec else None
+    faults = fault_injector(args.faults, args.seed)
     summary = run_end_to_end(
         args.out,
         world=args.world,

@@ -32,11 +32,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from carslam.errors import ConfigError, InputError
-from carslam.io.meta import emulator_meta
+from carslam.errors import ConfigError
+from carslam.io.meta import emulator_meta, open_recording
 from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
-from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
@@ -52,14 +51,6 @@ def parse_faults(text: str | None) -> FaultSpec | None:
         return FaultSpec.parse(text)
     except FaultSpecError as exc:
         raise ConfigError(f"--faults: {exc}") from None
-
-
-def open_recording(path: Path, world: dict[str, Any], meta: dict[str, Any]) -> RecordingWriter:
-    """A :class:`RecordingWriter`, or an InputError naming the folder."""
-    try:
-        return RecordingWriter(path, world=world, meta=meta)
-    except OSError as exc:
-        raise InputError(f"--record {path}: cannot write a recording there: {exc}") from None
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -126,12 +117,14 @@ def recording_meta(
     sensor_source: str, seed: int, n_bins: int, period_10us: int, spec: FaultSpec | None
 ) -> dict[str, Any]:
     """``meta.json`` of a fake-stm32 recording (:func:`carslam.io.meta.recording_meta`)."""
-    meta = emulator_meta(
-        "fake-stm32", sensor_source, seed=seed, n_bins=n_bins, period_10us=period_10us
+    return emulator_meta(
+        "fake-stm32",
+        sensor_source,
+        seed=seed,
+        n_bins=n_bins,
+        period_10us=period_10us,
+        faults=str(spec) if spec else None,
     )
-    if spec:
-        meta["faults"] = {"spec": str(spec)}
-    return meta
 
 
 def _do_fake_stm32(args: argparse.Namespace) -> int:

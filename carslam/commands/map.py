@@ -28,13 +28,9 @@ odometry pose the input gives for it.  Written into ``DIR``:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import json
 import logging
-import math
-import resource
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +45,7 @@ from carslam.errors import ConfigError, InputError
 from carslam.io.carmen import CarmenOptions
 from carslam.io.inputs import MapInput, open_input
 from carslam.io.mapfiles import write_map, write_map_png
+from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb
 from carslam.io.trajectory import write_trajectory_csv
 from carslam.mapping.api import (
     FilterFactory,
@@ -65,7 +62,6 @@ log = logging.getLogger(__name__)
 FloatArray = npt.NDArray[np.float64]
 
 #: the module whose kernel backend stats.json reports
-KERNELS_MODULE = "carslam.mapping.kernels"
 
 
 def slam_config_with(config: SlamConfig, *, particles: int | None = None) -> SlamConfig:
@@ -109,46 +105,6 @@ class _Rows:
 
     def array(self) -> FloatArray:
         return self._a[: self.n]
-
-
-def peak_rss_mb() -> float:
-    """Peak resident set size of this process, MiB (ru_maxrss is KiB on Linux)."""
-    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    if sys.platform == "darwin":  # bytes there
-        kib //= 1024
-    return float(kib) / 1024.0
-
-
-def jsonable(value: Any, *, nonfinite_as_none: bool = False) -> Any:
-    """``value`` as JSON-ready data (stats.json of ``carslam map`` and ``carslam replay``).
-
-    Dataclasses and ``as_dict()`` objects become dicts, tuples lists, numpy scalars and arrays
-    Python numbers and lists, paths strings; anything else unknown is written as ``str()``.
-    With ``nonfinite_as_none`` a non-finite Python float becomes ``None`` (strict JSON).
-    """
-
-    def conv(v: Any) -> Any:
-        return jsonable(v, nonfinite_as_none=nonfinite_as_none)
-
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {k: conv(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, dict):
-        return {str(k): conv(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [conv(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    if nonfinite_as_none and isinstance(value, float) and not math.isfinite(value):
-        return None
-    if value is None or isinstance(value, bool | int | float | str):
-        return value
-    if hasattr(value, "as_dict"):
-        return conv(value.as_dict())
-    return str(value)
 
 
 def run_map(

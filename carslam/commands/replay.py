@@ -94,9 +94,9 @@ async def replay_drive(
 ) -> dict[str, Any]:
     """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
     from carslam import jit
-    from carslam.commands.map import KERNELS_MODULE, fill_trajectory, jsonable, peak_rss_mb
     from carslam.daemon import Daemon
     from carslam.io.mapfiles import write_map, write_map_png
+    from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb
     from carslam.io.trajectory import write_trajectory_csv
     from carslam.progress import Progress
     from firmware_protocol.bus import open_bus
@@ -185,7 +185,6 @@ async def replay_drive(
             snap.origin_xy_m,
             snap.trajectory[:, :2],
         )
-    del fill_trajectory  # (the daemon's snapshot already filled the trajectory)
     processed = [r for r in records if r.processed]
     cpu_s_total = float(sum(r.cpu_s for r in records))
     neffs = [r.neff for r in processed]
@@ -228,8 +227,8 @@ async def replay_drive(
 
 
 def _truth_metrics(t_s: Any, traj: Any, truth: Any) -> dict[str, Any]:
-    from carslam.commands.map import jsonable
     from carslam.evaluate.truth import evaluate_truth
+    from carslam.io.report import jsonable
 
     names = truth.dtype.names or ()
     if {"t", "x", "y", "yaw"} <= set(names):

@@ -9,9 +9,14 @@ Every recorder (``carslam sim``, ``carslam fake-stm32``, ``carslam demo``) build
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from carslam import __version__
+from carslam.errors import InputError
+
+if TYPE_CHECKING:
+    from firmware_protocol.recording import RecordingWriter
 
 #: every key a carslam recorder writes, with what it holds (insertion order = file order)
 META_KEYS: dict[str, str] = {
@@ -83,13 +88,19 @@ def recording_meta(
 
 
 def emulator_meta(
-    command: str, sensor_source: str, *, seed: int, n_bins: int, period_10us: int
+    command: str,
+    sensor_source: str,
+    *,
+    seed: int,
+    n_bins: int,
+    period_10us: int,
+    faults: str | None = None,
 ) -> dict[str, Any]:
     """``meta.json`` of a run of firmware_protocol's built-in car (``circle`` / ``stand``) on
-    a real-time bus (``carslam fake-stm32``, ``carslam demo``)."""
+    a real-time bus (``carslam fake-stm32``, ``carslam demo``); ``faults``: the SPEC."""
     from firmware_protocol.source import LIDAR_MOUNT_X_M, WHEELBASE_M
 
-    return recording_meta(
+    meta = recording_meta(
         command,
         firmware_version="fake-stm32 (firmware_protocol.stm32)",
         sensor_source=sensor_source,
@@ -100,6 +111,20 @@ def emulator_meta(
         seed=seed,
         clock=WALL_CLOCK,
     )
+    if faults:
+        meta["faults"] = {"spec": faults}
+    return meta
+
+
+def open_recording(path: Path, world: dict[str, Any], meta: dict[str, Any]) -> RecordingWriter:
+    """A :class:`~firmware_protocol.recording.RecordingWriter` into ``path`` (``--record``), or
+    an InputError naming the folder."""
+    from firmware_protocol.recording import RecordingWriter
+
+    try:
+        return RecordingWriter(path, world=world, meta=meta)
+    except OSError as exc:
+        raise InputError(f"--record {path}: cannot write a recording there: {exc}") from None
 
 
 #: ``clock`` of a recording made in real time on a bus

@@ -31,6 +31,7 @@ from carslam.sim.model import CarModel
 from carslam.sim.runner import check_duration, fault_injector, sim_meta
 from carslam.sim.source import SimSource
 from carslam.sim.world import World
+from firmware_protocol.faults import FaultInjector
 from firmware_protocol.recording import RecordingWriter
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
@@ -90,22 +91,28 @@ def run_online(
     seed: int = 0,
     duration_s: float | None = None,
     record_dir: str | Path | None = None,
-    faults: str | None = None,
+    faults: str | FaultInjector | None = None,
     plot_path: str | Path | None = None,
+    on_start: Callable[[SimSource, Stm32Emulator], object] | None = None,
+    drive_name: str | None = None,
+    command: str = "sim",
 ) -> dict[str, Any]:
-    """Run until ``stop``, ``duration_s``, or (with a drive and no duration) the drive's end."""
+    """Run until ``stop``, ``duration_s``, or (with a drive and no duration) the drive's end.
+
+    ``faults``: a SPEC or a ready :class:`FaultInjector`.  ``drive`` None: the host is someone
+    else on the bus (the daemon); ``on_start(source, emulator)`` is called before the run
+    starts, for a caller that watches the car (the demo's pilot).  ``drive_name`` and
+    ``command`` go into meta.json (``drive``, ``generator``).
+    """
     check_duration(duration_s)
     source = SimSource(world, model, drive, seed)
-    injector = fault_injector(faults, seed)
+    injector = faults if isinstance(faults, FaultInjector) else fault_injector(faults, seed)
     emulator = Stm32Emulator(source, faults=injector, period_10us=source.lidar.period_10us)
     truth: list[tuple[float, float, float, float]] = []
     writer: RecordingWriter | None = None
+    name = drive_name or (drive.name if drive else "live")
     meta = sim_meta(
-        source,
-        drive.name if drive else "live",
-        emulator.n_bins,
-        emulator.period_10us,
-        clock=WALL_CLOCK,
+        source, name, emulator.n_bins, emulator.period_10us, command=command, clock=WALL_CLOCK
     )
     if record_dir is not None:
         writer = RecordingWriter(Path(record_dir), world=world.to_json_dict(), meta=meta)
@@ -118,6 +125,8 @@ def run_online(
 
     source.truth_listener = on_truth
     counts = {"host_frames": 0, "host_send_errors": 0, "host_rearms": 0}
+    if on_start is not None:
+        on_start(source, emulator)
     stm_bus = bus_factory()
     host_bus = bus_factory() if drive is not None else None
     host_thread = None
@@ -155,7 +164,7 @@ def run_online(
             writer.stop()
     summary: dict[str, Any] = {
         "world": world.name,
-        "drive": drive.name if drive else "live",
+        "drive": name,
         "profile": model.profile,
         "effects": [e.spec() for e in model.effects],
         "bus": bus_summary.as_dict(),
