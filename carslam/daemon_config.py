@@ -27,6 +27,13 @@ class DaemonConfig:
     save_period_s: float = setting(
         30.0, min=0.0, max=86_400.0, doc="save map + trajectory this often (0 = only at exit)"
     )
+    record_history_scans: int = setting(
+        100_000,
+        min=100,
+        max=10_000_000,
+        doc="per-scan records kept for trajectory.csv / online.csv (~90 bytes each; beyond it"
+        " the oldest tenth is dropped, counted in records_dropped)",
+    )
     slam_queue_size: int = setting(
         2,
         min=1,
