@@ -7,6 +7,15 @@ EAGAIN instead of blocking or dropping silently, and the publisher counts the dr
 (``dropped_<topic>``) — a slow viewer never stalls the SLAM loop.  (Trade-off: while one
 subscriber's queue is full, the message is dropped for every subscriber of that topic.)
 
+**Subscriptions are whitelisted** (``ZMQ_XPUB_MANUAL``): libzmq keeps no subscription itself;
+:meth:`StreamPublisher.poll_subscriptions` reads each one and applies it only when it is a
+prefix of a known ``topic\0`` (:data:`ALLOWED_SUBSCRIPTIONS`, ``b""`` included); any other is
+refused and counted (``subscriptions_refused``), and a subscription longer than
+:data:`MAX_SUBSCRIPTION_BYTES` makes libzmq drop the peer before it is stored.  What the network
+can make the publisher hold is therefore bounded (a flood of distinct 4 KB subscriptions once
+cost +193 MiB, never returned).  ZMTP heartbeats (:data:`ZMTP_HEARTBEAT_OPTIONS`) notice a
+subscriber whose link died.
+
 Maps go through :class:`carslam.transport.mapstream.MapTiler`: a keyframe every
 ``map_keyframe_period_s``, dirty tiles in between, consecutive sequence numbers.  A delta that
 could not be sent at all is rolled back (its changes ride with the next one); one sent only in
@@ -40,6 +49,21 @@ from carslam.transport.curve import AUTHENTICATORS, ServerSecurity, check_securi
 from carslam.transport.mapstream import MapState, MapTiler
 
 log = logging.getLogger(__name__)
+
+#: every subscription the PUB socket applies: each prefix of each ``topic\0`` (b"" = all)
+ALLOWED_SUBSCRIPTIONS: frozenset[bytes] = frozenset(
+    (t.encode("ascii") + schema.TOPIC_SEP)[:n]
+    for t in schema.TOPICS
+    for n in range(len(t) + len(schema.TOPIC_SEP) + 1)
+)
+#: a subscription message (1 flag byte + the prefix) longer than this drops the peer (libzmq)
+MAX_SUBSCRIPTION_BYTES = 64
+#: ZMTP heartbeats on every socket: a peer silent for 3 intervals (a lost Wi-Fi link) is dropped
+ZMTP_HEARTBEAT_OPTIONS: tuple[tuple[int, int], ...] = (
+    (zmq.HEARTBEAT_IVL, 1000),
+    (zmq.HEARTBEAT_TIMEOUT, 3000),
+    (zmq.HEARTBEAT_TTL, 3000),
+)
 
 
 def bind(sock: zmq.Socket[Any], endpoint: str, what: str) -> None:
@@ -125,8 +149,10 @@ class StreamPublisher:
             [
                 (zmq.SNDHWM, config.send_hwm),
                 (zmq.XPUB_NODROP, 1),
+                (zmq.XPUB_MANUAL, 1),  # subscriptions applied by poll_subscriptions only
                 (zmq.LINGER, 0),
-                (zmq.MAXMSGSIZE, 4096),  # subscriptions only
+                (zmq.MAXMSGSIZE, MAX_SUBSCRIPTION_BYTES),  # subscriptions only
+                *ZMTP_HEARTBEAT_OPTIONS,
             ],
             self._security,
             config.pub_endpoint,
@@ -238,16 +264,38 @@ class StreamPublisher:
 
     # ------------------------------------------------------------------ plumbing
 
-    def poll_subscriptions(self) -> None:
-        """Read pending (un)subscriptions into :attr:`subscriptions` (topic -> net count)."""
-        while True:
+    def poll_subscriptions(self, max_events: int = 1000) -> None:
+        """Apply pending (un)subscriptions of known topics (:data:`ALLOWED_SUBSCRIPTIONS`) and
+        count them in :attr:`subscriptions` (topic -> net count); refuse and count the others.
+
+        With ``XPUB_MANUAL`` a subscription takes effect only here, for the peer that sent it
+        (libzmq's "last pipe"), so this is called before every send."""
+        for _ in range(max_events):
             try:
                 event = self._sock.recv(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            if event:
-                topic = event[1:].partition(schema.TOPIC_SEP)[0].decode("ascii", "replace")
-                self.subscriptions[topic] += 1 if event[0] == 1 else -1
+            prefix = event[1:]
+            if not event or event[0] not in (0, 1) or prefix not in ALLOWED_SUBSCRIPTIONS:
+                self.stats["subscriptions_refused"] += 1
+                n = self.stats["subscriptions_refused"]
+                if n & (n - 1) == 0:
+                    log.warning(
+                        "transport: refused a subscription to %r (%d so far): not a topic",
+                        prefix[:24],
+                        n,
+                    )
+                continue
+            subscribe = event[0] == 1
+            try:
+                self._sock.setsockopt(zmq.SUBSCRIBE if subscribe else zmq.UNSUBSCRIBE, prefix)
+            except zmq.ZMQError as exc:  # pragma: no cover - the peer went meanwhile
+                log.debug("transport: subscription not applied: %s", exc)
+                continue
+            topic = prefix.partition(schema.TOPIC_SEP)[0].decode("ascii")
+            self.subscriptions[topic] += 1 if subscribe else -1
+            if self.subscriptions[topic] <= 0:
+                del self.subscriptions[topic]
 
     def _send(self, msg: schema.PubMessage) -> bool:
         topic = msg.TYPE

@@ -7,26 +7,34 @@ subscriber continues from), ``ping`` with the schema version and whether teleop 
 ``teleop`` with an ``ack`` — and, if accepted, the :class:`~carslam.transport.schema.TeleopCommand`
 is what :meth:`CommandServer.recv` returns to the daemon.
 
-Every message is checked before it is used: size (``max_message_bytes``; libzmq itself drops a
-peer sending more than twice that), msgpack, major version, type, field types and ranges,
-per-client sequence numbers (a command not newer than the client's last is ``stale_seq``).
-Teleop is arbitrated by a lease: the client that drives keeps control while it sends commands
-at least every ``teleop_lease_s``; others get ``not_in_control`` — except that an ``estop`` is
-accepted from any client.  Every rejection is answered with its reason and counted in
+Every message is checked before it is used: its size before it is copied
+(:data:`MAX_REQUEST_BYTES`; libzmq itself drops a peer sending more, ``ZMQ_MAXMSGSIZE``), the
+peer's rate (:data:`PEER_RATE_HZ`, burst :data:`PEER_BURST`; over it a message is dropped
+unread and counted in ``dropped_rate_limited`` -- unless it is a small e-stop), msgpack, major
+version, type, field types and ranges.  **An ``estop`` is accepted before any other check**
+(sequence, lease, even ``teleop_enabled = false``): stopping is always allowed.  Then the
+sequence number, per **session** -- one ZMTP connection, i.e. one ROUTER routing id: a
+command not newer than the session's last is ``stale_seq``, and a client that restarts (same
+CURVE key, new connection) starts a new session with ``seq`` from 1.  Teleop is arbitrated by
+a lease on the *client* (the CURVE key, or without CURVE the connection): the client that
+drives keeps control while it sends commands at least every ``teleop_lease_s``; others get
+``not_in_control``.  Every rejection is answered with its reason and counted in
 :attr:`CommandServer.stats` as ``rejected_<reason>``; nothing a client sends can crash the
-server.  With CURVE (carslam.transport.curve) unknown clients cannot even connect, and the
-command's ``client`` is the client's Z85 public key.
+server, and a flood cannot hold the event loop: :meth:`CommandServer.recv` yields to it every
+:data:`YIELD_EVERY` messages.  With CURVE (carslam.transport.curve) unknown clients cannot
+even connect, and the command's ``client`` is the client's Z85 public key.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import dataclasses
 import logging
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import zmq
 import zmq.asyncio
@@ -35,7 +43,7 @@ from carslam.transport import schema
 from carslam.transport.config import TransportConfig
 from carslam.transport.curve import check_security
 from carslam.transport.mapstream import MapState, snapshot_message
-from carslam.transport.publisher import close_bound, open_bound
+from carslam.transport.publisher import ZMTP_HEARTBEAT_OPTIONS, close_bound, open_bound
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +53,50 @@ MAX_CLIENTS = 64
 REQUEST_TYPES = ("teleop", "snapshot_req", "ping")
 #: replies queued per client at most (further replies are dropped and counted)
 ROUTER_SNDHWM = 20
+#: the largest request (teleop, snapshot_req, ping are all < 300 bytes): a bigger one is
+#: answered ``oversized`` without being copied; libzmq drops a peer sending more than
+#: :data:`MAX_WIRE_BYTES` before storing it (ZMQ_MAXMSGSIZE)
+MAX_REQUEST_BYTES = 4096
+MAX_WIRE_BYTES = 4 * MAX_REQUEST_BYTES
+#: messages queued per peer at most (with MAX_WIRE_BYTES: <= 1.6 MB per peer)
+ROUTER_RCVHWM = 100
+#: requests per second and burst per peer (connection); a viewer sends 20-50 Hz
+PEER_RATE_HZ = 200.0
+PEER_BURST = 100.0
+#: how many peers' rate buckets are kept (least recently heard forgotten first)
+MAX_PEERS = 256
+#: :meth:`CommandServer.recv` gives the event loop a turn at least every this many messages
+YIELD_EVERY = 4
+#: a run of messages handled back to back for this long is followed by a pause of
+#: :data:`FLOOD_PAUSE_S` (the loop's other work and the process's threads get the CPU: a
+#: flood takes at most ~70 % of the loop, and libzmq's RCVHWM pushes back on the sender)
+FLOOD_BURST_S = 0.005
+FLOOD_PAUSE_S = 0.002
+#: a rate-limited message this small that mentions ``estop`` is still decoded (and obeyed)
+ESTOP_PEEK_BYTES = 512
+
+
+class TokenBuckets:
+    """Per-peer token buckets: ``allow(peer, now_s)`` spends one token or says no."""
+
+    def __init__(self, rate_hz: float, burst: float, max_peers: int = MAX_PEERS) -> None:
+        self.rate_hz = rate_hz
+        self.burst = burst
+        self.max_peers = max_peers
+        self._buckets: OrderedDict[bytes, tuple[float, float]] = OrderedDict()
+
+    def allow(self, peer: bytes, now_s: float) -> bool:
+        tokens, t = self._buckets.get(peer, (self.burst, now_s))
+        tokens = min(self.burst, tokens + max(0.0, now_s - t) * self.rate_hz)
+        ok = tokens >= 1.0
+        self._buckets[peer] = (tokens - 1.0 if ok else tokens, now_s)
+        self._buckets.move_to_end(peer)
+        while len(self._buckets) > self.max_peers:
+            self._buckets.popitem(last=False)
+        return ok
+
+    def __len__(self) -> int:
+        return len(self._buckets)
 
 
 class CommandHandler:
@@ -66,13 +118,17 @@ class CommandHandler:
         self._controller_t_s = -1e300
         self._snapshot_cache: tuple[int, int, bytes] | None = None
 
-    def handle(self, body: bytes, client: str) -> tuple[bytes, schema.TeleopCommand | None]:
-        """(reply bytes, accepted command or None) for one request from ``client``."""
+    def handle(
+        self, body: bytes, client: str, *, session: str | None = None
+    ) -> tuple[bytes, schema.TeleopCommand | None]:
+        """(reply bytes, accepted command or None) for one request from ``client`` (its
+        identity: CURVE key or routing id) over ``session`` (its connection; default
+        ``client``)."""
         self.stats["received"] += 1
         try:
             req = schema.decode(
                 body,
-                max_bytes=self.config.max_message_bytes,
+                max_bytes=min(self.config.max_message_bytes, MAX_REQUEST_BYTES),
                 where=f"request from {client[:16]}",
                 allowed=REQUEST_TYPES,
             )
@@ -85,14 +141,20 @@ class CommandHandler:
             self.stats["pings"] += 1
             return schema.encode(schema.PongReply(req.seq, self.config.teleop_enabled)), None
         assert isinstance(req, schema.TeleopCommand)
-        return self._teleop(req, client)
+        return self._teleop(req, client, client if session is None else session)
 
     def _teleop(
-        self, cmd: schema.TeleopCommand, client: str
+        self, cmd: schema.TeleopCommand, client: str, session: str
     ) -> tuple[bytes, schema.TeleopCommand | None]:
+        accepted = dataclasses.replace(cmd, client=client, session=session)
+        last = self._last_seq.get(session)
+        if cmd.estop:  # before every other check: stopping is always allowed
+            self._remember(session, max(cmd.seq, last if last is not None else cmd.seq))
+            self.stats["accepted"] += 1
+            self.stats["estops"] += 1
+            return schema.encode(schema.AckReply(cmd.seq, True)), accepted
         if not self.config.teleop_enabled:
             return self._nack(cmd.seq, "teleop_disabled"), None
-        last = self._last_seq.get(client)
         if last is not None and cmd.seq <= last:
             return self._nack(cmd.seq, "stale_seq"), None
         now = self.clock()
@@ -101,18 +163,16 @@ class CommandHandler:
             or self.controller == client
             or now - self._controller_t_s > self.config.teleop_lease_s
         )
-        if not free and not cmd.estop:
+        if not free:
             return self._nack(cmd.seq, "not_in_control"), None
-        self._remember(client, cmd.seq)
-        if free:
-            self.controller, self._controller_t_s = client, now
+        self._remember(session, cmd.seq)
+        self.controller, self._controller_t_s = client, now
         self.stats["accepted"] += 1
-        accepted = dataclasses.replace(cmd, client=client)
         return schema.encode(schema.AckReply(cmd.seq, True)), accepted
 
-    def _remember(self, client: str, seq: int) -> None:
-        self._last_seq[client] = seq
-        self._last_seq.move_to_end(client)
+    def _remember(self, session: str, seq: int) -> None:
+        self._last_seq[session] = seq
+        self._last_seq.move_to_end(session)
         while len(self._last_seq) > MAX_CLIENTS:
             self._last_seq.popitem(last=False)
 
@@ -169,10 +229,11 @@ class CommandServer:
             zmq.ROUTER,
             [
                 (zmq.LINGER, 0),
-                (zmq.MAXMSGSIZE, 2 * config.max_message_bytes + 4096),
+                (zmq.MAXMSGSIZE, MAX_WIRE_BYTES),
                 # replies may be whole-map snapshots: a small queue bounds the memory they take
                 (zmq.SNDHWM, ROUTER_SNDHWM),
-                (zmq.RCVHWM, 1000),
+                (zmq.RCVHWM, ROUTER_RCVHWM),
+                *ZMTP_HEARTBEAT_OPTIONS,
             ],
             self._security,
             config.router_endpoint,
@@ -182,6 +243,10 @@ class CommandServer:
         #: the bound endpoint (a ``tcp://host:*`` wildcard resolved to its port)
         self.endpoint: str = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.closed = False
+        self._clock = clock
+        self._buckets = TokenBuckets(PEER_RATE_HZ, PEER_BURST)
+        self._since_yield = 0
+        self._burst_start: float | None = None
 
     @property
     def stats(self) -> Counter[str]:
@@ -189,15 +254,53 @@ class CommandServer:
         return self.handler.stats
 
     async def recv(self) -> schema.TeleopCommand:
-        """The next accepted teleop command (answers every other request meanwhile)."""
+        """The next accepted teleop command (answers every other request meanwhile).
+
+        pyzmq's ``recv_multipart`` completes at once while messages are queued, so a flood
+        would never give the loop a turn: this yields every :data:`YIELD_EVERY` messages."""
         while True:
-            frames = await self._sock.recv_multipart(copy=False)
+            self._since_yield += 1
+            if self._since_yield >= YIELD_EVERY:
+                self._since_yield = 0
+                await asyncio.sleep(0)
+            now = time.perf_counter()
+            if self._burst_start is None:
+                self._burst_start = now
+            elif now - self._burst_start > FLOOD_BURST_S:
+                self.handler.stats["flood_pauses"] += 1
+                await asyncio.sleep(FLOOD_PAUSE_S)
+                self._burst_start = time.perf_counter()
+            fut = cast("asyncio.Future[list[Any]]", self._sock.recv_multipart(copy=False))
+            if not fut.done():  # the queue is empty: no burst in progress
+                self._burst_start = None
+            frames = await fut
             cmd = await self._serve(frames)
             if cmd is not None:
                 return cmd
 
+    def _limited(self, identity: bytes, body_frame: Any) -> bool:
+        """Over the peer's rate: drop (counted) unless it is a small e-stop."""
+        if self._buckets.allow(identity, self._clock()):
+            return False
+        size = len(body_frame.buffer)
+        if size <= ESTOP_PEEK_BYTES and b"estop" in body_frame.bytes:
+            self.handler.stats["rate_limited_estop_peeked"] += 1
+            return False
+        self.handler.stats["dropped_rate_limited"] += 1
+        n = self.handler.stats["dropped_rate_limited"]
+        if n & (n - 1) == 0:
+            log.warning(
+                "transport: peer %s over %.0f requests/s: dropped (%d so far)",
+                identity.hex()[:16],
+                PEER_RATE_HZ,
+                n,
+            )
+        return True
+
     async def _serve(self, frames: list[Any]) -> schema.TeleopCommand | None:
         identity = frames[0].bytes
+        if len(frames) in (2, 3) and self._limited(identity, frames[-1]):
+            return None
         # DEALER: [id, body]; REQ: [id, b"", body]
         if len(frames) == 2:
             envelope, body_frame = [identity], frames[1]
@@ -208,11 +311,18 @@ class CommandServer:
             reply = self.handler._error("malformed", f"{len(frames)} frames, expected 1 body")
             await self._reply(envelope=[identity], reply=reply)
             return None
-        client = identity.hex()
+        session = client = identity.hex()
         if self._security is not None:
             with contextlib.suppress(zmq.ZMQError, AttributeError):
                 client = body_frame.get("User-Id")
-        reply, cmd = self.handler.handle(body_frame.bytes, client)
+        size = len(body_frame.buffer)
+        limit = min(self.config.max_message_bytes, MAX_REQUEST_BYTES)
+        if size > limit:  # checked before the frame is copied
+            self.handler.stats["received"] += 1
+            reply = self.handler._error("oversized", f"{size} bytes > {limit}")
+            await self._reply(envelope=envelope, reply=reply)
+            return None
+        reply, cmd = self.handler.handle(body_frame.bytes, client, session=session)
         await self._reply(envelope=envelope, reply=reply)
         return cmd
 
