@@ -6,10 +6,16 @@ which would keep repeating the last throttle if the daemon stalled).  ``due(now_
 frames whose time has come (docs/protocol.md):
 
 - ``DRIVE_CMD`` every ``drive_period_s`` (20 ms).  **Deadman**: no fresh client command for
-  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0.  **Estop latch**: a command with
-  ``estop`` latches; DRIVE_CMD then carries estop = 1, enable = 0, throttle 0 until a client
-  releases it with a command that has ``estop = false`` *and* ``enable = false`` (the same
-  "enable goes 0 then 1" rule the firmware applies).  After an **STM32 restart**
+  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0; a command's age counts from
+  when it *arrived* (the caller passes that time, see carslam.daemon.transmit), all times on a
+  monotonic clock.  **Estop latch**: a command with ``estop`` latches -- before any other
+  check (teleop disabled, sequence): stopping is always allowed; DRIVE_CMD then carries
+  estop = 1, enable = 0, throttle 0 until it is **released** with a command that has
+  ``estop = false`` *and* ``enable = false`` (the same "enable goes 0 then 1" rule the
+  firmware applies) from the client that pressed it or one of ``estop_release_keys``; a
+  release from anyone else is refused and counted (``refused_release``).  ``on_latch(latched,
+  by)`` is told every change (the daemon persists the latch: it survives a restart).
+  After an **STM32 restart**
   (:meth:`TeleopController.stm32_restarted`), and after the *firmware's* deadman tripped
   (:meth:`TeleopController.firmware_failsafe`: the host went silent for 200 ms, e.g. a stalled
   process), the same re-arm is required: the daemon sends enable = 0 (which also brings the
@@ -24,10 +30,10 @@ up to :data:`GRID_TOLERANCE_S` (0.1 ms) early, so a caller on an exact 20 ms tic
 simulator's clock) gets exactly one DRIVE_CMD per tick, a heartbeat every 5th and the AUX
 repeat every 25th, however the float times round.
 
-Commands older than the newest one seen (sequence number not increasing) are refused and
-counted, as are commands while teleop is disabled in the config.  Nothing here reads a clock or
-touches the bus: tests drive it with explicit times.  Frames come out with ``counter = 0``; the
-daemon's sender numbers them when it actually transmits.
+Commands older than the newest one seen in their session (sequence number not increasing)
+are refused and counted, as are commands while teleop is disabled in the config.  Nothing here
+reads a clock or touches the bus: tests drive it with explicit times.  Frames come out with
+``counter = 0``; the daemon's sender numbers them when it actually transmits.
 """
 
 from __future__ import annotations
@@ -49,9 +55,10 @@ class TeleopCommand:
     (:mod:`carslam.transport.schema` decodes it and checks the ranges; docs/transport.md).
     Field names follow the DRIVE_CMD / AUX_CMD signals of docs/protocol.md; percentages are
     -100..100 (steering positive = left; the controller rounds and clamps them), buzzer 0 off,
-    1 on, 2 beep.  ``client`` says who sent it, for the per-client sequence check: the
+    1 on, 2 beep.  ``client`` says who sent it (the lease and the e-stop release rule): the
     transport's server fills it in (hex of the ZeroMQ routing id; with CURVE the client's Z85
-    public key); it is not on the wire.
+    public key); ``session`` is the connection it came over (the routing id), for the sequence
+    check: a restarted client starts a new session.  Neither is on the wire.
     """
 
     seq: int
@@ -66,6 +73,7 @@ class TeleopCommand:
     hazard: bool = False
     buzzer: int = 0
     client: str = ""
+    session: str = ""
 
     TYPE = "teleop"  #: the wire schema's message type
 
@@ -75,6 +83,7 @@ class TeleopCounters:
     commands: int = 0
     refused_stale: int = 0  #: sequence number not newer than the last one from that client
     refused_disabled: int = 0
+    refused_release: int = 0  #: e-stop releases from a client that may not release it
     estops: int = 0
     deadman_trips: int = 0  #: transitions from driving to deadman-stopped
     rearms: int = 0  #: STM32 restarts / firmware deadman trips that required enable 0 -> 1
@@ -98,6 +107,10 @@ class HeartbeatInfo:
 #: times (an epoch time in seconds has a resolution of 0.24 us), so a caller on an exact tick
 #: grid -- a simulated clock, or asyncio waking at the deadline -- never slips a whole tick
 GRID_TOLERANCE_S = 1e-4
+
+
+#: sessions whose last sequence number is remembered (least recently heard forgotten first)
+MAX_SESSIONS = 64
 
 
 def _clamp(v: float, limit: int) -> int:
@@ -124,31 +137,73 @@ class TeleopController:
         self._next_hb_s: float | None = None
         self._aux_sent: AuxCmd | None = None
         self._was_live = False
+        #: who pressed the latched e-stop (client identity)
+        self.estop_by: str | None = None
+        #: told every latch change: ``on_latch(latched, by)``
+        self.on_latch: Callable[[bool, str], None] | None = None
 
     # -- input ------------------------------------------------------------------------------
     def command(self, cmd: TeleopCommand, now_s: float) -> bool:
         """Take a client command; return False when it is refused (and counted)."""
         c = self.counters
+        key = cmd.session or cmd.client
+        last_seq = self._seq.get(key)
+        if cmd.estop:  # before every other check: stopping is always allowed
+            self._remember(key, cmd.seq if last_seq is None else max(cmd.seq, last_seq))
+            c.commands += 1
+            if not self.estop_latched:
+                c.estops += 1
+                self.latch(cmd.client)
+            self._last = cmd
+            self._last_cmd_s = now_s
+            return True
         if not self.config.enabled:
             c.refused_disabled += 1
             return False
-        last_seq = self._seq.get(cmd.client)
         if last_seq is not None and cmd.seq <= last_seq:
             c.refused_stale += 1
             return False
-        self._seq[cmd.client] = cmd.seq
+        self._remember(key, cmd.seq)
         c.commands += 1
-        if cmd.estop:
-            if not self.estop_latched:
-                c.estops += 1
-            self.estop_latched = True
-        elif self.estop_latched and not cmd.enable:
-            self.estop_latched = False
+        if self.estop_latched and not cmd.enable:
+            if self.may_release(cmd.client):
+                self.release()
+            else:
+                c.refused_release += 1
         if self.rearm_required and not cmd.enable:
             self.rearm_required = False
         self._last = cmd
         self._last_cmd_s = now_s
         return True
+
+    def _remember(self, key: str, seq: int) -> None:
+        self._seq.pop(key, None)
+        self._seq[key] = seq
+        while len(self._seq) > MAX_SESSIONS:
+            del self._seq[next(iter(self._seq))]
+
+    def may_release(self, client: str) -> bool:
+        """The release rule: the client that pressed the e-stop, or an allow-listed key."""
+        return client == self.estop_by or client in self.config.estop_release_keys
+
+    def latch(self, by: str) -> None:
+        """Latch the e-stop (pressed by ``by``)."""
+        self.estop_latched = True
+        self.estop_by = by
+        if self.on_latch is not None:
+            self.on_latch(True, by)
+
+    def release(self) -> None:
+        by = self.estop_by or ""
+        self.estop_latched = False
+        self.estop_by = None
+        if self.on_latch is not None:
+            self.on_latch(False, by)
+
+    def restore_latch(self, by: str) -> None:
+        """Start latched (the latch saved by a previous run): no ``on_latch`` call."""
+        self.estop_latched = True
+        self.estop_by = by
 
     def stm32_restarted(self) -> None:
         """The STM32 rebooted: stand until a client sends enable = false (then true)."""

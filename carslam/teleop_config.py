@@ -38,3 +38,8 @@ class TeleopConfig:
     max_steering_pct: int = setting(
         100, min=0, max=100, doc="client steering is clamped to +- this (percent)"
     )
+    estop_release_keys: tuple[str, ...] = setting(
+        [],
+        doc="clients (Z85 CURVE public keys) that may release anyone's e-stop, besides the"
+        " client that pressed it",
+    )

@@ -184,3 +184,31 @@ def test_grid_tolerance_is_tiny_and_a_late_loop_restarts_the_grid() -> None:
     assert [type(f) for f in ctl.due(10.1)] == [HostHeartbeat]
     assert ctl.due(10.114) == []  # the drive grid restarted at 10.095: next at 10.115
     assert [type(f) for f in ctl.due(10.115)] == [DriveCmd]
+
+
+def test_estop_release_only_by_who_pressed_it_or_a_safety_key() -> None:
+    ctl = _ctl(estop_release_keys=["safety"])
+    changes: list[tuple[bool, str]] = []
+    ctl.on_latch = lambda latched, by: changes.append((latched, by))
+    assert ctl.command(TeleopCommand(seq=1, estop=True, client="op", session="op-1"), 0.0)
+    assert ctl.estop_latched and ctl.estop_by == "op" and changes == [(True, "op")]
+    # the lease holder (or anyone else) sending enable = false does not release it
+    assert ctl.command(TeleopCommand(seq=5, enable=False, client="driver", session="d-1"), 0.1)
+    assert ctl.estop_latched and ctl.counters.refused_release == 1
+    # the presser does, from a new connection (a restarted viewer) with seq from 1 again
+    assert ctl.command(TeleopCommand(seq=1, enable=False, client="op", session="op-2"), 0.2)
+    assert not ctl.estop_latched and changes[-1] == (False, "op")
+    # an allow-listed safety key releases anyone's e-stop
+    ctl.command(TeleopCommand(seq=2, estop=True, client="driver", session="d-1"), 0.3)
+    assert ctl.command(TeleopCommand(seq=1, enable=False, client="safety", session="s-1"), 0.4)
+    assert not ctl.estop_latched
+
+
+def test_estop_accepted_with_stale_seq_and_teleop_disabled() -> None:
+    ctl = _ctl()
+    assert ctl.command(TeleopCommand(seq=9, throttle_pct=20, enable=True, client="a"), 0.0)
+    assert ctl.command(TeleopCommand(seq=1, estop=True, client="a"), 0.01)  # stale seq
+    assert ctl.estop_latched
+    off = _ctl(enabled=False)
+    assert off.command(TeleopCommand(seq=1, estop=True, client="a"), 0.0)
+    assert off.estop_latched and off.drive_frame(0.0).estop == 1
