@@ -23,6 +23,8 @@ from typing import TYPE_CHECKING, Any
 import can
 
 from carslam.daemon.counters import DaemonCounters
+from carslam.daemon.estop import FILE_NAME as ESTOP_FILE
+from carslam.daemon.estop import EstopLatchFile
 from carslam.daemon.health import Health, watchdog_period_s
 from carslam.daemon.persist import (
     RotatingCandumpRecorder,
@@ -34,7 +36,7 @@ from carslam.daemon.persist import (
 )
 from carslam.daemon.poses import PoseAnchor
 from carslam.daemon.receive import CallbackListener, NotifierSupervisor, open_bus
-from carslam.daemon.slam_worker import ScanRecord, SlamWorker
+from carslam.daemon.slam_worker import RecordHistory, SlamWorker
 from carslam.daemon.transmit import Transmitter
 from carslam.errors import CarslamError, DaemonError
 from carslam.mapping.api import FilterFactory, UpdateLike, default_filter_factory
@@ -113,6 +115,8 @@ class Daemon:
         self.counters = DaemonCounters()
         self.health = Health(config, self._notify)
         self.teleop = TeleopController(config.teleop, heartbeat=self._heartbeat_info)
+        self.estop_file = EstopLatchFile(self.state_dir / ESTOP_FILE)
+        self.teleop.on_latch = self._estop_changed
         self.tx = Transmitter(
             config, self.teleop, self.counters, clock=clock, read_only=self.read_only
         )
@@ -164,7 +168,7 @@ class Daemon:
         return self.poses.last_pose_map
 
     @property
-    def records(self) -> list[ScanRecord]:
+    def records(self) -> RecordHistory:
         return self.slam.records
 
     @property
@@ -182,6 +186,19 @@ class Daemon:
     def take_command(self, cmd: TeleopCommand) -> bool:
         """A validated client command (the transport's, or one made in-process)."""
         return self.tx.take_command(cmd)
+
+    def _estop_changed(self, latched: bool, by: str) -> None:
+        """The latch changed: persist it at once (a SIGKILL right after must not lose it)."""
+        try:
+            if latched:
+                self.estop_file.save(by)
+                log.warning("E-STOP latched by %s", by[:16] or "an in-process command")
+            else:
+                self.estop_file.clear()
+                log.warning("e-stop released by %s", by[:16] or "an in-process command")
+        except OSError as exc:
+            self.counters.estop_persist_errors += 1
+            log.error("the e-stop latch could not be saved in %s: %s", self.estop_file.path, exc)
 
     # ------------------------------------------------------------------ receive path
 
@@ -284,7 +301,9 @@ class Daemon:
             "teleop": {
                 **self.teleop.counters.as_dict(),
                 "estop_latched": self.teleop.estop_latched,
+                "estop_by": self.teleop.estop_by,
                 "rearm_required": self.teleop.rearm_required,
+                "loop_longest_gap_s": round(self.tx.longest_gap_s, 4),
             },
             "queues": {
                 "slam": q.qsize() if q is not None else 0,
@@ -413,6 +432,14 @@ class Daemon:
         self.health.started_s = self.now()
         self.state_dir.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(self.state_dir)
+        # a daemon always starts standing: re-arm required, the e-stop as the last run left it
+        self.teleop.rearm_required = True
+        saved = self.estop_file.load()
+        if saved is not None:
+            self.teleop.restore_latch(str(saved.get("by", "")))
+            log.warning(
+                "the e-stop is latched (%s): release it explicitly to drive", self.estop_file.path
+            )
         # the filter is closed after its thread ended (reverse order)
         cleanup.append(("SLAM filter", self.slam.close_filter))
         self.slam.open()

@@ -25,6 +25,7 @@ class DaemonCounters:
     save_errors: int = 0
     teleop_commands: int = 0
     firmware_deadman_trips: int = 0  #: the STM32 reported cmd_timeout while we drove
+    estop_persist_errors: int = 0  #: the e-stop latch could not be written or removed
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)

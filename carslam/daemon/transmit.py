@@ -7,6 +7,16 @@ the frames (the 4-bit ``counter`` per frame id), sends them, counts what fails (
 no ACK, buffer full, bus off) and puts what was sent into the bus recording, so the recording
 holds both directions of the bus.  Client commands (the ROUTER's) go to the controller as they
 are: the transport decoded them into :class:`carslam.teleop.TeleopCommand` already.
+
+**Monotonic time for every deadline**: the grid of DRIVE_CMD / HOST_HEARTBEAT and the deadman
+run on ``mono_clock`` (``time.monotonic``), so a stepped wall clock (NTP, an RTC set late)
+changes nothing; the wall ``clock`` only stamps the frames for the recording.
+
+**A command's age counts from when it may have arrived**, not from when the loop got to it: if
+the loop was held up (a tick more than :data:`STALL_S` after the one before), a command taken
+while or just after that happened may have waited in the socket all along, so it is aged from
+the tick before the hold-up (:meth:`Transmitter.arrival_s`).  A 150 ms stall thus no longer
+lets the car drive 400 ms after the last command.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import logging
+import time
 from collections import Counter
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -34,6 +45,8 @@ log = logging.getLogger(__name__)
 
 #: what the host sends
 HostFrame = DriveCmd | AuxCmd | HostHeartbeat
+#: a gap between two ticks of the drive loop longer than this is a hold-up of the loop
+STALL_S = 0.04
 
 
 class Transmitter:
@@ -47,12 +60,17 @@ class Transmitter:
         *,
         clock: Callable[[], float],
         read_only: bool,
+        mono_clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config
         self.teleop = teleop
         self.counters = counters
         self.clock = clock
+        self.mono_clock = mono_clock
         self.read_only = read_only
+        self._tick_s: float | None = None  #: the drive loop's last tick (monotonic)
+        self._stall = (-1.0, -1.0)  #: (the tick before, the tick after) the last hold-up
+        self.longest_gap_s = 0.0  #: the drive loop's longest gap between ticks so far
         self.bus: can.BusABC | None = None
         self.recorder: RotatingCandumpRecorder | None = None
         self.ticks = 0  #: teleop loop iterations (the watchdog's "the loop runs")
@@ -83,16 +101,34 @@ class Transmitter:
         """The frames the controller says are due, on its own grid (runs until cancelled)."""
         while True:
             self.ticks += 1
-            now = self.clock()
+            now = self.mono_clock()
+            if self._tick_s is not None:
+                gap = now - self._tick_s
+                self.longest_gap_s = max(self.longest_gap_s, gap)
+                if gap > STALL_S:
+                    self._stall = (self._tick_s, now)
+            self._tick_s = now
             for frame in self.teleop.due(now):
                 self.send(frame)
-            delay = self.teleop.next_due_s() - self.clock()
+            delay = self.teleop.next_due_s() - self.mono_clock()
             await asyncio.sleep(min(max(delay, 0.001), self.config.teleop.drive_period_s))
+
+    def arrival_s(self, now_s: float) -> float:
+        """The earliest a command taken at ``now_s`` may have arrived (see the module doc)."""
+        tick = self._tick_s
+        if tick is None:
+            return now_s
+        if now_s - tick > STALL_S:  # the loop is held up right now (the drive loop not run)
+            return tick
+        before, after = self._stall
+        if now_s - after < self.config.teleop.drive_period_s:  # just after a hold-up
+            return before
+        return now_s
 
     def take_command(self, cmd: TeleopCommand) -> bool:
         """A validated client command; False when the controller refused it."""
         self.counters.teleop_commands += 1
-        return self.teleop.command(cmd, self.clock())
+        return self.teleop.command(cmd, self.arrival_s(self.mono_clock()))
 
     async def command_loop(self, server: CommandServer) -> None:
         """Every command the ROUTER accepted goes to the controller (runs until cancelled)."""
