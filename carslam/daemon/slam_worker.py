@@ -21,7 +21,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -61,6 +61,90 @@ class ScanRecord:
     cpu_s: float = 0.0
 
 
+_RECORD_DTYPE = np.dtype(
+    [
+        ("index", "<i8"),
+        ("t_s", "<f8"),
+        ("odom", "<f8", (3,)),
+        ("online", "<f8", (3,)),
+        ("processed", "?"),
+        ("n_particles", "<i4"),
+        ("neff", "<f8"),
+        ("resampled", "?"),
+        ("cpu_s", "<f8"),
+    ]
+)
+
+
+class RecordHistory:
+    """The per-scan records, bounded: one numpy row (~90 bytes) per scan, at most ``max_rows``.
+
+    A list of :class:`ScanRecord` objects once grew ~7.7 MiB an hour, forever.  Here the rows
+    live in one structured array that doubles up to ``max_rows``; when it is full the oldest
+    tenth is dropped (counted in :attr:`dropped`) -- the map is unaffected, trajectory.csv then
+    starts later.  Reads like a sequence of :class:`ScanRecord` (``len``, index, iterate).
+    """
+
+    def __init__(self, max_rows: int) -> None:
+        self.max_rows = int(max_rows)
+        self._rows = np.zeros(min(1024, self.max_rows), dtype=_RECORD_DTYPE)
+        self._n = 0
+        self.dropped = 0
+
+    def append(self, rec: ScanRecord) -> None:
+        if self._n == len(self._rows):
+            if len(self._rows) < self.max_rows:
+                grown = np.zeros(min(2 * len(self._rows), self.max_rows), dtype=_RECORD_DTYPE)
+                grown[: self._n] = self._rows[: self._n]
+                self._rows = grown
+            else:
+                k = max(1, self.max_rows // 10)
+                self._rows[: self._n - k] = self._rows[k : self._n]
+                self._n -= k
+                self.dropped += k
+        self._rows[self._n] = (
+            rec.index,
+            rec.t_s,
+            rec.odom,
+            rec.online,
+            rec.processed,
+            rec.n_particles,
+            rec.neff,
+            rec.resampled,
+            rec.cpu_s,
+        )
+        self._n += 1
+
+    def rows(self) -> npt.NDArray[np.void]:
+        """A copy of the rows kept (fields as :class:`ScanRecord`)."""
+        return self._rows[: self._n].copy()
+
+    def nbytes(self) -> int:
+        return int(self._rows.nbytes)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> ScanRecord:
+        if not -self._n <= i < self._n:
+            raise IndexError(i)
+        r = self._rows[i % self._n]
+        return ScanRecord(
+            int(r["index"]),
+            float(r["t_s"]),
+            (float(r["odom"][0]), float(r["odom"][1]), float(r["odom"][2])),
+            (float(r["online"][0]), float(r["online"][1]), float(r["online"][2])),
+            bool(r["processed"]),
+            int(r["n_particles"]),
+            float(r["neff"]),
+            bool(r["resampled"]),
+            float(r["cpu_s"]),
+        )
+
+    def __iter__(self) -> Iterator[ScanRecord]:
+        return (self[i] for i in range(self._n))
+
+
 class SlamWorker:
     """The filter, its queue and its thread (see the module docstring).
 
@@ -91,7 +175,7 @@ class SlamWorker:
         self.publisher: StreamPublisher | None = None
         self.busy_since: float | None = None  #: monotonic start of the update in progress
         self.done = 0  #: updates finished
-        self.records: list[ScanRecord] = []
+        self.records = RecordHistory(self.dcfg.record_history_scans)
         self.last_update: UpdateLike | None = None
         self.map_cpu_s = 0.0  #: thread CPU of the map exports so far (not the filter's own)
         self._lock = threading.Lock()
@@ -270,20 +354,20 @@ class SlamWorker:
         """Map + trajectory as they stand (call on the SLAM thread or with it idle)."""
         slam = self.filter
         with self._lock:
-            recs = list(self.records)
-            best = list(slam.best_trajectory()) if slam is not None and recs else []
-            grid = slam.best_map() if slam is not None and recs else None
+            recs = self.records.rows()
+            n = len(recs)
+            best = list(slam.best_trajectory()) if slam is not None and n else []
+            grid = slam.best_map() if slam is not None and n else None
             occ = grid.to_occupancy_int8() if grid is not None else None
             origin = tuple(float(v) for v in grid.origin_xy_m) if grid is not None else (0.0, 0.0)
             res = float(grid.resolution_m) if grid is not None else 0.05
             fstats = dict(slam.stats()) if slam is not None else {}
-        n = len(recs)
-        t_s = np.array([r.t_s for r in recs], dtype=np.float64)
-        online = np.array([r.online for r in recs], dtype=np.float64).reshape(n, 3)
+        t_s = np.asarray(recs["t_s"], dtype=np.float64)
+        online = np.asarray(recs["online"], dtype=np.float64).reshape(n, 3)
         if n:
-            index_of = {r.index: i for i, r in enumerate(recs)}
+            index_of = {int(k): i for i, k in enumerate(recs["index"])}
             best_rows = [(index_of[int(k)], p) for k, p in best if int(k) in index_of]
-            odom = np.array([r.odom for r in recs], dtype=np.float64)
+            odom = np.asarray(recs["odom"], dtype=np.float64).reshape(n, 3)
             traj, _ = fill_trajectory(odom, best_rows, n)
         else:
             traj = np.zeros((0, 3))
@@ -300,6 +384,8 @@ class SlamWorker:
             "particles": int(upd.n_particles) if upd is not None else 0,
             "neff": float(upd.neff) if upd is not None else 0.0,
             "scans": len(self.records),
+            "records_dropped": self.records.dropped,
+            "records_bytes": self.records.nbytes(),
             "processed": self.counters.scans_processed,
         }
 
