@@ -217,9 +217,13 @@ class Daemon:
         poses, pairs = self.gateway.feed(msg, self.now())
         info = self.gateway.stm32_state()
         if info.resets != self._stm32_resets_seen:
-            self._stm32_resets_seen = info.resets
-            if self.gateway.status_frames() > 1:
-                log.warning("STM32 restarted: resynchronised; teleop needs enable 0 -> 1")
+            self._stm32_resets_seen = n = info.resets
+            if self.gateway.status_frames() > 1 and n & (n - 1) == 0:  # a reset storm: few lines
+                log.warning(
+                    "STM32 restarted (%d restarts so far): resynchronised;"
+                    " teleop needs enable 0 -> 1",
+                    n,
+                )
             self.teleop.stm32_restarted()
         tripped = info.state_name == "FAILSAFE" and "cmd_timeout" in info.fault_names
         if tripped and self.teleop.firmware_failsafe():

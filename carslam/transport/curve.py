@@ -231,8 +231,13 @@ class _AllowList:
     def callback(self, domain: str, key: bytes) -> bool:
         ok = key in self.allowed
         self.stats["curve_allowed" if ok else "curve_denied"] += 1
-        if not ok:
-            log.warning("transport: refused CURVE client %s (not allow-listed)", key.decode())
+        n = self.stats["curve_denied"]
+        if not ok and n & (n - 1) == 0:  # 1st, 2nd, 4th, 8th... (a handshake storm: few lines)
+            log.warning(
+                "transport: refused CURVE client %s (not allow-listed; %d refused so far)",
+                key.decode(),
+                n,
+            )
         return ok
 
 
