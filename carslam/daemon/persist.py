@@ -4,7 +4,8 @@
   or SIGTERM at any moment leaves the old file or the new one, never half of one;
   :func:`remove_stale_temporaries` deletes what a crash mid-save left behind.
 - :class:`Snapshot` / :func:`save_snapshot`: map.pgm/map.yaml/map.png, trajectory.csv and
-  online.csv (taken on the SLAM thread, written on an I/O thread); :func:`write_stats`:
+  online.csv (taken on the SLAM thread, written on an I/O thread) as one *generation*: a new
+  directory switched to with one rename, so a save is all new or all old; :func:`write_stats`:
   stats.json.
 - :class:`RotatingCandumpRecorder`: the ``[can] record_path`` recording, candump ``-l`` lines
   rotated by size.
@@ -13,7 +14,6 @@
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import logging
 import os
@@ -74,7 +74,8 @@ def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
 def remove_stale_temporaries(state_dir: Path) -> list[Path]:
     """Delete what a crash mid-save left behind (temp files of :func:`atomic_write`)."""
     removed = []
-    for p in list(state_dir.glob(".*.tmp")) + list(state_dir.glob(".map-*")):
+    stale = [*state_dir.glob(".*.tmp"), *state_dir.glob(".map-*"), *state_dir.glob("saves/.*.tmp")]
+    for p in stale:
         try:
             if p.is_dir():
                 shutil.rmtree(p)
@@ -99,32 +100,96 @@ class Snapshot:
     filter_stats: dict[str, Any] = field(default_factory=dict)
 
 
+#: the files of one save, all in one generation directory
+SAVE_FILES = ("trajectory.csv", "online.csv", "map.pgm", "map.yaml", "map.png")
+#: generations kept (the current one and the one before it)
+KEEP_GENERATIONS = 2
+
+
+def _generations(saves: Path) -> list[int]:
+    out = []
+    for p in saves.iterdir() if saves.is_dir() else []:
+        if p.is_dir() and p.name.isdigit():
+            out.append(int(p.name))
+    return sorted(out)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as fh:
+        os.fsync(fh.fileno())
+
+
 def save_snapshot(state_dir: Path, snap: Snapshot) -> list[Path]:
-    """Write map.pgm/map.yaml/map.png, trajectory.csv and online.csv atomically."""
+    """Write one save *generation* and switch to it with one rename.
+
+    The set (map.pgm/map.yaml/map.png, trajectory.csv, online.csv) is written into
+    ``saves/.NNNNNN.tmp``, each file fsynced, the folder renamed to ``saves/NNNNNN`` and the
+    symlink ``current`` replaced (``os.replace``) to point at it; ``map.yaml`` etc. in the state
+    directory are symlinks into ``current``.  A reader therefore sees the previous complete set
+    or the new one, never a mix (new trajectory, old map) -- whatever fails or is killed
+    mid-save.  The newest :data:`KEEP_GENERATIONS` generations are kept.
+    """
     from carslam.io.mapfiles import write_map, write_map_png
     from carslam.io.trajectory import write_trajectory_csv
 
-    written: list[Path] = []
-
-    def put(name: str, writer: Callable[[Path], Any]) -> None:
-        atomic_write(state_dir / name, writer)
-        written.append(state_dir / name)
-
-    put("trajectory.csv", lambda p: write_trajectory_csv(p, snap.t_s, snap.trajectory))
-    put("online.csv", lambda p: write_trajectory_csv(p, snap.t_s, snap.online))
-    if snap.occupancy is not None:
-        occ, res, origin = snap.occupancy, snap.resolution_m, snap.origin_xy_m
-        with tempfile.TemporaryDirectory(dir=state_dir, prefix=".map-") as tmp:
-            files = write_map(Path(tmp), occ, res, origin)
-            del files
-            # the image first, then the yaml that names it: a reader never sees a yaml
-            # pointing at a missing or older image of another size
-            for name in ("map.pgm", "map.yaml"):
-                data = (Path(tmp) / name).read_bytes()
-                put(name, functools.partial(_write_bytes, data=data))
-        path_xy = snap.trajectory[:, :2] if len(snap.trajectory) else None
-        put("map.png", lambda p: write_map_png(p, occ, res, origin, path_xy))
+    saves = state_dir / "saves"
+    saves.mkdir(parents=True, exist_ok=True)
+    gens = _generations(saves)
+    gen = (gens[-1] + 1) if gens else 1
+    name = f"{gen:06d}"
+    tmp = saves / f".{name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        write_trajectory_csv(tmp / "trajectory.csv", snap.t_s, snap.trajectory)
+        write_trajectory_csv(tmp / "online.csv", snap.t_s, snap.online)
+        if snap.occupancy is not None:
+            occ, res, origin = snap.occupancy, snap.resolution_m, snap.origin_xy_m
+            write_map(tmp, occ, res, origin)
+            path_xy = snap.trajectory[:, :2] if len(snap.trajectory) else None
+            write_map_png(tmp / "map.png", occ, res, origin, path_xy)
+        for p in tmp.iterdir():
+            _fsync_file(p)
+        fsync_dir(tmp)
+        os.replace(tmp, saves / name)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    fsync_dir(saves)
+    _switch_symlink(state_dir / "current", Path("saves") / name)
+    written = []
+    for f in SAVE_FILES:
+        if (saves / name / f).exists():
+            _ensure_symlink(state_dir / f, Path("current") / f)
+            written.append(state_dir / f)
+    fsync_dir(state_dir)
+    for old in _generations(saves)[:-KEEP_GENERATIONS]:
+        shutil.rmtree(saves / f"{old:06d}", ignore_errors=True)
     return written
+
+
+def current_generation(state_dir: Path) -> int | None:
+    """The generation ``current`` points at (None before the first save)."""
+    try:
+        return int(os.readlink(state_dir / "current").rsplit("/", 1)[-1])
+    except (OSError, ValueError):
+        return None
+
+
+def _switch_symlink(link: Path, target: Path) -> None:
+    tmp = link.with_name(f".{link.name}.tmp")
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
+
+
+def _ensure_symlink(link: Path, target: Path) -> None:
+    """``link`` -> ``target`` (a regular file there from an older layout is replaced)."""
+    if link.is_symlink() and Path(os.readlink(link)) == target:
+        return
+    _switch_symlink(link, target)
 
 
 def _write_bytes(path: Path, *, data: bytes) -> None:
