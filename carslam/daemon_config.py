@@ -34,6 +34,26 @@ class DaemonConfig:
         doc="per-scan records kept for trajectory.csv / online.csv (~90 bytes each; beyond it"
         " the oldest tenth is dropped, counted in records_dropped)",
     )
+    record_budget_bytes: int = setting(
+        2 << 30,
+        min=0,
+        max=1 << 50,
+        doc="bus recordings (can.record_path's rotated files) kept up to this many bytes;"
+        " the oldest are deleted (0 = no limit)",
+    )
+    record_max_age_s: float = setting(
+        7 * 86_400.0,
+        min=0.0,
+        max=1e9,
+        doc="rotated bus recordings older than this are deleted (0 = no limit)",
+    )
+    record_reserve_bytes: int = setting(
+        64 << 20,
+        min=0,
+        max=1 << 40,
+        doc="free space kept for saves: below it old recordings are pruned, then the"
+        " recording pauses (counted)",
+    )
     slam_queue_size: int = setting(
         2,
         min=1,
