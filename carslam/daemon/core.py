@@ -465,6 +465,9 @@ class Daemon:
                 max_bytes=self.config.can.record_max_bytes,
                 channel=recording_channel(self.config.can),
                 on_error=self._on_record_error,
+                budget_bytes=self.dcfg.record_budget_bytes,
+                max_age_s=self.dcfg.record_max_age_s,
+                reserve_bytes=self.dcfg.record_reserve_bytes,
             )
             self.tx.recorder = self._recorder
             cleanup.append(("bus recording", self._recorder.stop))

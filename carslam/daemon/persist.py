@@ -216,8 +216,16 @@ class RotatingCandumpRecorder(can.Listener):
 
     When a line would take the file past ``max_bytes`` the file is closed and renamed the way
     python-can names a rollover (``bus_2026-01-31T120000_#001.log`` for ``bus.log``), and a
-    fresh ``path`` is started.  A write that fails (disk full) is counted in ``errors``,
-    reported to ``on_error`` and never raised into the notifier.  Thread safe.
+    fresh ``path`` is started.  **Budget**: after each rollover the oldest rotated files (this
+    run's and earlier runs') are deleted while they total more than ``budget_bytes`` or are
+    older than ``max_age_s`` (0 = no limit; counted in ``pruned``).  **The saves win**: every
+    :data:`DISK_CHECK_EVERY` frames the free space of the folder is checked (``disk_free``);
+    below ``reserve_bytes`` the oldest rotated files are pruned, and if that is not enough the
+    recording pauses (frames counted in ``dropped_disk_low``) until there is room again, so a
+    map save still finds its space.  A write that fails (disk full) is counted in ``errors``
+    and ``frames_lost``, reported to ``on_error`` and never raised into the notifier; a
+    rename that fails is counted in ``rollover_failures`` and the current file is kept open
+    (later frames are not lost).  Thread safe.
     """
 
     def __init__(
@@ -227,15 +235,29 @@ class RotatingCandumpRecorder(can.Listener):
         max_bytes: int,
         channel: str = "can0",
         on_error: Callable[[Exception], None] | None = None,
+        budget_bytes: int = 0,
+        max_age_s: float = 0.0,
+        reserve_bytes: int = 0,
+        disk_free: Callable[[Path], int] | None = None,
     ) -> None:
         if max_bytes <= 0:
             raise ValueError(f"max_bytes must be positive, got {max_bytes}")
         self.path = Path(path)
         self.max_bytes = int(max_bytes)
         self.channel = channel
+        self.budget_bytes = int(budget_bytes)
+        self.max_age_s = float(max_age_s)
+        self.reserve_bytes = int(reserve_bytes)
+        self._disk_free = disk_free or _disk_free
         self.frames = 0
         self.rollovers = 0
         self.errors = 0
+        self.frames_lost = 0
+        self.rollover_failures = 0
+        self.pruned = 0
+        self.dropped_disk_low = 0
+        self.paused = False
+        self._since_check = 0
         self.timestamps_adjusted = 0
         self.rotated: list[Path] = []
         self._on_error = on_error
@@ -251,6 +273,13 @@ class RotatingCandumpRecorder(can.Listener):
         with self._lock:
             if self._fh is None:
                 return
+            self._since_check += 1
+            if self.reserve_bytes and self._since_check >= DISK_CHECK_EVERY:
+                self._since_check = 0
+                self._check_disk()
+            if self.paused:
+                self.dropped_disk_low += 1
+                return
             ts = float(msg.timestamp or 0.0)
             if ts < self._last_ts:
                 self.timestamps_adjusted += 1
@@ -264,6 +293,7 @@ class RotatingCandumpRecorder(can.Listener):
                     self._rollover()
                 self._fh.write(data)
             except (OSError, ValueError) as exc:
+                self.frames_lost += 1
                 self._failed(exc)
                 return
             self._last_ts = ts
@@ -288,11 +318,69 @@ class RotatingCandumpRecorder(can.Listener):
         self._fh.close()
         self._fh = None
         dest = self.rollover_name()
-        os.replace(self.path, dest)
+        try:
+            os.replace(self.path, dest)
+        except OSError as exc:  # keep recording into the current file (counted, logged)
+            self.rollover_failures += 1
+            self._fh = self.path.open("a", encoding="ascii", newline="\n")
+            self._failed(exc)
+            return
         self.rollovers += 1
         self.rotated.append(dest)
         self._fh = self.path.open("w", encoding="ascii", newline="\n")
         self._size = 0
+        self._prune(need_free=False)
+
+    def rotated_files(self) -> list[Path]:
+        """Rotated files of this recording on disk (earlier runs' too), oldest first."""
+        stem = self.path.name.split(".")[0]
+        suffixes = "".join(self.path.suffixes[-2:])
+        found = [p for p in self.path.parent.glob(f"{stem}_*_#*{suffixes}") if p.is_file()]
+        return sorted(found, key=lambda p: (p.stat().st_mtime, p.name))
+
+    def _prune(self, *, need_free: bool) -> None:
+        """Delete the oldest rotated files over the budget / age (or while space is short)."""
+        files = self.rotated_files()
+        sizes = {p: p.stat().st_size for p in files}
+        total = sum(sizes.values())
+        now = time.time()
+        for p in files:
+            over = self.budget_bytes > 0 and total > self.budget_bytes
+            old = self.max_age_s > 0 and now - p.stat().st_mtime > self.max_age_s
+            short = need_free and self._disk_free(self.path.parent) < self.reserve_bytes
+            if not (over or old or short):
+                break
+            try:
+                p.unlink()
+            except OSError as exc:
+                self._failed(exc)
+                continue
+            total -= sizes[p]
+            self.pruned += 1
+            with contextlib.suppress(ValueError):
+                self.rotated.remove(p)
+            log.info("%s: pruned %s (recording budget)", self.path, p.name)
+
+    def _check_disk(self) -> None:
+        try:
+            free = self._disk_free(self.path.parent)
+        except OSError:
+            return
+        if free >= self.reserve_bytes:
+            if self.paused:
+                log.warning(
+                    "%s: recording resumed (%d frames dropped)", self.path, self.dropped_disk_low
+                )
+            self.paused = False
+            return
+        self._prune(need_free=True)
+        if self._disk_free(self.path.parent) < self.reserve_bytes and not self.paused:
+            self.paused = True
+            log.warning(
+                "%s: less than %d bytes free: recording paused so saves find room",
+                self.path,
+                self.reserve_bytes,
+            )
 
     def files(self) -> list[Path]:
         """Every file written, oldest first (the rotated ones, then the current)."""
@@ -305,6 +393,11 @@ class RotatingCandumpRecorder(can.Listener):
             "frames": self.frames,
             "rollovers": self.rollovers,
             "errors": self.errors,
+            "frames_lost": self.frames_lost,
+            "rollover_failures": self.rollover_failures,
+            "pruned": self.pruned,
+            "dropped_disk_low": self.dropped_disk_low,
+            "paused": self.paused,
             "timestamps_adjusted": self.timestamps_adjusted,
         }
 
@@ -315,6 +408,14 @@ class RotatingCandumpRecorder(can.Listener):
                 fh.flush()
                 os.fsync(fh.fileno())
                 fh.close()
+
+
+#: the recorder checks the free disk space every this many frames
+DISK_CHECK_EVERY = 256
+
+
+def _disk_free(folder: Path) -> int:
+    return int(shutil.disk_usage(folder).free)
 
 
 def recording_channel(can_cfg: CanConfig) -> str:
