@@ -15,8 +15,7 @@ import can
 import numpy as np
 import pytest
 
-from carslam.daemon import RotatingCandumpRecorder, Snapshot, save_snapshot
-from carslam.daemon import persist
+from carslam.daemon import RotatingCandumpRecorder, Snapshot, persist, save_snapshot
 
 
 def _msg(i: int) -> can.Message:
