@@ -79,12 +79,12 @@ def _worker(
     name: str, out: Path, particles: int, seed: int, max_scans: int | None, drive: Path | None
 ) -> int:
     from carslam.commands.eval import run_eval
-    from carslam.commands.map import run_map, slam_config_with
     from carslam.config import build, section_class
     from carslam.datasets import dataset_files
     from carslam.errors import CarslamError
     from carslam.io.inputs import open_input
     from carslam.mapping.config import CAR_MOTION_NOISE
+    from carslam.mapping.offline import run_map, slam_config_with
 
     out.mkdir(parents=True, exist_ok=True)
     # the real logs with the defaults (GMapping's motion noise for their wheel odometry); the

@@ -11,15 +11,16 @@ import numpy as np
 import pytest
 
 from carslam import cli
-from carslam.commands import map as map_cmd
 from carslam.commands.eval import run_eval
-from carslam.commands.map import fill_trajectory, run_map, slam_config_with
 from carslam.errors import InputError
 from carslam.evaluate.relations import relative_poses
 from carslam.evaluate.truth import compose, invert
 from carslam.io.inputs import open_input
 from carslam.io.mapfiles import load_map, read_png
 from carslam.io.trajectory import read_trajectory_csv
+from carslam.mapping import offline
+from carslam.mapping.api import fill_trajectory
+from carslam.mapping.offline import run_map, slam_config_with
 from carslam.sensor.types import LaserScan, OdometryPose
 
 STATS_KEYS = {
@@ -209,7 +210,7 @@ def test_cli_map_eval_detects_a_known_error(
     tmp_path: Path, log_setup: dict[str, Any], monkeypatch: pytest.MonkeyPatch, capsys: Any
 ) -> None:
     monkeypatch.setattr(
-        map_cmd, "default_filter_factory", lambda c, s: StandInFilter(c, s, bias_m=0.05)
+        offline, "default_filter_factory", lambda c, s: StandInFilter(c, s, bias_m=0.05)
     )
     out = tmp_path / "cli"
     rc = cli.main(["map", str(log_setup["log"]), "--out", str(out), "--no-progress"])

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from carslam.commands.replay import router_for
 from carslam.errors import ConfigError, TransportError
+from carslam.replay import router_for
 from carslam.transport.client import derive_endpoints
 from carslam.transport.config import (
     ROUTER_PORT_OFFSET,

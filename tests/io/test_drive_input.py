@@ -101,7 +101,7 @@ def test_bad_meta_mount_and_missing_log(drive_dir: Path, tmp_path: Path) -> None
 def test_map_and_eval_a_drive(drive_dir: Path, tmp_path: Path) -> None:
     """The whole offline path on a drive, with a filter that trusts odometry."""
     from carslam.commands.eval import run_eval
-    from carslam.commands.map import run_map
+    from carslam.mapping.offline import run_map
 
     class OdometryOnly:
         def __init__(self) -> None:
