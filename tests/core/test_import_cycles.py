@@ -1,5 +1,6 @@
-"""No two carslam modules import each other (also not inside functions), and the leaf modules
-stay leaves: kernel signatures, pose math, the error tree."""
+"""No two carslam modules import each other at run time (also not inside functions; imports
+for the type checker only do not count), and the leaf modules stay leaves: kernel signatures,
+pose math, the error tree."""
 
 from __future__ import annotations
 
@@ -15,7 +16,18 @@ def _graph() -> dict[str, set[str]]:
         name = ".".join(path.relative_to(ROOT.parent).with_suffix("").parts)
         name = name.removesuffix(".__init__")
         deps: set[str] = set()
-        for node in ast.walk(ast.parse(path.read_text("utf-8"), str(path))):
+        tree = ast.parse(path.read_text("utf-8"), str(path))
+        # imports for the type checker only (``if TYPE_CHECKING:``) are not run
+        typing_only = {
+            id(n)
+            for block in ast.walk(tree)
+            if isinstance(block, ast.If) and ast.unparse(block.test).endswith("TYPE_CHECKING")
+            for stmt in block.body
+            for n in ast.walk(stmt)
+        }
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
             if isinstance(node, ast.Import):
                 deps.update(a.name for a in node.names)
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
