@@ -80,7 +80,6 @@ def defaults_toml() -> str:
 CAR_VALUES: dict[str, dict[str, Any]] = {
     "can": {"interface": "socketcan", "channel": "can0"},
     "slam": {"cpu_budget_cores": 0.5, **CAR_MOTION_NOISE},
-    "transport": {"pub_endpoint": "tcp://0.0.0.0:7700", "router_endpoint": "tcp://0.0.0.0:7701"},
 }
 
 CAR_NOTES: dict[str, str] = {
@@ -98,11 +97,13 @@ noise (srr, srt, str, stt and the floors) is set for the car's gyro + Hall odome
 tighter than GMapping's defaults for wheel-odometry robots (carslam.mapping.config.
 CAR_MOTION_NOISE).""",
     "transport": """
-ZeroMQ.  Streams are readable from the network; teleop stays off until CURVE is set up:
+ZeroMQ.  Bound to loopback: open it to the laptop only together with CURVE:
   carslam viewer --keygen /etc/carslam/keys      (server + client key pairs)
   curve_server_secret_key_file = "/etc/carslam/keys/server.key_secret"
   curve_allowed_clients_dir = "/etc/carslam/keys/clients"
+  pub_endpoint = "tcp://0.0.0.0:7700" and router_endpoint = "tcp://0.0.0.0:7701"
   teleop_enabled = true
+The unit loads the keys as credentials (LoadCredential=) and allows binding 7700-7701 only.
 The daemon refuses to start with teleop on a non-loopback address without CURVE.""",
     "teleop": """
 Driving from a client: DRIVE_CMD every 20 ms from the daemon's own loop, 250 ms deadman.""",
