@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -103,9 +104,29 @@ def load_public_key(source: str | Path, where: str = "public key") -> bytes:
     return bytes(public)
 
 
-def load_key_pair(path: str | Path, where: str) -> tuple[bytes, bytes]:
-    """(public, secret) Z85 keys from a zmq.auth ``.key_secret`` file."""
+def credential_path(path: str | Path) -> Path:
+    """``path``, or its systemd credential: under a unit with ``LoadCredential=NAME:PATH``
+    (``DynamicUser=yes`` cannot read a root-only key file), ``$CREDENTIALS_DIRECTORY/NAME``
+    where NAME is the file's name (docs/deployment.md)."""
     p = Path(path)
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
+    if creds and (Path(creds) / p.name).is_file():
+        return Path(creds) / p.name
+    return p
+
+
+def credential_client_keys(directory: Path) -> list[Path]:
+    """Client key files a unit loaded with ``LoadCredential=NAME:DIR`` (systemd names each
+    file of DIR ``NAME_FILE``), NAME being the directory's name."""
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
+    if not creds or not Path(creds).is_dir():
+        return []
+    return sorted(Path(creds).glob(f"{directory.name}_*.key"))
+
+
+def load_key_pair(path: str | Path, where: str) -> tuple[bytes, bytes]:
+    """(public, secret) Z85 keys from a zmq.auth ``.key_secret`` file (or its credential)."""
+    p = credential_path(path)
     try:
         public, secret = zmq.auth.load_certificate(p)
     except (OSError, ValueError) as exc:
@@ -125,11 +146,12 @@ def allowed_client_keys(config: TransportConfig) -> frozenset[bytes]:
         keys.add(key.strip().encode("ascii"))
     if config.curve_allowed_clients_dir:
         directory = Path(config.curve_allowed_clients_dir)
-        if not directory.is_dir():
+        loaded = credential_client_keys(directory)
+        if not loaded and not directory.is_dir():
             raise TransportSecurityError(
                 f"transport.curve_allowed_clients_dir = {str(directory)!r} is not a directory"
             )
-        for path in sorted(directory.glob("*.key")):
+        for path in loaded or sorted(directory.glob("*.key")):
             keys.add(load_public_key(path, "transport.curve_allowed_clients_dir"))
     return frozenset(keys)
 

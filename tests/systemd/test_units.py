@@ -174,6 +174,37 @@ def test_service_contract() -> None:
     assert one(unit, "Install", "WantedBy") == "multi-user.target"
 
 
+def test_service_network_credentials_and_clock() -> None:
+    unit = parse_unit((UNIT_DIR / "carslam.service").read_text())
+    svc = unit["Service"]
+    assert "time-sync.target" in one(unit, "Unit", "After").split()
+    creds = {c.lstrip("-").split(":", 1)[0]: c.split(":", 1)[1] for c in svc["LoadCredential"]}
+    assert creds == {
+        "server.key_secret": "/etc/carslam/keys/server.key_secret",
+        "clients": "/etc/carslam/keys/clients",
+    }
+    assert one(unit, "Service", "SocketBindAllow") == "tcp:7700-7701"
+    assert one(unit, "Service", "SocketBindDeny") == "any"
+    assert one(unit, "Service", "IPAddressDeny") == "any"
+    assert "localhost" in one(unit, "Service", "IPAddressAllow").split()
+    # the ports the unit allows are the example config's
+    import tomllib
+
+    example = tomllib.loads((UNIT_DIR / "carslam.toml").read_text())["transport"]
+    ports = {int(example[k].rsplit(":", 1)[1]) for k in ("pub_endpoint", "router_endpoint")}
+    assert ports == {7700, 7701}
+
+
+def test_example_config_binds_loopback_or_requires_curve() -> None:
+    import tomllib
+
+    from carslam.transport.curve import is_loopback
+
+    t = tomllib.loads((UNIT_DIR / "carslam.toml").read_text())["transport"]
+    for key in ("pub_endpoint", "router_endpoint"):
+        assert is_loopback(t[key]) or t["curve_server_secret_key_file"], key
+
+
 def _seconds(value: str) -> float:
     m = re.fullmatch(r"([0-9.]+)\s*(ms|s|min)?", value)
     assert m, value

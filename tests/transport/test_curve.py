@@ -150,3 +150,29 @@ def test_a_failed_bind_closes_the_socket_and_releases_the_authenticator(ctx, key
                 cls(ctx, taken)
         assert ctx.underlying in curve.AUTHENTICATORS._auth
     assert ctx.underlying not in curve.AUTHENTICATORS._auth
+
+
+def test_keys_from_systemd_credentials(tmp_path, monkeypatch) -> None:
+    """Under DynamicUser=yes the unit's LoadCredential= copies make the keys readable."""
+    from carslam.config import build
+    from carslam.transport.config import TransportConfig
+    from carslam.transport.curve import generate_keys, server_security
+
+    keys = tmp_path / "keys"
+    generate_keys(keys, ["server", "good"])
+    creds = tmp_path / "creds"
+    creds.mkdir()
+    (creds / "server.key_secret").write_bytes((keys / "server.key_secret").read_bytes())
+    (creds / "clients_good.key").write_bytes((keys / "good.key").read_bytes())
+    (keys / "server.key_secret").unlink()  # unreadable for the unit's user: as if absent
+    cfg = build(
+        TransportConfig,
+        {
+            "curve_server_secret_key_file": str(keys / "server.key_secret"),
+            "curve_allowed_clients_dir": str(tmp_path / "etc" / "clients"),
+        },
+        "transport",
+    )
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
+    sec = server_security(cfg)
+    assert sec is not None and len(sec.allowed) == 1
