@@ -6,7 +6,8 @@ which would keep repeating the last throttle if the daemon stalled).  ``due(now_
 frames whose time has come (docs/protocol.md):
 
 - ``DRIVE_CMD`` every ``drive_period_s`` (20 ms).  **Deadman**: no fresh client command for
-  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0; a command's age counts from
+  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0 -- the first such frame goes out
+  within ``deadman_s`` of the last command (:meth:`TeleopController.live`); a command's age counts from
   when it *arrived* (the caller passes that time, see carslam.daemon.transmit), all times on a
   monotonic clock.  **Estop latch**: a command with ``estop`` latches -- before any other
   check (teleop disabled, sequence): stopping is always allowed; DRIVE_CMD then carries
@@ -230,8 +231,14 @@ class TeleopController:
 
     # -- state ------------------------------------------------------------------------------
     def live(self, now_s: float) -> bool:
-        """A fresh command is in force (the deadman has not tripped)."""
-        return self._last_cmd_s is not None and now_s - self._last_cmd_s < self.config.deadman_s
+        """A fresh command is in force (the deadman has not tripped).
+
+        A frame at ``now_s`` drives only if the *next* one (a ``drive_period_s`` later) would
+        still be within ``deadman_s`` of the last command: the first throttle-0 DRIVE_CMD thus
+        goes out at most ``deadman_s`` after the command stopped, not a period later."""
+        if self._last_cmd_s is None:
+            return False
+        return now_s - self._last_cmd_s < self.config.deadman_s - self.config.drive_period_s
 
     def drive_frame(self, now_s: float) -> DriveCmd:
         """The DRIVE_CMD the car should get right now."""
