@@ -138,6 +138,7 @@ class Daemon:
         self.publisher: StreamPublisher | None = None
         self.server: CommandServer | None = None
         self._stm32_resets_seen = 0
+        self._proc: Any = None  #: psutil.Process of this daemon (made in _start)
         self.errors: list[BaseException] = []
         #: hooks for tests and the replay/bench: called on the loop
         self.on_scan_update: list[Callable[[LaserScan, UpdateLike, float], None]] = []
@@ -334,10 +335,8 @@ class Daemon:
 
     async def _housekeeping_loop(self) -> None:
         """1 Hz-ish: health, CPU, diag, watchdog, notifier supervision."""
-        import psutil
-
-        proc = psutil.Process()
-        proc.cpu_percent(None)
+        proc = self._proc
+        assert proc is not None
         loop_cpu0, loop_wall0 = self._loop_share_cpu_s(), time.monotonic()
         wd_period = watchdog_period_s(self.dcfg.watchdog_period_s)
         next_diag = next_wd = time.monotonic()
@@ -479,6 +478,11 @@ class Daemon:
         self._rx = NotifierSupervisor(self.bus, listeners)
         self._rx.start()
         cleanup.append(("CAN notifier", self._rx.stop))
+        # psutil's import and first sample before READY=1, not in the first housekeeping step
+        import psutil
+
+        self._proc = psutil.Process()
+        self._proc.cpu_percent(None)
         self.health.started_s = self.now()
         self.health.host_state = HostState.RUNNING
 
