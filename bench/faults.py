@@ -4,7 +4,9 @@ Each scenario runs the daemon embedded on a virtual bus with the fake STM32 in r
 beside it (the simulated car driven by in-process teleop commands at 20 Hz), injects one
 fault, and reports: ``survived`` (the daemon still runs, RUNNING again at the end, no
 error), ``max_drive_gap_ms`` (the longest gap between DRIVE_CMD frames the fake STM32
-received during the scenario), ``data_lost`` (frames the STM32 sent that the daemon did not
+received during the scenario; for "sigterm during save" it includes the stop itself),
+``fw_deadman_trips`` (the STM32's own 200 ms deadman tripped while the host drove),
+``data_lost`` (frames the STM32 sent that the daemon did not
 take, after the bus settled -- injected faults are not losses, they are counted exactly; or
 the scenario's own check, e.g. a save that must stay whole), and RSS before/after.
 
@@ -393,6 +395,7 @@ async def run_case(case: Case, tmp: Path) -> dict[str, Any]:
                         problem = f"miscounted {', '.join(wrong)}"
             gap = _max_gap_ms(rig.drive_frames, t0 + 0.2, t1)
             errors = list(rig.daemon.errors)
+            fw_trips = rig.daemon.counters.firmware_deadman_trips
     except Exception as exc:  # the scenario broke the daemon: that is the figure
         return {
             "fault": case.name,
@@ -408,6 +411,7 @@ async def run_case(case: Case, tmp: Path) -> dict[str, Any]:
         "fault": case.name,
         "survived": "yes" if survived and problem is None else "no",
         "max_drive_gap_ms": round(gap, 1),
+        "fw_deadman_trips": fw_trips,
         "data_lost": data,
         "rss_before_mib": round(rss0, 1),
         "rss_after_mib": round(_rss_mib(), 1),

@@ -58,6 +58,12 @@ ALLOWED_SUBSCRIPTIONS: frozenset[bytes] = frozenset(
 )
 #: a subscription message (1 flag byte + the prefix) longer than this drops the peer (libzmq)
 MAX_SUBSCRIPTION_BYTES = 64
+#: subscriptions are read at most this often (and at most 64 at a time) from the sends: a
+#: subscription flood costs the loop a bounded share
+SUBSCRIPTION_POLL_S = 0.02
+#: ... and for at most this long per poll (libzmq's XPUB recv slows to milliseconds per
+#: message under a subscription flood with connection churn)
+SUBSCRIPTION_POLL_BUDGET_S = 0.002
 #: ZMTP heartbeats on every socket: a peer silent for 3 intervals (a lost Wi-Fi link) is dropped
 ZMTP_HEARTBEAT_OPTIONS: tuple[tuple[int, int], ...] = (
     (zmq.HEARTBEAT_IVL, 1000),
@@ -162,6 +168,7 @@ class StreamPublisher:
         #: the bound endpoint (a ``tcp://host:*`` wildcard resolved to its port)
         self.endpoint: str = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.subscriptions: Counter[str] = Counter()
+        self._last_poll_s = -math.inf
         self.closed = False
 
     # ------------------------------------------------------------------ topics
@@ -264,13 +271,17 @@ class StreamPublisher:
 
     # ------------------------------------------------------------------ plumbing
 
-    def poll_subscriptions(self, max_events: int = 1000) -> None:
+    def poll_subscriptions(self, max_events: int = 64) -> None:
         """Apply pending (un)subscriptions of known topics (:data:`ALLOWED_SUBSCRIPTIONS`) and
         count them in :attr:`subscriptions` (topic -> net count); refuse and count the others.
 
         With ``XPUB_MANUAL`` a subscription takes effect only here, for the peer that sent it
         (libzmq's "last pipe"), so this is called before every send."""
+        t_end = time.monotonic() + SUBSCRIPTION_POLL_BUDGET_S
         for _ in range(max_events):
+            if time.monotonic() > t_end:  # a flood: the rest waits for the next poll
+                self.stats["subscription_polls_cut"] += 1
+                return
             try:
                 event = self._sock.recv(zmq.NOBLOCK)
             except zmq.Again:
@@ -309,7 +320,10 @@ class StreamPublisher:
         if len(frame) > self.config.max_message_bytes:
             self._reject(topic, f"{len(frame)} bytes exceed max_message_bytes", reason="oversized")
             return False
-        self.poll_subscriptions()
+        now = time.monotonic()
+        if now - self._last_poll_s >= SUBSCRIPTION_POLL_S:
+            self._last_poll_s = now
+            self.poll_subscriptions()
         try:
             self._sock.send(frame, zmq.NOBLOCK)
         except zmq.Again:
