@@ -45,8 +45,9 @@ log = logging.getLogger(__name__)
 
 #: what the host sends
 HostFrame = DriveCmd | AuxCmd | HostHeartbeat
-#: a gap between two ticks of the drive loop longer than this is a hold-up of the loop
-STALL_S = 0.04
+#: a gap between two ticks of the drive loop longer than this is a hold-up of the loop (well
+#: above the jitter of a busy machine, well below the 250 ms deadman)
+STALL_S = 0.1
 
 
 class Transmitter:
