@@ -5,23 +5,23 @@ The daemon calls :meth:`TeleopController.command` for every validated client com
 which would keep repeating the last throttle if the daemon stalled).  ``due(now_s)`` returns the
 frames whose time has come (docs/protocol.md):
 
-- ``DRIVE_CMD`` every ``drive_period_s`` (20 ms).  **Deadman**: no fresh client command for
-  ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0 -- the first such frame goes out
-  within ``deadman_s`` of the last command (:meth:`TeleopController.live`); a command's age counts from
-  when it *arrived* (the caller passes that time, see carslam.daemon.transmit), all times on a
-  monotonic clock.  **Estop latch**: a command with ``estop`` latches -- before any other
-  check (teleop disabled, sequence): stopping is always allowed; DRIVE_CMD then carries
-  estop = 1, enable = 0, throttle 0 until it is **released** with a command that has
-  ``estop = false`` *and* ``enable = false`` (the same "enable goes 0 then 1" rule the
-  firmware applies) from the client that pressed it or one of ``estop_release_keys``; a
-  release from anyone else is refused and counted (``refused_release``).  ``on_latch(latched,
-  by)`` is told every change (the daemon persists the latch: it survives a restart).
-  After an **STM32 restart**
+- ``DRIVE_CMD`` every ``drive_period_s`` (20 ms).  **Deadman**: no fresh client command
+  for ``deadman_s`` (250 ms) -> throttle 0, steering 0, enable 0 -- the first such frame
+  goes out within ``deadman_s`` of the last command (:meth:`TeleopController.live`); a
+  command's age counts from when it *arrived* (the caller passes that time, see
+  carslam.daemon.transmit), all times on a monotonic clock.  **Estop latch**: a command
+  with ``estop`` latches -- before any other check (teleop disabled, sequence): stopping is
+  always allowed; DRIVE_CMD then carries estop = 1, enable = 0, throttle 0 until it is
+  **released** with a command that has ``estop = false`` *and* ``enable = false`` (the same
+  "enable goes 0 then 1" rule the firmware applies) from the client that pressed it or one
+  of ``estop_release_keys``; a release from anyone else is refused and counted
+  (``refused_release``).  ``on_latch(latched, by)`` is told every change (the daemon
+  persists the latch: it survives a restart).  After an **STM32 restart**
   (:meth:`TeleopController.stm32_restarted`), and after the *firmware's* deadman tripped
-  (:meth:`TeleopController.firmware_failsafe`: the host went silent for 200 ms, e.g. a stalled
-  process), the same re-arm is required: the daemon sends enable = 0 (which also brings the
-  STM32 from FAILSAFE back to IDLE), and a car does not drive off again on a command that was
-  in force before until the client has sent enable = false, then true.
+  (:meth:`TeleopController.firmware_failsafe`: the host went silent for 200 ms, e.g. a
+  stalled process), the same re-arm is required: the daemon sends enable = 0 (which also
+  brings the STM32 from FAILSAFE back to IDLE), and a car does not drive off again on a
+  command that was in force before until the client has sent enable = false, then true.
 - ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
@@ -233,12 +233,14 @@ class TeleopController:
     def live(self, now_s: float) -> bool:
         """A fresh command is in force (the deadman has not tripped).
 
-        A frame at ``now_s`` drives only if the *next* one (a ``drive_period_s`` later) would
-        still be within ``deadman_s`` of the last command: the first throttle-0 DRIVE_CMD thus
-        goes out at most ``deadman_s`` after the command stopped, not a period later."""
+        A frame at ``now_s`` drives only if the one after next (two ``drive_period_s`` later)
+        would still be within ``deadman_s`` of the last command: the first throttle-0 DRIVE_CMD
+        is due ``deadman_s - drive_period_s`` after the command stopped (230 ms), so even a
+        frame a whole period late reaches the bus within ``deadman_s``."""
         if self._last_cmd_s is None:
             return False
-        return now_s - self._last_cmd_s < self.config.deadman_s - self.config.drive_period_s
+        margin_s = 2 * self.config.drive_period_s
+        return now_s - self._last_cmd_s < self.config.deadman_s - margin_s
 
     def drive_frame(self, now_s: float) -> DriveCmd:
         """The DRIVE_CMD the car should get right now."""
