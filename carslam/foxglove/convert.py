@@ -1,0 +1,486 @@
+"""carslam data -> Foxglove messages: the converters the bridge and the export share.
+
+Everything here is on the *car's* time line: a message is stamped (its ``timestamp`` and its
+log time) with the time the data was taken -- the STM32 tick mapped to the daemon's clock for
+poses, odometry and scans (``t_s`` of :class:`carslam.transport.schema.PoseMsg` /
+``ScanMsg``, of :class:`carslam.sensor.types.OdometryPose`), the receive time on the car for
+frames that carry no tick -- never the time a message reached the laptop.
+
+Frames (REP-105, REP-103 axes): ``map -> odom -> base_link -> laser``, plus ``world -> map`` for
+simulator drives (the simulator's world frame, anchored at the first pose as
+:func:`carslam.evaluate.truth.evaluate_truth` does).  ``map -> odom`` is the SLAM correction
+``pose_map ∘ pose_odom⁻¹``, ``odom -> base_link`` the odometry pose, ``base_link -> laser`` the
+lidar mount.
+
+:class:`TopicWriter` owns the channels of one Foxglove :class:`foxglove.Context` (a WebSocket
+server's or an MCAP writer's) and keeps, per topic, the log time monotonic (a message older than
+the last one of its topic is stamped with the last time and counted, ``reordered_<topic>``) and
+the message count (``stats``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from carslam.foxglove import require_sdk
+
+_fg = require_sdk()
+from foxglove import Channel, Context  # noqa: E402
+from foxglove.channels import (  # noqa: E402
+    FrameTransformsChannel,
+    GridChannel,
+    LaserScanChannel,
+    PoseInFrameChannel,
+    PosesInFrameChannel,
+    SceneUpdateChannel,
+)
+from foxglove.messages import (  # noqa: E402
+    Color,
+    FrameTransform,
+    FrameTransforms,
+    Grid,
+    LaserScan,
+    LinePrimitive,
+    LinePrimitiveLineType,
+    PackedElementField,
+    PackedElementFieldNumericType,
+    Point3,
+    Pose,
+    PoseInFrame,
+    PosesInFrame,
+    Quaternion,
+    SceneEntity,
+    SceneUpdate,
+    Timestamp,
+    Vector2,
+    Vector3,
+)
+
+WORLD, MAP, ODOM, BASE, LASER = "world", "map", "odom", "base_link", "laser"
+
+#: topic names (docs/foxglove.md)
+T_MAP, T_TF, T_POSE, T_PATH, T_SCAN = "/map", "/tf", "/pose", "/path", "/scan"
+T_DIAG, T_TRUTH, T_WORLD, T_ODOM = "/diagnostics", "/truth", "/world", "/odom"
+CAN_PREFIX = "/can/"
+
+#: bytes per map cell in the Grid: occupancy (int8), red, green, blue, alpha (uint8)
+CELL_STRIDE = 5
+HIT, NO_RETURN, MISSING = 0, 1, 2  # carslam.sensor.types.BinStatus
+
+SE2 = tuple[float, float, float]
+
+
+# --------------------------------------------------------------------------- small geometry
+
+
+def ns(t_s: float) -> int:
+    """Seconds -> integer nanoseconds (the log time of a message); negative times clamp to 0."""
+    return max(0, round(t_s * 1e9))
+
+
+def stamp(t_s: float) -> Timestamp:
+    return Timestamp.from_epoch_secs(max(0.0, float(t_s)))
+
+
+def compose(a: SE2, b: SE2) -> SE2:
+    """``a ∘ b`` (b expressed in a's frame)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2])
+
+
+def invert(a: SE2) -> SE2:
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2])
+
+
+def quaternion(yaw_rad: float) -> Quaternion:
+    return Quaternion(x=0.0, y=0.0, z=math.sin(yaw_rad / 2.0), w=math.cos(yaw_rad / 2.0))
+
+
+def pose(p: SE2) -> Pose:
+    return Pose(position=Vector3(x=p[0], y=p[1], z=0.0), orientation=quaternion(p[2]))
+
+
+def transform(t_s: float, parent: str, child: str, p: SE2) -> FrameTransform:
+    return FrameTransform(
+        timestamp=stamp(t_s),
+        parent_frame_id=parent,
+        child_frame_id=child,
+        translation=Vector3(x=p[0], y=p[1], z=0.0),
+        rotation=quaternion(p[2]),
+    )
+
+
+# --------------------------------------------------------------------------- converters
+
+
+def frame_transforms(
+    t_s: float, map_pose: SE2 | None, odom_pose: SE2, mount: SE2 | None
+) -> FrameTransforms:
+    """``map -> odom`` (when the SLAM pose is known), ``odom -> base_link``, ``base_link ->
+    laser`` (when the mount is known) at ``t_s``."""
+    out = []
+    if map_pose is not None:
+        out.append(transform(t_s, MAP, ODOM, compose(map_pose, invert(odom_pose))))
+    out.append(transform(t_s, ODOM, BASE, odom_pose))
+    if mount is not None:
+        out.append(transform(t_s, BASE, LASER, mount))
+    return FrameTransforms(transforms=out)
+
+
+def pose_in_frame(t_s: float, p: SE2, frame: str = MAP) -> PoseInFrame:
+    return PoseInFrame(timestamp=stamp(t_s), frame_id=frame, pose=pose(p))
+
+
+def poses_in_frame(
+    t_s: float, poses: Sequence[SE2] | npt.NDArray[np.float64], frame: str = MAP
+) -> PosesInFrame:
+    return PosesInFrame(
+        timestamp=stamp(t_s),
+        frame_id=frame,
+        poses=[pose((float(x), float(y), float(yaw))) for x, y, yaw in poses],
+    )
+
+
+class ScanLike(Protocol):
+    """What a scan needs: :class:`carslam.sensor.types.LaserScan` and ``schema.ScanMsg`` fit."""
+
+    t_s: float
+    ranges_m: npt.NDArray[Any]
+    status: npt.NDArray[np.uint8]
+    angle_min_rad: float
+    angle_increment_rad: float
+    range_min_m: float
+    range_max_m: float
+
+
+def scan_ranges(scan: ScanLike) -> npt.NDArray[np.float64]:
+    """The LaserScan ranges: HIT bins inside the sensor limits keep their range, NO_RETURN bins
+    (nothing within range) are +inf and MISSING bins (no sample) NaN, as REP-117 has them; a
+    HIT outside [range_min_m, range_max_m] is NaN too (the viewer draws finite values only)."""
+    r = np.asarray(scan.ranges_m, dtype=np.float64).copy()
+    st = np.asarray(scan.status)
+    ok = (st == HIT) & (r >= scan.range_min_m) & (r <= scan.range_max_m)
+    r[~ok] = np.nan
+    r[st == NO_RETURN] = np.inf
+    return r
+
+
+def laser_scan(scan: ScanLike, frame: str = LASER) -> LaserScan:
+    """A ``foxglove.LaserScan`` in the laser frame: bin i at ``start_angle + i * step`` with
+    ``step = angle_increment_rad`` (``end_angle = start + (n - 1) * step``)."""
+    n = int(np.asarray(scan.ranges_m).shape[0])
+    start = float(scan.angle_min_rad)
+    end = start + float(scan.angle_increment_rad) * max(n - 1, 0)
+    return LaserScan(
+        timestamp=stamp(scan.t_s),
+        frame_id=frame,
+        pose=pose((0.0, 0.0, 0.0)),
+        start_angle=start,
+        end_angle=end,
+        ranges=scan_ranges(scan).tolist(),
+        intensities=[],
+    )
+
+
+def _occupancy_lut() -> npt.NDArray[np.uint8]:
+    """RGBA per int8 value (indexed by the byte): unknown -1 transparent grey, 0 free white ..
+    100 occupied black, anything else magenta."""
+    lut = np.zeros((256, 4), dtype=np.uint8)
+    lut[:] = (255, 0, 255, 255)
+    p = np.arange(101)
+    grey = np.round(255 - 2.55 * p).astype(np.uint8)
+    lut[:101, 0] = lut[:101, 1] = lut[:101, 2] = grey
+    lut[:101, 3] = 255
+    lut[255] = (128, 128, 128, 40)  # -1
+    return lut
+
+
+_LUT = _occupancy_lut()
+_GRID_FIELDS = [
+    ("occupancy", 0, PackedElementFieldNumericType.Int8),
+    ("red", 1, PackedElementFieldNumericType.Uint8),
+    ("green", 2, PackedElementFieldNumericType.Uint8),
+    ("blue", 3, PackedElementFieldNumericType.Uint8),
+    ("alpha", 4, PackedElementFieldNumericType.Uint8),
+]
+
+
+def grid_cells(grid: npt.NDArray[np.int8]) -> bytes:
+    """The Grid's data: per cell occupancy (int8, -1 unknown, 0..100) then its RGBA colour."""
+    g = np.ascontiguousarray(grid, dtype=np.int8)
+    h, w = g.shape
+    cells = np.empty((h, w, CELL_STRIDE), dtype=np.uint8)
+    raw = g.view(np.uint8)
+    cells[:, :, 0] = raw
+    cells[:, :, 1:] = _LUT[raw]
+    return cells.tobytes()
+
+
+def occupancy_grid(
+    t_s: float, grid: npt.NDArray[np.int8], origin_xy_m: tuple[float, float], resolution_m: float
+) -> Grid:
+    """The map as a ``foxglove.Grid`` in ``map``: row 0 = lowest y, its corner at the origin
+    (nav_msgs/OccupancyGrid conventions, as the transport has them)."""
+    h, w = grid.shape
+    return Grid(
+        timestamp=stamp(t_s),
+        frame_id=MAP,
+        pose=pose((float(origin_xy_m[0]), float(origin_xy_m[1]), 0.0)),
+        column_count=int(w),
+        cell_size=Vector2(x=float(resolution_m), y=float(resolution_m)),
+        row_stride=int(w) * CELL_STRIDE,
+        cell_stride=CELL_STRIDE,
+        fields=[PackedElementField(name=n, offset=o, type=t) for n, o, t in _GRID_FIELDS],
+        data=grid_cells(grid),
+    )
+
+
+def walls_scene(t_s: float, walls: Sequence[Sequence[float]], frame: str = WORLD) -> SceneUpdate:
+    """The world's walls (``[x1, y1, x2, y2]`` segments) as one SceneUpdate entity of lines."""
+    points = []
+    for x1, y1, x2, y2 in walls:
+        points += [Point3(x=float(x1), y=float(y1), z=0.0), Point3(x=float(x2), y=float(y2), z=0.0)]
+    entity = SceneEntity(
+        timestamp=stamp(t_s),
+        frame_id=frame,
+        id="walls",
+        frame_locked=True,
+        lines=[
+            LinePrimitive(
+                type=LinePrimitiveLineType.LineList,
+                pose=pose((0.0, 0.0, 0.0)),
+                thickness=0.03,
+                scale_invariant=False,
+                points=points,
+                color=Color(r=0.2, g=0.4, b=1.0, a=1.0),
+            )
+        ],
+    )
+    return SceneUpdate(entities=[entity])
+
+
+# --------------------------------------------------------------------------- JSON topics
+
+
+def json_schema_of(value: Any, title: str | None = None) -> dict[str, Any]:
+    """A JSON schema describing ``value`` (nested objects, numbers, strings, booleans, arrays):
+    what the Plot panel's message-path completion reads.  Objects allow other keys."""
+    out: dict[str, Any]
+    if isinstance(value, Mapping):
+        out = {
+            "type": "object",
+            "properties": {str(k): json_schema_of(v) for k, v in value.items()},
+            "additionalProperties": True,
+        }
+    elif isinstance(value, bool):
+        out = {"type": "boolean"}
+    elif isinstance(value, int | float):
+        out = {"type": "number"}
+    elif isinstance(value, str):
+        out = {"type": "string"}
+    elif isinstance(value, list | tuple):
+        out = {"type": "array"}
+        if value:
+            out["items"] = json_schema_of(value[0])
+    else:
+        out = {}
+    if title:
+        out["title"] = title
+    return out
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON data (non-finite floats -> None, numpy scalars -> Python)."""
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class CanFrameCodec:
+    """Decoded frames -> ``/can/<FRAME>`` JSON: every DBC signal by its name in its DBC unit
+    (raw * scale + offset), plus ``counter`` for E2E frames; schema and units from the DBC."""
+
+    def __init__(self) -> None:
+        from firmware_protocol.codec import LAYOUTS
+
+        self.layouts = LAYOUTS
+        self._fields: dict[type, list[tuple[str, float, float]]] = {}
+
+    def topic(self, frame: Any) -> str:
+        return CAN_PREFIX + type(frame).NAME
+
+    def _signals(self, cls: type) -> list[tuple[str, float, float]]:
+        got = self._fields.get(cls)
+        if got is None:
+            lay = self.layouts[cls.FRAME_ID]  # type: ignore[attr-defined]
+            got = [(s.name, float(s.scale), float(s.offset)) for s in lay.signals]
+            self._fields[cls] = got
+        return got
+
+    def schema(self, cls: type) -> dict[str, Any]:
+        lay = self.layouts[cls.FRAME_ID]  # type: ignore[attr-defined]
+        props: dict[str, Any] = {}
+        for s in lay.signals:
+            integer = s.scale == 1.0 and s.offset == 0.0
+            desc = f"{s.name} [{s.unit}]" if s.unit else s.name
+            props[s.name] = {"type": "integer" if integer else "number", "description": desc}
+        return {
+            "type": "object",
+            "title": f"carslam.can.{lay.name}",
+            "description": f"CAN frame 0x{lay.frame_id:03X} {lay.name} (dbc/carslam.dbc)",
+            "properties": props,
+        }
+
+    def units(self, cls: type) -> dict[str, str]:
+        lay = self.layouts[cls.FRAME_ID]  # type: ignore[attr-defined]
+        return {f"unit.{s.name}": s.unit for s in lay.signals if s.unit}
+
+    def values(self, frame: Any) -> dict[str, float | int]:
+        out: dict[str, float | int] = {}
+        for name, scale, offset in self._signals(type(frame)):
+            raw = int(getattr(frame, name, 0))
+            out[name] = raw if scale == 1.0 and offset == 0.0 else raw * scale + offset
+        return out
+
+
+# --------------------------------------------------------------------------- the writer
+
+
+class TopicWriter:
+    """The carslam topics on one Foxglove context (see the module docstring)."""
+
+    def __init__(self, context: Context) -> None:
+        self.context = context
+        self.stats: Counter[str] = Counter()
+        self._last_ns: dict[str, int] = {}
+        self.map_ch = GridChannel(T_MAP, context=context)
+        self.tf_ch = FrameTransformsChannel(T_TF, context=context)
+        self.pose_ch = PoseInFrameChannel(T_POSE, context=context)
+        self.path_ch = PosesInFrameChannel(T_PATH, context=context)
+        self._scan_ch: LaserScanChannel | None = None
+        self._json: dict[str, Channel] = {}
+        self._can = CanFrameCodec()
+        self._opt: dict[str, Any] = {}
+
+    def _time(self, topic: str, t_s: float) -> int:
+        t = ns(t_s)
+        last = self._last_ns.get(topic)
+        if last is not None and t < last:
+            self.stats[f"reordered_{topic}"] += 1
+            t = last
+        self._last_ns[topic] = t
+        self.stats[topic] += 1
+        return t
+
+    def _optional(self, topic: str, make: Any) -> Any:
+        ch = self._opt.get(topic)
+        if ch is None:
+            ch = self._opt[topic] = make(topic, context=self.context)
+        return ch
+
+    # -- topics ------------------------------------------------------------------------
+    def map(
+        self,
+        t_s: float,
+        grid: npt.NDArray[np.int8],
+        origin_xy_m: tuple[float, float],
+        resolution_m: float,
+    ) -> None:
+        msg = occupancy_grid(t_s, grid, origin_xy_m, resolution_m)
+        self.map_ch.log(msg, log_time=self._time(T_MAP, t_s))
+
+    def tf(self, t_s: float, map_pose: SE2 | None, odom_pose: SE2, mount: SE2 | None) -> None:
+        msg = frame_transforms(t_s, map_pose, odom_pose, mount)
+        self.tf_ch.log(msg, log_time=self._time(T_TF, t_s))
+
+    def static_tf(self, t_s: float, parent: str, child: str, p: SE2) -> None:
+        msg = FrameTransforms(transforms=[transform(t_s, parent, child, p)])
+        self.tf_ch.log(msg, log_time=self._time(T_TF, t_s))
+
+    def pose(self, t_s: float, p: SE2, frame: str = MAP) -> None:
+        self.pose_ch.log(pose_in_frame(t_s, p, frame), log_time=self._time(T_POSE, t_s))
+
+    def path(self, t_s: float, poses: Sequence[SE2] | npt.NDArray[np.float64]) -> None:
+        self.path_ch.log(poses_in_frame(t_s, poses), log_time=self._time(T_PATH, t_s))
+
+    def scan(self, scan: ScanLike, *, range_limits: bool = True) -> None:
+        if self._scan_ch is None:
+            meta = {
+                "frame_id": LASER,
+                "angle_increment_rad": repr(float(scan.angle_increment_rad)),
+                "range_min_m": repr(float(scan.range_min_m)),
+                "range_max_m": repr(float(scan.range_max_m)),
+                "no_return": "+inf",
+                "missing": "NaN",
+            }
+            self._scan_ch = LaserScanChannel(T_SCAN, metadata=meta, context=self.context)
+        self._scan_ch.log(laser_scan(scan), log_time=self._time(T_SCAN, scan.t_s))
+
+    def truth(self, t_s: float, p: SE2) -> None:
+        ch = self._optional(T_TRUTH, PoseInFrameChannel)
+        ch.log(pose_in_frame(t_s, p, WORLD), log_time=self._time(T_TRUTH, t_s))
+
+    def odom(self, t_s: float, p: SE2) -> None:
+        ch = self._optional(T_ODOM, PoseInFrameChannel)
+        ch.log(pose_in_frame(t_s, p, ODOM), log_time=self._time(T_ODOM, t_s))
+
+    def walls(self, t_s: float, walls: Sequence[Sequence[float]]) -> None:
+        ch = self._optional(T_WORLD, SceneUpdateChannel)
+        ch.log(walls_scene(t_s, walls), log_time=self._time(T_WORLD, t_s))
+
+    def json(
+        self,
+        topic: str,
+        t_s: float,
+        payload: Mapping[str, Any],
+        schema: dict[str, Any] | None = None,
+        metadata: dict[str, str] | None = None,
+    ) -> None:
+        """A JSON message; the channel (and its JSON schema: given, or of the first payload)
+        is made at the first message of the topic."""
+        ch = self._json.get(topic)
+        if ch is None:
+            sch = schema if schema is not None else json_schema_of(payload, title=topic)
+            ch = self._json[topic] = Channel(
+                topic, schema=sch, metadata=metadata, context=self.context
+            )
+        data = json.dumps(jsonable(payload), allow_nan=False, separators=(",", ":"))
+        ch.log(data.encode("utf-8"), log_time=self._time(topic, t_s))
+
+    def diagnostics(self, t_s: float, data: Mapping[str, Any]) -> None:
+        self.json(T_DIAG, t_s, data)
+
+    def can_frame(self, t_s: float, frame: Any) -> None:
+        cls = type(frame)
+        topic = self._can.topic(frame)
+        if topic not in self._json:
+            meta = {"frame_id": f"0x{cls.FRAME_ID:03X}", **self._can.units(cls)}
+            self.json(topic, t_s, self._can.values(frame), self._can.schema(cls), meta)
+        else:
+            self.json(topic, t_s, self._can.values(frame))
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages written per topic."""
+        return {k: v for k, v in self.stats.items() if k.startswith("/")}
+
+    def close(self) -> None:
+        for ch in (self.map_ch, self.tf_ch, self.pose_ch, self.path_ch, self._scan_ch):
+            if ch is not None:
+                ch.close()
+        for c in [*self._json.values(), *self._opt.values()]:
+            c.close()
