@@ -28,6 +28,8 @@ COMMANDS: dict[str, str] = {
     "fake_stm32": "the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
     "config": "check a configuration file, or print the defaults",
     "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
+    "foxglove": "serve a running daemon's streams to the Foxglove app (WebSocket bridge)",
+    "export": "write a recorded drive (and its map/trajectory) as an MCAP file for Foxglove",
     "demo": "simulator + fake STM32 + daemon end to end (make demo)",
 }
 

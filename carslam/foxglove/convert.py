@@ -319,6 +319,7 @@ class CanFrameCodec:
 
         self.layouts = LAYOUTS
         self._fields: dict[type, list[tuple[str, float, float]]] = {}
+        self._templates: dict[type, str] = {}
 
     def topic(self, frame: Any) -> str:
         return CAN_PREFIX + type(frame).NAME
@@ -348,6 +349,16 @@ class CanFrameCodec:
     def units(self, cls: type) -> dict[str, str]:
         lay = self.layouts[cls.FRAME_ID]  # type: ignore[attr-defined]
         return {f"unit.{s.name}": s.unit for s in lay.signals if s.unit}
+
+    def encode(self, frame: Any) -> bytes:
+        """The JSON of :meth:`values` (formatted from a per-frame template: the export writes
+        tens of thousands of these)."""
+        cls = type(frame)
+        tpl = self._templates.get(cls)
+        if tpl is None:
+            body = ",".join(f'"{name}":{{}}' for name, _, _ in self._signals(cls))
+            tpl = self._templates[cls] = "{{" + body + "}}"
+        return tpl.format(*self.values(frame).values()).encode("ascii")
 
     def values(self, frame: Any) -> dict[str, float | int]:
         out: dict[str, float | int] = {}
@@ -385,6 +396,10 @@ class TopicWriter:
         self._last_ns[topic] = t
         self.stats[topic] += 1
         return t
+
+    def reset_times(self) -> None:
+        """Forget the last log times (a new session: its times may start earlier)."""
+        self._last_ns.clear()
 
     def _optional(self, topic: str, make: Any) -> Any:
         ch = self._opt.get(topic)
@@ -462,16 +477,22 @@ class TopicWriter:
         ch.log(data.encode("utf-8"), log_time=self._time(topic, t_s))
 
     def diagnostics(self, t_s: float, data: Mapping[str, Any]) -> None:
-        self.json(T_DIAG, t_s, data)
+        """The daemon's diag map as JSON; its schema is that of the first one (the Plot
+        panel completes message paths such as ``/diagnostics.slam.neff`` from it)."""
+        if T_DIAG not in self._json:
+            self.json(T_DIAG, t_s, data, json_schema_of(jsonable(data), "carslam.Diagnostics"))
+        else:
+            self.json(T_DIAG, t_s, data)
 
     def can_frame(self, t_s: float, frame: Any) -> None:
         cls = type(frame)
         topic = self._can.topic(frame)
-        if topic not in self._json:
+        ch = self._json.get(topic)
+        if ch is None:
             meta = {"frame_id": f"0x{cls.FRAME_ID:03X}", **self._can.units(cls)}
             self.json(topic, t_s, self._can.values(frame), self._can.schema(cls), meta)
         else:
-            self.json(topic, t_s, self._can.values(frame))
+            ch.log(self._can.encode(frame), log_time=self._time(topic, t_s))
 
     @property
     def counts(self) -> dict[str, int]:

@@ -64,30 +64,34 @@ class ExportReport:
     start_s: float | None = None
     end_s: float | None = None
     wall_s: float = 0.0
+    cpu_s: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-class _TappedReceiver:
-    """Wraps the gateway's FrameReceiver: every event it emits is also kept for the export."""
+class _Tap:
+    """Keeps every event the gateway's FrameReceiver emits (its ``feed`` / ``flush`` wrapped on
+    the instance), so the export sees the decoded frames the gateway consumes."""
 
-    def __init__(self, inner: Any) -> None:
-        self._inner = inner
+    def __init__(self, receiver: Any) -> None:
         self.events: list[Any] = []
+        feed, flush = receiver.feed, receiver.flush
+        keep = self.events.extend
 
-    def feed(self, msg: Any) -> list[Any]:
-        events: list[Any] = self._inner.feed(msg)
-        self.events.extend(events)
-        return events
+        def tapped_feed(msg: Any) -> list[Any]:
+            events: list[Any] = feed(msg)
+            if events:
+                keep(events)
+            return events
 
-    def flush(self, timestamp: float | None = None) -> list[Any]:
-        events: list[Any] = self._inner.flush(timestamp)
-        self.events.extend(events)
-        return events
+        def tapped_flush(timestamp: float | None = None) -> list[Any]:
+            events: list[Any] = flush(timestamp)
+            keep(events)
+            return events
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
+        setattr(receiver, "feed", tapped_feed)  # noqa: B010
+        setattr(receiver, "flush", tapped_flush)  # noqa: B010
 
 
 def _truth_at(truth: npt.NDArray[Any], t_s: float) -> SE2 | None:
@@ -127,7 +131,7 @@ def export_drive(
     from firmware_protocol.receiver import FrameEvent
     from firmware_protocol.recording import RecordingError
 
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     drive = Path(drive)
     inp = DriveInput(drive, config)  # the recording, with the lidar mount of meta.json
     rec = inp.recording
@@ -144,8 +148,7 @@ def export_drive(
         scan_queue_size=inp.scan_queue_size,
         odometry_timeout_s=inp.odometry_timeout_s,
     )
-    tap = _TappedReceiver(gw.receiver)
-    gw.receiver = tap  # type: ignore[assignment]
+    tap = _Tap(gw.receiver)
     cfg = inp.can_config
     mount: SE2 = (
         float(cfg.lidar_mount_x_m),
@@ -212,7 +215,7 @@ def export_drive(
 
     def on_events(poses: list[Any]) -> None:
         events = [e for e in tap.events if isinstance(e, FrameEvent)]
-        tap.events = []
+        tap.events.clear()
         # an ODOMETRY frame is stamped with its pose's time (the STM32 tick mapped to the
         # daemon clock) when the tick clock accepted it, other frames with their receive time
         n_odo = sum(isinstance(e.frame, Odometry) for e in events)
@@ -240,7 +243,7 @@ def export_drive(
                     progress(n)
             for scan, odom_pose in gw.finish():
                 on_pair(scan, odom_pose)
-            tap.events = []
+            tap.events.clear()
         except RecordingError as exc:
             raise InputError(str(exc)) from None
         report.frames_read = n
@@ -291,5 +294,6 @@ def export_drive(
         tmp.unlink(missing_ok=True)
         raise
     report.wall_s = time.perf_counter() - wall0
+    report.cpu_s = time.process_time() - cpu0
     return report
 

@@ -1,0 +1,280 @@
+"""The live bridge: a daemon's ZeroMQ streams served over the Foxglove WebSocket protocol.
+
+:class:`Bridge` subscribes to the daemon exactly like ``carslam viewer`` does
+(:class:`carslam.transport.client.StreamClient`: pose conflated, scan/map/diag in order, map
+by the clone pattern -- snapshot at start, deltas by sequence number, a new snapshot after a gap
+or a daemon restart) and republishes each message on a ``foxglove-sdk`` WebSocket server
+(subprotocol ``foxglove.websocket.v1``) through the shared converters of
+:mod:`carslam.foxglove.convert`:
+
+=================  =====================  ==================================================
+topic              schema                 from
+=================  =====================  ==================================================
+``/pose``          foxglove.PoseInFrame   every ``pose`` message (map frame)
+``/tf``            foxglove.FrameTransforms  with each pose: map->odom, odom->base_link,
+                                          base_link->laser (the mount of the last scan)
+``/odom``          foxglove.PoseInFrame   the odometry pose (odom frame), see below
+``/scan``          foxglove.LaserScan     every ``scan`` message (laser frame)
+``/path``          foxglove.PosesInFrame  the SLAM poses of the scans (at most 1 Hz)
+``/map``           foxglove.Grid          the assembled map, when it changed (at most 2 Hz)
+``/diagnostics``   JSON + JSON schema     every ``diag`` message, plus the bridge's counters
+=================  =====================  ==================================================
+
+Times are the car's: ``t_s`` of the pose / scan (the STM32 tick mapped to the daemon clock);
+the map and the diagnostics, which carry no such time, get the newest car time seen.
+
+The daemon's stream carries the SLAM pose with its speed and yaw rate but not the odometry pose
+itself, so the bridge integrates ``v_m_s`` / ``yaw_rate_rad_s`` of the pose stream (the fused
+speed and yaw rate the daemon's odometry integrates) into ``odom``; ``map -> odom`` is then the
+SLAM correction against it.  The daemon's stream does not carry the raw CAN frames either:
+``/can/<FRAME>`` exists in exports (``carslam export``), not live.
+
+A daemon restart (another ``stream`` id on the pose stream) clears the path and the odometry
+and starts a new Foxglove session (clients drop their buffers); the map follows by snapshot.
+A Foxglove client subscribing to ``/map`` or ``/path`` gets the current one at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import Any
+
+from carslam.errors import TransportError
+from carslam.foxglove import require_sdk
+from carslam.foxglove.convert import SE2, T_MAP, T_PATH, TopicWriter
+from carslam.transport import schema
+from carslam.transport.client import StreamClient, derive_endpoints
+from carslam.transport.curve import ClientSecurity
+
+log = logging.getLogger(__name__)
+
+#: the longest pose-to-pose gap integrated into the odometry (longer: the odometry restarts)
+MAX_ODOM_GAP_S = 0.5
+PATH_POSES = 20_000
+
+
+def parse_listen(listen: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[::1]:PORT`` for IPv6) -> (host, port)."""
+    host, sep, port = listen.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise TransportError(f"--listen {listen!r}: expected HOST:PORT, e.g. 127.0.0.1:8765")
+    host = host.strip("[]") or "127.0.0.1"
+    return host, int(port)
+
+
+class _Listener:
+    """foxglove ServerListener: remembers which latched topics a new subscriber needs."""
+
+    def __init__(self) -> None:
+        self.resend: set[str] = set()
+        self.subscriptions: Counter[str] = Counter()
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self.subscriptions[channel.topic] += 1
+        self.resend.add(channel.topic)
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        self.subscriptions[channel.topic] -= 1
+
+
+class Bridge:
+    """``Bridge(connect, listen=...)``: call :meth:`step` in a loop (or :meth:`run`)."""
+
+    def __init__(
+        self,
+        connect: str,
+        *,
+        listen: str = "127.0.0.1:8765",
+        security: ClientSecurity | None = None,
+        map_period_s: float = 0.5,
+        path_period_s: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        fg = require_sdk()
+        host, port = parse_listen(listen)
+        pub, router = derive_endpoints(connect)
+        self.connect = connect
+        self.clock = clock
+        self.map_period_s = map_period_s
+        self.path_period_s = path_period_s
+        self.stats: Counter[str] = Counter()
+        self.client = StreamClient(pub, router, security=security)
+        self.context = fg.Context()
+        self.topics = TopicWriter(self.context)
+        self.listener = _Listener()
+        try:
+            self.server = fg.start_server(
+                name=f"carslam {connect}",
+                host=host,
+                port=port,
+                context=self.context,
+                server_listener=self.listener,
+            )
+        except Exception as exc:  # the SDK raises its own error types for a busy port
+            self.client.close()
+            raise TransportError(f"--listen {listen}: cannot start the WebSocket server: {exc}")
+        self.port = int(self.server.port())
+        self.stream: int | None = None
+        self.car_t_s: float | None = None
+        self.odom: SE2 | None = None
+        self.mount: SE2 | None = None
+        self.path: deque[SE2] = deque(maxlen=PATH_POSES)
+        self._last_pose_t: float | None = None
+        self._seen: tuple[Any, Any, Any, int] = (None, None, None, -1)
+        self._map_dirty = False
+        self._map_sent_at = -math.inf
+        self._path_dirty = False
+        self._path_sent_at = -math.inf
+        self.closed = False
+
+    # ------------------------------------------------------------------ the loop
+
+    def step(self, timeout_s: float = 0.05, max_messages: int = 500) -> int:
+        """Handle what the daemon sent (waiting up to ``timeout_s`` for the first message)."""
+        c = self.client
+        n = 0
+        wait = timeout_s
+        while n < max_messages:
+            try:
+                got = c.poll(wait, max_messages=1)
+            except schema.VersionMismatchError:
+                raise
+            if not got:
+                break
+            n += got
+            wait = 0.0
+            self._dispatch()
+        self._flush()
+        return n
+
+    def run(self, stop: threading.Event, *, timeout_s: float = 0.05) -> None:
+        while not stop.is_set():
+            self.step(timeout_s)
+
+    def _dispatch(self) -> None:
+        c = self.client
+        pose, scan, diag, version = c.pose, c.scan, c.diag, c.map.version
+        seen_pose, seen_scan, seen_diag, seen_version = self._seen
+        self._seen = (pose, scan, diag, version)
+        if pose is not None and pose is not seen_pose:
+            self._on_pose(pose)
+        if scan is not None and scan is not seen_scan:
+            self._on_scan(scan)
+        if diag is not None and diag is not seen_diag:
+            self._on_diag(diag)
+        if version != seen_version and c.map.state is not None:
+            self._map_dirty = True
+
+    def _new_stream(self, stream: int) -> None:
+        if self.stream is not None:
+            self.stats["daemon_restarts"] += 1
+            log.warning("the daemon restarted (stream %08x): new Foxglove session", stream)
+            self.server.clear_session()
+            self.topics.reset_times()
+        self.stream = stream
+        self.odom = None
+        self._last_pose_t = None
+        self.path.clear()
+        self._path_dirty = True
+
+    def _on_pose(self, p: schema.PoseMsg) -> None:
+        if p.stream != self.stream:
+            self._new_stream(p.stream)
+        self.stats["poses"] += 1
+        self.car_t_s = p.t_s if self.car_t_s is None else max(self.car_t_s, p.t_s)
+        map_pose = (p.x_m, p.y_m, p.yaw_rad)
+        last = self._last_pose_t
+        dt = None if last is None else p.t_s - last
+        if self.odom is None or dt is None or not 0.0 <= dt <= MAX_ODOM_GAP_S:
+            if self.odom is not None:
+                self.stats["odometry_restarts"] += 1
+            self.odom = map_pose  # start odom where the map pose is (map -> odom = identity)
+        else:
+            x, y, yaw = self.odom
+            mid = yaw + 0.5 * p.yaw_rate_rad_s * dt
+            self.odom = (
+                x + p.v_m_s * dt * math.cos(mid),
+                y + p.v_m_s * dt * math.sin(mid),
+                yaw + p.yaw_rate_rad_s * dt,
+            )
+        self._last_pose_t = p.t_s
+        self.topics.pose(p.t_s, map_pose)
+        self.topics.tf(p.t_s, map_pose, self.odom, self.mount)
+        self.topics.odom(p.t_s, self.odom)
+
+    def _on_scan(self, s: schema.ScanMsg) -> None:
+        if s.stream != self.stream:
+            self._new_stream(s.stream)
+        self.stats["scans"] += 1
+        self.car_t_s = s.t_s if self.car_t_s is None else max(self.car_t_s, s.t_s)
+        self.mount = s.mount
+        self.topics.scan(s)
+        self.path.append(s.pose)
+        self._path_dirty = True
+
+    def _on_diag(self, d: schema.DiagMsg) -> None:
+        self.stats["diags"] += 1
+        t = self.car_t_s if self.car_t_s is not None else d.t_s
+        payload = dict(d.data)
+        payload["daemon_time_s"] = d.t_s
+        payload["bridge"] = self.diag()
+        self.topics.diagnostics(t, payload)
+
+    def _flush(self) -> None:
+        """Send the map / the path if they changed (rate-limited) or a client just subscribed."""
+        now = self.clock()
+        resend = self.listener.resend
+        if resend:
+            if T_MAP in resend:
+                self._map_dirty = self.client.map.state is not None
+                self._map_sent_at = -math.inf
+            if T_PATH in resend:
+                self._path_dirty = True
+                self._path_sent_at = -math.inf
+            resend.clear()
+        st = self.client.map.state
+        if self._map_dirty and st is not None and now - self._map_sent_at >= self.map_period_s:
+            t = self.car_t_s if self.car_t_s is not None else time.time()
+            self.topics.map(t, st.grid, st.origin_xy_m, st.resolution_m)
+            self.stats["maps_sent"] += 1
+            self._map_dirty = False
+            self._map_sent_at = now
+        if self._path_dirty and self.car_t_s is not None and now - self._path_sent_at >= (
+            self.path_period_s
+        ):
+            self.topics.path(self.car_t_s, list(self.path))
+            self._path_dirty = False
+            self._path_sent_at = now
+
+    # ------------------------------------------------------------------ state
+
+    def diag(self) -> dict[str, Any]:
+        """The bridge's counters (also under ``bridge`` in /diagnostics)."""
+        st = self.client.map.state
+        return {
+            **dict(self.stats),
+            "client": dict(self.client.stats),
+            "map": {**dict(self.client.map.stats), "seq": st.seq if st is not None else -1},
+            "subscriptions": {k: v for k, v in self.listener.subscriptions.items() if v},
+        }
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self.server.stop()
+        finally:
+            self.topics.close()
+            self.client.close()
+
+    def __enter__(self) -> Bridge:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
