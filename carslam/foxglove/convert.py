@@ -86,7 +86,9 @@ def ns(t_s: float) -> int:
 
 
 def stamp(t_s: float) -> Timestamp:
-    return Timestamp.from_epoch_secs(max(0.0, float(t_s)))
+    """The message timestamp of ``t_s``: the same nanosecond as its log time (:func:`ns`)."""
+    sec, nsec = divmod(ns(t_s), 1_000_000_000)
+    return Timestamp(sec, nsec)
 
 
 def compose(a: SE2, b: SE2) -> SE2:
