@@ -118,7 +118,7 @@ class Bridge:
         except Exception as exc:  # the SDK raises its own error types for a busy port
             self.client.close()
             raise TransportError(f"--listen {listen}: cannot start the WebSocket server: {exc}")
-        self.port = int(self.server.port())
+        self.port = int(self.server.port)
         self.stream: int | None = None
         self.car_t_s: float | None = None
         self.odom: SE2 | None = None
