@@ -46,7 +46,7 @@ from typing import Any
 
 from carslam.errors import TransportError
 from carslam.foxglove import require_sdk
-from carslam.foxglove.convert import SE2, T_MAP, T_PATH, TopicWriter
+from carslam.foxglove.convert import SE2, T_MAP, T_PATH, TopicWriter, pose
 from carslam.transport import schema
 from carslam.transport.client import StreamClient, derive_endpoints
 from carslam.transport.curve import ClientSecurity
@@ -123,7 +123,7 @@ class Bridge:
         self.car_t_s: float | None = None
         self.odom: SE2 | None = None
         self.mount: SE2 | None = None
-        self.path: deque[SE2] = deque(maxlen=PATH_POSES)
+        self.path: deque[Any] = deque(maxlen=PATH_POSES)  #: foxglove Pose of each scan
         self._last_pose_t: float | None = None
         self._seen: tuple[Any, Any, Any, int] = (None, None, None, -1)
         self._map_dirty = False
@@ -214,7 +214,7 @@ class Bridge:
         self.car_t_s = s.t_s if self.car_t_s is None else max(self.car_t_s, s.t_s)
         self.mount = s.mount
         self.topics.scan(s)
-        self.path.append(s.pose)
+        self.path.append(pose(s.pose))
         self._path_dirty = True
 
     def _on_diag(self, d: schema.DiagMsg) -> None:
@@ -247,7 +247,7 @@ class Bridge:
         if self._path_dirty and self.car_t_s is not None and now - self._path_sent_at >= (
             self.path_period_s
         ):
-            self.topics.path(self.car_t_s, list(self.path))
+            self.topics.path_of(self.car_t_s, self.path)
             self._path_dirty = False
             self._path_sent_at = now
 

@@ -434,6 +434,12 @@ class TopicWriter:
     def path(self, t_s: float, poses: Sequence[SE2] | npt.NDArray[np.float64]) -> None:
         self.path_ch.log(poses_in_frame(t_s, poses), log_time=self._time(T_PATH, t_s))
 
+    def path_of(self, t_s: float, poses: Sequence[Pose]) -> None:
+        """``/path`` from ready-made ``Pose`` objects (a growing path reuses them: building
+        Pose objects is what costs, not sending them)."""
+        msg = PosesInFrame(timestamp=stamp(t_s), frame_id=MAP, poses=list(poses))
+        self.path_ch.log(msg, log_time=self._time(T_PATH, t_s))
+
     def scan(self, scan: ScanLike, *, range_limits: bool = True) -> None:
         if self._scan_ch is None:
             meta = {

@@ -48,6 +48,7 @@ from carslam.foxglove.convert import (
     invert,
     transform,
 )
+from carslam.foxglove.convert import pose as pose_of
 
 DIAG_PERIOD_S = 1.0
 
@@ -141,6 +142,7 @@ def export_drive(
     if map_dir is not None:
         occ, meta, traj_t, traj = _load_map_dir(Path(map_dir))
     traj_index = {float(t): i for i, t in enumerate(traj_t.tolist())}
+    traj_poses = [pose_of((float(x), float(y), float(yaw))) for x, y, yaw in traj.tolist()]
 
     gw = Gateway(
         inp.can_config,
@@ -210,7 +212,7 @@ def export_drive(
             return
         slam = (float(traj[k, 0]), float(traj[k, 1]), float(traj[k, 2]))
         state["anchor"] = (slam, (odom_pose.x_m, odom_pose.y_m, odom_pose.yaw_rad))
-        topics.path(float(traj_t[k]), traj[: k + 1])
+        topics.path_of(float(traj_t[k]), traj_poses[: k + 1])
         state["path_n"] += 1
 
     def on_events(poses: list[Any]) -> None:
