@@ -13,7 +13,7 @@ topic              schema                 from
 ``/pose``          foxglove.PoseInFrame   every ``pose`` message (map frame)
 ``/tf``            foxglove.FrameTransforms  with each pose: map->odom, odom->base_link,
                                           base_link->laser (the mount of the last scan)
-``/odom``          foxglove.PoseInFrame   the odometry pose (odom frame), see below
+``/odom``          foxglove.Odometry      the odometry pose (odom frame), speed, yaw rate
 ``/scan``          foxglove.LaserScan     every ``scan`` message (laser frame)
 ``/path``          foxglove.PosesInFrame  the SLAM poses of the scans (at most 1 Hz)
 ``/map``           foxglove.Grid          the assembled map, when it changed (at most 2 Hz)
@@ -205,7 +205,7 @@ class Bridge:
         self._last_pose_t = p.t_s
         self.topics.pose(p.t_s, map_pose)
         self.topics.tf(p.t_s, map_pose, self.odom, self.mount)
-        self.topics.odom(p.t_s, self.odom)
+        self.topics.odom(p.t_s, self.odom, p.v_m_s, p.yaw_rate_rad_s)
 
     def _on_scan(self, s: schema.ScanMsg) -> None:
         if s.stream != self.stream:

@@ -37,6 +37,7 @@ from foxglove.channels import (  # noqa: E402
     FrameTransformsChannel,
     GridChannel,
     LaserScanChannel,
+    OdometryChannel,
     PoseInFrameChannel,
     PosesInFrameChannel,
     SceneUpdateChannel,
@@ -49,6 +50,7 @@ from foxglove.messages import (  # noqa: E402
     LaserScan,
     LinePrimitive,
     LinePrimitiveLineType,
+    Odometry,
     PackedElementField,
     PackedElementFieldNumericType,
     Point3,
@@ -135,6 +137,19 @@ def frame_transforms(
     if mount is not None:
         out.append(transform(t_s, BASE, LASER, mount))
     return FrameTransforms(transforms=out)
+
+
+def odometry(t_s: float, p: SE2, v_m_s: float, yaw_rate_rad_s: float) -> Odometry:
+    """The odometry pose in ``odom`` with the base's speed and yaw rate (in ``base_link``, as
+    nav_msgs/Odometry has its twist)."""
+    return Odometry(
+        timestamp=stamp(t_s),
+        frame_id=ODOM,
+        body_frame_id=BASE,
+        pose=pose(p),
+        linear_velocity=Vector3(x=float(v_m_s), y=0.0, z=0.0),
+        angular_velocity=Vector3(x=0.0, y=0.0, z=float(yaw_rate_rad_s)),
+    )
 
 
 def pose_in_frame(t_s: float, p: SE2, frame: str = MAP) -> PoseInFrame:
@@ -457,9 +472,10 @@ class TopicWriter:
         ch = self._optional(T_TRUTH, PoseInFrameChannel)
         ch.log(pose_in_frame(t_s, p, WORLD), log_time=self._time(T_TRUTH, t_s))
 
-    def odom(self, t_s: float, p: SE2) -> None:
-        ch = self._optional(T_ODOM, PoseInFrameChannel)
-        ch.log(pose_in_frame(t_s, p, ODOM), log_time=self._time(T_ODOM, t_s))
+    def odom(self, t_s: float, p: SE2, v_m_s: float, yaw_rate_rad_s: float) -> None:
+        ch = self._optional(T_ODOM, OdometryChannel)
+        msg = odometry(t_s, p, v_m_s, yaw_rate_rad_s)
+        ch.log(msg, log_time=self._time(T_ODOM, t_s))
 
     def walls(self, t_s: float, walls: Sequence[Sequence[float]]) -> None:
         ch = self._optional(T_WORLD, SceneUpdateChannel)

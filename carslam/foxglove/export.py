@@ -197,7 +197,7 @@ def export_drive(
             map_pose = compose(anchor[0], compose(invert(anchor[1]), odom))
             topics.pose(p.t_s, map_pose, MAP)
         topics.tf(p.t_s, map_pose, odom, mount)
-        topics.odom(p.t_s, odom)
+        topics.odom(p.t_s, odom, p.v_m_s, p.yaw_rate_rad_s)
         report.end_s = p.t_s
         if p.t_s >= state["next_diag"]:
             state["next_diag"] = p.t_s + DIAG_PERIOD_S

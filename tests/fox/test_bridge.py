@@ -27,7 +27,7 @@ EXPECTED_SCHEMAS = {
     "/map": ("foxglove.Grid", "protobuf"),
     "/tf": ("foxglove.FrameTransforms", "protobuf"),
     "/pose": ("foxglove.PoseInFrame", "protobuf"),
-    "/odom": ("foxglove.PoseInFrame", "protobuf"),
+    "/odom": ("foxglove.Odometry", "protobuf"),
     "/path": ("foxglove.PosesInFrame", "protobuf"),
     "/scan": ("foxglove.LaserScan", "protobuf"),
     "/diagnostics": ("carslam.Diagnostics", "jsonschema"),
@@ -154,6 +154,10 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     assert last.log_time_ns == round(pose.t_s * 1e9)
     assert (p.position.x, p.position.y) == pytest.approx((pose.x_m, pose.y_m), abs=1e-9)
     assert wrap(yaw_of(p.orientation) - pose.yaw_rad) == pytest.approx(0.0, abs=1e-9)
+    odo = new["/odom"][-1].value
+    assert (odo.frame_id, odo.body_frame_id) == ("odom", "base_link")
+    assert odo.linear_velocity.x == pytest.approx(pose.v_m_s)
+    assert odo.angular_velocity.z == pytest.approx(pose.yaw_rate_rad_s)
     # /tf: map -> odom -> base_link composes to that pose; base_link -> laser is the mount
     tf = {(x.parent_frame_id, x.child_frame_id): x for x in new["/tf"][-1].value.transforms}
     as_se2 = {

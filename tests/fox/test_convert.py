@@ -109,3 +109,36 @@ def test_bridge_integrates_odometry_and_resets_on_restart() -> None:
         b._on_pose(PoseMsg(8, 1, 50.0, 1.0, 2.0, 3.0))  # another daemon: times start over
         assert b.stats["daemon_restarts"] == 1 and b.odom == (1.0, 2.0, 3.0)
         assert b.topics.stats["reordered_/pose"] == 0
+
+
+def test_layout_file_is_current_and_names_our_topics() -> None:
+    import runpy
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[2] / "tools" / "foxglove" / "make_layout.py"
+    mod = runpy.run_path(str(tool))
+    assert mod["main"](["--check"]) == 0, "run python tools/foxglove/make_layout.py"
+    doc = json.loads(mod["OUT"].read_text())
+    assert doc["version"] == 1
+
+    panels: list[dict[str, object]] = []
+
+    def walk(node: object) -> None:
+        if isinstance(node, dict):
+            if node.get("type") == "panel":
+                panels.append(node)
+            for v in node.values():
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+
+    walk(doc["content"])
+    kinds = [p["panelType"] for p in panels]
+    assert kinds.count("ThreeDee") == 1 and kinds.count("Plot") == 4 and "RawMessages" in kinds
+    three = next(p for p in panels if p["panelType"] == "ThreeDee")
+    assert {"/map", "/scan", "/pose", "/path"} <= set(three["config"]["topics"])  # type: ignore[index]
+    ours = {"/odom", "/diagnostics", "/can/ODOMETRY"}
+    series = [s["value"] for p in panels if p["panelType"] == "Plot" for s in p["config"]["paths"]]  # type: ignore[index]
+    assert {v.partition(".")[0] for v in series} <= ours
+    assert "/diagnostics.slam.neff" in series and "/diagnostics.cpu_pct" in series

@@ -26,7 +26,7 @@ PROTOBUF_TOPICS = {
     "/tf": "foxglove.FrameTransforms",
     "/tf_static": "foxglove.FrameTransforms",
     "/pose": "foxglove.PoseInFrame",
-    "/odom": "foxglove.PoseInFrame",
+    "/odom": "foxglove.Odometry",
     "/path": "foxglove.PosesInFrame",
     "/scan": "foxglove.LaserScan",
     "/truth": "foxglove.PoseInFrame",
@@ -156,6 +156,8 @@ def test_times_are_monotonic_and_the_drives_own(exported: Any, sim_drive: Path) 
     assert [t for t, _ in by_topic["/can/ODOMETRY"]] == [t for t, _ in by_topic["/odom"]]
     assert abs(by_topic["/odom"][0][0] * 1e-9 - first) < 0.05
     assert by_topic["/odom"][-1][0] * 1e-9 - first == pytest.approx(10.0, abs=0.1)
+    speed = [m.linear_velocity.x for _, m in by_topic["/odom"]]
+    assert 0.1 < max(speed) < 3.0  # the drive's speed (m/s) for the speed plot
 
 
 def test_path_is_trajectory_csv(exported: Any, sim_map: Path) -> None:
