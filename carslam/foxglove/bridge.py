@@ -46,7 +46,7 @@ from typing import Any
 
 from carslam.errors import TransportError
 from carslam.foxglove import require_sdk
-from carslam.foxglove.convert import SE2, T_MAP, T_PATH, TopicWriter, pose
+from carslam.foxglove.convert import SE2, T_DIAG, T_MAP, T_PATH, TopicWriter, pose
 from carslam.transport import schema
 from carslam.transport.client import StreamClient, derive_endpoints
 from carslam.transport.curve import ClientSecurity
@@ -130,6 +130,7 @@ class Bridge:
         self._map_sent_at = -math.inf
         self._path_dirty = False
         self._path_sent_at = -math.inf
+        self._diag_on_wall_clock = False
         self.closed = False
 
     # ------------------------------------------------------------------ the loop
@@ -219,7 +220,14 @@ class Bridge:
 
     def _on_diag(self, d: schema.DiagMsg) -> None:
         self.stats["diags"] += 1
-        t = self.car_t_s if self.car_t_s is not None else d.t_s
+        if self.car_t_s is None:  # no pose or scan yet (the car is off?): the daemon's clock
+            t = d.t_s
+            self._diag_on_wall_clock = True
+        else:
+            t = self.car_t_s
+            if self._diag_on_wall_clock:  # from now on the car's time line, maybe earlier
+                self._diag_on_wall_clock = False
+                self.topics.reset_times(T_DIAG)
         payload = dict(d.data)
         payload["daemon_time_s"] = d.t_s
         payload["bridge"] = self.diag()

@@ -414,9 +414,13 @@ class TopicWriter:
         self.stats[topic] += 1
         return t
 
-    def reset_times(self) -> None:
-        """Forget the last log times (a new session: its times may start earlier)."""
-        self._last_ns.clear()
+    def reset_times(self, topic: str | None = None) -> None:
+        """Forget the last log times (of ``topic``, or all: a new session, whose times may
+        start earlier)."""
+        if topic is None:
+            self._last_ns.clear()
+        else:
+            self._last_ns.pop(topic, None)
 
     def _optional(self, topic: str, make: Any) -> Any:
         ch = self._opt.get(topic)

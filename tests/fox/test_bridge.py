@@ -98,7 +98,8 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
                             (("/map", 1), ("/pose", 30), ("/scan", 5), ("/diagnostics", 1))),
                 timeout_s=90,
             )
-            assert ok, {t: len(v) for t, v in fox.messages.items()}
+            counts = {t: len(v) for t, v in fox.messages.items()}
+            assert ok, (counts, sorted(fox.topics()), fox.statuses, dict(bridge.stats))
             procs[0].kill()
             procs[0].wait(10)
             watcher.close()

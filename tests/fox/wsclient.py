@@ -46,6 +46,7 @@ class FoxgloveClient:
     subscriptions: dict[int, int] = field(default_factory=dict)  # subscription id -> channel
     messages: dict[str, list[Received]] = field(default_factory=lambda: defaultdict(list))
     server_infos: list[dict[str, Any]] = field(default_factory=list)
+    statuses: list[dict[str, Any]] = field(default_factory=list)
     decoders: Decoders = field(default_factory=Decoders)
     _next_sub: int = 1
     _cm: Any = None
@@ -94,6 +95,8 @@ class FoxgloveClient:
                 self.channels[int(ch["id"])] = ch
                 new.append(int(ch["id"]))
             self._subscribe(new)
+        elif op == "status":
+            self.statuses.append(msg)
         elif op == "unadvertise":
             for cid in msg["channelIds"]:
                 self.channels.pop(int(cid), None)
