@@ -26,8 +26,8 @@ def require_sdk() -> ModuleType:
     """The ``foxglove`` module, or a :class:`FoxgloveMissingError` that says how to install it."""
     try:
         import foxglove
-        import foxglove.channels  # noqa: F401
-        import foxglove.messages  # noqa: F401
+        import foxglove.channels
+        import foxglove.messages
     except ImportError as exc:
         raise FoxgloveMissingError(
             f"this command needs the Foxglove SDK ({exc}); install it with: {INSTALL_HINT}"

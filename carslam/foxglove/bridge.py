@@ -105,7 +105,7 @@ class Bridge:
         self.stats: Counter[str] = Counter()
         self.client = StreamClient(pub, router, security=security)
         self.context = fg.Context()
-        self.topics = TopicWriter(self.context)
+        self.topics = TopicWriter(self.context, live=True)
         self.listener = _Listener()
         try:
             self.server = fg.start_server(
@@ -117,7 +117,9 @@ class Bridge:
             )
         except Exception as exc:  # the SDK raises its own error types for a busy port
             self.client.close()
-            raise TransportError(f"--listen {listen}: cannot start the WebSocket server: {exc}")
+            raise TransportError(
+                f"--listen {listen}: cannot start the WebSocket server: {exc}"
+            ) from None
         self.port = int(self.server.port)
         self.stream: int | None = None
         self.car_t_s: float | None = None
@@ -252,8 +254,10 @@ class Bridge:
             self.stats["maps_sent"] += 1
             self._map_dirty = False
             self._map_sent_at = now
-        if self._path_dirty and self.car_t_s is not None and now - self._path_sent_at >= (
-            self.path_period_s
+        if (
+            self._path_dirty
+            and self.car_t_s is not None
+            and now - self._path_sent_at >= (self.path_period_s)
         ):
             self.topics.path_of(self.car_t_s, self.path)
             self._path_dirty = False

@@ -169,13 +169,20 @@ def poses_in_frame(
 class ScanLike(Protocol):
     """What a scan needs: :class:`carslam.sensor.types.LaserScan` and ``schema.ScanMsg`` fit."""
 
-    t_s: float
-    ranges_m: npt.NDArray[Any]
-    status: npt.NDArray[np.uint8]
-    angle_min_rad: float
-    angle_increment_rad: float
-    range_min_m: float
-    range_max_m: float
+    @property
+    def t_s(self) -> float: ...
+    @property
+    def ranges_m(self) -> npt.NDArray[Any]: ...
+    @property
+    def status(self) -> npt.NDArray[np.uint8]: ...
+    @property
+    def angle_min_rad(self) -> float: ...
+    @property
+    def angle_increment_rad(self) -> float: ...
+    @property
+    def range_min_m(self) -> float: ...
+    @property
+    def range_max_m(self) -> float: ...
 
 
 def scan_ranges(scan: ScanLike) -> npt.NDArray[np.float64]:
@@ -246,7 +253,7 @@ def occupancy_grid(
 ) -> Grid:
     """The map as a ``foxglove.Grid`` in ``map``: row 0 = lowest y, its corner at the origin
     (nav_msgs/OccupancyGrid conventions, as the transport has them)."""
-    h, w = grid.shape
+    w = grid.shape[1]
     return Grid(
         timestamp=stamp(t_s),
         frame_id=MAP,
@@ -327,6 +334,83 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def _counters(*names: str) -> dict[str, int]:
+    return dict.fromkeys(names, 0)
+
+
+#: the shape of the daemon's diag document (``Daemon.stats()``, docs/transport.md ``diag``)
+#: and the bridge's additions: the JSON schema of ``/diagnostics`` is made from it, so the Plot
+#: panel completes these paths; other keys are allowed and travel as well.
+DIAG_TEMPLATE: dict[str, Any] = {
+    "host_state": "RUNNING",
+    "degraded": ["reason"],
+    "cpu_pct": 0.0,
+    "loop_cores": 0.0,
+    "slam_budget_cores": 0.0,
+    "daemon_time_s": 0.0,
+    "can": _counters(
+        "frames",
+        "crc_errors",
+        "dlc_errors",
+        "duplicates",
+        "counter_values_missing",
+        "lost_frames",
+        "unknown_ids",
+        "error_frames",
+        "malformed_frames",
+        "stm32_resets",
+        "scans_complete",
+        "scans_partial",
+        "scans_dropped",
+        "checksum_mismatches",
+    ),
+    "gateway": _counters(
+        "messages", "host_frames_seen", "receiver_failures", "scans_released", "scans_forced"
+    ),
+    "stm32": {
+        "state": "IDLE",
+        "fault_flags": 0,
+        "faults": ["name"],
+        "battery_mv": 0,
+        "imu_temp_degc": 0,
+        "protocol_version": 0,
+        "resets": 0,
+    },
+    "source": _counters(
+        "odometry_samples", "odometry_out_of_order", "scans", "status_frames", "clock_resyncs"
+    ),
+    "tick_clock": {"offset_s": 0.0, "resyncs": 0, "resets": 0, "late_frames": 0, "epoch": 0},
+    "odometry": {"gyro_bias_dps": 0.0, "standstill": False},
+    "teleop": {"estop_latched": False, "rearm_required": False},
+    "queues": _counters("slam", "slam_dropped", "collate_scan"),
+    "slam": {"particles": 0, "neff": 0.0, "scans": 0, "processed": 0},
+    "transport": {
+        "pub": _counters(
+            "sent_pose",
+            "sent_scan",
+            "sent_map",
+            "sent_diag",
+            "dropped_pose",
+            "dropped_scan",
+            "dropped_map",
+            "dropped_diag",
+            "sent_bytes",
+            "map_keyframes",
+            "map_deltas",
+            "map_seq",
+        ),
+        "router": {},
+    },
+    "bridge": {
+        **_counters("poses", "scans", "diags", "maps_sent", "daemon_restarts"),
+        "client": _counters("missed_scan", "missed_diag", "snapshot_requests"),
+        "map": _counters("keyframes", "deltas", "gaps", "snapshots", "seq"),
+        "subscriptions": {},
+    },
+}
+DIAG_SCHEMA = json_schema_of(DIAG_TEMPLATE, "carslam.Diagnostics")
+
+
 class CanFrameCodec:
     """Decoded frames -> ``/can/<FRAME>`` JSON: every DBC signal by its name in its DBC unit
     (raw * scale + offset), plus ``counter`` for E2E frames; schema and units from the DBC."""
@@ -391,7 +475,9 @@ class CanFrameCodec:
 class TopicWriter:
     """The carslam topics on one Foxglove context (see the module docstring)."""
 
-    def __init__(self, context: Context) -> None:
+    def __init__(self, context: Context, *, live: bool = False) -> None:
+        """``live``: make every live topic's channel now (a WebSocket client then sees them all
+        advertised when it connects), not at the topic's first message."""
         self.context = context
         self.stats: Counter[str] = Counter()
         self._last_ns: dict[str, int] = {}
@@ -403,6 +489,10 @@ class TopicWriter:
         self._json: dict[str, Channel] = {}
         self._can = CanFrameCodec()
         self._opt: dict[str, Any] = {}
+        if live:
+            self._scan_channel(None)
+            self._optional(T_ODOM, OdometryChannel)
+            self._json_channel(T_DIAG, DIAG_SCHEMA, None)
 
     def _time(self, topic: str, t_s: float) -> int:
         t = ns(t_s)
@@ -459,18 +549,22 @@ class TopicWriter:
         msg = PosesInFrame(timestamp=stamp(t_s), frame_id=MAP, poses=list(poses))
         self.path_ch.log(msg, log_time=self._time(T_PATH, t_s))
 
-    def scan(self, scan: ScanLike, *, range_limits: bool = True) -> None:
+    def _scan_channel(self, scan: ScanLike | None) -> LaserScanChannel:
+        """The /scan channel; made at the first scan, its metadata has the sensor's limits."""
         if self._scan_ch is None:
-            meta = {
-                "frame_id": LASER,
-                "angle_increment_rad": repr(float(scan.angle_increment_rad)),
-                "range_min_m": repr(float(scan.range_min_m)),
-                "range_max_m": repr(float(scan.range_max_m)),
-                "no_return": "+inf",
-                "missing": "NaN",
-            }
+            meta = {"frame_id": LASER, "no_return": "+inf", "missing": "NaN"}
+            if scan is not None:
+                meta.update(
+                    angle_increment_rad=repr(float(scan.angle_increment_rad)),
+                    range_min_m=repr(float(scan.range_min_m)),
+                    range_max_m=repr(float(scan.range_max_m)),
+                )
             self._scan_ch = LaserScanChannel(T_SCAN, metadata=meta, context=self.context)
-        self._scan_ch.log(laser_scan(scan), log_time=self._time(T_SCAN, scan.t_s))
+        return self._scan_ch
+
+    def scan(self, scan: ScanLike) -> None:
+        ch = self._scan_channel(scan)
+        ch.log(laser_scan(scan), log_time=self._time(T_SCAN, scan.t_s))
 
     def truth(self, t_s: float, p: SE2) -> None:
         ch = self._optional(T_TRUTH, PoseInFrameChannel)
@@ -498,19 +592,22 @@ class TopicWriter:
         ch = self._json.get(topic)
         if ch is None:
             sch = schema if schema is not None else json_schema_of(payload, title=topic)
-            ch = self._json[topic] = Channel(
-                topic, schema=sch, metadata=metadata, context=self.context
-            )
+            ch = self._json_channel(topic, sch, metadata)
         data = json.dumps(jsonable(payload), allow_nan=False, separators=(",", ":"))
         ch.log(data.encode("utf-8"), log_time=self._time(topic, t_s))
 
+    def _json_channel(
+        self, topic: str, schema: dict[str, Any], metadata: dict[str, str] | None
+    ) -> Channel:
+        ch = self._json[topic] = Channel(
+            topic, schema=schema, metadata=metadata, context=self.context
+        )
+        return ch
+
     def diagnostics(self, t_s: float, data: Mapping[str, Any]) -> None:
-        """The daemon's diag map as JSON; its schema is that of the first one (the Plot
-        panel completes message paths such as ``/diagnostics.slam.neff`` from it)."""
-        if T_DIAG not in self._json:
-            self.json(T_DIAG, t_s, data, json_schema_of(jsonable(data), "carslam.Diagnostics"))
-        else:
-            self.json(T_DIAG, t_s, data)
+        """The daemon's diag map as JSON, with :data:`DIAG_SCHEMA` (the Plot panel completes
+        message paths such as ``/diagnostics.slam.neff`` from it)."""
+        self.json(T_DIAG, t_s, data, DIAG_SCHEMA)
 
     def can_frame(self, t_s: float, frame: Any) -> None:
         cls = type(frame)

@@ -298,4 +298,3 @@ def export_drive(
     report.wall_s = time.perf_counter() - wall0
     report.cpu_s = time.process_time() - cpu0
     return report
-

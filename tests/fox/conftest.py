@@ -71,5 +71,7 @@ def sim_map(sim_drive: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("fox-map")
     out = tmp / "map"
     cfg = small_config(tmp)
-    assert main(["map", str(sim_drive), "--out", str(out), "--config", str(cfg), "--no-progress"]) == 0
+    assert (
+        main(["map", str(sim_drive), "--out", str(out), "--config", str(cfg), "--no-progress"]) == 0
+    )
     return out

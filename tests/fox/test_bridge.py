@@ -94,8 +94,10 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
             watcher = Watcher(endpoint)
             procs.append(start_replay(sim_drive, tmp_path / "r1", endpoint, cfg, 1.0))
             ok = fox.pump_until(
-                lambda: all(len(fox.messages[t]) >= n for t, n in
-                            (("/map", 1), ("/pose", 30), ("/scan", 5), ("/diagnostics", 1))),
+                lambda: all(
+                    len(fox.messages[t]) >= n
+                    for t, n in (("/map", 1), ("/pose", 30), ("/scan", 5), ("/diagnostics", 1))
+                ),
                 timeout_s=90,
             )
             counts = {t: len(v) for t, v in fox.messages.items()}
@@ -161,9 +163,7 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     assert odo.angular_velocity.z == pytest.approx(pose.yaw_rate_rad_s)
     # /tf: map -> odom -> base_link composes to that pose; base_link -> laser is the mount
     tf = {(x.parent_frame_id, x.child_frame_id): x for x in new["/tf"][-1].value.transforms}
-    as_se2 = {
-        k: (v.translation.x, v.translation.y, yaw_of(v.rotation)) for k, v in tf.items()
-    }
+    as_se2 = {k: (v.translation.x, v.translation.y, yaw_of(v.rotation)) for k, v in tf.items()}
     m = compose(as_se2[("map", "odom")], as_se2[("odom", "base_link")])
     assert m[:2] == pytest.approx((pose.x_m, pose.y_m), abs=1e-6)
     assert as_se2[("base_link", "laser")] == pytest.approx(published.scan.mount, abs=1e-9)

@@ -99,7 +99,7 @@ def exported(sim_drive: Path, sim_map: Path, tmp_path_factory: pytest.TempPathFa
 
 
 def test_topics_and_schemas(exported: Any) -> None:
-    path, (summary, by_topic, schemas) = exported
+    _path, (_summary, by_topic, schemas) = exported
     for topic, name in PROTOBUF_TOPICS.items():
         schema, channel = schemas[topic]
         assert (schema.name, schema.encoding, channel.message_encoding) == (
