@@ -63,7 +63,9 @@ def _do_foxglove(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     if args.duration is not None:
-        threading.Timer(args.duration, stop.set).start()
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
     try:
         with Bridge(args.connect, listen=args.listen, security=security) as bridge:
             host = args.listen.rpartition(":")[0] or "127.0.0.1"

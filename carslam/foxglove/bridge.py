@@ -56,6 +56,8 @@ log = logging.getLogger(__name__)
 #: the longest pose-to-pose gap integrated into the odometry (longer: the odometry restarts)
 MAX_ODOM_GAP_S = 0.5
 PATH_POSES = 20_000
+#: the largest map sent (a 200 m x 200 m map at 5 cm; a Grid takes 5 bytes a cell)
+MAX_GRID_CELLS = 4096 * 4096
 
 
 def parse_listen(listen: str) -> tuple[str, int]:
@@ -143,10 +145,7 @@ class Bridge:
         n = 0
         wait = timeout_s
         while n < max_messages:
-            try:
-                got = c.poll(wait, max_messages=1)
-            except schema.VersionMismatchError:
-                raise
+            got = c.poll(wait, max_messages=1)  # one at a time: each is converted
             if not got:
                 break
             n += got
@@ -238,7 +237,7 @@ class Bridge:
     def _flush(self) -> None:
         """Send the map / the path if they changed (rate-limited) or a client just subscribed."""
         now = self.clock()
-        resend = self.listener.resend
+        resend, self.listener.resend = self.listener.resend, set()
         if resend:
             if T_MAP in resend:
                 self._map_dirty = self.client.map.state is not None
@@ -246,14 +245,16 @@ class Bridge:
             if T_PATH in resend:
                 self._path_dirty = True
                 self._path_sent_at = -math.inf
-            resend.clear()
         st = self.client.map.state
         if self._map_dirty and st is not None and now - self._map_sent_at >= self.map_period_s:
-            t = self.car_t_s if self.car_t_s is not None else time.time()
-            self.topics.map(t, st.grid, st.origin_xy_m, st.resolution_m)
-            self.stats["maps_sent"] += 1
             self._map_dirty = False
             self._map_sent_at = now
+            if st.grid.size > MAX_GRID_CELLS:
+                self.stats["maps_too_large"] += 1
+            else:
+                t = self.car_t_s if self.car_t_s is not None else time.time()
+                self.topics.map(t, st.grid, st.origin_xy_m, st.resolution_m)
+                self.stats["maps_sent"] += 1
         if (
             self._path_dirty
             and self.car_t_s is not None

@@ -16,19 +16,19 @@ SIM_S = 10.0
 FAULTS = "drop=0.02,crc=0.02,dup=0.01,dlc=0.01,unknown=0.01"
 
 
-def _require(module: str) -> None:
-    try:
-        __import__(module)
-    except ImportError as exc:
-        if IN_CI:
-            pytest.fail(f"CI=true but {module} is missing (pip install -e '.[dev]'): {exc}")
-        pytest.skip(f"{module} not installed: pip install -e '.[dev]'")
+EXTRA_MODULES = ("foxglove", "mcap", "websockets", "google.protobuf")
 
 
-@pytest.fixture(scope="session", autouse=True)
-def foxglove_extra() -> None:
-    for module in ("foxglove", "mcap", "websockets", "google.protobuf"):
-        _require(module)
+def require_extra() -> None:
+    """At a test module's import: skip it without the extra and the readers (``.[dev]``),
+    except under CI=true, where that fails."""
+    for module in EXTRA_MODULES:
+        try:
+            __import__(module)
+        except ImportError as exc:
+            if IN_CI:
+                pytest.fail(f"CI=true but {module} is missing (pip install -e '.[dev]'): {exc}")
+            pytest.skip(f"{module} not installed: pip install -e '.[dev]'", allow_module_level=True)
 
 
 def small_config(tmp: Path) -> Path:

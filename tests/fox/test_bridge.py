@@ -18,8 +18,11 @@ import pytest
 from carslam.transport.client import StreamClient
 from carslam.transport.config import free_port_pair
 
-from .conftest import small_config
-from .wsclient import FoxgloveClient
+from .conftest import require_extra, small_config
+
+require_extra()
+
+from .wsclient import FoxgloveClient  # noqa: E402
 
 pytestmark = pytest.mark.slow
 

@@ -10,6 +10,10 @@ import pytest
 
 from carslam.sensor.types import LaserScan
 
+from .conftest import require_extra
+
+require_extra()
+
 
 def test_scan_ranges_follow_rep117() -> None:
     from carslam.foxglove.convert import laser_scan, scan_ranges
@@ -142,3 +146,19 @@ def test_layout_file_is_current_and_names_our_topics() -> None:
     series = [s["value"] for p in panels if p["panelType"] == "Plot" for s in p["config"]["paths"]]  # type: ignore[index]
     assert {v.partition(".")[0] for v in series} <= ours
     assert "/diagnostics.slam.neff" in series and "/diagnostics.cpu_pct" in series
+
+
+def test_foxglove_command(capsys: pytest.CaptureFixture[str]) -> None:
+    from carslam.cli import main
+
+    # no daemon there: the bridge waits for one, serves, and stops after --duration
+    argv = ["foxglove", "--connect", "tcp://127.0.0.1:1", "--listen", "127.0.0.1:0"]
+    assert main([*argv, "--duration", "0.3"]) == 0
+    out = capsys.readouterr().out
+    assert "ws://127.0.0.1:" in out and "0 poses" in out
+    assert main(["foxglove", "--connect", "tcp://127.0.0.1:1", "--listen", "nowhere"]) == 2
+    assert "--listen 'nowhere': expected HOST:PORT" in capsys.readouterr().err
+    assert main(["foxglove", "--connect", "tcp://127.0.0.1:1", "--server-key", "k"]) == 2
+    assert "go together" in capsys.readouterr().err
+    assert main(["foxglove", "--connect", "udp://x"]) == 2
+    assert "unsupported transport" in capsys.readouterr().err

@@ -16,8 +16,11 @@ import pytest
 from carslam.cli import main
 from carslam.io.trajectory import read_trajectory_csv
 
-from .conftest import FAULTS, simulate
-from .decode import Decoders
+from .conftest import FAULTS, require_extra, simulate
+
+require_extra()
+
+from .decode import Decoders  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
