@@ -204,6 +204,8 @@ def export_drive(
             topics.diagnostics(p.t_s, gw.stats())
 
     def on_pair(scan: Any, odom_pose: Any) -> None:
+        if not state["started"]:  # a log without odometry before its first scan
+            start(scan.t_s, (odom_pose.x_m, odom_pose.y_m, odom_pose.yaw_rad))
         topics.scan(scan)
         k = traj_index.get(float(scan.t_s))
         if k is None:
