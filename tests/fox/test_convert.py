@@ -123,29 +123,33 @@ def test_layout_file_is_current_and_names_our_topics() -> None:
     mod = runpy.run_path(str(tool))
     assert mod["main"](["--check"]) == 0, "run python tools/foxglove/make_layout.py"
     doc = json.loads(mod["OUT"].read_text())
-    assert doc["version"] == 1
-
-    panels: list[dict[str, object]] = []
+    # the app's layout file: panels by id, a mosaic tree of those ids
+    assert {"configById", "layout", "globalVariables", "userNodes"} <= set(doc)
+    panels = doc["configById"]
+    leaves: list[str] = []
 
     def walk(node: object) -> None:
-        if isinstance(node, dict):
-            if node.get("type") == "panel":
-                panels.append(node)
-            for v in node.values():
-                walk(v)
-        elif isinstance(node, list):
-            for v in node:
-                walk(v)
+        if isinstance(node, str):
+            leaves.append(node)
+        else:
+            assert isinstance(node, dict) and node["direction"] in ("row", "column")
+            assert 0 < node["splitPercentage"] < 100
+            walk(node["first"])
+            walk(node["second"])
 
-    walk(doc["content"])
-    kinds = [p["panelType"] for p in panels]
-    assert kinds.count("ThreeDee") == 1 and kinds.count("Plot") == 4 and "RawMessages" in kinds
-    three = next(p for p in panels if p["panelType"] == "ThreeDee")
-    assert {"/map", "/scan", "/pose", "/path"} <= set(three["config"]["topics"])  # type: ignore[index]
-    ours = {"/odom", "/diagnostics", "/can/ODOMETRY"}
-    series = [s["value"] for p in panels if p["panelType"] == "Plot" for s in p["config"]["paths"]]  # type: ignore[index]
-    assert {v.partition(".")[0] for v in series} <= ours
+    walk(doc["layout"])
+    assert sorted(leaves) == sorted(panels)
+    kinds = [pid.partition("!")[0] for pid in leaves]
+    assert kinds.count("3D") == 1 and kinds.count("Plot") == 4 and "RawMessages" in kinds
+    three = panels[next(p for p in leaves if p.startswith("3D!"))]
+    assert {"/map", "/scan", "/pose", "/path"} <= set(three["topics"])
+    assert three["topics"]["/map"]["colorMode"] == "rgba-fields"
+    series = [s["value"] for p, c in panels.items() if p.startswith("Plot!") for s in c["paths"]]
+    assert {v.partition(".")[0] for v in series} <= {"/odom", "/diagnostics", "/can/ODOMETRY"}
     assert "/diagnostics.slam.neff" in series and "/diagnostics.cpu_pct" in series
+    assert "/odom.linear_velocity.x" in series and "/odom.angular_velocity.z" in series
+    raw = [c for p, c in panels.items() if p.startswith("RawMessages!")]
+    assert raw[0]["topicPath"] == "/diagnostics"
 
 
 def test_foxglove_command(capsys: pytest.CaptureFixture[str]) -> None:

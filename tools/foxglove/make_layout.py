@@ -1,8 +1,12 @@
 """Write tools/foxglove/carslam-layout.json, the Foxglove layout of carslam (docs/foxglove.md).
 
-Built with the SDK's own layout types (``foxglove.layouts``), so the file follows Foxglove's
-layout format.  ``python tools/foxglove/make_layout.py`` rewrites it; ``--check`` fails when
-the committed file differs (a test runs that).
+The panels are built with the SDK's own layout types (``foxglove.layouts``: the panels' config
+keys as Foxglove has them) and written in the format of the app's "Export layout" / "Import
+from file": ``configById`` (panel id ``<Type>!<name>`` -> its config, the title as
+``foxglovePanelTitle``), ``layout`` (the mosaic tree: ``first`` / ``second`` / ``direction`` /
+``splitPercentage``), ``globalVariables``, ``userNodes``, ``playbackConfig``.
+``python tools/foxglove/make_layout.py`` rewrites it; ``--check`` fails when the committed
+file differs (a test runs that).
 
 Layout: on the left the 3D panel (map, car, scan, path, truth and walls, in ``map``, following
 ``base_link``); on the right, stacked, plots of speed, yaw rate, CPU and Neff, and the raw
@@ -15,6 +19,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import foxglove.layouts as fl
 
@@ -65,7 +70,10 @@ def plot(title: str, *series: tuple[str, str]) -> fl.PlotPanel:
     return fl.PlotPanel(
         title=title,
         config=fl.PlotConfig(
-            paths=[fl.PlotSeries(value=path, label=label) for path, label in series],
+            paths=[
+                fl.PlotSeries(value=path, label=label, enabled=True, timestamp_method="receiveTime")
+                for path, label in series
+            ],
             show_legend=True,
             legend_display="top",
             following_view_width=30,
@@ -116,8 +124,51 @@ def layout() -> fl.Layout:
     )
 
 
+#: the app's panel type names where they differ from the SDK's
+APP_PANEL_TYPES = {"ThreeDee": "3D"}
+
+
+def app_layout(sdk: dict[str, Any]) -> dict[str, Any]:
+    """An SDK layout document (``Layout.to_json()``) in the app's layout file format."""
+    config_by_id: dict[str, Any] = {}
+
+    def node(n: dict[str, Any]) -> Any:
+        if n["type"] == "panel":
+            kind = APP_PANEL_TYPES.get(n["panelType"], n["panelType"])
+            pid = f"{kind}!carslam{len(config_by_id)}"
+            config = dict(n.get("config") or {})
+            if n.get("title"):
+                config["foxglovePanelTitle"] = n["title"]
+            config_by_id[pid] = config
+            return pid
+        if n["type"] != "split":
+            raise ValueError(f"container {n['type']!r} not converted")
+        return split(n["items"], n["direction"])
+
+    def split(items: list[dict[str, Any]], direction: str) -> Any:
+        if len(items) == 1:
+            return node(items[0]["content"])
+        total = sum(float(i.get("proportion", 1)) for i in items)
+        share = float(items[0].get("proportion", 1)) / total
+        return {
+            "first": node(items[0]["content"]),
+            "second": split(items[1:], direction),
+            "direction": direction,
+            "splitPercentage": round(100.0 * share, 3),
+        }
+
+    tree = node(sdk["content"])
+    return {
+        "configById": config_by_id,
+        "globalVariables": sdk.get("variables") or {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": tree,
+    }
+
+
 def render() -> str:
-    return json.dumps(json.loads(layout().to_json()), indent=2) + "\n"
+    return json.dumps(app_layout(json.loads(layout().to_json())), indent=2) + "\n"
 
 
 def main(argv: list[str]) -> int:
