@@ -119,6 +119,12 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
             assert procs[1].returncode == 0, procs[1].stderr.read().decode()[-2000:]
             fox.pump(2.0)  # the last map and path (rate-limited) reach the client
             published = watcher.close()
+            # a Foxglove client joining now (the map no longer changes) gets map and path at once
+            with FoxgloveClient(f"ws://127.0.0.1:{bridge.port}") as late:
+                got = late.pump_until(
+                    lambda: bool(late.messages["/map"] and late.messages["/path"]), 10.0
+                )
+            assert got, {t: len(v) for t, v in late.messages.items()}
     finally:
         stop.set()
         runner.join(10)
@@ -141,9 +147,10 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     assert len(new["/pose"]) >= 50 and len(new["/scan"]) >= 10 and new["/map"], before
     assert min(m.log_time_ns for m in new["/pose"]) < last_t1  # the replay started over
 
-    # the map equals the daemon's, cell for cell
+    # the map equals the daemon's, cell for cell (also the one the late client got)
     st = published.map.state
     assert st is not None
+    assert late.messages["/map"][-1].value.data == new["/map"][-1].value.data
     grid = new["/map"][-1].value
     h, w = st.grid.shape
     cells = np.frombuffer(grid.data, dtype=np.uint8).reshape(h, w, 5)
@@ -189,3 +196,50 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     diag = new["/diagnostics"][-1].value
     assert {"slam", "can", "queues", "bridge", "daemon_time_s"} <= set(diag)
     assert diag["bridge"]["daemon_restarts"] == 1
+
+
+def test_bridge_with_curve_keys(tmp_path: Path) -> None:
+    """``--server-key`` / ``--client-key``: an allow-listed bridge sees the daemon's streams,
+    one without keys sees nothing."""
+    import zmq
+
+    from carslam.foxglove.bridge import Bridge
+    from carslam.transport import curve
+    from carslam.transport.publisher import StreamPublisher
+    from tests.transport.conftest import ServerThread, make_config
+
+    curve.generate_keys(tmp_path, ["server", "foxglove"])
+    port = free_port_pair()
+    config = make_config(
+        pub_endpoint=f"tcp://127.0.0.1:{port}",
+        router_endpoint=f"tcp://127.0.0.1:{port + 1}",
+        curve_server_secret_key_file=str(tmp_path / "server.key_secret"),
+        curve_allowed_client_keys=[curve.load_public_key(tmp_path / "foxglove.key").decode()],
+    )
+    ctx: zmq.Context[Any] = zmq.Context()
+    sec = curve.client_security(tmp_path / "server.key", tmp_path / "foxglove.key_secret")
+    endpoint = f"tcp://127.0.0.1:{port}"
+    with StreamPublisher(ctx, config) as pub:
+        srv = ServerThread(ctx, config, pub.map_snapshot)
+        grid = np.full((40, 60), -1, np.int8)
+        grid[10:20, 5:50] = 100
+        pub.publish_map(grid, (-1.0, -2.0), 0.05)
+        with (
+            Bridge(endpoint, listen="127.0.0.1:0", security=sec) as good,
+            Bridge(endpoint, listen="127.0.0.1:0") as plain,
+        ):
+            end = time.monotonic() + 10
+            i = 0
+            while time.monotonic() < end and not (
+                good.stats["poses"] > 5 and good.stats["maps_sent"]
+            ):
+                i += 1
+                pub.publish_pose(100.0 + 0.02 * i, 0.1 * i, 0.0, 0.0, v_m_s=1.0)
+                good.step(0.02)
+                plain.step(0.0)
+            assert good.stats["poses"] > 5 and good.stats["maps_sent"] >= 1
+            state = good.client.map.state
+            assert state is not None and np.array_equal(state.grid, grid)
+            assert plain.stats["poses"] == 0 and plain.client.map.state is None
+        srv.stop()
+    ctx.term()
