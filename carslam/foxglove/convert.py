@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -420,7 +421,6 @@ class CanFrameCodec:
 
         self.layouts = LAYOUTS
         self._fields: dict[type, list[tuple[str, float, float]]] = {}
-        self._templates: dict[type, str] = {}
 
     def topic(self, frame: Any) -> str:
         return CAN_PREFIX + type(frame).NAME
@@ -451,15 +451,30 @@ class CanFrameCodec:
         lay = self.layouts[cls.FRAME_ID]  # type: ignore[attr-defined]
         return {f"unit.{s.name}": s.unit for s in lay.signals if s.unit}
 
+    def encoder(self, cls: type) -> Callable[[Any], bytes]:
+        """``frame -> JSON bytes`` of :meth:`values` for frames of ``cls``, formatted from a
+        template (the export writes tens of thousands of these)."""
+        signals = self._signals(cls)
+        body = ",".join(f'"{name}":{{}}' for name, _, _ in signals)
+        fmt = ("{{" + body + "}}").format
+        get = operator.attrgetter(*(name for name, _, _ in signals))
+        scaled = [
+            (i, scale, offset)
+            for i, (_, scale, offset) in enumerate(signals)
+            if scale != 1.0 or offset != 0.0
+        ]
+
+        def encode(frame: Any) -> bytes:
+            raw = get(frame)
+            values = list(raw) if isinstance(raw, tuple) else [raw]
+            for i, scale, offset in scaled:
+                values[i] = int(values[i]) * scale + offset
+            return fmt(*(v if isinstance(v, float) else int(v) for v in values)).encode()
+
+        return encode
+
     def encode(self, frame: Any) -> bytes:
-        """The JSON of :meth:`values` (formatted from a per-frame template: the export writes
-        tens of thousands of these)."""
-        cls = type(frame)
-        tpl = self._templates.get(cls)
-        if tpl is None:
-            body = ",".join(f'"{name}":{{}}' for name, _, _ in self._signals(cls))
-            tpl = self._templates[cls] = "{{" + body + "}}"
-        return tpl.format(*self.values(frame).values()).encode("ascii")
+        return self.encoder(type(frame))(frame)
 
     def values(self, frame: Any) -> dict[str, float | int]:
         out: dict[str, float | int] = {}
@@ -488,6 +503,7 @@ class TopicWriter:
         self._scan_ch: LaserScanChannel | None = None
         self._json: dict[str, Channel] = {}
         self._can = CanFrameCodec()
+        self._can_channels: dict[type, tuple[str, Channel, Callable[[Any], bytes]]] = {}
         self._opt: dict[str, Any] = {}
         if live:
             self._scan_channel(None)
@@ -495,9 +511,9 @@ class TopicWriter:
             self._json_channel(T_DIAG, DIAG_SCHEMA, None)
 
     def _time(self, topic: str, t_s: float) -> int:
-        t = ns(t_s)
-        last = self._last_ns.get(topic)
-        if last is not None and t < last:
+        t = round(t_s * 1e9) if t_s > 0 else 0
+        last = self._last_ns.get(topic, -1)
+        if t < last:
             self.stats[f"reordered_{topic}"] += 1
             t = last
         self._last_ns[topic] = t
@@ -611,13 +627,15 @@ class TopicWriter:
 
     def can_frame(self, t_s: float, frame: Any) -> None:
         cls = type(frame)
-        topic = self._can.topic(frame)
-        ch = self._json.get(topic)
-        if ch is None:
+        known = self._can_channels.get(cls)
+        if known is None:
+            topic = self._can.topic(frame)
             meta = {"frame_id": f"0x{cls.FRAME_ID:03X}", **self._can.units(cls)}
             self.json(topic, t_s, self._can.values(frame), self._can.schema(cls), meta)
-        else:
-            ch.log(self._can.encode(frame), log_time=self._time(topic, t_s))
+            self._can_channels[cls] = (topic, self._json[topic], self._can.encoder(cls))
+            return
+        topic, ch, encode = known
+        ch.log(encode(frame), log_time=self._time(topic, t_s))
 
     @property
     def counts(self) -> dict[str, int]:

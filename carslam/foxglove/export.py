@@ -13,7 +13,8 @@ fusion, collation), so the file holds what the daemon saw, on the drive's own ti
   ``odometry``, ``collate``);
 - with ``map_dir``: ``/map`` (the final map, stamped at the drive's start so it shows while
   scrubbing), ``/path`` (trajectory.csv so far, at each of its poses) and ``/pose`` (the SLAM pose
-  of the last scan moved by the odometry since, as the daemon's 50 Hz stream does it);
+  of the last scan moved by the odometry since, at ``transport.pose_rate_hz``, as the daemon
+  streams it);
 - simulator drives: ``/truth`` (truth.csv, in ``world``), ``/world`` (the walls, SceneUpdate)
   and ``/tf_static`` ``world -> map`` (the truth anchored at the first pose).
 
@@ -51,6 +52,8 @@ from carslam.foxglove.convert import (
 from carslam.foxglove.convert import pose as pose_of
 
 DIAG_PERIOD_S = 1.0
+#: /pose at most this often, as the daemon streams it (``transport.pose_rate_hz``)
+POSE_RATE_HZ = 50.0
 
 
 @dataclass
@@ -158,6 +161,9 @@ def export_drive(
         float(cfg.lidar_mount_yaw_rad),
     )
 
+    pose_rate_hz = float(config.transport.pose_rate_hz) if config is not None else POSE_RATE_HZ
+    pose_interval_s = 0.999 / pose_rate_hz
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
@@ -171,6 +177,7 @@ def export_drive(
         "anchor": None,  # (slam map pose, odometry pose) of the last scan with a SLAM pose
         "next_diag": -math.inf,
         "path_n": 0,
+        "last_pose_t": -math.inf,
         "scans_unmatched": 0,
     }
 
@@ -195,7 +202,10 @@ def export_drive(
         map_pose = None
         if anchor is not None:
             map_pose = compose(anchor[0], compose(invert(anchor[1]), odom))
-            topics.pose(p.t_s, map_pose, MAP)
+            last = state["last_pose_t"]
+            if not last <= p.t_s < last + pose_interval_s:  # the daemon's pose_rate_hz
+                state["last_pose_t"] = p.t_s
+                topics.pose(p.t_s, map_pose, MAP)
         topics.tf(p.t_s, map_pose, odom, mount)
         topics.odom(p.t_s, odom, p.v_m_s, p.yaw_rate_rad_s)
         report.end_s = p.t_s

@@ -176,14 +176,16 @@ def test_path_is_trajectory_csv(exported: Any, sim_map: Path) -> None:
     assert np.allclose(got[:, :2], traj[:, :2], atol=1e-9, rtol=0)
     dyaw = (got[:, 2] - traj[:, 2] + math.pi) % (2 * math.pi) - math.pi
     assert np.max(np.abs(dyaw)) < 1e-9
-    # /pose at a scan time is that scan's SLAM pose
-    poses = {lt: m for lt, m in by_topic["/pose"]}
-    hits = 0
-    for k in range(len(t)):
-        m = poses.get(round(t[k] * 1e9))
-        if m is not None:
-            hits += 1
-            assert m.pose.position.x == pytest.approx(traj[k, 0], abs=0.02)
+    # /pose follows the SLAM poses: just after each scan it is near that scan's SLAM pose
+    pose_t = np.array([lt for lt, _ in by_topic["/pose"]], dtype=np.int64)
+    pose_xy = np.array([(m.pose.position.x, m.pose.position.y) for _, m in by_topic["/pose"]])
+    near = 0
+    for k in range(1, len(t)):
+        i = int(np.searchsorted(pose_t, round(t[k] * 1e9)))
+        if i < len(pose_t) and np.hypot(*(pose_xy[i] - traj[k, :2])) < 0.2:
+            near += 1
+    assert near >= 0.9 * (len(t) - 1), (near, len(t))
+    assert np.all(np.diff(pose_t) >= 19_980_000)  # at most 50 Hz, as the daemon streams it
 
 
 def test_map_grid_equals_the_map_files(exported: Any, sim_map: Path) -> None:
