@@ -124,6 +124,7 @@ class Bridge:
             ) from None
         self.port = int(self.server.port)
         self.stream: int | None = None
+        self._old_streams: set[int] = set()
         self.car_t_s: float | None = None
         self.odom: SE2 | None = None
         self.mount: SE2 | None = None
@@ -172,12 +173,23 @@ class Bridge:
         if version != seen_version and c.map.state is not None:
             self._map_dirty = True
 
+    def _stale(self, stream: int) -> bool:
+        """A message of a daemon that has been replaced (late in a socket queue): dropped."""
+        if stream in self._old_streams:
+            self.stats["stale_stream_messages"] += 1
+            return True
+        if stream != self.stream:
+            self._new_stream(stream)
+        return False
+
     def _new_stream(self, stream: int) -> None:
         if self.stream is not None:
             self.stats["daemon_restarts"] += 1
             log.warning("the daemon restarted (stream %08x): new Foxglove session", stream)
+            self._old_streams.add(self.stream)
             self.server.clear_session()
             self.topics.reset_times()
+            self.car_t_s = None  # the new daemon's time line (a replay's starts over)
         self.stream = stream
         self.odom = None
         self._last_pose_t = None
@@ -185,8 +197,8 @@ class Bridge:
         self._path_dirty = True
 
     def _on_pose(self, p: schema.PoseMsg) -> None:
-        if p.stream != self.stream:
-            self._new_stream(p.stream)
+        if self._stale(p.stream):
+            return
         self.stats["poses"] += 1
         self.car_t_s = p.t_s if self.car_t_s is None else max(self.car_t_s, p.t_s)
         map_pose = (p.x_m, p.y_m, p.yaw_rad)
@@ -210,8 +222,8 @@ class Bridge:
         self.topics.odom(p.t_s, self.odom, p.v_m_s, p.yaw_rate_rad_s)
 
     def _on_scan(self, s: schema.ScanMsg) -> None:
-        if s.stream != self.stream:
-            self._new_stream(s.stream)
+        if self._stale(s.stream):
+            return
         self.stats["scans"] += 1
         self.car_t_s = s.t_s if self.car_t_s is None else max(self.car_t_s, s.t_s)
         self.mount = s.mount
@@ -220,6 +232,8 @@ class Bridge:
         self._path_dirty = True
 
     def _on_diag(self, d: schema.DiagMsg) -> None:
+        if self._stale(d.stream):
+            return
         self.stats["diags"] += 1
         if self.car_t_s is None:  # no pose or scan yet (the car is off?): the daemon's clock
             t = d.t_s

@@ -112,7 +112,10 @@ def test_bridge_integrates_odometry_and_resets_on_restart() -> None:
         assert b.topics.counts["/pose"] == 51 and b.topics.counts["/tf"] == 51
         b._on_pose(PoseMsg(8, 1, 50.0, 1.0, 2.0, 3.0))  # another daemon: times start over
         assert b.stats["daemon_restarts"] == 1 and b.odom == (1.0, 2.0, 3.0)
-        assert b.topics.stats["reordered_/pose"] == 0
+        assert b.topics.stats["reordered_/pose"] == 0 and b.car_t_s == 50.0
+        b._on_pose(PoseMsg(7, 99, 101.5, 9.0, 9.0, 0.0))  # the old daemon's, late: dropped
+        assert b.stats["daemon_restarts"] == 1 and b.stats["stale_stream_messages"] == 1
+        assert b.car_t_s == 50.0 and b.topics.counts["/pose"] == 52
 
 
 def test_layout_file_is_current_and_names_our_topics() -> None:
