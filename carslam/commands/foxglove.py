@@ -1,4 +1,5 @@
-"""``carslam foxglove --connect tcp://HOST:PORT [--server-key F --client-key F] [--listen H:P]``.
+"""``carslam foxglove --connect tcp://HOST:PORT [--server-key F --client-key F] [--listen H:P]``
+(``[--can INTERFACE:CHANNEL]``: /can/<FRAME> from a bus this machine sees).
 
 The live Foxglove bridge (docs/foxglove.md): subscribes to a daemon's ZeroMQ streams like
 ``carslam viewer`` and serves them over the Foxglove WebSocket protocol; in the Foxglove app,
@@ -14,7 +15,7 @@ import threading
 import time
 from typing import Any
 
-from carslam.errors import TransportError
+from carslam.errors import ConfigError, TransportError
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -44,9 +45,28 @@ def add_subparser(subparsers: Any) -> None:
         help="where the Foxglove WebSocket server listens (default 127.0.0.1:8765)",
     )
     p.add_argument(
+        "--can",
+        metavar="INTERFACE:CHANNEL",
+        help="also read a CAN bus this machine sees (read only: socketcan:can0, socketcan:vcan0,"
+        " virtual:NAME, any python-can interface) for /can/<FRAME>, which the daemon's streams"
+        " do not carry",
+    )
+    p.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)"
     )
     p.set_defaults(func=_do_foxglove)
+
+
+def _open_can(spec: str) -> Any:
+    from firmware_protocol.bus import CanBusError, open_bus
+
+    interface, _, channel = spec.partition(":")
+    if not interface or not channel:
+        raise ConfigError(f"--can {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:can0")
+    try:
+        return open_bus(interface, channel)
+    except CanBusError as exc:
+        raise ConfigError(f"--can {spec}: {exc}") from None
 
 
 def _do_foxglove(args: argparse.Namespace) -> int:
@@ -56,6 +76,7 @@ def _do_foxglove(args: argparse.Namespace) -> int:
     from carslam.transport.curve import client_security
 
     security = client_security(args.server_key, args.client_key) if args.server_key else None
+    can_bus = _open_can(args.can) if args.can else None
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: Any) -> None:
@@ -67,7 +88,7 @@ def _do_foxglove(args: argparse.Namespace) -> int:
         timer.daemon = True
         timer.start()
     try:
-        with Bridge(args.connect, listen=args.listen, security=security) as bridge:
+        with Bridge(args.connect, listen=args.listen, security=security, can_bus=can_bus) as bridge:
             host = args.listen.rpartition(":")[0] or "127.0.0.1"
             print(
                 f"carslam foxglove: {args.connect} -> ws://{host}:{bridge.port}"
@@ -81,6 +102,7 @@ def _do_foxglove(args: argparse.Namespace) -> int:
                 f"carslam foxglove: {time.monotonic() - t0:.0f} s, {s['poses']} poses,"
                 f" {s['scans']} scans, {s['maps_sent']} maps sent,"
                 f" {s['daemon_restarts']} daemon restarts"
+                + (f", {s['can_messages']} CAN messages" if args.can else "")
             )
     finally:
         for sig, handler in old.items():

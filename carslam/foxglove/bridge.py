@@ -27,7 +27,9 @@ The daemon's stream carries the SLAM pose with its speed and yaw rate but not th
 itself, so the bridge integrates ``v_m_s`` / ``yaw_rate_rad_s`` of the pose stream (the fused
 speed and yaw rate the daemon's odometry integrates) into ``odom``; ``map -> odom`` is then the
 SLAM correction against it.  The daemon's stream does not carry the raw CAN frames either:
-``/can/<FRAME>`` exists in exports (``carslam export``), not live.
+``/can/<FRAME>`` is in exports (``carslam export``), and live only with ``can_bus`` (``--can``):
+a bus this machine sees itself (a USB-CAN adapter on the car's bus, or ``vcan0`` when the
+daemon runs here), decoded by the daemon's receive path and stamped on this machine's clock.
 
 A daemon restart (another ``stream`` id on the pose stream) clears the path and the odometry
 and starts a new Foxglove session (clients drop their buffers); the map follows by snapshot.
@@ -44,8 +46,12 @@ from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
+import can
+
+from carslam.config import build, section_class
 from carslam.errors import TransportError
 from carslam.foxglove import require_sdk
+from carslam.foxglove.canframes import CanFrames
 from carslam.foxglove.convert import SE2, T_DIAG, T_MAP, T_PATH, TopicWriter, pose
 from carslam.transport import schema
 from carslam.transport.client import StreamClient, derive_endpoints
@@ -56,6 +62,8 @@ log = logging.getLogger(__name__)
 #: the longest pose-to-pose gap integrated into the odometry (longer: the odometry restarts)
 MAX_ODOM_GAP_S = 0.5
 PATH_POSES = 20_000
+#: CAN messages read per step at most (the bus carries about 900 a second)
+MAX_CAN_PER_STEP = 5000
 #: the largest map sent (a 200 m x 200 m map at 5 cm; a Grid takes 5 bytes a cell)
 MAX_GRID_CELLS = 4096 * 4096
 
@@ -95,8 +103,11 @@ class Bridge:
         security: ClientSecurity | None = None,
         map_period_s: float = 0.5,
         path_period_s: float = 1.0,
+        can_bus: Any | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``can_bus``: a python-can bus this machine sees (the bridge owns it from now on and
+        shuts it down; it only reads): its decoded frames go to ``/can/<FRAME>``."""
         fg = require_sdk()
         host, port = parse_listen(listen)
         pub, router = derive_endpoints(connect)
@@ -108,6 +119,15 @@ class Bridge:
         self.client = StreamClient(pub, router, security=security)
         self.context = fg.Context()
         self.topics = TopicWriter(self.context, live=True)
+        self.can_bus = can_bus
+        self.can: CanFrames | None = None
+        if can_bus is not None:
+            self.can = CanFrames(
+                self.topics,
+                build(section_class("can"), {}, "can"),
+                build(section_class("odometry"), {}, "odometry"),
+            )
+            self.topics.can_channels()
         self.listener = _Listener()
         try:
             self.server = fg.start_server(
@@ -119,6 +139,8 @@ class Bridge:
             )
         except Exception as exc:  # the SDK raises its own error types for a busy port
             self.client.close()
+            if can_bus is not None:
+                can_bus.shutdown()
             raise TransportError(
                 f"--listen {listen}: cannot start the WebSocket server: {exc}"
             ) from None
@@ -152,7 +174,27 @@ class Bridge:
             n += got
             wait = 0.0
             self._dispatch()
+        if self.can is not None:
+            n += self._read_can()
         self._flush()
+        return n
+
+    def _read_can(self) -> int:
+        """The frames waiting on the CAN bus (at most MAX_CAN_PER_STEP), never blocking."""
+        assert self.can_bus is not None and self.can is not None
+        n = 0
+        while n < MAX_CAN_PER_STEP:
+            try:
+                msg = self.can_bus.recv(timeout=0.0)
+            except (can.CanError, OSError) as exc:
+                self.stats["can_receive_errors"] += 1
+                log.warning("--can: receive failed: %s", exc)
+                break
+            if msg is None:
+                break
+            n += 1
+            self.can.feed(msg)
+        self.stats["can_messages"] += n
         return n
 
     def run(self, stop: threading.Event, *, timeout_s: float = 0.05) -> None:
@@ -299,6 +341,8 @@ class Bridge:
         finally:
             self.topics.close()
             self.client.close()
+            if self.can_bus is not None:
+                self.can_bus.shutdown()
 
     def __enter__(self) -> Bridge:
         return self

@@ -625,16 +625,26 @@ class TopicWriter:
         message paths such as ``/diagnostics.slam.neff`` from it)."""
         self.json(T_DIAG, t_s, data, DIAG_SCHEMA)
 
-    def can_frame(self, t_s: float, frame: Any) -> None:
-        cls = type(frame)
+    def _can_channel(self, cls: type) -> tuple[str, Channel, Callable[[Any], bytes]]:
         known = self._can_channels.get(cls)
         if known is None:
-            topic = self._can.topic(frame)
-            meta = {"frame_id": f"0x{cls.FRAME_ID:03X}", **self._can.units(cls)}
-            self.json(topic, t_s, self._can.values(frame), self._can.schema(cls), meta)
-            self._can_channels[cls] = (topic, self._json[topic], self._can.encoder(cls))
-            return
-        topic, ch, encode = known
+            topic = CAN_PREFIX + cls.NAME  # type: ignore[attr-defined]
+            meta = {"frame_id": f"0x{cls.FRAME_ID:03X}", **self._can.units(cls)}  # type: ignore[attr-defined]
+            ch = self._json_channel(topic, self._can.schema(cls), meta)
+            known = self._can_channels[cls] = (topic, ch, self._can.encoder(cls))
+        return known
+
+    def can_channels(self) -> None:
+        """Make every ``/can/<FRAME>`` channel now (LIDAR_SEGMENT travels as ``/scan``)."""
+        from firmware_protocol.frames import LidarSegment
+
+        for lay in self._can.layouts.values():
+            if lay.cls is not LidarSegment:
+                self._can_channel(lay.cls)
+
+    def can_frame(self, t_s: float, frame: Any) -> None:
+        """A decoded frame on ``/can/<FRAME>`` (signals in DBC units, see CanFrameCodec)."""
+        topic, ch, encode = self._can_channel(type(frame))
         ch.log(encode(frame), log_time=self._time(topic, t_s))
 
     @property

@@ -74,30 +74,6 @@ class ExportReport:
         return dataclasses.asdict(self)
 
 
-class _Tap:
-    """Keeps every event the gateway's FrameReceiver emits (its ``feed`` / ``flush`` wrapped on
-    the instance), so the export sees the decoded frames the gateway consumes."""
-
-    def __init__(self, receiver: Any) -> None:
-        self.events: list[Any] = []
-        feed, flush = receiver.feed, receiver.flush
-        keep = self.events.extend
-
-        def tapped_feed(msg: Any) -> list[Any]:
-            events: list[Any] = feed(msg)
-            if events:
-                keep(events)
-            return events
-
-        def tapped_flush(timestamp: float | None = None) -> list[Any]:
-            events: list[Any] = flush(timestamp)
-            keep(events)
-            return events
-
-        setattr(receiver, "feed", tapped_feed)  # noqa: B010
-        setattr(receiver, "flush", tapped_flush)  # noqa: B010
-
-
 def _truth_at(truth: npt.NDArray[Any], t_s: float) -> SE2 | None:
     t = np.asarray(truth["t"], dtype=np.float64)
     if t.size == 0:
@@ -129,10 +105,8 @@ def export_drive(
 ) -> ExportReport:
     """Write ``drive`` (a recorded drive folder) to the MCAP file ``out``; see the module doc."""
     fg = require_sdk()
+    from carslam.foxglove.canframes import CanFrames
     from carslam.io.drive import DriveInput
-    from carslam.odometry.gateway import Gateway
-    from firmware_protocol.frames import Odometry
-    from firmware_protocol.receiver import FrameEvent
     from firmware_protocol.recording import RecordingError
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -147,13 +121,6 @@ def export_drive(
     traj_index = {float(t): i for i, t in enumerate(traj_t.tolist())}
     traj_poses = [pose_of((float(x), float(y), float(yaw))) for x, y, yaw in traj.tolist()]
 
-    gw = Gateway(
-        inp.can_config,
-        inp.odometry_config,
-        scan_queue_size=inp.scan_queue_size,
-        odometry_timeout_s=inp.odometry_timeout_s,
-    )
-    tap = _Tap(gw.receiver)
     cfg = inp.can_config
     mount: SE2 = (
         float(cfg.lidar_mount_x_m),
@@ -171,6 +138,14 @@ def export_drive(
     ctx = fg.Context()
     writer = fg.open_mcap(tmp, allow_overwrite=True, context=ctx)
     topics = TopicWriter(ctx)
+    frames = CanFrames(
+        topics,
+        inp.can_config,
+        inp.odometry_config,
+        scan_queue_size=inp.scan_queue_size,
+        odometry_timeout_s=inp.odometry_timeout_s,
+    )
+    gw = frames.gateway
     static_ch = fg.channels.FrameTransformsChannel("/tf_static", context=ctx)
     state: dict[str, Any] = {
         "started": False,
@@ -227,37 +202,20 @@ def export_drive(
         topics.path_of(float(traj_t[k]), traj_poses[: k + 1])
         state["path_n"] += 1
 
-    def on_events(poses: list[Any]) -> None:
-        events = [e for e in tap.events if isinstance(e, FrameEvent)]
-        tap.events.clear()
-        # an ODOMETRY frame is stamped with its pose's time (the STM32 tick mapped to the
-        # daemon clock) when the tick clock accepted it, other frames with their receive time
-        n_odo = sum(isinstance(e.frame, Odometry) for e in events)
-        odo = iter(poses) if n_odo == len(poses) else None
-        for ev in events:
-            t_s = ev.timestamp
-            if odo is not None and isinstance(ev.frame, Odometry):
-                t_s = next(odo).t_s
-            topics.can_frame(t_s, ev.frame)
-
     try:
         try:
             n = 0
             for msg in rec.messages():
                 n += 1
-                now_s = max(gw.newest_frame_s, float(msg.timestamp or 0.0))
-                poses, pairs = gw.feed(msg, now_s)
-                if tap.events:
-                    on_events(poses)
+                poses, pairs = frames.feed(msg)
                 for p in poses:
                     on_pose(p)
                 for scan, odom_pose in pairs:
                     on_pair(scan, odom_pose)
                 if progress is not None and n % 4096 == 0:
                     progress(n)
-            for scan, odom_pose in gw.finish():
+            for scan, odom_pose in frames.finish():
                 on_pair(scan, odom_pose)
-            tap.events.clear()
         except RecordingError as exc:
             raise InputError(str(exc)) from None
         report.frames_read = n

@@ -169,3 +169,7 @@ def test_foxglove_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert "go together" in capsys.readouterr().err
     assert main(["foxglove", "--connect", "udp://x"]) == 2
     assert "unsupported transport" in capsys.readouterr().err
+    assert main(["foxglove", "--connect", "tcp://127.0.0.1:1", "--can", "can0"]) == 2
+    assert "expected INTERFACE:CHANNEL" in capsys.readouterr().err
+    assert main(["foxglove", "--connect", "tcp://127.0.0.1:1", "--can", "nosuchbus:x"]) == 2
+    assert "--can nosuchbus:x" in capsys.readouterr().err
