@@ -6,7 +6,7 @@ signatures the filter calls them with) with numba's ``pycc`` into
 ``_kernels_aot.<python-abi>.so``, by default next to ``kernels.py`` (a build artifact, not in
 git) or in ``$CARSLAM_AOT_DIR``.  :func:`carslam.jit.kernel` then takes the kernels from that
 module when its stamp matches (kernels source hash, signatures, numba/numpy versions, CPU
-model), so that neither numba nor LLVM is loaded: ``import numba`` alone is ~90 MB of RSS.
+model), so that neither numba nor LLVM is loaded (what that saves: docs/slam.md, **Memory**).
 ``python -m carslam.aot status`` says which backend the kernels would use and why.
 
 Same code as the JIT.  The helper kernels are compiled into the exported ones exactly as the
@@ -34,88 +34,39 @@ import json
 import os
 import sys
 import time
-import warnings
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from carslam.errors import CarslamError
+from carslam.mapping import signatures
+
 DEFAULT_MODULE = "carslam.mapping.kernels"
 
-#: numba types of the kernels' arguments (C-contiguous arrays, as the filter passes them).
-#: Every kernel that Python code calls must be listed in EXPORTS (a test checks the callers in
-#: carslam/): any other kernel is JIT-compiled when called, which loads numba (~100 MB).  An
-#: export the module does not define (yet) is skipped by the build.
-TILES = "float32[:, :, :, ::1]"
-TABLE = "int32[:, ::1]"
-TABLES = "int32[:, :, ::1]"
-I32_1D = "int32[::1]"
-I64_1D = "int64[::1]"
-U8_1D = "uint8[::1]"
-F64_1D = "float64[::1]"
-F64_2D = "float64[:, ::1]"
-F64_3D = "float64[:, :, ::1]"
-I64 = "int64"
-F64 = "float64"
+#: the exported kernels and their numba signatures (declared beside the kernels)
+EXPORTS = signatures.EXPORTS
 
 
-class BuildError(RuntimeError):
+class BuildError(CarslamError, RuntimeError):
     """The AOT module could not be built (the JIT path keeps working)."""
 
 
-@dataclass(frozen=True)
-class KernelExport:
-    """One exported kernel: numba result type and argument types."""
-
-    result: str
-    args: tuple[str, ...]
-
-    def signature(self) -> str:
-        return f"{self.result}({', '.join(self.args)})"
+#: the numba releases the AOT build (numba.pycc) is tested with: [low, high); the same range
+#: as pyproject.toml's dependency.  pycc is deprecated: a numba outside it is not built with
+TESTED_NUMBA = ("0.56.4", "0.69")
 
 
-@dataclass(frozen=True)
-class AotModule:
-    """The extension module built for a kernel module and its exported kernels."""
+def check_numba_version(version: str | None) -> None:
+    """Refuse (BuildError naming the range) a numba outside :data:`TESTED_NUMBA`."""
+    from carslam.jit import pack_version
 
-    extension: str
-    kernels: dict[str, KernelExport]
-
-
-EXPORTS: dict[str, AotModule] = {
-    "carslam.mapping.kernels": AotModule(
-        "_kernels_aot",
-        {
-            "pose_loglik": KernelExport(
-                "Tuple((float64, int64))",
-                (TILES, TABLE, I64, I64, I64, F64_1D, F64_2D, F64_2D, F64_1D),
-            ),
-            "match_particles": KernelExport(
-                "none",
-                (
-                    *(TILES, TABLES, I64, I64, I64, I64, I64),
-                    *(F64_2D, F64_2D, F64_2D, F64_1D),
-                    *(F64_2D, F64_3D, F64_1D, I64_1D),
-                ),
-            ),
-            "integrate_scans": KernelExport(
-                "int64",
-                (
-                    *(TILES, I32_1D, I32_1D, I64_1D, TABLES, I64, I64, I64, F64),
-                    *(F64_2D, F64_1D, F64_2D, U8_1D, I64),
-                ),
-            ),
-            "low_variance_indices": KernelExport(I64_1D, (F64_1D, I64, F64)),
-            "capture_search": KernelExport(
-                F64,
-                (
-                    *(TILES, TABLE, I64, I64, I64, F64_1D, F64_2D, F64_2D, F64_1D),
-                    *(F64, F64, F64, F64, F64_1D),
-                ),
-            ),
-        },
-    ),
-}
+    low, high = TESTED_NUMBA
+    got = pack_version(version)
+    if got < 0 or not pack_version(low) <= got < pack_version(high):
+        raise BuildError(
+            f"numba {version or '(not installed)'} is outside the range the AOT build is tested"
+            f" with (>={low}, <{high}); the kernels stay JIT-compiled"
+        )
 
 
 def default_out_dir(module_file: str | Path) -> Path:
@@ -217,7 +168,7 @@ def build(
 
     if module_name not in EXPORTS:
         raise BuildError(f"{module_name} has no AOT exports (known: {', '.join(EXPORTS)})")
-    if jit._jit_disabled():
+    if jit.jit_disabled():
         raise BuildError("NUMBA_DISABLE_JIT is set: nothing can be compiled")
     os.environ[jit.ENV_BACKEND] = "jit"
     module = importlib.import_module(module_name)
@@ -226,13 +177,14 @@ def build(
             f"{module_name} was already imported with the {jit.backend(module_name)} backend;"
             " build in a fresh process (python -m carslam.aot build)"
         )
+    check_numba_version(jit.dist_version("numba"))
     try:
         import numba
 
-        with warnings.catch_warnings():  # pycc is "pending deprecation" since numba 0.57
-            warnings.filterwarnings("ignore", message=".*pycc.*")
-            import numba.pycc.compiler as pycc_compiler
-            from numba.pycc import CC
+        # pycc is "pending deprecation" since numba 0.57: its warning is left visible, so that
+        # the release that removes pycc is seen coming (TESTED_NUMBA bounds the builds)
+        import numba.pycc.compiler as pycc_compiler
+        from numba.pycc import CC
     except ImportError as exc:
         raise BuildError(f"numba's ahead-of-time compiler is not available: {exc}") from exc
     spec = EXPORTS[module_name]

@@ -12,13 +12,15 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from carslam import __version__
 from carslam.errors import CarslamError
 
-#: subcommand module -> the one line ``carslam --help`` shows.  Only the module of the command
-#: being run is imported (its parser, options and dependencies): ``carslam map`` does not load
-#: the simulator or python-can.
+#: subcommand module -> the one line ``carslam --help`` shows, written only here (the modules'
+#: ``add_subparser`` get it filled in).  Only the module of the command being run is imported
+#: (its parser, options and dependencies): ``carslam map`` does not load the simulator or
+#: python-can.
 COMMANDS: dict[str, str] = {
     "run": "run the SLAM daemon (CAN in, ZeroMQ out, teleop back to the car)",
     "replay": "feed a recorded drive through the daemon; write what `carslam map` writes",
@@ -30,7 +32,7 @@ COMMANDS: dict[str, str] = {
     "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
     "foxglove": "serve a running daemon's streams to the Foxglove app (WebSocket bridge)",
     "export": "write a recorded drive (and its map/trajectory) as an MCAP file for Foxglove",
-    "demo": "simulator + fake STM32 + daemon end to end (make demo)",
+    "demo": "simulator + fake STM32 + daemon + viewer end to end (make demo): drive, map, compare",
 }
 
 
@@ -64,13 +66,40 @@ def build_parser(
             broken = sub.add_parser(cli_name, help=f"(unavailable: {exc})")
             broken.set_defaults(func=lambda _a, e=exc: _unavailable(e))
             continue
-        module.add_subparser(sub)
+        module.add_subparser(_WithHelp(sub, summary))
     return parser
+
+
+class _WithHelp:
+    """The subparsers object a command module registers on, with its ``help`` from COMMANDS."""
+
+    def __init__(self, subparsers: Any, summary: str) -> None:
+        self._subparsers = subparsers
+        self._summary = summary
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        if "help" in kwargs:
+            raise TypeError(f"carslam {name}: its one-line help is written in cli.COMMANDS")
+        parser: argparse.ArgumentParser = self._subparsers.add_parser(
+            name, help=self._summary, **kwargs
+        )
+        return parser
 
 
 def _unavailable(exc: Exception) -> int:
     print(f"carslam: this command needs a missing dependency: {exc}", file=sys.stderr)
     return 2
+
+
+def _is_user_error(exc: BaseException) -> bool:
+    """A carslam error or a firmware_protocol one (e.g. ``CanBusError``): printed, exit 2.
+
+    firmware_protocol's exception tree is looked up only if a command loaded it, so that the
+    command line imports nothing of the CAN stack for commands that do not use it."""
+    if isinstance(exc, CarslamError):
+        return True
+    errors = sys.modules.get("firmware_protocol.errors")
+    return errors is not None and isinstance(exc, errors.ProtocolError)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -80,7 +109,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except CarslamError as exc:
+    except Exception as exc:
+        if not _is_user_error(exc):
+            raise
         print(f"carslam: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -25,9 +25,17 @@ import typing
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from carslam.errors import ConfigError
+
+if TYPE_CHECKING:  # the section modules import this one; reading a config loads them lazily
+    from carslam.daemon_config import DaemonConfig
+    from carslam.mapping.config import SlamConfig
+    from carslam.odometry.config import OdometryConfig
+    from carslam.sensor.config import CanConfig
+    from carslam.teleop_config import TeleopConfig
+    from carslam.transport.config import TransportConfig
 
 T = TypeVar("T")
 
@@ -147,6 +155,26 @@ def build(cls: type[T], mapping: Mapping[str, Any] | None = None, where: str = "
     return obj
 
 
+def with_values(section: T, where: str, values: Mapping[str, Any]) -> T:
+    """``section`` (one frozen settings object) with ``values`` replaced, validated as if the
+    whole section had been read from a file (``where`` names it in errors: ``"can"``)."""
+    merged = {f.name: getattr(section, f.name) for f in dataclasses.fields(section)}  # type: ignore[arg-type]
+    merged.update(values)
+    return build(type(section), merged, where)
+
+
+def replace_sections(config: CarslamConfig, **sections: Mapping[str, Any]) -> CarslamConfig:
+    """``config`` with keys of some sections replaced and re-validated (:func:`with_values`):
+    ``replace_sections(config, can={"channel": "vcan1"}, daemon={"state_dir": "/tmp/s"})``.
+    An empty mapping leaves its section as it is."""
+    changed = {
+        name: with_values(getattr(config, name), name, values)
+        for name, values in sections.items()
+        if values
+    }
+    return dataclasses.replace(config, **changed) if changed else config
+
+
 def section_class(name: str) -> type[Any]:
     module, _, cls = SECTIONS[name].partition(":")
     return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return,unused-ignore]
@@ -156,12 +184,12 @@ def section_class(name: str) -> type[Any]:
 class CarslamConfig:
     """The whole configuration: one frozen object per component, nothing else."""
 
-    can: Any
-    odometry: Any
-    slam: Any
-    transport: Any
-    teleop: Any
-    daemon: Any
+    can: CanConfig
+    odometry: OdometryConfig
+    slam: SlamConfig
+    transport: TransportConfig
+    teleop: TeleopConfig
+    daemon: DaemonConfig
     source: str = "<defaults>"
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import dataclasses
 import itertools
 import json
 import logging
@@ -37,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from carslam.config import CarslamConfig, build, load_config
+from carslam.config import CarslamConfig, load_config, replace_sections
 from carslam.errors import ConfigError, InputError
 
 log = logging.getLogger(__name__)
@@ -47,18 +46,14 @@ _unique = itertools.count()
 WINDOW = 64
 
 
-def _merged(obj: Any, over: dict[str, Any], name: str) -> Any:
-    values = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-    values.update(over)
-    return build(type(obj), values, name)
-
-
 def router_for(pub_endpoint: str) -> str:
     """``tcp://HOST:PORT`` -> ``tcp://HOST:PORT+1`` (the transport's port convention)."""
-    head, sep, port = pub_endpoint.rpartition(":")
-    if not sep or not port.isdigit() or not head.startswith("tcp://"):
-        raise ConfigError(f"--serve {pub_endpoint!r}: expected tcp://HOST:PORT")
-    return f"{head}:{int(port) + 1}"
+    from carslam.transport.config import router_endpoint_for
+
+    try:
+        return router_endpoint_for(pub_endpoint)
+    except ValueError as exc:
+        raise ConfigError(f"--serve {pub_endpoint!r}: {exc}") from None
 
 
 def replay_config(
@@ -85,12 +80,7 @@ def replay_config(
     transport_over: dict[str, Any] = {"teleop_enabled": False}
     if serve:
         transport_over.update(pub_endpoint=serve, router_endpoint=router_for(serve))
-    return dataclasses.replace(
-        config,
-        can=_merged(config.can, can_over, "can"),
-        daemon=_merged(config.daemon, daemon_over, "daemon"),
-        transport=_merged(config.transport, transport_over, "transport"),
-    )
+    return replace_sections(config, can=can_over, daemon=daemon_over, transport=transport_over)
 
 
 async def replay_drive(
@@ -103,14 +93,13 @@ async def replay_drive(
     progress: bool | None = None,
 ) -> dict[str, Any]:
     """Replay ``path`` through the daemon; write OUT's files; return stats.json's content."""
-    import can
-
     from carslam import jit
     from carslam.commands.map import KERNELS_MODULE, fill_trajectory, jsonable, peak_rss_mb
     from carslam.daemon import Daemon
     from carslam.io.mapfiles import write_map, write_map_png
     from carslam.io.trajectory import write_trajectory_csv
     from carslam.progress import Progress
+    from firmware_protocol.bus import open_bus
     from firmware_protocol.recording import Recording, RecordingError
 
     if speed is not None and not (speed > 0 and math.isfinite(speed)):
@@ -127,10 +116,8 @@ async def replay_drive(
     )
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    daemon_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
-    feed_bus = can.Bus(
-        interface="virtual", channel=channel, ignore_config=True, preserve_timestamps=True
-    )
+    daemon_bus = open_bus("virtual", channel)
+    feed_bus = open_bus("virtual", channel, preserve_timestamps=True)
     daemon = Daemon(
         cfg,
         bus=daemon_bus,
@@ -277,7 +264,6 @@ def _count_lines(path: Path) -> int:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "replay",
-        help="feed a recorded drive through the daemon; write what `carslam map` writes",
         description=(
             "Replay a recorded drive folder (can.log [+ world.json, truth.csv, meta.json])"
             " through the daemon on a virtual bus and write trajectory.csv, online.csv,"

@@ -14,15 +14,17 @@ progress bar and :meth:`stats` describing what was read and skipped.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from carslam.datasets import dataset_files
 from carslam.errors import InputError
 from carslam.io.carmen import CarmenOptions, CarmenReader, count_scans
 from carslam.sensor.types import LaserScan, OdometryPose
+
+if TYPE_CHECKING:
+    from carslam.config import CarslamConfig
 
 DATASET_NAMES = ("intel", "aces")
 
@@ -70,13 +72,6 @@ class CarmenInput:
         }
 
 
-def with_index(scan: LaserScan, index: int) -> LaserScan:
-    """``scan`` with ``source_index = index`` (a copy only if it differs)."""
-    if scan.source_index == index:
-        return scan
-    return dataclasses.replace(scan, source_index=index)
-
-
 def resolve_input_path(spec: str | Path) -> Path:
     """``spec`` as a path; a bare data-set name (``intel``) becomes that data set's log."""
     p = Path(spec)
@@ -91,7 +86,7 @@ def open_input(
     spec: str | Path,
     *,
     carmen: CarmenOptions | None = None,
-    drive_config: Any = None,
+    drive_config: CarslamConfig | None = None,
 ) -> MapInput:
     """Open a CARMEN log, a recorded drive folder or a data-set name for mapping.
 

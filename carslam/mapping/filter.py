@@ -53,11 +53,12 @@ import numpy.typing as npt
 from carslam.mapping.budget import ParticleBudget
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import OccupancyGrid, TileMaps
-from carslam.mapping.motion import MotionModel, between, compose, fraction, wrap
+from carslam.mapping.motion import MotionModel, fraction
 from carslam.mapping.resample import low_variance, neff, normalized
 from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
 from carslam.mapping.tree import TrajectoryTree
 from carslam.sensor.types import LaserScan, OdometryPose
+from carslam.transform import between, compose, wrap
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -227,6 +228,22 @@ class SlamFilter:
         )
         out.update(self.budget.stats())
         return out
+
+    @property
+    def cpu_budget_cores(self) -> float:
+        """The CPU budget in force, cores (0 = no budget: the configured particle count)."""
+        return self.budget.cores
+
+    def set_cpu_budget(self, cores: float) -> float | None:
+        """Give the next scans ``cores`` of CPU instead of ``[slam] cpu_budget_cores``.
+
+        Only with a budget (``cpu_budget_cores > 0``); returns the budget now in force, or
+        None without one.  Safe from another thread: the filter reads the value once per scan.
+        """
+        if not self.budget.enabled:
+            return None
+        self.budget.cores = float(cores)
+        return self.budget.cores
 
     def close(self) -> None:
         """Stop the kernel threads (if any)."""
