@@ -46,6 +46,7 @@ from firmware_protocol.frames import DriveCmd, HostState
 
 if TYPE_CHECKING:
     from carslam.config import CarslamConfig
+    from carslam.transport.canstream import CanBatcher
     from carslam.transport.publisher import StreamPublisher
     from carslam.transport.server import CommandServer
 
@@ -133,6 +134,7 @@ class Daemon:
         self._recorder: RotatingCandumpRecorder | None = None
         self.publisher: StreamPublisher | None = None
         self.server: CommandServer | None = None
+        self.can_stream: CanBatcher | None = None  #: the ``can`` topic (when serving)
         self._stm32_resets_seen = 0
         self.errors: list[BaseException] = []
         #: hooks for tests and the replay/bench: called on the loop
@@ -222,7 +224,13 @@ class Daemon:
         if self.publisher is not None:
             try:
                 self.publisher.publish_pose(
-                    pose.t_s, x, y, yaw, v_m_s=pose.v_m_s, yaw_rate_rad_s=pose.yaw_rate_rad_s
+                    pose.t_s,
+                    x,
+                    y,
+                    yaw,
+                    v_m_s=pose.v_m_s,
+                    yaw_rate_rad_s=pose.yaw_rate_rad_s,
+                    odom=(pose.x_m, pose.y_m, pose.yaw_rad),
                 )
             except CarslamError as exc:
                 log.debug("pose not published: %s", exc)
@@ -323,6 +331,8 @@ class Daemon:
         while True:
             await asyncio.sleep(0.05)
             mono = time.monotonic()
+            if self.can_stream is not None:
+                self._flush_can(mono)
             self.slam.put(self.gateway.poll(self.now()))  # scans whose odometry stalled
             self.health.update(
                 self.now(),
@@ -355,6 +365,14 @@ class Daemon:
                     self._notify(WATCHDOG=1)
                 last_ticks = self.tx.ticks
                 last_slam_done = self.slam.done
+
+    def _flush_can(self, mono: float) -> None:
+        """The ``can`` topic's batch (sent only while a client subscribes to it)."""
+        assert self.can_stream is not None
+        try:
+            self.can_stream.flush(mono)
+        except CarslamError as exc:
+            log.debug("can batch not published: %s", exc)
 
     async def take_snapshot(self) -> Snapshot:
         """Map + trajectory as they stand, taken on the SLAM thread."""
@@ -479,6 +497,7 @@ class Daemon:
         self.publisher = StreamPublisher(ctx, tcfg)
         self.slam.publisher = self.publisher
         cleanup.append(("PUB socket", self.publisher.close))
+        self._open_can_stream(self.publisher)
         try:
             from carslam.transport.server import CommandServer
         except ImportError:
@@ -486,6 +505,13 @@ class Daemon:
             return
         self.server = CommandServer(ctx, tcfg, self.publisher.map_snapshot)
         cleanup.append(("ROUTER socket", self.server.close))
+
+    def _open_can_stream(self, publisher: StreamPublisher) -> None:
+        """The ``can`` topic: the gateway's decoded frames, batched, while subscribed."""
+        from carslam.transport.canstream import CanBatcher
+
+        self.can_stream = CanBatcher(publisher)
+        self.gateway.frame_sink = self.can_stream.add
 
     async def _serve_until_stopped(self) -> None:
 

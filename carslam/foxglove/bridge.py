@@ -18,18 +18,24 @@ topic              schema                 from
 ``/path``          foxglove.PosesInFrame  the SLAM poses of the scans (at most 1 Hz)
 ``/map``           foxglove.Grid          the assembled map, when it changed (at most 2 Hz)
 ``/diagnostics``   JSON + JSON schema     every ``diag`` message, plus the bridge's counters
+``/can/<FRAME>``   JSON + JSON schema     every frame of the daemon's ``can`` batches
 =================  =====================  ==================================================
 
 Times are the car's: ``t_s`` of the pose / scan (the STM32 tick mapped to the daemon clock);
 the map and the diagnostics, which carry no such time, get the newest car time seen.
 
-The daemon's stream carries the SLAM pose with its speed and yaw rate but not the odometry pose
-itself, so the bridge integrates ``v_m_s`` / ``yaw_rate_rad_s`` of the pose stream (the fused
-speed and yaw rate the daemon's odometry integrates) into ``odom``; ``map -> odom`` is then the
-SLAM correction against it.  The daemon's stream does not carry the raw CAN frames either:
-``/can/<FRAME>`` is in exports (``carslam export``), and live only with ``can_bus`` (``--can``):
-a bus this machine sees itself (a USB-CAN adapter on the car's bus, or ``vcan0`` when the
-daemon runs here), decoded by the daemon's receive path and stamped on this machine's clock.
+A daemon of schema 1.1 puts its fused odometry pose on each ``pose`` message (``odom``): that
+is ``odom -> base_link``, and ``map -> odom`` the SLAM correction against it, exactly the
+daemon's.  With a 1.0 daemon the bridge integrates ``v_m_s`` / ``yaw_rate_rad_s`` of the pose
+stream (the fused speed and yaw rate the daemon's odometry integrates) into ``odom`` instead
+(counted: ``odom_integrated`` against ``odom_from_daemon``).
+
+``/can/<FRAME>`` comes from the daemon's ``can`` topic (schema 1.1: its decoded frames in
+batches, at the car's times), to which the bridge subscribes only while a Foxglove client
+subscribes to a ``/can/...`` channel -- the daemon serialises nothing for it otherwise.  With
+``can_bus`` (``--can``) it comes from a bus this machine sees itself instead (a USB-CAN adapter
+on the car's bus, or ``vcan0`` when the daemon runs here), decoded by the daemon's receive path
+and stamped on this machine's clock.
 
 A daemon restart (another ``stream`` id on the pose stream) clears the path and the odometry
 and starts a new Foxglove session (clients drop their buffers); the map follows by snapshot.
@@ -52,7 +58,7 @@ from carslam.config import build, section_class
 from carslam.errors import TransportError
 from carslam.foxglove import require_sdk
 from carslam.foxglove.canframes import CanFrames
-from carslam.foxglove.convert import SE2, T_DIAG, T_MAP, T_PATH, TopicWriter, pose
+from carslam.foxglove.convert import CAN_PREFIX, SE2, T_DIAG, T_MAP, T_PATH, TopicWriter, pose
 from carslam.transport import schema
 from carslam.transport.client import StreamClient, derive_endpoints
 from carslam.transport.curve import ClientSecurity
@@ -107,7 +113,8 @@ class Bridge:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         """``can_bus``: a python-can bus this machine sees (the bridge owns it from now on and
-        shuts it down; it only reads): its decoded frames go to ``/can/<FRAME>``."""
+        shuts it down; it only reads): its decoded frames go to ``/can/<FRAME>`` instead of
+        the daemon's ``can`` topic."""
         fg = require_sdk()
         host, port = parse_listen(listen)
         pub, router = derive_endpoints(connect)
@@ -127,7 +134,7 @@ class Bridge:
                 build(section_class("can"), {}, "can"),
                 build(section_class("odometry"), {}, "odometry"),
             )
-            self.topics.can_channels()
+        self.topics.can_channels()
         self.listener = _Listener()
         try:
             self.server = fg.start_server(
@@ -176,8 +183,18 @@ class Bridge:
             self._dispatch()
         if self.can is not None:
             n += self._read_can()
+        else:
+            self._follow_can_subscriptions()
         self._flush()
         return n
+
+    def _follow_can_subscriptions(self) -> None:
+        """Subscribe to the daemon's ``can`` topic while a client watches a /can channel."""
+        subs = self.listener.subscriptions
+        want = any(v > 0 for t, v in list(subs.items()) if t.startswith(CAN_PREFIX))
+        if want != self.client.can_subscribed:
+            self.client.subscribe_can(want)
+            self.stats["can_subscribe" if want else "can_unsubscribe"] += 1
 
     def _read_can(self) -> int:
         """The frames waiting on the CAN bus (at most MAX_CAN_PER_STEP), never blocking."""
@@ -212,6 +229,8 @@ class Bridge:
             self._on_scan(scan)
         if diag is not None and diag is not seen_diag:
             self._on_diag(diag)
+        while c.can:
+            self._on_can(c.can.popleft())
         if version != seen_version and c.map.state is not None:
             self._map_dirty = True
 
@@ -246,11 +265,15 @@ class Bridge:
         map_pose = (p.x_m, p.y_m, p.yaw_rad)
         last = self._last_pose_t
         dt = None if last is None else p.t_s - last
-        if self.odom is None or dt is None or not 0.0 <= dt <= MAX_ODOM_GAP_S:
+        if p.odom is not None:  # a 1.1 daemon: its own odometry pose
+            self.stats["odom_from_daemon"] += 1
+            self.odom = p.odom
+        elif self.odom is None or dt is None or not 0.0 <= dt <= MAX_ODOM_GAP_S:
             if self.odom is not None:
                 self.stats["odometry_restarts"] += 1
             self.odom = map_pose  # start odom where the map pose is (map -> odom = identity)
         else:
+            self.stats["odom_integrated"] += 1
             x, y, yaw = self.odom
             mid = yaw + 0.5 * p.yaw_rate_rad_s * dt
             self.odom = (
@@ -272,6 +295,18 @@ class Bridge:
         self.topics.scan(s)
         self.path.append(pose(s.pose))
         self._path_dirty = True
+
+    def _on_can(self, m: schema.CanMsg) -> None:
+        """A ``can`` batch: each frame on /can/<FRAME> at its car time."""
+        if self._stale(m.stream):
+            return
+        self.stats["can_batches"] += 1
+        self.stats["can_frames"] += len(m)
+        self.stats["can_dropped_by_daemon"] += m.dropped
+        for name, series in m.frames.items():
+            sigs = list(series.signals.items())
+            for i, t_s in enumerate(series.t_s):
+                self.topics.can_values(t_s, name, {k: v[i] for k, v in sigs})
 
     def _on_diag(self, d: schema.DiagMsg) -> None:
         if self._stale(d.stream):

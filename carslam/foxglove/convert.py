@@ -504,6 +504,9 @@ class TopicWriter:
         self._json: dict[str, Channel] = {}
         self._can = CanFrameCodec()
         self._can_channels: dict[type, tuple[str, Channel, Callable[[Any], bytes]]] = {}
+        self._can_by_name = {
+            lay.name: lay.cls for lay in self._can.layouts.values() if lay.name != "LIDAR_SEGMENT"
+        }
         self._opt: dict[str, Any] = {}
         if live:
             self._scan_channel(None)
@@ -646,6 +649,18 @@ class TopicWriter:
         """A decoded frame on ``/can/<FRAME>`` (signals in DBC units, see CanFrameCodec)."""
         topic, ch, encode = self._can_channel(type(frame))
         ch.log(encode(frame), log_time=self._time(topic, t_s))
+
+    def can_values(self, t_s: float, name: str, values: Mapping[str, float | int]) -> bool:
+        """Frame ``name``'s signals (in DBC units: the daemon's ``can`` topic) on
+        ``/can/<name>``; a name the DBC does not know is counted (``can_unknown``), not sent."""
+        cls = self._can_by_name.get(name)
+        if cls is None:
+            self.stats["can_unknown"] += 1
+            return False
+        topic, ch, _ = self._can_channel(cls)
+        data = json.dumps(values, allow_nan=False, separators=(",", ":"))
+        ch.log(data.encode("utf-8"), log_time=self._time(topic, t_s))
+        return True
 
     @property
     def counts(self) -> dict[str, int]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -86,6 +87,11 @@ class Gateway:
         self.last_scan_s: float | None = None
         self.last_status_s: float | None = None
         self.newest_frame_s = -math.inf
+        #: called with (car time, frame) for every decoded, E2E-valid frame handled (not the
+        #: lidar frames): ODOMETRY at its fused pose's time (the STM32 tick mapped to the
+        #: clock of the messages) when the tick clock took it, other frames at their receive
+        #: time.  The daemon's ``can`` topic and the Foxglove ``/can/<FRAME>`` topics use it.
+        self.frame_sink: Callable[[float, Any], None] | None = None
 
     # ------------------------------------------------------------------ input
     def feed(self, msg: can.Message, now_s: float) -> tuple[list[OdometryPose], list[Pair]]:
@@ -107,7 +113,11 @@ class Gateway:
             if isinstance(ev, ReassembledScan):
                 self._on_scan(ev, now_s, pairs)
             elif isinstance(ev, FrameEvent):
+                n_poses = len(poses)
                 self._on_frame(ev, now_s, poses, pairs)
+                sink = self.frame_sink
+                if sink is not None:
+                    sink(poses[-1].t_s if len(poses) > n_poses else ev.timestamp, ev.frame)
         self._pairs(self.collator.pop_ready(now_s), pairs)
         return poses, pairs
 

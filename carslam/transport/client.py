@@ -5,7 +5,9 @@
 - a SUB for ``pose`` alone with ``ZMQ_CONFLATE`` (only the newest pose is kept: a slow viewer
   draws the current pose, never a backlog; pose is one frame, so conflation is allowed),
 - a SUB for ``scan``, ``map`` and ``diag`` (in order, per-topic sequence numbers: gaps are
-  counted as ``missed_<topic>``),
+  counted as ``missed_<topic>``) -- and ``can`` while :meth:`StreamClient.subscribe_can` is
+  on (the daemon batches its CAN frames only while someone subscribes: off by default; the
+  batches wait in :attr:`StreamClient.can`, bounded, oldest dropped and counted),
 - a DEALER to the ROUTER for snapshot requests and teleop commands.
 
 The map is rebuilt with :class:`~carslam.transport.mapstream.MapAssembler` (the clone
@@ -39,6 +41,8 @@ _MsgT = TypeVar("_MsgT")
 #: largest message a client accepts by default (a snapshot of a big map is a few MB)
 CLIENT_MAX_MESSAGE_BYTES = 64 << 20
 TRAJECTORY_POSES = 20_000
+#: ``can`` batches kept until the caller takes them (10 s of the daemon's 10 Hz batches)
+CAN_BATCHES = 100
 
 
 def sync_context(ctx: zmq.Context[Any]) -> zmq.Context[Any]:
@@ -90,6 +94,9 @@ class StreamClient:
         self.trajectory: deque[tuple[float, float]] = deque(maxlen=TRAJECTORY_POSES)
         self.scan: schema.ScanMsg | None = None
         self.diag: schema.DiagMsg | None = None
+        #: ``can`` batches received and not yet taken (while subscribed), oldest first
+        self.can: deque[schema.CanMsg] = deque()
+        self.can_subscribed = False
         self.last_ack: schema.AckReply | None = None
         self.pong: schema.PongReply | None = None
         self.last_error: schema.ErrorReply | None = None
@@ -196,6 +203,23 @@ class StreamClient:
             self.scan = msg
         elif isinstance(msg, schema.DiagMsg):
             self.diag = msg
+        elif isinstance(msg, schema.CanMsg):
+            if len(self.can) >= CAN_BATCHES:
+                self.can.popleft()
+                self.stats["can_batches_dropped"] += 1
+            self.can.append(msg)
+
+    def subscribe_can(self, on: bool = True) -> None:
+        """Subscribe to (or leave) the daemon's ``can`` topic (schema 1.1; an older daemon
+        never sends it).  The daemon sends it only while some client is subscribed."""
+        if on == self.can_subscribed:
+            return
+        option = zmq.SUBSCRIBE if on else zmq.UNSUBSCRIBE
+        self.data_sock.setsockopt(option, schema.topic_prefix("can"))
+        self.can_subscribed = on
+        self._last_seq.pop("can", None)  # the batches in between were not for us
+        if not on:
+            self.can.clear()
 
     def _on_reply(self, data: bytes) -> None:
         msg = self._counted(

@@ -1,4 +1,4 @@
-"""The daemon's PUB side: ``pose``, ``scan``, ``map`` and ``diag`` on one socket.
+"""The daemon's PUB side: ``pose``, ``scan``, ``map``, ``diag`` and ``can`` on one socket.
 
 Every message is one frame ``topic\\0msgpack`` (carslam.transport.schema), so subscribers can
 filter by prefix and conflate.  The socket is an XPUB with ``ZMQ_XPUB_NODROP``: when a
@@ -149,13 +149,23 @@ class StreamPublisher:
         *,
         v_m_s: float = 0.0,
         yaw_rate_rad_s: float = 0.0,
+        odom: tuple[float, float, float] | None = None,
     ) -> bool:
-        """Publish the pose unless less than 1/pose_rate_hz after the last one (by ``t_s``)."""
+        """Publish the pose unless less than 1/pose_rate_hz after the last one (by ``t_s``).
+        ``odom``: the odometry pose it was computed from (schema 1.1's optional odom keys)."""
         if self._last_pose_t_s <= t_s < self._last_pose_t_s + self._pose_interval_s * 0.999:
             self.stats["pose_rate_limited"] += 1
             return False
         msg = schema.PoseMsg(
-            self.stream_id, self._seq["pose"] + 1, t_s, x_m, y_m, yaw_rad, v_m_s, yaw_rate_rad_s
+            self.stream_id,
+            self._seq["pose"] + 1,
+            t_s,
+            x_m,
+            y_m,
+            yaw_rad,
+            v_m_s,
+            yaw_rate_rad_s,
+            odom,
         )
         if self._send(msg):
             self._last_pose_t_s = t_s
@@ -222,6 +232,20 @@ class StreamPublisher:
             payload["transport"] = {**payload["transport"], "pub": self.diag()}
         t = self.wall_clock() if t_s is None else t_s
         return self._send(schema.DiagMsg(self.stream_id, self._seq["diag"] + 1, t, payload))
+
+    # ------------------------------------------------------------------ can (schema 1.1)
+
+    def subscribed(self, topic: str) -> bool:
+        """Some subscriber is subscribed to ``topic`` (its own prefix ``topic\\0``)."""
+        self.poll_subscriptions()
+        return self.subscriptions[topic] > 0
+
+    def publish_can(
+        self, t_s: float, frames: dict[str, schema.CanSeries], dropped: int = 0
+    ) -> bool:
+        """Publish a batch of decoded CAN frames (see carslam.transport.canstream)."""
+        msg = schema.CanMsg(self.stream_id, self._seq["can"] + 1, t_s, frames, dropped)
+        return self._send(msg)
 
     # ------------------------------------------------------------------ state
 

@@ -32,9 +32,10 @@ from carslam.errors import TransportError
 from carslam.teleop import TeleopCommand
 
 #: the schema version this code speaks: (major, minor)
-SCHEMA_VERSION: tuple[int, int] = (1, 0)
+SCHEMA_VERSION: tuple[int, int] = (1, 1)
 #: PUB topics; the frame starts with ``topic + TOPIC_SEP``
-TOPICS: tuple[str, ...] = ("pose", "scan", "map", "diag")
+#: (``can`` since 1.1: sent only while a subscriber is subscribed to it)
+TOPICS: tuple[str, ...] = ("pose", "scan", "map", "diag", "can")
 TOPIC_SEP = b"\x00"
 #: why a message was rejected: the counter names (``rejected_<reason>``)
 REJECT_REASONS: tuple[str, ...] = ("oversized", "malformed", "version", "unknown_type", "invalid")
@@ -45,6 +46,11 @@ MAX_TILE_CELLS = 4_096
 #: teleop percentages (the firmware's DRIVE_CMD range)
 PCT_MIN, PCT_MAX = -100, 100
 MAX_SEQ = (1 << 63) - 1
+#: bounds of a ``can`` batch on the wire
+MAX_CAN_FRAMES = 4_096
+MAX_CAN_NAMES = 64
+MAX_CAN_SIGNALS = 64
+MAX_CAN_NAME_CHARS = 64
 
 
 class SchemaError(TransportError):
@@ -84,6 +90,9 @@ class PoseMsg:
     yaw_rad: float
     v_m_s: float = 0.0
     yaw_rate_rad_s: float = 0.0
+    #: since 1.1, optional: the fused odometry pose (x_m, y_m, yaw_rad, odom frame) this pose
+    #: was computed from (``map -> odom`` = pose ∘ odom⁻¹); None from a 1.0 daemon
+    odom: tuple[float, float, float] | None = None
 
     TYPE = "pose"
 
@@ -163,6 +172,35 @@ class DiagMsg:
 
 
 @dataclass(frozen=True)
+class CanSeries:
+    """The frames of one DBC message in a ``can`` batch, by column: ``t_s[i]`` is frame i's
+    car time, ``signals[name][i]`` its signal ``name`` in DBC units (raw * scale + offset)."""
+
+    t_s: list[float]
+    signals: dict[str, list[float | int]]
+
+
+@dataclass(frozen=True)
+class CanMsg:
+    """A batch of decoded STM32/host CAN frames (topic ``can``, since 1.1), by DBC message name.
+
+    ``t_s`` is the newest frame time in the batch; ``dropped`` the frames the daemon could not
+    put in a batch (it was full) since the previous batch.
+    """
+
+    stream: int
+    seq: int
+    t_s: float
+    frames: Mapping[str, CanSeries]
+    dropped: int = 0
+
+    TYPE = "can"
+
+    def __len__(self) -> int:
+        return sum(len(s.t_s) for s in self.frames.values())
+
+
+@dataclass(frozen=True)
 class SnapshotRequest:
     """Ask for the whole current map (the clone pattern's state request)."""
 
@@ -213,7 +251,7 @@ class ErrorReply:
     TYPE = "error"
 
 
-PubMessage: TypeAlias = PoseMsg | ScanMsg | MapMsg | DiagMsg
+PubMessage: TypeAlias = PoseMsg | ScanMsg | MapMsg | DiagMsg | CanMsg
 Request: TypeAlias = TeleopCommand | SnapshotRequest | PingRequest
 Reply: TypeAlias = SnapshotReply | PongReply | AckReply | ErrorReply
 Message: TypeAlias = PubMessage | Request | Reply
@@ -262,6 +300,48 @@ def _map_body(m: MapMsg, compression: str) -> dict[str, Any]:
     }
 
 
+_ODOM_KEYS = ("odom_x_m", "odom_y_m", "odom_yaw_rad")
+
+
+def _odom_body(odom: tuple[float, float, float] | None) -> dict[str, float]:
+    if odom is None:
+        return {}
+    if len(odom) != 3:
+        raise SchemaError("invalid", f"pose odom = {odom!r:.60} is not (x_m, y_m, yaw_rad)")
+    return {k: _f(v, k) for k, v in zip(_ODOM_KEYS, odom, strict=True)}
+
+
+def _can_number(v: Any, where: str) -> float | int:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise SchemaError("invalid", f"{where} = {v!r:.40} is not a number")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise SchemaError("invalid", f"{where} = {v!r} is not finite")
+    return v
+
+
+def _can_body(msg: CanMsg) -> dict[str, Any]:
+    frames: dict[str, Any] = {}
+    total = 0
+    for name, series in msg.frames.items():
+        n = len(series.t_s)
+        total += n
+        signals = {}
+        for sig, values in series.signals.items():
+            if len(values) != n:
+                raise SchemaError("invalid", f"can {name}.{sig}: {len(values)} values, {n} times")
+            signals[sig] = values
+        frames[name] = {"t_s": [_f(t, f"can {name}.t_s") for t in series.t_s], "signals": signals}
+    if total > MAX_CAN_FRAMES or len(frames) > MAX_CAN_NAMES:
+        raise SchemaError("invalid", f"can batch of {total} frames exceeds {MAX_CAN_FRAMES}")
+    return {
+        "stream": int(msg.stream),
+        "seq": int(msg.seq),
+        "t_s": _f(msg.t_s, "t_s"),
+        "dropped": int(msg.dropped),
+        "frames": frames,
+    }
+
+
 def _body(msg: Message, compression: str) -> dict[str, Any]:
     if isinstance(msg, PoseMsg):
         return {
@@ -273,7 +353,10 @@ def _body(msg: Message, compression: str) -> dict[str, Any]:
             "yaw_rad": _f(msg.yaw_rad, "yaw_rad"),
             "v_m_s": _f(msg.v_m_s, "v_m_s"),
             "yaw_rate_rad_s": _f(msg.yaw_rate_rad_s, "yaw_rate_rad_s"),
+            **_odom_body(msg.odom),
         }
+    if isinstance(msg, CanMsg):
+        return _can_body(msg)
     if isinstance(msg, ScanMsg):
         ranges = np.ascontiguousarray(msg.ranges_m, dtype="<f4")
         status = np.ascontiguousarray(msg.status, dtype=np.uint8)
@@ -481,6 +564,53 @@ def _decode_map(body: Mapping[str, Any], where: str) -> MapMsg:
     )
 
 
+def _decode_odom(body: Mapping[str, Any], where: str) -> tuple[float, float, float] | None:
+    present = [k in body for k in _ODOM_KEYS]
+    if not any(present):
+        return None  # a 1.0 daemon
+    if not all(present):
+        raise SchemaError("malformed", f"{where}: {', '.join(_ODOM_KEYS)} go together")
+    x, y, yaw = (_float(body, k, where) for k in _ODOM_KEYS)
+    return (x, y, yaw)
+
+
+def _decode_can(body: Mapping[str, Any], where: str) -> CanMsg:
+    raw = _need(body, "frames", where)
+    if not isinstance(raw, Mapping) or len(raw) > MAX_CAN_NAMES:
+        raise SchemaError("malformed", f"{where}.frames: expected a map of <= {MAX_CAN_NAMES}")
+    frames: dict[str, CanSeries] = {}
+    total = 0
+    for name, series in raw.items():
+        w = f"{where}.frames.{str(name)[:MAX_CAN_NAME_CHARS]}"
+        if not isinstance(name, str) or not 0 < len(name) <= MAX_CAN_NAME_CHARS:
+            raise SchemaError("malformed", f"{w}: a frame name must be 1..64 characters")
+        if not isinstance(series, Mapping):
+            raise SchemaError("malformed", f"{w}: expected a map")
+        times = _need(series, "t_s", w)
+        signals = _need(series, "signals", w)
+        if not isinstance(times, list) or not isinstance(signals, Mapping):
+            raise SchemaError("malformed", f"{w}: t_s must be a list, signals a map")
+        total += len(times)
+        if total > MAX_CAN_FRAMES or len(signals) > MAX_CAN_SIGNALS:
+            raise SchemaError("invalid", f"{w}: more than {MAX_CAN_FRAMES} frames in a batch")
+        n = len(times)
+        cols: dict[str, list[float | int]] = {}
+        for sig, values in signals.items():
+            if not isinstance(sig, str) or not 0 < len(sig) <= MAX_CAN_NAME_CHARS:
+                raise SchemaError("malformed", f"{w}.signals: a signal name must be a string")
+            if not isinstance(values, list) or len(values) != n:
+                raise SchemaError("malformed", f"{w}.{sig}: expected {n} values")
+            cols[sig] = [_can_number(v, f"{w}.{sig}") for v in values]
+        frames[name] = CanSeries([_float({"t": t}, "t", f"{w}.t_s") for t in times], cols)
+    return CanMsg(
+        stream=_int(body, "stream", where, 0, MAX_SEQ),
+        seq=_int(body, "seq", where, 0, MAX_SEQ),
+        t_s=_float(body, "t_s", where),
+        frames=frames,
+        dropped=_int(body, "dropped", where, 0, MAX_SEQ) if "dropped" in body else 0,
+    )
+
+
 def _decode_body(kind: str, body: Mapping[str, Any], where: str) -> Message:
     w = f"{where} {kind}"
     if kind == "pose":
@@ -493,7 +623,10 @@ def _decode_body(kind: str, body: Mapping[str, Any], where: str) -> Message:
             yaw_rad=_float(body, "yaw_rad", w),
             v_m_s=_float(body, "v_m_s", w, 0.0),
             yaw_rate_rad_s=_float(body, "yaw_rate_rad_s", w, 0.0),
+            odom=_decode_odom(body, w),
         )
+    if kind == "can":
+        return _decode_can(body, w)
     if kind == "scan":
         ranges_raw = _bytes(body, "ranges_m", w)
         status_raw = _bytes(body, "status", w)

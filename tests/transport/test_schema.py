@@ -152,7 +152,7 @@ def test_rejection_reasons() -> None:
 
 def test_version_mismatch_is_refused_clearly() -> None:
     data = msgpack.packb({"v": [2, 0], "type": "pose"})
-    with pytest.raises(s.VersionMismatchError, match=r"schema 2\.0.*speaks 1\.0") as info:
+    with pytest.raises(s.VersionMismatchError, match=r"schema 2\.0.*speaks 1\.1") as info:
         s.decode(data, max_bytes=MAX)
     assert info.value.reason == "version" and info.value.peer_version == (2, 0)
     assert isinstance(info.value, TransportError)
@@ -198,3 +198,65 @@ def test_random_bytes_never_crash(data) -> None:
             decoder(data, max_bytes=MAX)
         except s.SchemaError as exc:
             assert exc.reason in s.REJECT_REASONS
+
+
+# ---------------------------------------------------------------- schema 1.1: pose odom, can
+
+
+@given(seqs, finite, st.tuples(finite, finite, finite))
+def test_pose_odom_keys_round_trip(seq, t, odom) -> None:
+    msg = s.PoseMsg(1, seq, t, 1.0, 2.0, 0.5, 0.3, 0.1, odom)
+    body = msgpack.unpackb(s.encode(msg))
+    assert body["v"] == [1, 1]
+    assert (body["odom_x_m"], body["odom_y_m"], body["odom_yaw_rad"]) == odom
+    assert s.decode_pub(s.encode_pub(msg), max_bytes=MAX) == msg
+
+
+def test_pose_of_a_1_0_daemon_has_no_odom_and_partial_odom_is_refused() -> None:
+    body = msgpack.unpackb(s.encode(s.PoseMsg(1, 1, 0.0, 1.0, 2.0, 0.5, odom=(1.0, 2.0, 0.5))))
+    old = {k: v for k, v in body.items() if not k.startswith("odom_")}
+    old["v"] = [1, 0]
+    got = s.decode(msgpack.packb(old), max_bytes=MAX)
+    assert isinstance(got, s.PoseMsg) and got.odom is None
+    del body["odom_yaw_rad"]
+    assert _reason(msgpack.packb(body)) == "malformed"
+    body["odom_yaw_rad"] = float("inf")
+    assert _reason(msgpack.packb(body)) == "invalid"
+
+
+def _can_msg(n: int = 3) -> s.CanMsg:
+    odo = s.CanSeries(
+        [10.0 + 0.01 * i for i in range(n)],
+        {"gyro_z": [0.5 * i for i in range(n)], "wheel_speed": list(range(n))},
+    )
+    status = s.CanSeries([10.05], {"state": [2], "battery_mv": [7400]})
+    return s.CanMsg(7, 4, 10.0 + 0.01 * (n - 1), {"ODOMETRY": odo, "STM32_STATUS": status}, 2)
+
+
+def test_can_batch_round_trip() -> None:
+    msg = _can_msg()
+    frame = s.encode_pub(msg)
+    assert frame.startswith(b"can\x00") and "can" in s.TOPICS
+    got = s.decode_pub(frame, max_bytes=MAX)
+    assert got == msg and len(got) == 4 and got.dropped == 2
+    # integers stay integers (the Foxglove JSON matches the export's)
+    assert isinstance(got.frames["ODOMETRY"].signals["wheel_speed"][1], int)
+    assert s.topic_prefix("can") == b"can\x00"
+
+
+def test_can_batch_is_validated() -> None:
+    body = msgpack.unpackb(s.encode(_can_msg()))
+    frames = body["frames"]
+    short = {**frames, "ODOMETRY": {**frames["ODOMETRY"], "t_s": [1.0]}}
+    assert _reason(_raw(**{**body, "frames": short})) == "malformed"
+    bad = {"ODOMETRY": {"t_s": [1.0], "signals": {"gyro_z": ["x"]}}}
+    assert _reason(_raw(**{**body, "frames": bad})) == "invalid"
+    bad = {"ODOMETRY": {"t_s": [float("nan")], "signals": {}}}
+    assert _reason(_raw(**{**body, "frames": bad})) == "invalid"
+    huge = {"ODOMETRY": {"t_s": [1.0] * (s.MAX_CAN_FRAMES + 1), "signals": {}}}
+    with pytest.raises(s.SchemaError) as info:
+        s.decode(_raw(**{**body, "frames": huge}), max_bytes=MAX)
+    assert info.value.reason == "invalid"
+    assert _reason(_raw(**{**body, "frames": [1, 2]})) == "malformed"
+    with pytest.raises(s.SchemaError):  # the sender refuses an oversized batch too
+        s.encode(s.CanMsg(1, 1, 0.0, {"X": s.CanSeries([0.0] * (s.MAX_CAN_FRAMES + 1), {})}))
