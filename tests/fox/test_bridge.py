@@ -99,7 +99,13 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
             ok = fox.pump_until(
                 lambda: all(
                     len(fox.messages[t]) >= n
-                    for t, n in (("/map", 1), ("/pose", 30), ("/scan", 5), ("/diagnostics", 1))
+                    for t, n in (
+                        ("/map", 1),
+                        ("/pose", 30),
+                        ("/scan", 5),
+                        ("/diagnostics", 1),
+                        ("/can/ODOMETRY", 30),
+                    )
                 ),
                 timeout_s=90,
             )
@@ -176,6 +182,11 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     as_se2 = {k: (v.translation.x, v.translation.y, yaw_of(v.rotation)) for k, v in tf.items()}
     m = compose(as_se2[("map", "odom")], as_se2[("odom", "base_link")])
     assert m[:2] == pytest.approx((pose.x_m, pose.y_m), abs=1e-6)
+    # odom -> base_link is the daemon's own odometry pose (schema 1.1's pose keys)
+    assert pose.odom is not None
+    assert as_se2[("odom", "base_link")][:2] == pytest.approx(pose.odom[:2], abs=1e-9)
+    assert wrap(as_se2[("odom", "base_link")][2] - pose.odom[2]) == pytest.approx(0, abs=1e-9)
+    assert bridge.stats["odom_from_daemon"] > 0 and bridge.stats["odom_integrated"] == 0
     assert as_se2[("base_link", "laser")] == pytest.approx(published.scan.mount, abs=1e-9)
 
     # the scan: bins in the laser frame, NO_RETURN +inf, MISSING NaN
@@ -196,6 +207,46 @@ def test_bridge_serves_a_live_daemon_and_follows_a_restart(sim_drive: Path, tmp_
     diag = new["/diagnostics"][-1].value
     assert {"slam", "can", "queues", "bridge", "daemon_time_s"} <= set(diag)
     assert diag["bridge"]["daemon_restarts"] == 1
+
+    # /can/<FRAME> from the daemon's can topic (no --can): the drive's frames, signals in DBC
+    # units, each at its car time (ODOMETRY: its STM32 tick mapped to the daemon's clock)
+    assert bridge.can is None and bridge.stats["can_subscribe"] >= 1
+    expected = offline_can_frames(sim_drive)
+    seen = 0
+    for topic in ("/can/ODOMETRY", "/can/STM32_STATUS"):
+        msgs = new[topic]
+        assert len(msgs) >= (100 if topic == "/can/ODOMETRY" else 10), topic
+        for m in msgs:
+            key = (topic[5:], m.log_time_ns)
+            assert key in expected, key
+            assert m.value == pytest.approx(expected[key]), key
+            seen += 1
+    assert seen >= 0.9 * sum(1 for k in expected if k[0] in ("ODOMETRY", "STM32_STATUS"))
+
+
+def offline_can_frames(drive: Path) -> dict[tuple[str, int], dict[str, Any]]:
+    """(frame name, car time in ns) -> signals of every frame the daemon's receive path
+    decodes from the drive's can.log."""
+    from carslam.config import build, section_class
+    from carslam.odometry.gateway import Gateway
+    from carslam.transport.canstream import signal_table
+    from firmware_protocol.recording import Recording
+
+    can_cfg = build(section_class("can"), {}, "can")
+    gw = Gateway(can_cfg, build(section_class("odometry"), {}, "odometry"))
+    out: dict[tuple[str, int], dict[str, Any]] = {}
+
+    def sink(t_s: float, frame: Any) -> None:
+        values = {}
+        for name, scale, offset in signal_table(type(frame)):
+            raw = int(getattr(frame, name))
+            values[name] = raw if (scale, offset) == (1.0, 0.0) else raw * scale + offset
+        out[(type(frame).NAME, round(t_s * 1e9))] = values
+
+    gw.frame_sink = sink
+    for msg in Recording.open(drive).messages():
+        gw.feed(msg, max(gw.newest_frame_s, float(msg.timestamp)))
+    return out
 
 
 def test_bridge_with_curve_keys(tmp_path: Path) -> None:
