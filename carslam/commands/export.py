@@ -20,7 +20,6 @@ from carslam.config import load_config
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "export",
-        help="write a recorded drive (and its map/trajectory) as an MCAP file for Foxglove",
         description=(
             "Export a recorded drive folder (can.log [+ world.json, truth.csv, meta.json]) and,"
             " with --map, the output of carslam map / replay on it, as one MCAP file with the"

@@ -1,5 +1,6 @@
 """``carslam foxglove --connect tcp://HOST:PORT [--server-key F --client-key F] [--listen H:P]``
-(``[--can INTERFACE:CHANNEL]``: /can/<FRAME> from a bus this machine sees).
+(``[--can INTERFACE:CHANNEL]``: /can/<FRAME> from a bus this machine sees instead of the
+daemon's ``can`` topic).
 
 The live Foxglove bridge (docs/foxglove.md): subscribes to a daemon's ZeroMQ streams like
 ``carslam viewer`` and serves them over the Foxglove WebSocket protocol; in the Foxglove app,
@@ -21,10 +22,10 @@ from carslam.errors import ConfigError, TransportError
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "foxglove",
-        help="serve a running daemon's streams to the Foxglove app (WebSocket bridge)",
         description=(
-            "Bridge a daemon's ZeroMQ streams (pose, scan, map, diag) to the Foxglove WebSocket"
-            " protocol: /map, /tf, /pose, /odom, /path, /scan, /diagnostics (docs/foxglove.md)."
+            "Bridge a daemon's ZeroMQ streams (pose, scan, map, diag, can) to the Foxglove"
+            " WebSocket protocol: /map, /tf, /pose, /odom, /path, /scan, /diagnostics,"
+            " /can/<FRAME> (docs/foxglove.md)."
             " Open it in Foxglove with Open connection -> Foxglove WebSocket."
         ),
     )
@@ -47,9 +48,9 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument(
         "--can",
         metavar="INTERFACE:CHANNEL",
-        help="also read a CAN bus this machine sees (read only: socketcan:can0, socketcan:vcan0,"
-        " virtual:NAME, any python-can interface) for /can/<FRAME>, which the daemon's streams"
-        " do not carry",
+        help="take /can/<FRAME> from a CAN bus this machine sees (read only: socketcan:can0,"
+        " socketcan:vcan0, virtual:NAME, any python-can interface) instead of the daemon's can"
+        " topic (which a daemon older than schema 1.1 does not have)",
     )
     p.add_argument(
         "--duration", type=float, metavar="S", help="stop after S seconds (default: until Ctrl-C)"
