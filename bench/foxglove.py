@@ -6,8 +6,10 @@
     scan at 5.5 Hz (with NO_RETURN and MISSING bins), the map every second (1 s is the daemon's
     ``map_publish_period_s``) -- a 40 m x 40 m grid (800 x 800 cells) being explored along a
     loop, so the updates are deltas of dirty tiles with a keyframe every 5 s -- and diag at
-    1 Hz.  Another child process is a Foxglove WebSocket client subscribed to every channel
-    (the app with all panels open).  The bridge runs here; its CPU over the measured window
+    1 Hz, and the ``can`` topic (schema 1.1) at the bus's rate -- ODOMETRY 100 Hz, DRIVE_CMD
+    50 Hz, STM32_STATUS and HOST_HEARTBEAT 10 Hz, in batches every 100 ms -- with the odometry
+    pose on each pose.  Another child process is a Foxglove WebSocket client subscribed to every
+    channel (the app with all panels open).  The bridge runs here; its CPU over the measured window
     (this process's CPU time, the SDK's WebSocket threads included) per wall second, after a
     warm-up.  Target: <= 10 % of one core.
 ``export``
@@ -15,8 +17,16 @@
     folder), without and with its ``carslam map`` output (8 particles).  The figure judged is
     the export's CPU time (SDK threads included); the wall time is shown beside it (on a machine
     shared with other loads it also counts the time spent waiting for a core).  Target: <= 5 s.
+``daemon can``
+    What the ``can`` topic costs the daemon: the same 150 s drive's frames through the daemon's
+    receive path (:class:`~carslam.odometry.gateway.Gateway`) as fast as possible, the batch
+    flushed every 50 ms of drive time (the housekeeping cadence), side by side: without the
+    topic, with it but nobody subscribed, and with a subscriber (a child process) -- this
+    process's CPU time (libzmq's I/O thread included), and the difference per second of drive
+    as a share of one core of this machine.
 
-    python -m bench foxglove [--seconds 20] [--skip-bridge] [--skip-export] [--drive DIR]
+    python -m bench foxglove [--seconds 20] [--skip-bridge] [--skip-export] [--skip-can]
+                             [--drive DIR]
 """
 
 from __future__ import annotations
@@ -42,6 +52,7 @@ TARGET_BRIDGE_CORE = 0.10
 TARGET_EXPORT_S = 5.0
 DRIVE_S = 150.0
 POSE_HZ, SCAN_HZ, MAP_PERIOD_S, DIAG_PERIOD_S = 50.0, 5.5, 1.0, 1.0
+CAN_HZ = 170.0  # ODOMETRY 100 + DRIVE_CMD 50 + STM32_STATUS 10 + HOST_HEARTBEAT 10
 MAP_SIDE = 800
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,8 +77,12 @@ def publish(endpoint: str, seconds: float) -> None:
         "transport",
     )
     ctx: zmq.Context[Any] = zmq.Context()
+    from carslam.transport.canstream import CanBatcher
+    from firmware_protocol.frames import DriveCmd, HostHeartbeat, Odometry, Stm32Status
+
     pub = StreamPublisher(ctx, cfg)
     server = CommandServer(ctx, cfg, pub.map_snapshot)
+    can = CanBatcher(pub)
     rng = np.random.default_rng(1)
     grid = np.full((MAP_SIDE, MAP_SIDE), -1, dtype=np.int8)
     res = 0.05
@@ -87,7 +102,15 @@ def publish(endpoint: str, seconds: float) -> None:
             t = t0 + n / POSE_HZ  # the car's time: exactly 50 Hz (never rate-limited)
             a = 0.1 * now
             x, y, yaw = 10.0 * math.cos(a), 10.0 * math.sin(a), a + math.pi / 2
-            pub.publish_pose(t, x, y, yaw, v_m_s=1.0, yaw_rate_rad_s=0.1)
+            pub.publish_pose(t, x, y, yaw, v_m_s=1.0, yaw_rate_rad_s=0.1, odom=(x, y, yaw))
+            for k in (0, 1):  # the bus at its rate: ODOMETRY 100 Hz, DRIVE_CMD 50 Hz...
+                tick = (20 * n + 10 * k) % 2048
+                can.add(t + 0.01 * k, Odometry(gyro_z=13, wheel_speed=100, tick_ms=tick))
+            can.add(t, DriveCmd(throttle=20, steering=-5, enable=1, counter=n % 16))
+            if n % 5 == 0:
+                can.add(t, Stm32Status(state=2, battery_mv=7400, counter=(n // 5) % 16))
+                can.add(t, HostHeartbeat(counter=(n // 5) % 16))
+            can.flush()
             if now >= next_scan:
                 next_scan += 1.0 / SCAN_HZ
                 status = rng.choice([0, 1, 2], size=360, p=[0.9, 0.08, 0.02]).astype(np.uint8)
@@ -216,20 +239,121 @@ def bench_bridge(seconds: float) -> dict[str, Any]:
     received = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
     wall = wall1 - wall0
     core = (cpu1 - cpu0) / wall
-    rate = {k: (after.get(k, 0) - before.get(k, 0)) / wall for k in ("poses", "scans", "diags")}
+    rate = {
+        k: (after.get(k, 0) - before.get(k, 0)) / wall
+        for k in ("poses", "scans", "diags", "can_frames")
+    }
     return {
         "case": "bridge",
         "seconds": round(wall, 1),
         "pose_hz": round(rate["poses"], 1),
         "scan_hz": round(rate["scans"], 2),
         "maps_per_s": round((after.get("maps_sent", 0) - before.get("maps_sent", 0)) / wall, 2),
+        "can_frames_hz": round(rate["can_frames"], 1),
         "map_cells": MAP_SIDE * MAP_SIDE,
         "cpu_core": round(core, 4),
         "target_core": TARGET_BRIDGE_CORE,
         "ws_messages": sum(received.values()),
         "missed_scan": int(bridge.client.stats.get("missed_scan", 0)),
-        "ok": core <= TARGET_BRIDGE_CORE and rate["poses"] > 0.9 * POSE_HZ,
+        "ok": core <= TARGET_BRIDGE_CORE
+        and rate["poses"] > 0.9 * POSE_HZ
+        and rate["can_frames"] > 0.9 * CAN_HZ,
     }
+
+
+def can_subscriber(endpoint: str, seconds: float) -> None:
+    """A client subscribed to the daemon's can topic alone; prints the frames it got (child)."""
+    import zmq
+
+    from carslam.transport import schema
+
+    ctx: zmq.Context[Any] = zmq.Context()
+    sock = ctx.socket(zmq.SUB)
+    sock.setsockopt(zmq.SUBSCRIBE, schema.topic_prefix("can"))
+    sock.connect(endpoint)
+    frames = batches = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if sock.poll(100):
+            msg = schema.decode_pub(sock.recv(), max_bytes=64 << 20)
+            assert isinstance(msg, schema.CanMsg)
+            batches += 1
+            frames += len(msg)
+    print(json.dumps({"batches": batches, "frames": frames}))
+    sock.close(0)
+    ctx.term()
+
+
+def bench_daemon_can(drive: Path) -> list[dict[str, Any]]:
+    """The daemon's receive path over ``drive`` without / with the can topic (see the module
+    docstring)."""
+    import zmq
+
+    from carslam.config import build, section_class
+    from carslam.odometry.gateway import Gateway
+    from carslam.transport.canstream import CanBatcher
+    from carslam.transport.config import TransportConfig
+    from carslam.transport.publisher import StreamPublisher
+    from firmware_protocol.recording import Recording
+
+    messages = list(Recording.open(drive).messages())
+    span = float(messages[-1].timestamp - messages[0].timestamp)
+    can_cfg = build(section_class("can"), {}, "can")
+    odo_cfg = build(section_class("odometry"), {}, "odometry")
+    ctx: zmq.Context[Any] = zmq.Context()
+    cfg = build(TransportConfig, {"pub_endpoint": "tcp://127.0.0.1:*"}, "transport")
+    pub = StreamPublisher(ctx, cfg)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    rows: list[dict[str, Any]] = []
+    base_cpu = None
+    for case in ("no can topic", "can, not subscribed", "can, subscribed"):
+        child = None
+        if case == "can, subscribed":
+            child = subprocess.Popen(
+                [sys.executable, "-m", "bench.foxglove", "--can-subscribe", pub.endpoint, "600"],
+                cwd=REPO,
+                env=env,
+                stdout=subprocess.DEVNULL,
+            )
+            end = time.monotonic() + 30
+            while not pub.subscribed("can") and time.monotonic() < end:
+                time.sleep(0.05)
+        gw = Gateway(can_cfg, odo_cfg)
+        batcher = None
+        if case != "no can topic":
+            batcher = CanBatcher(pub, period_s=0.1)
+            gw.frame_sink = batcher.add
+        sent0, frames0 = pub.stats["sent_can"], pub.stats["can_frames"]
+        next_flush = -math.inf
+        cpu0 = time.process_time()
+        for msg in messages:
+            now = max(gw.newest_frame_s, float(msg.timestamp))
+            gw.feed(msg, now)
+            if batcher is not None and now >= next_flush:
+                next_flush = now + 0.05  # the housekeeping loop's cadence
+                batcher.flush(now)
+        cpu = time.process_time() - cpu0
+        if batcher is not None:
+            batcher.flush(math.inf)
+        if child is not None:  # the publisher's counters say what went out
+            child.terminate()
+            child.wait(30)
+        base_cpu = cpu if base_cpu is None else base_cpu
+        rows.append(
+            {
+                "case": case,
+                "drive_s": round(span, 1),
+                "frames": len(messages),
+                "can_batches_sent": pub.stats["sent_can"] - sent0,
+                "can_frames": pub.stats["can_frames"] - frames0,
+                "cpu_s": round(cpu, 3),
+                "extra_cpu_s": round(cpu - base_cpu, 3),
+                "extra_core_pct": round(100.0 * (cpu - base_cpu) / span, 3),
+            }
+        )
+    pub.close()
+    ctx.term()
+    return rows
 
 
 def make_drive(folder: Path) -> Path:
@@ -293,7 +417,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--drive", type=Path, help="a 150 s drive folder to reuse (made if empty)")
     ap.add_argument("--publish", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
     ap.add_argument("--subscribe", nargs=2, metavar=("URL", "SECONDS"), help=argparse.SUPPRESS)
+    ap.add_argument("--can-subscribe", nargs=2, metavar=("EP", "SECONDS"), help=argparse.SUPPRESS)
+    ap.add_argument("--skip-can", action="store_true", help="skip the daemon's can-topic cost")
     args = ap.parse_args(argv)
+    if args.can_subscribe:
+        can_subscriber(args.can_subscribe[0], float(args.can_subscribe[1]))
+        return 0
     if args.publish:
         publish(args.publish[0], float(args.publish[1]))
         return 0
@@ -302,14 +431,19 @@ def main(argv: list[str]) -> int:
         return 0
     bridge_rows: list[dict[str, Any]] = []
     export_rows: list[dict[str, Any]] = []
+    can_rows: list[dict[str, Any]] = []
     if not args.skip_bridge:
         bridge_rows.append(bench_bridge(args.seconds))
         print(table(bridge_rows))
-    if not args.skip_export:
+    if not (args.skip_export and args.skip_can):
         with tempfile.TemporaryDirectory() as tmp:
             drive = make_drive(args.drive or Path(tmp) / "drive")
-            export_rows = bench_export(drive, Path(tmp))
-        print(table(export_rows))
+            if not args.skip_export:
+                export_rows = bench_export(drive, Path(tmp))
+                print(table(export_rows))
+            if not args.skip_can:
+                can_rows = bench_daemon_can(drive)
+                print(table(can_rows))
     load = os.getloadavg()[0]
     path = write_json(
         "foxglove",
@@ -319,6 +453,7 @@ def main(argv: list[str]) -> int:
             "load_average_1min": load,
             "bridge": bridge_rows,
             "export": export_rows,
+            "daemon_can": can_rows,
         },
     )
     ok = all(r["ok"] for r in bridge_rows + export_rows)
