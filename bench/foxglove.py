@@ -11,7 +11,8 @@
     pose on each pose.  Another child process is a Foxglove WebSocket client subscribed to every
     channel (the app with all panels open).  The bridge runs here; its CPU over the measured window
     (this process's CPU time, the SDK's WebSocket threads included) per wall second, after a
-    warm-up.  Target: <= 10 % of one core.
+    warm-up.  Target: <= 10 % of one core.  Measured twice, side by side: first with what a
+    schema-1.0 daemon sends (no ``can``, no odom keys; the baseline), then the full stream.
 ``export``
     ``carslam export`` of a 150 s simulator drive (office world, made once into a temporary
     folder), without and with its ``carslam map`` output (8 particles).  The figure judged is
@@ -60,8 +61,9 @@ REPO = Path(__file__).resolve().parents[1]
 # --------------------------------------------------------------------------- children
 
 
-def publish(endpoint: str, seconds: float) -> None:
-    """The daemon's streams at full rate for ``seconds`` (child process)."""
+def publish(endpoint: str, seconds: float, with_can: bool = True) -> None:
+    """The daemon's streams at full rate for ``seconds`` (child process); ``with_can``: the
+    ``can`` topic and the pose's odom keys too (schema 1.1), else what a 1.0 daemon sends."""
     import zmq
 
     from carslam.config import build
@@ -102,12 +104,16 @@ def publish(endpoint: str, seconds: float) -> None:
             t = t0 + n / POSE_HZ  # the car's time: exactly 50 Hz (never rate-limited)
             a = 0.1 * now
             x, y, yaw = 10.0 * math.cos(a), 10.0 * math.sin(a), a + math.pi / 2
-            pub.publish_pose(t, x, y, yaw, v_m_s=1.0, yaw_rate_rad_s=0.1, odom=(x, y, yaw))
-            for k in (0, 1):  # the bus at its rate: ODOMETRY 100 Hz, DRIVE_CMD 50 Hz...
+            odom = (x, y, yaw) if with_can else None
+            pub.publish_pose(t, x, y, yaw, v_m_s=1.0, yaw_rate_rad_s=0.1, odom=odom)
+            for k in (
+                (0, 1) if with_can else ()
+            ):  # the bus at its rate: ODOMETRY 100 Hz, DRIVE_CMD 50 Hz...
                 tick = (20 * n + 10 * k) % 2048
                 can.add(t + 0.01 * k, Odometry(gyro_z=13, wheel_speed=100, tick_ms=tick))
-            can.add(t, DriveCmd(throttle=20, steering=-5, enable=1, counter=n % 16))
-            if n % 5 == 0:
+            if with_can:
+                can.add(t, DriveCmd(throttle=20, steering=-5, enable=1, counter=n % 16))
+            if n % 5 == 0 and with_can:
                 can.add(t, Stm32Status(state=2, battery_mv=7400, counter=(n // 5) % 16))
                 can.add(t, HostHeartbeat(counter=(n // 5) % 16))
             can.flush()
@@ -192,7 +198,7 @@ def subscribe(url: str, seconds: float) -> None:
 # --------------------------------------------------------------------------- measurements
 
 
-def bench_bridge(seconds: float) -> dict[str, Any]:
+def bench_bridge(seconds: float, with_can: bool = True) -> dict[str, Any]:
     from carslam.foxglove.bridge import Bridge
     from carslam.transport.config import free_port_pair
 
@@ -201,7 +207,15 @@ def bench_bridge(seconds: float) -> dict[str, Any]:
     warm = 3.0
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     publisher = subprocess.Popen(
-        [sys.executable, "-m", "bench.foxglove", "--publish", endpoint, str(seconds + warm + 3)],
+        [
+            sys.executable,
+            "-m",
+            "bench.foxglove",
+            "--publish",
+            endpoint,
+            str(seconds + warm + 3),
+            *(() if with_can else ("--no-can",)),
+        ],
         cwd=REPO,
         env=env,
     )
@@ -244,7 +258,7 @@ def bench_bridge(seconds: float) -> dict[str, Any]:
         for k in ("poses", "scans", "diags", "can_frames")
     }
     return {
-        "case": "bridge",
+        "case": "bridge" if with_can else "bridge, 1.0 stream (baseline)",
         "seconds": round(wall, 1),
         "pose_hz": round(rate["poses"], 1),
         "scan_hz": round(rate["scans"], 2),
@@ -257,7 +271,7 @@ def bench_bridge(seconds: float) -> dict[str, Any]:
         "missed_scan": int(bridge.client.stats.get("missed_scan", 0)),
         "ok": core <= TARGET_BRIDGE_CORE
         and rate["poses"] > 0.9 * POSE_HZ
-        and rate["can_frames"] > 0.9 * CAN_HZ,
+        and (not with_can or rate["can_frames"] > 0.9 * CAN_HZ),
     }
 
 
@@ -419,12 +433,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--subscribe", nargs=2, metavar=("URL", "SECONDS"), help=argparse.SUPPRESS)
     ap.add_argument("--can-subscribe", nargs=2, metavar=("EP", "SECONDS"), help=argparse.SUPPRESS)
     ap.add_argument("--skip-can", action="store_true", help="skip the daemon's can-topic cost")
+    ap.add_argument("--no-can", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.can_subscribe:
         can_subscriber(args.can_subscribe[0], float(args.can_subscribe[1]))
         return 0
     if args.publish:
-        publish(args.publish[0], float(args.publish[1]))
+        publish(args.publish[0], float(args.publish[1]), with_can=not args.no_can)
         return 0
     if args.subscribe:
         subscribe(args.subscribe[0], float(args.subscribe[1]))
@@ -433,6 +448,7 @@ def main(argv: list[str]) -> int:
     export_rows: list[dict[str, Any]] = []
     can_rows: list[dict[str, Any]] = []
     if not args.skip_bridge:
+        bridge_rows.append(bench_bridge(args.seconds, with_can=False))  # side by side
         bridge_rows.append(bench_bridge(args.seconds))
         print(table(bridge_rows))
     if not (args.skip_export and args.skip_can):

@@ -1,7 +1,7 @@
 """Configuration of the ZeroMQ transport: the ``[transport]`` section.
 
     [transport]
-    pub_endpoint = "tcp://0.0.0.0:7700"          # PUB: pose, scan, map, diag
+    pub_endpoint = "tcp://0.0.0.0:7700"          # PUB: pose, scan, map, diag, can
     router_endpoint = "tcp://0.0.0.0:7701"       # ROUTER: map snapshots and teleop
     curve_server_secret_key_file = "/etc/carslam/keys/server.key_secret"
     curve_allowed_clients_dir = "/etc/carslam/keys/clients"   # *.key files (zmq.auth)
@@ -28,7 +28,7 @@ class TransportConfig:
     """ZeroMQ endpoints, limits, rates and CURVE keys of the daemon's streams."""
 
     pub_endpoint: str = setting(
-        "tcp://127.0.0.1:7700", doc="PUB socket (pose, scan, map, diag); bind address"
+        "tcp://127.0.0.1:7700", doc="PUB socket (pose, scan, map, diag, can); bind address"
     )
     router_endpoint: str = setting(
         "tcp://127.0.0.1:7701", doc="ROUTER socket (map snapshots, teleop); bind address"

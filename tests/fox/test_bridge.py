@@ -289,6 +289,9 @@ def test_bridge_with_curve_keys(tmp_path: Path) -> None:
                 good.step(0.02)
                 plain.step(0.0)
             assert good.stats["poses"] > 5 and good.stats["maps_sent"] >= 1
+            # poses without odom keys (what a 1.0 daemon sends): the bridge integrates odom
+            assert good.stats["odom_from_daemon"] == 0 and good.stats["odom_integrated"] > 3
+            assert good.odom is not None and good.odom[0] > 0.0  # v = 1 m/s along x
             state = good.client.map.state
             assert state is not None and np.array_equal(state.grid, grid)
             assert plain.stats["poses"] == 0 and plain.client.map.state is None
