@@ -19,6 +19,7 @@ ordinary (non-async) methods.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import secrets
@@ -157,16 +158,10 @@ class StreamPublisher:
             self.stats["pose_rate_limited"] += 1
             return False
         msg = schema.PoseMsg(
-            self.stream_id,
-            self._seq["pose"] + 1,
-            t_s,
-            x_m,
-            y_m,
-            yaw_rad,
-            v_m_s,
-            yaw_rate_rad_s,
-            odom,
+            self.stream_id, self._seq["pose"] + 1, t_s, x_m, y_m, yaw_rad, v_m_s, yaw_rate_rad_s
         )
+        if odom is not None:  # schema 1.1
+            msg = dataclasses.replace(msg, odom=odom)  # checked when encoded
         if self._send(msg):
             self._last_pose_t_s = t_s
             return True
