@@ -59,3 +59,55 @@ def test_bridge_reads_a_can_bus_into_can_topics() -> None:
     assert times == sorted(times) and times[-1] - times[0] > 0.2e9  # the bus's time line
     status = fox.messages["/can/STM32_STATUS"]
     assert len(status) == 4 and status[0].value["battery_mv"] == 7400
+
+
+def test_bridge_takes_can_from_the_daemon_only_while_a_client_watches() -> None:
+    """Without --can, /can/<FRAME> is the daemon's can topic, subscribed to only while a
+    Foxglove client subscribes to a /can channel: no client, no batches on the car."""
+    import zmq
+
+    from carslam.foxglove.bridge import Bridge
+    from carslam.transport.canstream import CanBatcher
+    from carslam.transport.config import free_port_pair
+    from carslam.transport.publisher import StreamPublisher
+    from firmware_protocol.frames import Odometry
+    from tests.transport.conftest import make_config
+
+    port = free_port_pair()
+    endpoint = f"tcp://127.0.0.1:{port}"
+    ctx: zmq.Context[object] = zmq.Context()
+    cfg = make_config(pub_endpoint=endpoint, router_endpoint=f"tcp://127.0.0.1:{port + 1}")
+    with StreamPublisher(ctx, cfg) as pub, Bridge(endpoint, listen="127.0.0.1:0") as bridge:
+        batcher = CanBatcher(pub)
+        t = [0.0]
+
+        def tick(n: int = 1) -> None:
+            for _ in range(n):
+                t[0] += 0.1
+                i = round(t[0] * 100)
+                pub.publish_pose(t[0], 0.0, 0.0, 0.0)
+                batcher.add(t[0], Odometry(gyro_z=131, wheel_speed=i % 100, counter=i % 16))
+                batcher.flush(t[0])
+                bridge.step(0.01)
+
+        tick(10)
+        assert not bridge.client.can_subscribed and not batcher.active
+        assert pub.stats["can_batches"] == 0
+        with FoxgloveClient(f"ws://127.0.0.1:{bridge.port}") as fox:
+            end = time.monotonic() + 10
+            while time.monotonic() < end and len(fox.messages["/can/ODOMETRY"]) < 5:
+                tick()
+                fox.pump(0.02)
+            odo = fox.messages["/can/ODOMETRY"]
+            assert len(odo) >= 5 and bridge.client.can_subscribed and batcher.active
+            assert odo[-1].value["gyro_z"] == pytest.approx(1.0, rel=1e-3)
+            # stamped with the car's time of the frame, not the arrival time
+            assert 0 < odo[-1].log_time_ns <= round(t[0] * 1e9)  # the car's clock: t
+        end = time.monotonic() + 10
+        while time.monotonic() < end and batcher.active:
+            tick()
+        assert not bridge.client.can_subscribed and not batcher.active
+        sent = pub.stats["can_batches"]
+        tick(5)
+        assert pub.stats["can_batches"] == sent and bridge.stats["can_unsubscribe"] == 1
+    ctx.term()
