@@ -8,9 +8,9 @@ with its car time -- ODOMETRY: its STM32 tick mapped to the daemon clock, the ot
 receive time.
 
 - **No load when nobody watches**: :meth:`flush` (the daemon calls it from its housekeeping
-  loop, about every 50 ms) asks the publisher whether a subscriber is subscribed to ``can``
-  (the XPUB socket reports subscriptions); while none is, :meth:`add` returns at once --
-  nothing is kept, converted or serialised.
+  loop, about every 50 ms; it acts every :data:`BATCH_PERIOD_S`) asks the publisher whether a
+  subscriber is subscribed to ``can`` (the XPUB socket reports subscriptions); while none is,
+  :meth:`add` returns at once -- nothing is kept, converted or serialised.
 - **Batched**: frames are kept raw (the frame objects) and turned into one ``can`` message per
   :data:`BATCH_PERIOD_S`, by column (signals in DBC units, ``raw * scale + offset``).
 - **Bounded**: a batch holds at most ``max_frames`` frames; further frames until the next
