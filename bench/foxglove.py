@@ -472,7 +472,8 @@ def main(argv: list[str]) -> int:
             "daemon_can": can_rows,
         },
     )
-    ok = all(r["ok"] for r in bridge_rows + export_rows)
+    # the baseline row is for comparison (side by side): the targets are the full stream's
+    ok = all(r["ok"] for r in bridge_rows[1:] + export_rows)
     print(f"load average {load:.1f}; {'all targets met' if ok else 'TARGET MISSED'}; {path}")
     return 0 if ok else 1
 
