@@ -263,7 +263,9 @@ def fit_scalar(
     x = c if fc < fd else d
     fx = min(fc, fd)
     h = max(1e-6 * max(abs(x), 1.0), (hi - lo) * 1e-3)
-    f1, f2 = objective(x - h), objective(x + h)
-    curv = (f1 + f2 - 2 * fx) / (h * h)
+    x0 = min(max(x, lo + h), hi - h)
+    f0 = objective(x0)
+    f1, f2 = objective(x0 - h), objective(x0 + h)
+    curv = (f1 + f2 - 2 * f0) / (h * h)
     sigma = math.sqrt(2.0 / curv) if curv > 0 else math.inf
     return x, fx, sigma
