@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "map": "build a map offline from a CARMEN log or a recorded drive",
     "eval": "accuracy of a 'carslam map' run: Kümmerle relations and/or ground truth",
     "sim": "simulate the car: a recorded drive offline, or the fake STM32's source live",
+    "calibrate": "find where the model and recorded drives disagree; name and fit the effects",
     "fake_stm32": "the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
     "config": "check a configuration file, or print the defaults",
     "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
