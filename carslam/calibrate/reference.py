@@ -17,7 +17,9 @@ With a world (``world.json`` or ``--world``) every scan is *localised* against t
    exact point-to-segment distance), each weighted by the model's range noise
    (``max(0.01 r, 5 mm)``), end points farther than 0.25 m from any wall ignored; up to 8
    iterations.  The pose ``P`` is the car's rear-axle pose at ``tau``.  A scan with fewer than
-   40 matched bins, or a normalised residual above 4, is flagged ``ok = False`` and not used.
+   40 matched bins, a normalised residual above 4, or a position standard deviation above
+   1.5 cm (a featureless corridor: the walls do not pin the pose) is flagged ``ok = False``
+   and not used.
 4. **Between scans** the 100 Hz pose at each odometry time is the dead-reckoned motion from the
    scan before, blended linearly in time with the dead-reckoned motion back from the scan
    after (so the reference goes through every localised pose and follows the odometry's shape
@@ -54,6 +56,8 @@ MAX_MATCH_M = 0.25  #: an end point farther than this from every wall is not use
 MIN_POINTS = 40  #: fewer matched bins: the scan is not localised
 RANGE_SIGMA_FLOOR_M = 0.005
 GN_ITERATIONS = 8
+#: a scan whose position is less certain than this (a featureless corridor) is not used
+MAX_POSITION_SD_M = 0.015
 
 
 class ReferenceError(CarslamError):
@@ -363,6 +367,10 @@ def localise(
         raise ReferenceError(f"{drive.path}: no lidar scans to localise")
     walls = np.asarray(world.walls, dtype=np.float64)
     dr = dead_reckoning(drive) if dr is None else dr
+    if initial is not None:
+        same = reparametrise(drive, initial, params, dr)
+        if same is not None:
+            return same
     m = len(drive.scans)
     tau = np.array([s.t_s for s in drive.scans]) - params.latency_s
     dr_tau = interp_poses(drive.t_s, dr, tau)
@@ -391,7 +399,12 @@ def localise(
             if r2 < r:
                 p, cov, r, used = p2, cov2, r2, used2
         poses[j], covs[j], rms[j], npts[j] = p, cov, r, used
-        ok[j] = bool(r < 4.0 and used >= MIN_POINTS and np.all(np.isfinite(cov)))
+        ok[j] = bool(
+            r < 4.0
+            and used >= MIN_POINTS
+            and np.all(np.isfinite(cov))
+            and np.linalg.eigvalsh(cov[:2, :2]).max() < MAX_POSITION_SD_M**2
+        )
         if ok[j]:
             last = j
     # unwrap the yaw along the scans (a localised yaw is only known modulo 2 pi)
@@ -420,6 +433,51 @@ def localise(
         scan_ok=ok,
         t_s=drive.t_s.copy(),
         pose=traj,
+    )
+
+
+def reparametrise(
+    drive: Drive, ref: Reference, params: LidarParams, dr: FloatArray
+) -> Reference | None:
+    """``ref`` under lidar terms that differ from its own only in latency and yaw offset
+    (neither with motion skew), without localising again; None for any other change.
+
+    Exact: a latency moves no bin (the same poses, at ``tau = T - latency``), and a yaw offset
+    turns every beam about the lidar by the same angle, so the lidar's localised pose keeps
+    its position and turns by the difference of the offsets; the car's pose is that pose
+    minus the mount.  The covariances are kept (the mount's lever arm changes them by
+    0.1 m x the angle).
+    """
+    p0 = ref.params
+    if (
+        ref.source != "world"
+        or p0.motion_skew
+        or params.motion_skew
+        or p0.range_bias_m != params.range_bias_m
+    ):
+        return None
+    if p0 == params:
+        return ref
+    mount = np.asarray(drive.mount, dtype=np.float64)
+    lid = compose(ref.scan_pose, np.broadcast_to(mount, ref.scan_pose.shape))
+    lid[:, 2] += p0.yaw_offset_rad - params.yaw_offset_rad
+    c, s = math.cos(mount[2]), math.sin(mount[2])
+    inv = np.array([-(c * mount[0] + s * mount[1]), s * mount[0] - c * mount[1], -mount[2]])
+    poses = compose(lid, np.broadcast_to(inv, lid.shape))
+    tau = ref.scan_tau_s + p0.latency_s - params.latency_s
+    good = np.flatnonzero(ref.scan_ok)
+    return Reference(
+        source=ref.source,
+        params=params,
+        scan_tau_s=tau,
+        scan_pose=poses,
+        scan_cov=ref.scan_cov.copy(),
+        scan_rms=ref.scan_rms.copy(),
+        scan_points=ref.scan_points.copy(),
+        scan_ok=ref.scan_ok.copy(),
+        t_s=ref.t_s.copy(),
+        pose=blend(drive.t_s, dr, tau[good], poses[good]),
+        info=dict(ref.info),
     )
 
 

@@ -184,8 +184,12 @@ def drive_windows(ctx: Context, i: int, model: CarModel) -> tuple[Reference, Win
 
 
 def _cum(t: FloatArray, x: FloatArray, dt: FloatArray) -> FloatArray:
-    """Cumulative integral of x (sample k covers the dt_k before it)."""
-    return np.cumsum(x * dt)
+    """Cumulative integral of the samples x at times t (trapezoid; a sample is the value at
+    its instant: a rectangle rule would shift everything by half a sample, 5 ms)."""
+    step = np.diff(t)
+    inc = 0.5 * (x[1:] + x[:-1]) * step
+    inc[dt[1:] <= 0] = 0.0  # across an epoch start (reset): no integral
+    return np.concatenate([[0.0], np.cumsum(inc)])
 
 
 def _window_mean(cum: FloatArray, w: Windows, t: FloatArray) -> FloatArray:
@@ -475,16 +479,30 @@ class YawResponseSignal:
 
 
 class HeadingSignal:
+    """The direction of travel in the lidar's heading frame vs. the direction the path shape
+    predicts (the rear-axle centre moves along its heading: the displacement over a window is
+    the integral of the Hall distance increments along the reference yaw relative to the
+    window's start); a wrong lidar yaw turns every displacement by the offset."""
+
     name = "heading"
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         zs, raws, xs = [], [], []
         for i, d in enumerate(ctx.drives):
-            _, w = drive_windows(ctx, i, model)
+            ref, w = drive_windows(ctx, i, model)
+            ds = 0.5 * (d.dpulses_left + d.dpulses_right) * d.pulse_m
+            ds = np.where(d.reverse, -ds, ds)
+            yaw = ref.pose[:, 2]
+            px = np.empty(w.a.size)
+            py = np.empty(w.a.size)
+            for k, (a, b) in enumerate(zip(w.a, w.b)):
+                rel = yaw[a + 1 : b + 1] - 0.5 * np.diff(yaw[a : b + 1]) - yaw[a]
+                px[k] = float(np.sum(ds[a + 1 : b + 1] * np.cos(rel)))
+                py[k] = float(np.sum(ds[a + 1 : b + 1] * np.sin(rel)))
             chord = np.hypot(w.dx, w.dy)
-            fwd = w.dx > 0
-            ok = (chord > 0.15) & fwd
-            ang = np.arctan2(w.dy, w.dx) - 0.5 * w.dyaw
+            ok = (chord > 0.15) & (w.dx > 0) & (px > 0.1)
+            ang = np.arctan2(w.dy, w.dx) - np.arctan2(py, px)
+            ang = (ang + math.pi) % (2 * math.pi) - math.pi
             lateral = np.sqrt(w.sd_path**2 + 2 * LATERAL_FLOOR_M**2)
             sd = np.sqrt((lateral / np.maximum(chord, 0.15)) ** 2 + w.sd_yaw**2)
             zs.append(ang[ok] / sd[ok])
