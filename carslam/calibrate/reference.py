@@ -160,9 +160,15 @@ def relative(a: FloatArray, b: FloatArray) -> FloatArray:
 def nearest_wall(
     px: FloatArray, py: FloatArray, walls: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """For points (n,): distance to the nearest wall segment and the closest point on it."""
-    ax, ay = walls[:, 0][None, :], walls[:, 1][None, :]
-    ex, ey = (walls[:, 2] - walls[:, 0])[None, :], (walls[:, 3] - walls[:, 1])[None, :]
+    """For points (n,): distance to the nearest wall segment and the closest point on it.
+
+    The candidate walls of each point come from the world's :class:`WallIndex` (the
+    ``CANDIDATES`` nearest walls of the point's 5 cm cell); the distance is exact."""
+    index = wall_index(walls)
+    cand = index.candidates(px, py)  # (n, k)
+    w = walls[cand]  # (n, k, 4)
+    ax, ay = w[..., 0], w[..., 1]
+    ex, ey = w[..., 2] - ax, w[..., 3] - ay
     den = np.maximum(ex * ex + ey * ey, 1e-18)
     s = np.clip(((px[:, None] - ax) * ex + (py[:, None] - ay) * ey) / den, 0.0, 1.0)
     cx, cy = ax + s * ex, ay + s * ey
@@ -170,6 +176,60 @@ def nearest_wall(
     j = np.argmin(d2, axis=1)
     r = np.arange(px.size)
     return np.sqrt(d2[r, j]), cx[r, j], cy[r, j]
+
+
+CELL_M = 0.05
+CANDIDATES = 3
+
+
+class WallIndex:
+    """The ``CANDIDATES`` nearest walls of every 5 cm cell of the world's bounding box (+1 m).
+
+    A point's nearest wall is among its cell's candidates unless two walls come within a cell
+    diagonal of each other in distance, where either is as good for the fit."""
+
+    def __init__(self, walls: FloatArray, cell_m: float = CELL_M) -> None:
+        self.cell_m = cell_m
+        xs = np.concatenate([walls[:, 0], walls[:, 2]])
+        ys = np.concatenate([walls[:, 1], walls[:, 3]])
+        self.x0, self.y0 = float(xs.min()) - 1.0, float(ys.min()) - 1.0
+        self.nx = int(math.ceil((float(xs.max()) + 1.0 - self.x0) / cell_m)) + 1
+        self.ny = int(math.ceil((float(ys.max()) + 1.0 - self.y0) / cell_m)) + 1
+        k = min(CANDIDATES, walls.shape[0])
+        cx = self.x0 + (np.arange(self.nx) + 0.5) * cell_m
+        cy = self.y0 + (np.arange(self.ny) + 0.5) * cell_m
+        gx, gy = (a.ravel() for a in np.meshgrid(cx, cy, indexing="ij"))
+        out = np.empty((gx.size, k), dtype=np.int64)
+        ax, ay = walls[:, 0][None, :], walls[:, 1][None, :]
+        ex, ey = (walls[:, 2] - walls[:, 0])[None, :], (walls[:, 3] - walls[:, 1])[None, :]
+        den = np.maximum(ex * ex + ey * ey, 1e-18)
+        step = max(1, 2_000_000 // max(walls.shape[0], 1))
+        for a in range(0, gx.size, step):
+            px, py = gx[a : a + step, None], gy[a : a + step, None]
+            t = np.clip(((px - ax) * ex + (py - ay) * ey) / den, 0.0, 1.0)
+            d2 = (px - ax - t * ex) ** 2 + (py - ay - t * ey) ** 2
+            out[a : a + step] = np.argpartition(d2, k - 1, axis=1)[:, :k]
+        self.table = out.reshape(self.nx, self.ny, k)
+
+    def candidates(self, px: FloatArray, py: FloatArray) -> npt.NDArray[np.int64]:
+        i = np.clip(((px - self.x0) / self.cell_m).astype(np.int64), 0, self.nx - 1)
+        j = np.clip(((py - self.y0) / self.cell_m).astype(np.int64), 0, self.ny - 1)
+        out: npt.NDArray[np.int64] = self.table[i, j]
+        return out
+
+
+_INDEX: dict[bytes, WallIndex] = {}
+
+
+def wall_index(walls: FloatArray) -> WallIndex:
+    """The (cached) :class:`WallIndex` of a set of walls."""
+    key = np.ascontiguousarray(walls, dtype=np.float64).tobytes()
+    idx = _INDEX.get(key)
+    if idx is None:
+        if len(_INDEX) > 8:
+            _INDEX.clear()
+        idx = _INDEX[key] = WallIndex(np.asarray(walls, dtype=np.float64))
+    return idx
 
 
 def bin_offsets_s(scan_period_s: float, n_bins: int, params: LidarParams) -> FloatArray:
@@ -261,16 +321,22 @@ def _grid_seed(
 ) -> FloatArray:
     """The best pose of a coarse grid around ``guess`` (fraction of end points near a wall)."""
     sub = ScanPoints(pts.bins[::4], pts.origin[::4], pts.ranges_m[::4], pts.angles_rad[::4])
+    yaws = np.linspace(-span_rad, span_rad, 21)
+    offs = np.linspace(-span_m, span_m, 9)
+    gx, gy = np.meshgrid(offs, offs, indexing="ij")
     best, best_score = guess, -1.0
-    for dyaw in np.linspace(-span_rad, span_rad, 21):
-        for dx in np.linspace(-span_m, span_m, 9):
-            for dy in np.linspace(-span_m, span_m, 9):
-                cand = guess + np.array([dx, dy, dyaw])
-                ex, ey = endpoints(cand, sub)
-                d, _, _ = nearest_wall(ex, ey, walls)
-                score = float(np.mean(np.exp(-0.5 * (d / 0.05) ** 2)))
-                if score > best_score:
-                    best, best_score = cand, score
+    for dyaw in yaws:
+        # the scan rotated once; the 81 translations share it
+        base = guess + np.array([0.0, 0.0, dyaw])
+        ex, ey = endpoints(base, sub)
+        px = (ex[None, :] + gx.ravel()[:, None]).ravel()
+        py = (ey[None, :] + gy.ravel()[:, None]).ravel()
+        d, _, _ = nearest_wall(px, py, walls)
+        score = np.mean(np.exp(-0.5 * (d.reshape(gx.size, -1) / 0.05) ** 2), axis=1)
+        k = int(np.argmax(score))
+        if score[k] > best_score:
+            best_score = float(score[k])
+            best = base + np.array([gx.ravel()[k], gy.ravel()[k], 0.0])
     return best
 
 
@@ -392,7 +458,8 @@ def localise(
             x0, y0, yaw0 = world.start_pose
             guess = _grid_seed(np.array([x0, y0, yaw0]), pts, walls, 0.4, math.radians(20))
         p, cov, r, used = _gauss_newton(guess, pts, walls)
-        if not (r < 4.0) and initial is None:
+        lost = last is None or j - last > 3
+        if not (r < 4.0) and initial is None and lost:
             span = 0.3 if last is not None else 0.6
             seed = _grid_seed(guess, pts, walls, span, math.radians(15))
             p2, cov2, r2, used2 = _gauss_newton(seed, pts, walls)

@@ -364,7 +364,7 @@ def _wheel_parts(
     d = ctx.drives[i]
     _, w = drive_windows(ctx, i, model)
     slip = model.terms().slip_s
-    key = ("accel", i, model.car.speed_tau_s, model.terms().speed_tau_s(model.car.speed_tau_s))
+    key = ("accel", i, LidarParams.from_model(model), model.terms().speed_tau_s(model.car.speed_tau_s))
     if key not in ctx.cache:
         if d.commands.shape[0]:
             a = np.abs(np.gradient(predicted_speed(d, model), d.t_s))
