@@ -45,6 +45,11 @@ The gap
     effects call :meth:`Context.reference_for` with candidate :class:`LidarParams`: the
     localisation is re-run with them (jointly fitted), cached per parameter set.
 
+Time budget: the whole workflow should stay under 60 s for a 150 s drive on a 2-core machine
+(docs/calibrate.md), i.e. a few seconds per fitter: a signal is evaluated many times per fit
+(cache what does not depend on the fitted parameters in ``ctx.cache``; the references are
+cached per :class:`LidarParams` by :meth:`Context.reference_for`).
+
 Helpers: :func:`fit_scalar` (1-D bounded search on the total chi2), :func:`fit_linear`
 (parameters that enter linearly: exact by two evaluations).
 """

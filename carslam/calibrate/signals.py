@@ -364,7 +364,8 @@ def _wheel_parts(
     d = ctx.drives[i]
     _, w = drive_windows(ctx, i, model)
     slip = model.terms().slip_s
-    key = ("accel", i, LidarParams.from_model(model), model.terms().speed_tau_s(model.car.speed_tau_s))
+    tau_s = model.terms().speed_tau_s(model.car.speed_tau_s)
+    key = ("accel", i, LidarParams.from_model(model), tau_s)
     if key not in ctx.cache:
         if d.commands.shape[0]:
             a = np.abs(np.gradient(predicted_speed(d, model), d.t_s))
@@ -629,13 +630,14 @@ class ScalarFitter:
 
 
 def _ratio_evidence(ctx: Context, x: float) -> str:
-    ws, pd, path = 0.0, 0.0, 0.0
-    for d in ctx.drives:
-        ws += float(np.sum(d.wheel_speed_cm_s * d.dt_s)) / 100.0
-        pd += float(0.5 * (d.pulses_left[-1] + d.pulses_right[-1]) * d.pulse_m)
-    ref = ctx.references()
-    for r in ref:
-        path += float(np.sum(np.hypot(np.diff(r.pose[:, 0]), np.diff(r.pose[:, 1]))))
+    ws = pd = path = 0.0
+    for i, d in enumerate(ctx.drives):
+        _, w = drive_windows(ctx, i, ctx.model)
+        cw = _cum(d.t_s, d.wheel_speed_cm_s / 100.0, d.dt_s)
+        pulses = 0.5 * (d.pulses_left + d.pulses_right) * d.pulse_m
+        ws += float(np.sum(np.interp(w.t1, d.t_s, cw) - np.interp(w.t0, d.t_s, cw)))
+        pd += float(np.sum(np.interp(w.t1, d.t_s, pulses) - np.interp(w.t0, d.t_s, pulses)))
+        path += float(np.sum(w.path))
     return (
         f"wheel_speed reads {ws / max(path, 1e-9):.3f} of the reference distance while the Hall "
         f"pulses read {pd / max(path, 1e-9):.3f} (not scaled) and the ratio does not depend on "

@@ -189,9 +189,8 @@ def calibrate(
                 )
             else:
                 best.evidence += f". Likelihood ratio 2dlogL = {2 * best.loglik_gain:.0f}"
-            note(
-                f"round {_round + 1}: {best.name} {best.parameters} (2dlogL {2 * best.loglik_gain:.0f})"
-            )
+            lr = 2 * best.loglik_gain
+            note(f"round {_round + 1}: {best.name} {best.parameters} (2dlogL {lr:.0f})")
             accepted.append(best)
             ctx.model = ctx.model.with_effects([best.effect])
             # re-fit the effects added before with this one in the model

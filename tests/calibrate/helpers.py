@@ -71,12 +71,13 @@ def simulate(
     effects: dict[str, dict[str, float]] | None = None,
     seed: int = 0,
     faults: str | None = None,
+    duration_s: float | None = None,
 ) -> Path:
     """Record the tour of ``world`` with ``effects`` into ``out``; returns ``out``."""
     w = load_world(world)
     model = CarModel.from_profile("noisy", [make_effect(n, p) for n, p in (effects or {}).items()])
     run_offline(w, model, load_drive(world, model.car), seed=seed, out_dir=out, faults=faults,
-                progress=False)  # fmt: skip
+                duration_s=duration_s, progress=False)  # fmt: skip
     return out
 
 

@@ -1,0 +1,141 @@
+"""The workflow on drives in which an effect is hidden (slow: each simulates a 100 s drive).
+
+Each non-lidar catalogue effect is drawn at random in the range a real car shows, on a random
+world (tours of 90-150 s) and seed; the workflow is not told which.  It must name that effect
+and no other, recover its parameter within 10 % and shrink the gap by at least 80 %.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import zlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from carslam.calibrate.workflow import calibrate, write_outputs
+from carslam.cli import main
+from carslam.sim.model import load_model
+from tests.calibrate.helpers import WORLDS, draw_effect, nonlinear_gyro, rel_error, simulate
+
+pytestmark = pytest.mark.slow
+
+MY_EFFECTS = (
+    "gyro_bias", "gyro_scale", "gyro_bias_drift", "encoder_scale", "wheel_slip",
+    "velocity_lag", "steering_offset", "steering_lag",
+)  # fmt: skip
+#: parameters whose size is their distance from the no-effect value
+NEUTRAL = {("gyro_scale", "scale"): 1.0}
+
+REPORT_KEYS = {
+    "verdict", "effects", "unexplained", "gap_before", "gap_after", "signals", "reference",
+    "datasets", "wall_s",
+}  # fmt: skip
+
+
+def param_error(name: str, param: str, got: float, want: float) -> float:
+    zero = NEUTRAL.get((name, param), 0.0)
+    return rel_error(got - zero, want - zero)
+
+
+def check_found(report: dict[str, Any], effects: dict[str, dict[str, float]]) -> None:
+    named = {e["name"]: e for e in report["effects"]}
+    assert report["verdict"] == "effects_found", report
+    assert set(named) == set(effects), (sorted(named), report["unexplained"])
+    for name, params in effects.items():
+        for k, v in params.items():
+            got = named[name]["parameters"][k]
+            tol = 0.25 if k == "slope" else 0.10
+            assert param_error(name, k, got, v) <= tol, (name, k, got, v)
+        assert named[name]["evidence"]
+    assert report["gap_after"] <= 0.2 * report["gap_before"], report["signals"]
+
+
+@pytest.mark.parametrize("name", MY_EFFECTS)
+def test_hidden_effect_is_named(name: str, tmp_path: Path) -> None:
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    params = draw_effect(name, rng)
+    world = WORLDS[int(rng.integers(len(WORLDS)))]
+    drive = simulate(tmp_path / "drive", world, {name: params}, seed=int(rng.integers(1000)))
+    res = calibrate([drive], progress=False)
+    check_found(res.report, {name: params})
+
+
+def test_thesis_car_cli(tmp_path: Path) -> None:
+    """encoder_scale 0.43 through the command line; the outputs and their keys."""
+    drive = simulate(tmp_path / "thesis", "small", {"encoder_scale": {"scale": 0.43}}, seed=5)
+    out = tmp_path / "out"
+    assert main(["calibrate", str(drive), "--out", str(out), "--no-progress"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert set(report) == REPORT_KEYS
+    check_found(report, {"encoder_scale": {"scale": 0.43}})
+    e = report["effects"][0]
+    assert set(e) == {"name", "parameters", "uncertainty", "gap_before", "gap_after", "evidence"}
+    assert report["reference"]["source"] == "world"
+    for f in ("report.md", "model.toml", "residuals.png", "gaps.png", "trajectory.png"):
+        assert (out / f).is_file(), f
+    model = load_model(out / "model.toml")
+    assert [x.name for x in model.effects] == ["encoder_scale"]
+    # the fitted model drives the simulator
+    sim_out = tmp_path / "resim"
+    rc = main(["sim", "--world", "small", "--model", str(out / "model.toml"), "--offline",
+               "--record", str(sim_out), "--duration", "2", "--no-progress"])  # fmt: skip
+    assert rc == 0 and (sim_out / "can.log").is_file()
+    # truth.csv unreadable: the same result
+    (drive / "truth.csv").unlink()
+    (drive / "truth.csv").mkdir()
+    res = calibrate([drive], progress=False)
+    assert res.report["effects"] == report["effects"]
+    assert res.report["signals"] == report["signals"]
+
+
+def test_negative_controls(negative_drive: Path, tmp_path: Path) -> None:
+    for drive in (negative_drive, simulate(tmp_path / "neg_large", "large", seed=31)):
+        res = calibrate([drive], progress=False)
+        assert res.report["verdict"] == "no_significant_discrepancy", (
+            res.report["effects"],
+            res.report["unexplained"],
+            res.report["signals"],
+        )
+        assert res.report["effects"] == [] and res.report["unexplained"] == []
+
+
+def test_two_effects_are_both_named(tmp_path: Path) -> None:
+    effects = {"gyro_bias": {"bias_dps": -1.3}, "steering_offset": {"offset_deg": 2.5}}
+    drive = simulate(tmp_path / "two", "small", effects, seed=41)
+    check_found(calibrate([drive], progress=False).report, effects)
+
+
+def test_effect_outside_the_catalogue_points_at_the_gyro(
+    negative_drive: Path, tmp_path: Path
+) -> None:
+    drive = nonlinear_gyro(negative_drive, tmp_path / "nonlinear")
+    r = calibrate([drive], progress=False).report
+    assert r["verdict"] == "unexplained_discrepancy"
+    assert not any(e["name"].startswith("gyro") for e in r["effects"]), r["effects"]
+    assert [u["signal"] for u in r["unexplained"]] == ["gyro"], r["unexplained"]
+    assert "yaw_rate" in r["unexplained"][0]["condition"]
+
+
+def test_damaged_log_still_calibrates(tmp_path: Path) -> None:
+    drive = simulate(tmp_path / "dmg", "small", {"gyro_bias": {"bias_dps": 0.8}}, seed=51,
+                     faults="drop=0.02,crc=0.01,reset@40.0")  # fmt: skip
+    r = calibrate([drive], progress=False).report
+    check_found(r, {"gyro_bias": {"bias_dps": 0.8}})
+    dmg = r["datasets"][0]["damage"]
+    assert dmg["lost_frames"] > 0 and dmg["crc_errors"] > 0 and dmg["stm32_resets"] >= 1, dmg
+
+
+def test_without_world_the_reference_is_slam(short_drive: Path, tmp_path: Path) -> None:
+    drive = tmp_path / "noworld"
+    shutil.copytree(short_drive, drive)
+    (drive / "world.json").unlink()
+    res = calibrate([drive], progress=False)
+    ref = res.report["reference"]
+    assert ref["source"] == "slam"
+    assert "lidar_yaw_offset" in ref["not_checked"]
+    write_outputs(res, tmp_path / "out")
+    assert "SLAM" in (tmp_path / "out" / "report.md").read_text()
