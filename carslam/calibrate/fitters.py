@@ -100,6 +100,10 @@ class SignalResult:
 
 
 class Signal(Protocol):
+    """``name``; optionally ``depends_on``: the effect names whose terms can change it (its
+    result is then cached per the parameters of those only: evaluating a gyro candidate does not
+    ray cast again); without it, any change of the model re-evaluates it."""
+
     name: str
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
@@ -192,11 +196,22 @@ class Context:
         return [self.reference_for(i, params) for i in range(len(self.drives))]
 
     # -- signals ------------------------------------------------------------------------------
-    def evaluate(self, model: CarModel) -> dict[str, SignalResult]:
-        """Every registered signal under ``model`` (cached by the model's TOML text)."""
-        key = model.to_toml()
+    def evaluate(
+        self, model: CarModel, names: Sequence[str] | None = None
+    ) -> dict[str, SignalResult]:
+        """The registered signals (or only ``names``) under ``model``, cached by the model's
+        TOML text: a fitter's search evaluates only the signals it fits."""
+        full = model.to_toml()
         out: dict[str, SignalResult] = {}
         for name, sig in SIGNALS.items():
+            if names is not None and name not in names:
+                continue
+            deps = getattr(sig, "depends_on", None)
+            if deps is None:
+                key = full
+            else:
+                kept = tuple(e for e in model.effects if e.name in deps)
+                key = CarModel(profile=model.profile, car=model.car, effects=kept).to_toml()
             ck = (name, key)
             if ck not in self._signal_cache:
                 self._signal_cache[ck] = sig.evaluate(self, model)
@@ -206,8 +221,8 @@ class Context:
         return out
 
     def chi2(self, model: CarModel, signals: Sequence[str] | None = None) -> float:
-        res = self.evaluate(model)
-        return float(sum(r.chi2 for n, r in res.items() if signals is None or n in signals))
+        res = self.evaluate(model, signals)
+        return float(sum(r.chi2 for r in res.values()))
 
     def loglik_gain(self, model: CarModel, base: CarModel | None = None) -> float:
         """Log-likelihood of ``model`` minus that of ``base`` (default ``self.model``) over all
@@ -230,7 +245,7 @@ def fit_linear(
     (exact when the model is linear in it)."""
 
     def z_of(v: float) -> FloatArray:
-        res = ctx.evaluate(ctx.with_effect(name, {param: v}))
+        res = ctx.evaluate(ctx.with_effect(name, {param: v}), signals)
         return np.concatenate([res[s].z for s in signals if s in res] or [np.zeros(0)])
 
     z0 = z_of(zero)

@@ -304,6 +304,9 @@ def gyro_offsets_dps(terms: Any, boot_s: FloatArray) -> FloatArray:
 # ---------------------------------------------------------------------------------------------
 # signals
 
+#: the effects that move the localised poses (every window-based signal depends on them)
+POSE_EFFECTS = ("lidar_yaw_offset", "lidar_range_bias", "lidar_latency", "motion_skew")
+
 
 def _concat(parts: list[dict[str, FloatArray]]) -> dict[str, FloatArray]:
     keys = set.intersection(*(set(p) for p in parts)) if parts else set()
@@ -312,6 +315,7 @@ def _concat(parts: list[dict[str, FloatArray]]) -> dict[str, FloatArray]:
 
 class GyroSignal:
     name = "gyro"
+    depends_on = ("gyro_bias", "gyro_scale", "gyro_bias_drift", *POSE_EFFECTS)
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         car, terms = model.car, model.terms()
@@ -380,6 +384,7 @@ def _wheel_parts(
 
 class WheelSpeedSignal:
     name = "wheel_speed"
+    depends_on = ("encoder_scale", "wheel_slip", "velocity_lag", *POSE_EFFECTS)
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         car, terms = model.car, model.terms()
@@ -410,6 +415,7 @@ class WheelSpeedSignal:
 
 class PulsesSignal:
     name = "pulses"
+    depends_on = ("wheel_slip", "velocity_lag", *POSE_EFFECTS)
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         terms = model.terms()
@@ -429,6 +435,7 @@ class PulsesSignal:
 
 class SpeedResponseSignal:
     name = "speed_response"
+    depends_on = ("velocity_lag", *POSE_EFFECTS)
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         zs, raws, xs = [], [], []
@@ -451,6 +458,7 @@ class SpeedResponseSignal:
 
 class YawResponseSignal:
     name = "yaw_response"
+    depends_on = ("steering_offset", "steering_lag", *POSE_EFFECTS)
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         zs, raws, xs = [], [], []
@@ -486,6 +494,7 @@ class HeadingSignal:
     window's start); a wrong lidar yaw turns every displacement by the offset."""
 
     name = "heading"
+    depends_on = POSE_EFFECTS
 
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         zs, raws, xs = [], [], []
@@ -535,7 +544,7 @@ def _current(ctx: Context, name: str, param: str, default: float) -> float:
 
 
 def _inflate(ctx: Context, model: CarModel, signals: tuple[str, ...]) -> float:
-    res = ctx.evaluate(model)
+    res = ctx.evaluate(model, signals)
     chi2 = sum(res[s].chi2 for s in signals if s in res)
     dof = sum(res[s].dof for s in signals if s in res)
     return math.sqrt(max(1.0, chi2 / dof)) if dof else 1.0
@@ -616,7 +625,7 @@ class ScalarFitter:
         self._evidence = evidence
 
     def fit(self, ctx: Context) -> Candidate | None:
-        res = ctx.evaluate(ctx.model)
+        res = ctx.evaluate(ctx.model, self.signals)
         if not any(s in res for s in self.signals):
             return None
 

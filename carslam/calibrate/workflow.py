@@ -240,13 +240,17 @@ def calibrate(
                     "model's noise",
                 }
             )
-    for w in withdrawn:
-        for u in unexplained:
-            if u["signal"] in w.signals:
-                u["condition"] += (
-                    f"; the best catalogue effect, {w.name} {w.parameters}, removed too little "
-                    "of it to be named"
-                )
+    for u in unexplained:
+        tried = [
+            f"{w.name} ({', '.join(f'{k} {v:.4g}' for k, v in w.parameters.items())})"
+            for w in withdrawn
+            if u["signal"] in w.signals
+        ]
+        if tried:
+            u["condition"] += (
+                f"; the best catalogue effects, {', '.join(tried)}, removed too little of it "
+                "to be named"
+            )
 
     if accepted and not unexplained:
         verdict = "effects_found"
