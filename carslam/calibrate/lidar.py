@@ -98,6 +98,12 @@ TIMING_MAX_GAP_S = 0.5
 TIMING_FLOOR_ALONG_M = 0.0045
 TIMING_FLOOR_CROSS_M = 0.0
 TIMING_FLOOR_YAW_RAD = math.radians(0.03)
+#: motion_skew is tried (a localisation of every scan) only when the scans' distortion
+#: follows the yaw rate with at least this gain (0 without skew, ~0.5 with it: the localiser
+#: absorbs part of the rotation)
+SKEW_MIN_GAIN = 0.15
+#: lidar_range_bias is not fitted when the first estimate is below this
+BIAS_MIN_M = 0.001
 #: a fitted range scale (on top of the bias) this significant (chi2 units) refuses the bias
 SCALE_REFUSE_CHI2 = 100.0
 
@@ -448,14 +454,29 @@ class LidarMissesSignal:
 # scan_timing
 
 
-def timing_residuals(ctx: Context, i: int, model: CarModel) -> dict[str, FloatArray]:
+def timing_residuals(
+    ctx: Context, i: int, model: CarModel, *, shift_from: CarModel | None = None
+) -> dict[str, FloatArray]:
+    """The scan_timing residuals of drive ``i`` under ``model``.  ``shift_from``: take the
+    localised poses of that model's reference (which differs from ``model`` only in the
+    latency) and only move them in time -- what a latency does; used to search the latency
+    when motion skew is modelled (the reference cannot be re-parametrised then)."""
     params = LidarParams.from_model(model)
-    key = ("lidar.timing", i, params)
+    key = ("lidar.timing", i, params, shift_from is not None)
     if key in ctx.cache:
         cached: dict[str, FloatArray] = ctx.cache[key]
         return cached
     drive = ctx.drives[i]
-    ref = ctx.reference_for(i, params)
+    if shift_from is not None:
+        p0 = LidarParams.from_model(shift_from)
+        ref = dataclasses.replace(
+            ctx.reference_for(i, p0),
+            scan_tau_s=ctx.reference_for(i, p0).scan_tau_s + p0.latency_s - params.latency_s,
+        )
+        geo_params = p0
+    else:
+        ref = ctx.reference_for(i, params)
+        geo_params = params
     dr = drive_dr(ctx, i)
     g = np.flatnonzero(ref.scan_ok)
     h = TIMING_H
@@ -464,8 +485,6 @@ def timing_residuals(ctx: Context, i: int, model: CarModel) -> dict[str, FloatAr
         ctx.cache[key] = out
         return out
     tau = ref.scan_tau_s
-    if params.motion_skew:  # the pose is the car's at tau either way
-        pass
     c, a, b = g[h:-h], g[: -2 * h], g[2 * h :]
     keep = (tau[c] - tau[a] <= TIMING_MAX_GAP_S * h) & (tau[b] - tau[c] <= TIMING_MAX_GAP_S * h)
     c, a, b = c[keep], a[keep], b[keep]
@@ -475,7 +494,7 @@ def timing_residuals(ctx: Context, i: int, model: CarModel) -> dict[str, FloatAr
     back = compose(P[b], relative(d_tau[b], d_tau[c]))
     q = 0.5 * (fwd + back)
     res = relative(q, P[c])
-    cov = np.nan_to_num(bin_geometry(ctx, i, params).scan_cov)
+    cov = np.nan_to_num(bin_geometry(ctx, i, geo_params).scan_cov)
     var_xy = lambda j: 0.5 * (cov[j, 0, 0] + cov[j, 1, 1])  # noqa: E731
     lever = (
         np.sum((P[c, :2] - P[a, :2]) ** 2, axis=1) * cov[a, 2, 2]
@@ -631,6 +650,8 @@ class RangeBiasFitter:
         # re-localise with the estimate (the pose absorbs a little of a bias) and correct
         sd = first["sd_bias"]
         step = first["bias"]
+        if cur is None and abs(step) < BIAS_MIN_M:
+            return None  # nothing to re-localise for (the workflow names 5 mm and more)
         for _ in range(3):
             if abs(step) < max(0.5 * sd, 2e-4):
                 break
@@ -788,14 +809,15 @@ class LatencyFitter:
         # fitted on the lidar's own timing signal, its yaw and cross-track components (the
         # along-track one carries the Hall pulses' 2 cm steps; the odometry comparisons are
         # summed in the likelihood ratio, not in the fit: their windows do not resolve ms)
+        skew = ctx.model.terms().lidar_motion_skew
+
         def chi2(latency: float) -> float:
             model = ctx.with_effect(self.name, {"latency_s": latency})
-            if model.terms().lidar_motion_skew:
-                tot = ctx.chi2(model, ("lidar_ranges",))
-            else:
-                tot = 0.0
+            tot = 0.0
             for i in range(len(ctx.drives)):
-                t = timing_residuals(ctx, i, model)
+                # with motion skew a latency moves the bins along the dead reckoning too (a
+                # new localisation each time): the search only moves the poses in time
+                t = timing_residuals(ctx, i, model, shift_from=ctx.model if skew else None)
                 if t:
                     tot += float(np.sum((t["yaw"] / t["sd_yaw"]) ** 2))
                     tot += float(np.sum((t["cross"] / t["sd_cross"]) ** 2))
@@ -818,7 +840,7 @@ class LatencyFitter:
             f"the localised poses lag the odometry-propagated poses by {x * 1000:.1f} ms "
             f"(v * latency along the track, w * latency in yaw; scan_timing gap {g0:.2f} -> "
             f"{g1:.2f}); the scans are not distorted: their apparent rotation along the bins "
-            f"follows the yaw rate with gain {gain:.2f} +- {gsd:.2f} (motion_skew: 1)"
+            f"follows the yaw rate with gain {gain:.2f} +- {gsd:.2f} (0 without motion_skew)"
         )
         return _candidate(ctx, effect, {"latency_s": sigma}, ev, self.signals)
 
@@ -831,13 +853,16 @@ class MotionSkewFitter:
         if not ctx.has_world or _params(ctx.model).motion_skew:
             return None
         gain, gsd = skew_rate_gain(ctx, ctx.model)
+        # no distortion that follows the yaw rate: not worth localising every scan again
+        if gain < SKEW_MIN_GAIN or gain < 5.0 * gsd:
+            return None
         effect = make_effect(self.name, {})
         model = ctx.model.with_effects([effect])
         gain1, gsd1 = skew_rate_gain(ctx, model)
         ev = (
             f"each scan is distorted along its bins: its apparent rotation follows the yaw rate "
-            f"times the period with gain {gain:.2f} +- {gsd:.2f} (1 if the bins are measured one "
-            f"after the other); de-skewed (bin k at T + k period / n) the gain is "
+            f"times the period with gain {gain:.2f} +- {gsd:.2f} (0 when the model times the "
+            f"bins right); de-skewed (bin k at T + k period / n) the gain is "
             f"{gain1:.2f} +- {gsd1:.2f}; a latency shifts the whole scan and does not distort it"
         )
         return _candidate(ctx, effect, {}, ev, self.signals)
