@@ -86,24 +86,21 @@ class LidarParams:
 # dead reckoning
 
 
-def standstill_mask(drive: Drive, hold_s: float = 0.3) -> npt.NDArray[np.bool_]:
-    """Samples inside a standstill: no pulse on either wheel and wheel_speed 0 for >= hold_s
-    (both sides of the sample), so the car cannot be turning (a car does not rotate in place)."""
-    moving = (drive.dpulses_left != 0) | (drive.dpulses_right != 0) | (drive.wheel_speed_cm_s > 0)
-    n = moving.size
-    still = np.zeros(n, dtype=bool)
-    # runs of not-moving samples longer than hold_s, trimmed by hold_s / 2 at each end
-    edges = np.flatnonzero(np.diff(np.concatenate([[1], moving.astype(np.int8), [1]])))
+def standstill_mask(drive: Drive, hold_s: float = 0.5) -> npt.NDArray[np.bool_]:
+    """Samples inside a standstill: no Hall pulse on either wheel within ``hold_s`` on both
+    sides (the car cannot be turning: a car does not rotate in place).  wheel_speed is not
+    used: at standstill it reads 1-2 cm/s a third of the time (its noise, truncated)."""
+    moving = (drive.dpulses_left != 0) | (drive.dpulses_right != 0)
     t = drive.t_s
-    for a, b in zip(edges[::2], edges[1::2]):
-        if b - a < 2:
-            continue
-        ta, tb = t[a], t[b - 1]
-        if tb - ta < hold_s:
-            continue
-        sel = (t >= ta + hold_s / 2) & (t <= tb - hold_s / 2)
-        still[a:b] |= sel[a:b]
-    return still
+    idx = np.flatnonzero(moving)
+    if idx.size == 0:
+        return np.ones(t.size, dtype=bool)
+    tm = t[idx]
+    j = np.searchsorted(tm, t)
+    prev = np.where(j > 0, tm[np.maximum(j - 1, 0)], -np.inf)
+    nxt = np.where(j < tm.size, tm[np.minimum(j, tm.size - 1)], np.inf)
+    out: npt.NDArray[np.bool_] = (t - prev > hold_s) & (nxt - t > hold_s)
+    return out
 
 
 def dead_reckoning(drive: Drive, gyro_bias_dps: float | None = None) -> FloatArray:
@@ -116,7 +113,8 @@ def dead_reckoning(drive: Drive, gyro_bias_dps: float | None = None) -> FloatArr
         still = standstill_mask(drive)
         idx = np.flatnonzero(still)
         if idx.size:
-            first = idx[: max(1, np.searchsorted(np.diff(idx), 2) + 1)]
+            breaks = np.flatnonzero(np.diff(idx) > 1)
+            first = idx[: breaks[0] + 1] if breaks.size else idx
             gyro_bias_dps = float(np.mean(drive.gyro_dps[first]))
         else:
             gyro_bias_dps = 0.0
@@ -445,6 +443,7 @@ def localise(
     rms = np.full(m, np.inf)
     npts = np.zeros(m, dtype=np.int64)
     ok = np.zeros(m, dtype=bool)
+    tracked_all = np.zeros(m, dtype=bool)
     last: int | None = None
     for j in range(m):
         pts = scan_points(drive, j, params, dr)
@@ -466,20 +465,19 @@ def localise(
             if r2 < r:
                 p, cov, r, used = p2, cov2, r2, used2
         poses[j], covs[j], rms[j], npts[j] = p, cov, r, used
-        ok[j] = bool(
-            r < 4.0
-            and used >= MIN_POINTS
-            and np.all(np.isfinite(cov))
-            and np.linalg.eigvalsh(cov[:2, :2]).max() < MAX_POSITION_SD_M**2
-        )
-        if ok[j]:
+        tracked = bool(r < 4.0 and used >= MIN_POINTS and np.all(np.isfinite(cov)))
+        tracked_all[j] = tracked
+        ok[j] = tracked and np.linalg.eigvalsh(cov[:2, :2]).max() < MAX_POSITION_SD_M**2
+        if tracked:
+            # a scan that fits but does not pin the pose (a corridor) still seeds the next:
+            # along the corridor its pose is the prediction's
             last = j
     # unwrap the yaw along the scans (a localised yaw is only known modulo 2 pi)
-    good = np.flatnonzero(ok)
-    if good.size < 2:
+    good = np.flatnonzero(tracked_all)
+    if np.count_nonzero(ok) < 2:
         raise ReferenceError(
-            f"{drive.path}: only {good.size} of {m} scans could be localised against the world "
-            "(is it the room this drive was recorded in?)"
+            f"{drive.path}: only {np.count_nonzero(ok)} of {m} scans could be localised against "
+            "the world (is it the room this drive was recorded in?)"
         )
     yaw = poses[good, 2]
     pred = dr_tau[good, 2]
@@ -488,6 +486,7 @@ def localise(
     dpred = np.diff(pred)
     dyaw = dpred + (dyaw - dpred + math.pi) % (2 * math.pi) - math.pi
     poses[good, 2] = yaw[0] + np.concatenate([[0.0], np.cumsum(dyaw)])
+    # the 100 Hz reference is pinned to every tracked scan (in a corridor: across it)
     traj = blend(drive.t_s, dr, tau[good], poses[good])
     return Reference(
         source="world",

@@ -50,7 +50,7 @@ from carslam.calibrate.fitters import (
     register_fitter,
     register_signal,
 )
-from carslam.calibrate.reference import LidarParams, Reference
+from carslam.calibrate.reference import LidarParams, Reference, standstill_mask
 from carslam.sim.effects import make_effect
 from carslam.sim.model import CarModel, CarParams
 
@@ -101,16 +101,7 @@ def _smooth(x: FloatArray, n: int) -> FloatArray:
 
 def still_mask(drive: Drive, hold_s: float = STILL_HOLD_S) -> npt.NDArray[np.bool_]:
     """No Hall pulse on either wheel within hold_s on both sides of the sample."""
-    moving = (drive.dpulses_left != 0) | (drive.dpulses_right != 0)
-    t = drive.t_s
-    idx = np.flatnonzero(moving)
-    if idx.size == 0:
-        return np.ones(t.size, dtype=bool)
-    tm = t[idx]
-    j = np.searchsorted(tm, t)
-    prev = np.where(j > 0, tm[np.maximum(j - 1, 0)], -np.inf)
-    nxt = np.where(j < tm.size, tm[np.minimum(j, tm.size - 1)], np.inf)
-    return (t - prev > hold_s) & (nxt - t > hold_s)
+    return standstill_mask(drive, hold_s)
 
 
 def windows(drive: Drive, ref: Reference) -> Windows:
