@@ -90,7 +90,7 @@ Z_CAP = 8.0
 ROUNDING_VAR_M2 = 1e-6 / 12.0
 MISS_INC_EDGES = np.arange(0.0, 90.0 + 1e-9, 5.0)
 MISS_RANGE_EDGES = np.arange(0.0, 12.5 + 1e-9, 0.5)
-MIN_CELL_BINS = 10
+MIN_CELL_BINS = 100  #: fewer: the Pearson residual of a 1 % rate is too skewed
 TIMING_H = 2  #: scan_timing: neighbours this many good scans away
 TIMING_MAX_GAP_S = 0.5
 #: scan_timing floors beyond the covariances: the Hall pulses' quantisation (along), the
