@@ -191,8 +191,8 @@ class WallIndex:
         xs = np.concatenate([walls[:, 0], walls[:, 2]])
         ys = np.concatenate([walls[:, 1], walls[:, 3]])
         self.x0, self.y0 = float(xs.min()) - 1.0, float(ys.min()) - 1.0
-        self.nx = int(math.ceil((float(xs.max()) + 1.0 - self.x0) / cell_m)) + 1
-        self.ny = int(math.ceil((float(ys.max()) + 1.0 - self.y0) / cell_m)) + 1
+        self.nx = math.ceil((float(xs.max()) + 1.0 - self.x0) / cell_m) + 1
+        self.ny = math.ceil((float(ys.max()) + 1.0 - self.y0) / cell_m) + 1
         k = min(CANDIDATES, walls.shape[0])
         cx = self.x0 + (np.arange(self.nx) + 0.5) * cell_m
         cy = self.y0 + (np.arange(self.ny) + 0.5) * cell_m
