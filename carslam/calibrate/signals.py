@@ -110,6 +110,11 @@ def windows(drive: Drive, ref: Reference) -> Windows:
     tau = ref.scan_tau_s[good]
     sp = ref.scan_pose[good]
     chord = np.hypot(np.diff(sp[:, 0]), np.diff(sp[:, 1]))
+    # a chord between two noisy positions is too long on average by var / (2 chord): remove
+    # the covariances' share (it would read as the wheels under-reading)
+    cv = ref.scan_cov[good]
+    var = 0.5 * (cv[:-1, 0, 0] + cv[:-1, 1, 1] + cv[1:, 0, 0] + cv[1:, 1, 1])
+    chord = np.sqrt(np.maximum(chord**2 - var, 0.0))
     dtau = np.maximum(np.diff(tau), 1e-6)
     # the reference speed: each scan interval's chord speed, signed by the reverse bit
     j = np.clip(np.searchsorted(tau, t, side="right") - 1, 0, max(chord.size - 1, 0))
@@ -227,12 +232,22 @@ def _erfc(x: FloatArray) -> FloatArray:
 
 
 def lag_response(
-    t_cmd: FloatArray, target: FloatArray, tau_s: float, t_query: FloatArray, x0: float = 0.0
+    t_cmd: FloatArray,
+    target: FloatArray,
+    tau_s: float,
+    t_query: FloatArray,
+    x0: float = 0.0,
+    *,
+    variation: bool = False,
 ) -> FloatArray:
     """A first-order lag with time constant ``tau_s`` following a piecewise-constant target
-    (``target[i]`` from ``t_cmd[i]`` on), evaluated at ``t_query``."""
+    (``target[i]`` from ``t_cmd[i]`` on), evaluated at ``t_query``.
+
+    ``variation``: instead, the total variation ``int |dx/dt| dt`` from the start to each
+    query time, exact (within a segment the lag moves monotonically toward its target, so the
+    variation is the sum of the segments' |changes|, whatever the sampling)."""
     if t_cmd.size == 0:
-        return np.full(t_query.size, x0)
+        return np.zeros(t_query.size) if variation else np.full(t_query.size, x0)
     change = np.concatenate([[True], np.diff(target) != 0])
     tc, u = t_cmd[change], target[change]
     x_start = np.empty(tc.size)
@@ -249,7 +264,12 @@ def lag_response(
     d = t_query[ok] - tc[jj]
     decay = np.exp(-d / tau_s) if tau_s > 0 else np.zeros(d.size)
     out[ok] = u[jj] + (x_start[jj] - u[jj]) * decay
-    return out
+    if not variation:
+        return out
+    cum = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(x_start)))])
+    tv = np.zeros(t_query.size)
+    tv[ok] = cum[jj] + np.abs(out[ok] - x_start[jj])
+    return tv
 
 
 def _throttle_speed(car: CarParams, throttle: FloatArray) -> FloatArray:
@@ -271,6 +291,15 @@ def predicted_speed(drive: Drive, model: CarModel) -> FloatArray:
     return lag_response(
         _command_times(drive), target, terms.speed_tau_s(car.speed_tau_s), drive.t_s
     )
+
+
+def predicted_speed_variation(drive: Drive, model: CarModel) -> FloatArray:
+    """``int |a| dt`` of the model's speed from the start to each odometry time (exact)."""
+    car, terms = model.car, model.terms()
+    cmd = drive.commands
+    target = np.where(cmd[:, 3] > 0, _throttle_speed(car, cmd[:, 1]), 0.0)
+    tau_s = terms.speed_tau_s(car.speed_tau_s)
+    return lag_response(_command_times(drive), target, tau_s, drive.t_s, variation=True)
 
 
 def predicted_wheel_angle(drive: Drive, model: CarModel) -> FloatArray:
@@ -364,10 +393,11 @@ def _wheel_parts(
     if key not in ctx.cache:
         if d.commands.shape[0]:
             a = np.abs(np.gradient(predicted_speed(d, model), d.t_s))
+            cum = predicted_speed_variation(d, model)
         else:
             a = np.abs(w.a_ref)
-        dt = np.concatenate([[0.0], np.diff(d.t_s)])
-        cum = np.cumsum(a * dt)
+            dt = np.concatenate([[0.0], np.diff(d.t_s)])
+            cum = np.cumsum(a * dt)
         ctx.cache[key] = (a, np.interp(w.t1, d.t_s, cum) - np.interp(w.t0, d.t_s, cum))
     a, tv = ctx.cache[key]
     return d, w, np.abs(w.v_ref) + slip * a, tv
