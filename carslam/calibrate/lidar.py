@@ -334,6 +334,14 @@ class LidarRangesSignal:
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         if not ctx.has_world:
             return None
+        # depends on the lidar terms and the range noise only (not on the other effects)
+        key = ("lidar.sig.ranges", LidarParams.from_model(model), model.car.lidar_range_noise)
+        if key not in ctx.cache:
+            ctx.cache[key] = self._evaluate(ctx, model)
+        out: SignalResult = ctx.cache[key]
+        return out
+
+    def _evaluate(self, ctx: Context, model: CarModel) -> SignalResult:
         zs, raws, xs = [], [], []
         for i in range(len(ctx.drives)):
             rr = range_residuals(ctx, i, model)
@@ -423,6 +431,18 @@ class LidarMissesSignal:
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         if not ctx.has_world:
             return None
+        dropouts = tuple(
+            (e.name, tuple(e.params().values()))
+            for e in model.effects
+            if type(e).miss_probability is not Effect.miss_probability
+        )
+        key = ("lidar.sig.misses", LidarParams.from_model(model), dropouts, model.car)
+        if key not in ctx.cache:
+            ctx.cache[key] = self._evaluate(ctx, model)
+        out: SignalResult = ctx.cache[key]
+        return out
+
+    def _evaluate(self, ctx: Context, model: CarModel) -> SignalResult:
         ni, nr = MISS_INC_EDGES.size - 1, MISS_RANGE_EDGES.size - 1
         n = np.zeros(ni * nr)
         k = np.zeros(ni * nr)
@@ -524,6 +544,13 @@ class ScanTimingSignal:
     def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         if not ctx.has_world:
             return None
+        key = ("lidar.sig.timing", LidarParams.from_model(model))
+        if key not in ctx.cache:
+            ctx.cache[key] = self._evaluate(ctx, model)
+        out: SignalResult | None = ctx.cache[key]
+        return out
+
+    def _evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
         zs, raws, xs = [], [], []
         for i in range(len(ctx.drives)):
             t = timing_residuals(ctx, i, model)

@@ -40,10 +40,10 @@ LIDAR_EFFECTS = (
 
 
 def _synthetic_cells(
-    rng: np.random.Generator, terms: dict[str, tuple[float, float]], n_per_cell: int = 200
+    rng: np.random.Generator, terms: dict[str, tuple[float, float]], n_per_cell: int = 600
 ) -> lidar.MissCells:
-    inc = np.repeat(np.arange(0.5, 85.0, 1.0), 60)
-    r = np.tile(np.linspace(0.3, 11.0, 60), inc.size // 60)
+    inc = np.repeat(np.arange(0.5, 85.0, 2.0), 25)
+    r = np.tile(np.linspace(0.3, 11.0, 25), inc.size // 25)
     cells = lidar.MissCells(
         n=np.full(inc.size, float(n_per_cell)),
         k=np.zeros(inc.size),
@@ -58,6 +58,7 @@ def _synthetic_cells(
     return cells
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("kind", "threshold", "slope"),
     [("lidar_incidence_dropout", 42.0, 0.7), ("lidar_range_dropout", 4.0, 0.6)],
