@@ -57,6 +57,9 @@ from carslam.sim.model import CarModel, CarParams
 FloatArray = npt.NDArray[np.float64]
 
 WINDOW_SCANS = 4  #: scan intervals per comparison window
+#: the wheel signals' windows are longer: their reference is the path length, whose error
+#: does not grow with the window, while slip's excess grows with a whole acceleration phase
+WHEEL_WINDOW_SCANS = 8
 STILL_HOLD_S = 0.5
 #: the reference's path error per window end beyond its covariance (interpolation between
 #: the scan and the odometry sample it is snapped to), m
@@ -104,7 +107,7 @@ def still_mask(drive: Drive, hold_s: float = STILL_HOLD_S) -> npt.NDArray[np.boo
     return standstill_mask(drive, hold_s)
 
 
-def windows(drive: Drive, ref: Reference) -> Windows:
+def windows(drive: Drive, ref: Reference, n_scans: int = WINDOW_SCANS) -> Windows:
     t = drive.t_s
     good = np.flatnonzero(ref.scan_ok)
     tau = ref.scan_tau_s[good]
@@ -129,14 +132,14 @@ def windows(drive: Drive, ref: Reference) -> Windows:
     # consecutive good scans less than 0.4 s apart, grouped WINDOW_SCANS at a time
     starts: list[int] = []
     i = 0
-    while i + WINDOW_SCANS < good.size:
-        if np.all(dtau[i : i + WINDOW_SCANS] < 0.4):
+    while i + n_scans < good.size:
+        if np.all(dtau[i : i + n_scans] < 0.4):
             starts.append(i)
-            i += WINDOW_SCANS
+            i += n_scans
         else:
             i += 1
     s_idx = np.array(starts, dtype=np.int64)
-    e_idx = s_idx + WINDOW_SCANS
+    e_idx = s_idx + n_scans
     t0, t1 = tau[s_idx], tau[e_idx]
     ia = np.clip(np.searchsorted(t, t0), 0, t.size - 1)
     ib = np.clip(np.searchsorted(t, t1), 0, t.size - 1)
@@ -169,12 +172,14 @@ def windows(drive: Drive, ref: Reference) -> Windows:
     )
 
 
-def drive_windows(ctx: Context, i: int, model: CarModel) -> tuple[Reference, Windows]:
+def drive_windows(
+    ctx: Context, i: int, model: CarModel, n_scans: int = WINDOW_SCANS
+) -> tuple[Reference, Windows]:
     params = LidarParams.from_model(model)
-    key = ("windows", i, params)
+    key = ("windows", i, params, n_scans)
     if key not in ctx.cache:
         ref = ctx.reference_for(i, params)
-        ctx.cache[key] = (ref, windows(ctx.drives[i], ref))
+        ctx.cache[key] = (ref, windows(ctx.drives[i], ref, n_scans))
     out: tuple[Reference, Windows] = ctx.cache[key]
     return out
 
@@ -386,10 +391,10 @@ def _wheel_parts(
     (differentiating the localised positions twice is far too noisy); the speed itself is the
     reference's."""
     d = ctx.drives[i]
-    _, w = drive_windows(ctx, i, model)
+    _, w = drive_windows(ctx, i, model, WHEEL_WINDOW_SCANS)
     slip = model.terms().slip_s
     tau_s = model.terms().speed_tau_s(model.car.speed_tau_s)
-    key = ("accel", i, LidarParams.from_model(model), tau_s)
+    key = ("accel", i, LidarParams.from_model(model), tau_s, WHEEL_WINDOW_SCANS)
     if key not in ctx.cache:
         if d.commands.shape[0]:
             a = np.abs(np.gradient(predicted_speed(d, model), d.t_s))
