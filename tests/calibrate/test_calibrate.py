@@ -55,7 +55,7 @@ def check_found(report: dict[str, Any], effects: dict[str, dict[str, float]]) ->
 
 
 #: a known miss: on one ~100 s tour the slip estimate is only good to ~15 % (the reference's
-#: path error, ~3.5 mm per window, against the few acceleration phases a tour has; docs/calibrate.md)
+#: path error, ~3.5 mm per window, against the few acceleration phases of a tour)
 SLIP_MISS = pytest.mark.xfail(reason="slip_s recovered to ~15 %, not 10 %, on one tour")
 
 
