@@ -149,3 +149,15 @@ def test_without_world_the_reference_is_slam(short_drive: Path, tmp_path: Path) 
     assert "lidar_yaw_offset" in ref["not_checked"]
     write_outputs(res, tmp_path / "out")
     assert "SLAM" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_several_drives_are_fitted_jointly(tmp_path: Path) -> None:
+    effects = {"gyro_scale": {"scale": 1.025}}
+    drives = [
+        simulate(tmp_path / f"d{k}", "small", effects, seed=61 + k, duration_s=40.0)
+        for k in range(2)
+    ]
+    res = calibrate(drives, progress=False)
+    check_found(res.report, effects)
+    assert len(res.report["datasets"]) == 2
+    assert len(res.report["reference"]["drives"]) == 2
