@@ -836,15 +836,14 @@ class LatencyFitter:
         # fitted on the lidar's own timing signal, its yaw and cross-track components (the
         # along-track one carries the Hall pulses' 2 cm steps; the odometry comparisons are
         # summed in the likelihood ratio, not in the fit: their windows do not resolve ms)
-        skew = ctx.model.terms().lidar_motion_skew
-
         def chi2(latency: float) -> float:
             model = ctx.with_effect(self.name, {"latency_s": latency})
             tot = 0.0
             for i in range(len(ctx.drives)):
-                # with motion skew a latency moves the bins along the dead reckoning too (a
-                # new localisation each time): the search only moves the poses in time
-                t = timing_residuals(ctx, i, model, shift_from=ctx.model if skew else None)
+                # the search only moves the current reference's poses in time: exact without
+                # motion skew (a latency moves no bin), and no localisation per step with it
+                # (a latency then also moves the bins along the dead reckoning, a little)
+                t = timing_residuals(ctx, i, model, shift_from=ctx.model)
                 if t:
                     tot += float(np.sum((t["yaw"] / t["sd_yaw"]) ** 2))
                     tot += float(np.sum((t["cross"] / t["sd_cross"]) ** 2))
