@@ -697,11 +697,23 @@ def _vlag_evidence(ctx: Context, x: float) -> str:
 
 
 def _steer_off_evidence(ctx: Context, x: float) -> str:
+    res = ctx.evaluate(ctx.model, ("gyro", "heading", "yaw_response"))
+    head = res.get("heading")
+    gyro = res.get("gyro")
+    head_txt = (
+        f"the lidar's heading agrees with the direction of travel (mean {np.mean(head.raw):+.2f}"
+        " deg): not lidar_yaw_offset"
+        if head is not None
+        else "no world: the lidar's heading could not be compared"
+    )
+    gyro_txt = (
+        f"the gyro agrees with the localised yaw rate (gap {gyro.gap:.2f})"
+        if gyro is not None
+        else "the gyro agrees with the localised yaw rate"
+    )
     return (
-        f"with steering instruction 0 the car turns (gyro, Hall pulses and the localised poses "
-        f"agree on the yaw rate); the model predicts a straight line unless the wheel angle "
-        f"is offset by {x:+.2f} deg; the lidar's heading agrees with the direction of travel: "
-        "not lidar_yaw_offset"
+        f"with steering instruction 0 the car turns: {gyro_txt}, and the model predicts a "
+        f"straight line unless the wheel angle is offset by {x:+.2f} deg; {head_txt}"
     )
 
 

@@ -90,6 +90,8 @@ class Result:
     drives: list[Drive]
     context: Context
     log: list[str] = field(default_factory=list)
+    #: not part of report.json: the selection rounds, the withdrawn effects (report.md)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _z(r: SignalResult) -> float:
@@ -312,9 +314,7 @@ def calibrate(
     }
     # not a key of the contract: kept out of report.json, written to report.md
     extra = {"rounds": rounds, "withdrawn": [w.name for w in withdrawn], "log": log}
-    res = Result(report, ctx.model, start, before, after, drives, ctx, log)
-    res.report_extra = extra  # type: ignore[attr-defined]
-    return res
+    return Result(report, ctx.model, start, before, after, drives, ctx, log, extra)
 
 
 def _still(d: Drive) -> Any:
@@ -349,7 +349,7 @@ def write_outputs(res: Result, out: str | Path) -> dict[str, Path]:
 
 def report_md(res: Result, plots: Sequence[str] = ()) -> str:
     r = res.report
-    extra = getattr(res, "report_extra", {})
+    extra = res.extra
     lines = [
         "# carslam calibrate",
         "",
