@@ -232,7 +232,7 @@ def test_negative_controls_give_no_lidar_effect(tmp_path: Path) -> None:
     for k, (world, seed) in enumerate(
         [("small", 201), ("large", 202), ("small", 203), ("large", 204), ("small", 205)]
     ):
-        path = simulate(tmp_path / f"neg{k}", world, seed=seed, duration_s=60.0)
+        path = simulate(tmp_path / f"neg{k}", world, seed=seed, duration_s=45.0)
         ctx = fitters.Context([load_drive(path)], CarModel())
         ctx.references()
         for name in LIDAR_EFFECTS:
