@@ -58,6 +58,10 @@ RANGE_SIGMA_FLOOR_M = 0.005
 GN_ITERATIONS = 8
 #: a scan whose position is less certain than this (a featureless corridor) is not used
 MAX_POSITION_SD_M = 0.015
+#: the SLAM reference's uncertainty per scan (its errors are not known per scan; they are
+#: correlated along the path, and a few % of scale over a window is common)
+SLAM_POSITION_SD_M = 0.05
+SLAM_YAW_SD_DEG = 1.0
 
 
 class ReferenceError(CarslamError):
@@ -567,15 +571,33 @@ def blend(t: FloatArray, dr: FloatArray, key_t: FloatArray, key_pose: FloatArray
 def slam_reference(drive: Drive, seed: int = 0) -> Reference:
     """The SLAM filter's trajectory as the reference (no world): ``source = "slam"``."""
     from carslam.config import build, section_class
-    from carslam.io.drive import DriveInput
+    from carslam.io.inputs import with_index
     from carslam.mapping.filter import SlamFilter
+    from carslam.odometry.gateway import decode_pairs
+    from firmware_protocol.recording import CAN_LOG, iter_messages
 
-    src = DriveInput(drive.path)
+    # the pairs through the gateway, from can.log alone (a Recording would read truth.csv)
+    can_cfg = build(section_class("can"), {}, "can")
+    can_cfg = build(
+        type(can_cfg),
+        {
+            **{f: getattr(can_cfg, f) for f in can_cfg.__dataclass_fields__},
+            "lidar_mount_x_m": drive.mount[0],
+            "lidar_mount_y_m": drive.mount[1],
+            "lidar_mount_yaw_rad": drive.mount[2],
+        },
+        "can",
+    )
+    pairs, _ = decode_pairs(
+        iter_messages(drive.path / CAN_LOG),
+        can_cfg,
+        build(section_class("odometry"), {}, "odometry"),
+    )
     cfg = build(section_class("slam"), {}, "slam")
     times: list[float] = []
     with SlamFilter(cfg, seed=seed) as slam:
-        for scan, odom in src:
-            slam.process(scan, odom)
+        for k, (scan, odom) in enumerate(pairs):
+            slam.process(with_index(scan, k), odom)
             times.append(float(scan.t_s))
         best = slam.best_trajectory()
     if len(best) < 2:
@@ -589,14 +611,14 @@ def slam_reference(drive: Drive, seed: int = 0) -> Reference:
     scan_t = drive.scan_times()
     m = scan_t.size
     ok = np.zeros(m, dtype=bool)
-    pose = interp_poses(key_t, key_pose, scan_t)
-    j = np.searchsorted(scan_t, key_t)
-    j = j[(j < m)]
-    ok[j] = True
+    # every scan's pose from the 100 Hz reference (dead reckoning pinned to the SLAM poses):
+    # interpolating between the processed scans alone would cut the corners
+    pose = interp_poses(drive.t_s, traj, scan_t)
+    ok = (scan_t >= key_t[0]) & (scan_t <= key_t[-1])
     cov = np.zeros((m, 3, 3))
     # SLAM's own uncertainty is not known per scan: the documented floor (docs/calibrate.md)
-    cov[:, 0, 0] = cov[:, 1, 1] = 0.02**2
-    cov[:, 2, 2] = math.radians(0.5) ** 2
+    cov[:, 0, 0] = cov[:, 1, 1] = SLAM_POSITION_SD_M**2
+    cov[:, 2, 2] = math.radians(SLAM_YAW_SD_DEG) ** 2
     return Reference(
         source="slam",
         params=LidarParams(),

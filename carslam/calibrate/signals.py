@@ -115,9 +115,11 @@ def windows(drive: Drive, ref: Reference, n_scans: int = WINDOW_SCANS) -> Window
     chord = np.hypot(np.diff(sp[:, 0]), np.diff(sp[:, 1]))
     # a chord between two noisy positions is too long on average by var / (2 chord): remove
     # the covariances' share (it would read as the wheels under-reading)
-    cv = ref.scan_cov[good]
-    var = 0.5 * (cv[:-1, 0, 0] + cv[:-1, 1, 1] + cv[1:, 0, 0] + cv[1:, 1, 1])
-    chord = np.sqrt(np.maximum(chord**2 - var, 0.0))
+    # (localised scans only: a SLAM reference's poses are not independent per scan)
+    if ref.source == "world":
+        cv = ref.scan_cov[good]
+        var = 0.5 * (cv[:-1, 0, 0] + cv[:-1, 1, 1] + cv[1:, 0, 0] + cv[1:, 1, 1])
+        chord = np.sqrt(np.maximum(chord**2 - var, 0.0))
     dtau = np.maximum(np.diff(tau), 1e-6)
     # the reference speed: each scan interval's chord speed, signed by the reverse bit
     j = np.clip(np.searchsorted(tau, t, side="right") - 1, 0, max(chord.size - 1, 0))

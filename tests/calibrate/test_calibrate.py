@@ -143,7 +143,9 @@ def test_without_world_the_reference_is_slam(short_drive: Path, tmp_path: Path) 
     drive = tmp_path / "noworld"
     shutil.copytree(short_drive, drive)
     (drive / "world.json").unlink()
+    (drive / "truth.csv").write_text("not a truth file\n")  # never read, not even by SLAM
     res = calibrate([drive], progress=False)
+    assert res.report["verdict"] == "no_significant_discrepancy", res.report["signals"]
     ref = res.report["reference"]
     assert ref["source"] == "slam"
     assert "lidar_yaw_offset" in ref["not_checked"]
