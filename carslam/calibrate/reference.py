@@ -8,11 +8,12 @@ With a world (``world.json`` or ``--world``) every scan is *localised* against t
    by a grid search (+-0.4 m, +-20 deg).
 2. **Scan model.**  Bin k of a scan whose header tick is ``T`` was measured at
    ``tau + skew * k * period / n`` with ``tau = T - latency``; the car's motion between
-   ``tau`` and the bin's time comes from dead reckoning (only matters with ``motion_skew``).
-   Its end point is ``P (+) motion_k (+) mount (+) (r_k - range_bias) * (cos, sin)(k 2 pi / n +
-   yaw_offset)``.  The lidar parameters (:class:`LidarParams`) are those of the model being
-   tested: the lidar effects are fitted *with* the localisation by calling :func:`localise`
-   with candidate parameters.
+   ``tau`` and the bin's time comes from dead reckoning, its positions smoothed over 0.1 s
+   (only matters with ``motion_skew``).  Its end point is
+   ``P (+) motion_k (+) mount (+) (r_k - range_bias) * (cos, sin)(k 2 pi / n + yaw_offset)``.
+   The lidar parameters (:class:`LidarParams`) are those of the model being tested: the
+   lidar effects are fitted *with* the localisation by calling :func:`localise` with
+   candidate parameters.
 3. **Gauss-Newton** on the point-to-wall distances (nearest wall segment of each end point,
    exact point-to-segment distance), each weighted by the model's range noise
    (``max(0.01 r, 5 mm)``), end points farther than 0.25 m from any wall ignored; up to 8
@@ -439,6 +440,9 @@ def localise(
         same = reparametrise(drive, initial, params, dr)
         if same is not None:
             return same
+    # the motion within a skewed scan: the Hall pulses' 2 cm steps smoothed over 0.1 s (the
+    # raw steps make the de-skewed bins jitter along the track by ~1 cm)
+    dr_motion = smooth_positions(dr) if params.motion_skew else dr
     m = len(drive.scans)
     tau = np.array([s.t_s for s in drive.scans]) - params.latency_s
     dr_tau = interp_poses(drive.t_s, dr, tau)
@@ -450,7 +454,7 @@ def localise(
     tracked_all = np.zeros(m, dtype=bool)
     last: int | None = None
     for j in range(m):
-        pts = scan_points(drive, j, params, dr)
+        pts = scan_points(drive, j, params, dr_motion)
         if pts.bins.size < MIN_POINTS:
             continue
         if initial is not None and initial.scan_ok[j]:
@@ -504,6 +508,18 @@ def localise(
         t_s=drive.t_s.copy(),
         pose=traj,
     )
+
+
+def smooth_positions(dr: FloatArray, n: int = 11) -> FloatArray:
+    """Dead reckoning with x, y smoothed by an n-sample moving average (yaw unchanged)."""
+    out = dr.copy()
+    k = np.ones(n) / n
+    for c in (0, 1):
+        pad = np.concatenate(
+            [np.full(n // 2, dr[0, c]), dr[:, c], np.full(n - 1 - n // 2, dr[-1, c])]
+        )
+        out[:, c] = np.convolve(pad, k, mode="valid")
+    return out
 
 
 def reparametrise(
