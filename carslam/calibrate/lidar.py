@@ -76,6 +76,7 @@ from carslam.calibrate.reference import (
     dead_reckoning,
     interp_poses,
     relative,
+    smooth_positions,
 )
 from carslam.sim.effects import Effect, make_effect
 from carslam.sim.model import CarModel
@@ -217,7 +218,7 @@ def bin_geometry(ctx: Context, i: int, params: LidarParams) -> BinGeometry:
     sidx = np.repeat(good, n)
     pose = ref.scan_pose[sidx]
     if params.motion_skew:
-        dr = drive_dr(ctx, i)
+        dr = smooth_positions(drive_dr(ctx, i))  # as the localiser does
         period = np.array([drive.scans[j].period_s for j in good])
         off = np.concatenate([bin_offsets_s(p, n, params) for p in period])
         tau = np.repeat(ref.scan_tau_s[good], n)
