@@ -189,6 +189,7 @@ def test_hidden_lidar_effect_is_named(
     rep = _run(path, tmp_path)
     names = [e["name"] for e in rep["effects"]]
     assert names == [name], (names, truth, rep["unexplained"])
+    assert rep["verdict"] == "effects_found", rep["unexplained"]
     eff = rep["effects"][0]
     for k, want in truth.items():
         tol = 0.25 if k == "slope" else 0.10
