@@ -86,20 +86,24 @@ def wrap(a: FloatArray | float) -> FloatArray:
     return np.asarray((np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi, dtype=np.float64)
 
 
-def compose(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a (+) b`` for (3,) or (..., 3) poses (broadcasting)."""
+def compose(a: FloatArray, b: FloatArray, *, wrap_yaw: bool = True) -> FloatArray:
+    """``a (+) b`` for (3,) or (..., 3) poses (broadcasting).
+
+    ``wrap_yaw=False`` leaves the yaw a plain sum: for continuous (unwrapped) yaw tracks that
+    are interpolated afterwards."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     out[..., 0] = a[..., 0] + c * b[..., 0] - s * b[..., 1]
     out[..., 1] = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    out[..., 2] = wrap(a[..., 2] + b[..., 2])
+    out[..., 2] = wrap(a[..., 2] + b[..., 2]) if wrap_yaw else a[..., 2] + b[..., 2]
     return out
 
 
-def between(a: FloatArray, b: FloatArray) -> FloatArray:
-    """``a^-1 (+) b`` for (3,) or (..., 3) poses: ``b`` in the frame of ``a``."""
+def between(a: FloatArray, b: FloatArray, *, wrap_yaw: bool = True) -> FloatArray:
+    """``a^-1 (+) b`` for (3,) or (..., 3) poses: ``b`` in the frame of ``a``
+    (``wrap_yaw=False``: the yaw difference unwrapped, as in :func:`compose`)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -107,7 +111,7 @@ def between(a: FloatArray, b: FloatArray) -> FloatArray:
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
-    out[..., 2] = wrap(b[..., 2] - a[..., 2])
+    out[..., 2] = wrap(b[..., 2] - a[..., 2]) if wrap_yaw else b[..., 2] - a[..., 2]
     return out
 
 

@@ -277,7 +277,7 @@ def load_drive(path: str | Path, world: Any = None) -> Drive:
         status_state=np.array([s[1] for s in status], dtype=np.int64),
         status_faults=np.array([s[2] for s in status], dtype=np.int64),
         scans=scans,
-        mount=tuple(can_cfg.lidar_mount),
+        mount=can_cfg.lidar_mount,
         n_bins=n_bins,
         world=w,
         wheelbase_m=_number(meta, "wheelbase_m", 0.26),

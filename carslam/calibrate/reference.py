@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from carslam import transform
 from carslam.calibrate.drive import Drive
 from carslam.errors import CarslamError
 
@@ -141,19 +142,13 @@ def interp_poses(t: FloatArray, poses: FloatArray, tq: FloatArray) -> FloatArray
 
 
 def compose(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a (+) b for (..., 3) poses."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack(
-        [a[..., 0] + c * b[..., 0] - s * b[..., 1], a[..., 1] + s * b[..., 0] + c * b[..., 1],
-         a[..., 2] + b[..., 2]], axis=-1,
-    )  # fmt: skip
+    """a (+) b for (..., 3) poses, the yaw unwrapped (the reference's yaw tracks are continuous)."""
+    return transform.compose(a, b, wrap_yaw=False)
 
 
 def relative(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a^-1 (+) b for (..., 3) poses."""
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, b[..., 2] - a[..., 2]], axis=-1)
+    """a^-1 (+) b for (..., 3) poses, the yaw difference unwrapped."""
+    return transform.between(a, b, wrap_yaw=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -586,23 +581,20 @@ def blend(t: FloatArray, dr: FloatArray, key_t: FloatArray, key_pose: FloatArray
 
 def slam_reference(drive: Drive, seed: int = 0) -> Reference:
     """The SLAM filter's trajectory as the reference (no world): ``source = "slam"``."""
-    from carslam.config import build, section_class
-    from carslam.io.inputs import with_index
+    from carslam.config import build, section_class, with_values
     from carslam.mapping.filter import SlamFilter
     from carslam.odometry.gateway import decode_pairs
     from firmware_protocol.recording import CAN_LOG, iter_messages
 
     # the pairs through the gateway, from can.log alone (a Recording would read truth.csv)
-    can_cfg = build(section_class("can"), {}, "can")
-    can_cfg = build(
-        type(can_cfg),
+    can_cfg = with_values(
+        build(section_class("can"), {}, "can"),
+        "can",
         {
-            **{f: getattr(can_cfg, f) for f in can_cfg.__dataclass_fields__},
             "lidar_mount_x_m": drive.mount[0],
             "lidar_mount_y_m": drive.mount[1],
             "lidar_mount_yaw_rad": drive.mount[2],
         },
-        "can",
     )
     pairs, _ = decode_pairs(
         iter_messages(drive.path / CAN_LOG),
@@ -613,7 +605,7 @@ def slam_reference(drive: Drive, seed: int = 0) -> Reference:
     times: list[float] = []
     with SlamFilter(cfg, seed=seed) as slam:
         for k, (scan, odom) in enumerate(pairs):
-            slam.process(with_index(scan, k), odom)
+            slam.process(scan.with_index(k), odom)
             times.append(float(scan.t_s))
         best = slam.best_trajectory()
     if len(best) < 2:

@@ -27,7 +27,6 @@ examples:
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "calibrate",
-        help="find where the model and recorded drives disagree; name and fit the effects",
         description=DESCRIPTION,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
