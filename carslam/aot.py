@@ -32,6 +32,7 @@ import contextlib
 import importlib
 import json
 import os
+import shlex
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -42,6 +43,8 @@ from carslam.errors import CarslamError
 from carslam.mapping import signatures
 
 DEFAULT_MODULE = "carslam.mapping.kernels"
+#: environment: the command that starts a fresh interpreter for the build's check
+ENV_AOT_PYTHON = "CARSLAM_AOT_PYTHON"
 
 #: the exported kernels and their numba signatures (declared beside the kernels)
 EXPORTS = signatures.EXPORTS
@@ -142,8 +145,11 @@ def verify(module_name: str, out_dir: Path) -> dict[str, Any]:
     env[ENV_BACKEND] = "aot"
     env.pop("NUMBA_DISABLE_JIT", None)
     code = _VERIFY.format(module=module_name)
+    # $CARSLAM_AOT_PYTHON: how to start this interpreter again where it cannot exec itself
+    # (under qemu-arm without binfmt_misc: "qemu-arm-static /rootfs/usr/bin/python3.11")
+    python = shlex.split(os.environ.get(ENV_AOT_PYTHON, "")) or [sys.executable]
     proc = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+        [*python, "-c", code], env=env, capture_output=True, text=True, check=False
     )
     if proc.returncode != 0:
         tail = "\n".join(proc.stderr.strip().splitlines()[-8:])

@@ -27,7 +27,7 @@ PKGS=(
   python3 python3-venv python3-numba python3-numpy python3-zmq python3-psutil python3-can
   python3-msgpack
 )
-ARMHF_PKGS=(qemu-user-static debootstrap binutils gcc-arm-linux-gnueabihf)
+ARMHF_PKGS=(qemu-user-static debootstrap binutils gcc-arm-linux-gnueabihf g++-arm-linux-gnueabihf)
 
 check_only=0
 for arg in "$@"; do

@@ -358,10 +358,13 @@ def aot_env(root: Path, aot_dir: Path) -> dict[str, str]:
     wrapper = aot_dir / "armhf-cc"
     wrapper.write_text(CC_WRAPPER.format(root=root, cc=cc))
     wrapper.chmod(0o755)
+    qemu = shutil.which("qemu-arm-static") or "qemu-arm-static"
     return {
         "CC": str(wrapper),
         "LDSHARED": f"{wrapper} -shared",
         "CARSLAM_AOT_DIR": str(aot_dir),
+        # the build checks its module in a fresh interpreter: started through qemu again
+        "CARSLAM_AOT_PYTHON": f"{qemu} {root / 'usr' / 'bin' / 'python3.11'}",
     }
 
 
@@ -436,9 +439,11 @@ def test(json_out: Path | None = None) -> int:
     rc_aot = int(steps.run("AOT build", python, build_args, env=build_env))
     rc_aot_tests = rc_aot_smoke = -1
     if rc_aot == 0:
-        if files:
+        # only the SLAM core's kernels are compiled ahead of time (the simulator's stay JIT)
+        aot_files = [p for p in files if p.is_relative_to(REPO / "tests" / "mapping")]
+        if aot_files:
             args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
-            run = [*args, *map(str, files)]
+            run = [*args, *map(str, aot_files)]
             rc_aot_tests = int(steps.run("kernel tests (AOT)", python, run, env=aot))
             rc_aot_tests = 0 if rc_aot_tests == 5 else rc_aot_tests
         else:
