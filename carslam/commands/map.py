@@ -36,7 +36,7 @@ import math
 import resource
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -201,6 +201,108 @@ def jsonable(value: Any, *, nonfinite_as_none: bool = False) -> Any:
     return str(value)
 
 
+#: the per-scan figures of ``SlamFilter.diagnostics()`` written to scans.csv
+DIAG_KEYS = (
+    "particles",
+    "neff",
+    "loglik_per_beam",
+    "matched_fraction",
+    "yaw_spread_rad",
+    "xy_spread_m",
+    "retries",
+    "loop_event",
+)
+SCANS_CSV_HEADER = (
+    "index,t,processed,resampled,cpu_ms,particles,neff,loglik_per_beam,matched_fraction,"
+    "yaw_spread_deg,xy_spread_m,retries,loop"
+)
+
+
+def write_scan_diagnostics(path: Path, t_s: FloatArray, diag: FloatArray) -> None:
+    """``scans.csv``: one row per input scan (see docs/evaluation.md); empty cells for the
+    figures of a scan that was not processed."""
+    from carslam.mapping.filter import LOOP_EVENTS
+
+    def num(v: float, fmt: str) -> str:
+        return format(v, fmt) if math.isfinite(v) else ""
+
+    with path.open("w", encoding="utf-8") as fh:
+        fh.write(SCANS_CSV_HEADER + "\n")
+        for row in diag:
+            i = int(row[0])
+            loop = row[11]
+            fields = [
+                str(i),
+                f"{t_s[i]:.6f}",
+                str(int(row[1])),
+                str(int(row[2])),
+                f"{row[3]:.3f}",
+                num(row[4], ".0f"),
+                num(row[5], ".2f"),
+                num(row[6], ".3f"),
+                num(row[7], ".3f"),
+                num(math.degrees(row[8]), ".3f"),
+                num(row[9], ".4f"),
+                num(row[10], ".0f"),
+                LOOP_EVENTS[int(loop)] if math.isfinite(loop) else "",
+            ]
+            fh.write(",".join(fields) + "\n")
+
+
+def summarize_diagnostics(diag: FloatArray) -> dict[str, Any]:
+    """stats.json's ``diagnostics``: distributions of the per-scan figures over processed scans
+    and the loop-closure searches by outcome."""
+    from carslam.mapping.filter import LOOP_EVENTS
+
+    proc = diag[diag[:, 1] > 0]
+    out: dict[str, Any] = {"processed_scans": int(proc.shape[0])}
+    if proc.shape[0] == 0:
+        return out
+
+    def dist(col: FloatArray, scale: float = 1.0) -> dict[str, float]:
+        v = col[np.isfinite(col)] * scale
+        if v.size == 0:
+            return {}
+        return {
+            "mean": float(v.mean()),
+            "p05": float(np.percentile(v, 5)),
+            "median": float(np.median(v)),
+            "p95": float(np.percentile(v, 95)),
+            "min": float(v.min()),
+            "max": float(v.max()),
+        }
+
+    out["neff"] = dist(proc[:, 5])
+    out["loglik_per_beam"] = dist(proc[:, 6])
+    out["matched_fraction"] = dist(proc[:, 7])
+    out["yaw_spread_deg"] = dist(proc[:, 8], 180.0 / math.pi)
+    out["xy_spread_m"] = dist(proc[:, 9])
+    out["scans_with_retries"] = int(np.sum(proc[:, 10] > 0))
+    out["scans_matched_below_half"] = int(np.sum(proc[:, 7] < 0.5))
+    events = proc[:, 11]
+    out["loop_events"] = {
+        name: int(np.sum(events == k)) for k, name in enumerate(LOOP_EVENTS) if k > 0
+    }
+    return out
+
+
+def map_consistency(
+    pairs: Iterable[tuple[LaserScan, FloatArray]], slam_config: Any, total: int
+) -> dict[str, Any] | None:
+    """stats.json's ``"consistency"``: the scans at their final poses checked against the map
+    of the earlier passes (:mod:`carslam.mapping.consistency`), with the check's CPU time.
+    The check uses the filter's grid and matcher settings (the defaults when the filter's
+    configuration is not a :class:`SlamConfig`)."""
+    from carslam.mapping.config import SlamConfig
+    from carslam.mapping.consistency import check_consistency
+
+    config = slam_config if isinstance(slam_config, SlamConfig) else SlamConfig()
+    cpu0 = time.process_time()
+    out = check_consistency(pairs, config, total_scans=total)
+    out["cpu_s"] = time.process_time() - cpu0
+    return out
+
+
 def run_map(
     source: MapInput,
     out_dir: str | Path,
@@ -223,6 +325,9 @@ def run_map(
     # t, odometry x y yaw, online x y yaw of every scan; neff of every processed scan
     rows = _Rows(7, total + 1)
     neffs = _Rows(1, 1024)
+    # per-scan diagnostics (scans.csv): index, processed, resampled, cpu, then DIAG_KEYS
+    diag_rows = _Rows(4 + len(DIAG_KEYS), total + 1)
+    diagnostics = getattr(slam, "diagnostics", None)
     cpu_s_total = 0.0
     processed = resamplings = 0
     particles = 0
@@ -238,6 +343,15 @@ def run_map(
                     processed += 1
                     neffs.append(float(upd.neff))
                 resamplings += int(bool(getattr(upd, "resampled", False)))
+                if callable(diagnostics):
+                    d = diagnostics() if upd.processed else {}
+                    diag_rows.append(
+                        i,
+                        float(bool(upd.processed)),
+                        float(bool(getattr(upd, "resampled", False))),
+                        1000.0 * float(upd.cpu_s),
+                        *(float(d.get(k, math.nan)) for k in DIAG_KEYS),
+                    )
                 bar.update()
         n = rows.n
         if n == 0:
@@ -250,6 +364,9 @@ def run_map(
         origin = tuple(float(v) for v in grid.origin_xy_m)
         del grid
         filter_stats = jsonable(slam.stats())
+        # before the consistency check reads the input a second time
+        input_stats = jsonable(source.stats())
+        loop_log = jsonable(list(getattr(slam, "loop_log", [])))
     finally:
         close = getattr(slam, "close", None)
         if callable(close):
@@ -265,8 +382,22 @@ def run_map(
     del best
     write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
     write_trajectory_csv(out / "online.csv", t_s, online)
+    diag = diag_rows.array()
+    diag_summary = None
+    if diag.shape[0]:
+        write_scan_diagnostics(out / "scans.csv", t_s, diag)
+        diag_summary = summarize_diagnostics(diag)
+        diag_summary["loop_log"] = loop_log
+    del diag_rows, diag
     write_map(out, occ, resolution_m, origin)
     write_map_png(out / "map.png", occ, resolution_m, origin, trajectory[:, :2])
+    map_cells = [int(occ.shape[1]), int(occ.shape[0])]
+    del occ
+    consistency = map_consistency(
+        ((scan, trajectory[i]) for i, (scan, _odom) in enumerate(itertools.islice(source, n))),
+        slam_config,
+        n,
+    )
     wall_s = time.perf_counter() - wall0
     stats: dict[str, Any] = {
         "scans": n,
@@ -280,13 +411,15 @@ def run_map(
         "seed": seed,
         "input": str(source.path),
         "input_kind": source.kind,
-        "input_stats": source.stats(),
+        "input_stats": input_stats,
         "neff_min": float(neff_arr.min()) if neff_arr.size else None,
         "neff_mean": float(np.mean(neff_arr)) if neff_arr.size else None,
-        "map_cells": [int(occ.shape[1]), int(occ.shape[0])],
+        "map_cells": map_cells,
         "map_resolution_m": resolution_m,
         "map_origin_xy_m": list(origin),
         "filter_stats": filter_stats,
+        "diagnostics": diag_summary,
+        "consistency": consistency,
         "slam_config": jsonable(slam_config),
         "kernel_backend": jit.backend(KERNELS_MODULE),
     }

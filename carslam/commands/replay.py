@@ -93,6 +93,26 @@ def replay_config(
     )
 
 
+def _consistency(
+    path: Path, cfg: CarslamConfig, t_s: Any, trajectory: Any
+) -> dict[str, Any] | None:
+    """stats.json's ``"consistency"`` of a replay: the drive's scans (decoded again through
+    the same gateway) at the trajectory's poses, matched by scan time."""
+    from carslam.commands.map import jsonable, map_consistency
+    from carslam.io.inputs import open_input
+
+    row_of = {float(t): i for i, t in enumerate(np.asarray(t_s).tolist())}
+    poses = np.asarray(trajectory, dtype=np.float64)
+
+    def pairs() -> Any:
+        for scan, _odom in open_input(path, drive_config=cfg):
+            i = row_of.get(float(scan.t_s))
+            if i is not None:
+                yield scan, poses[i]
+
+    return jsonable(map_consistency(pairs(), cfg.slam, len(row_of)), nonfinite_as_none=True)
+
+
 async def replay_drive(
     path: Path,
     out: Path,
@@ -229,6 +249,9 @@ async def replay_drive(
         "map_resolution_m": snap.resolution_m,
         "map_origin_xy_m": list(snap.origin_xy_m),
         "filter_stats": jsonable(snap.filter_stats, nonfinite_as_none=True),
+        # the per-scan diagnostics (scans.csv) are `carslam map`'s: the daemon keeps no
+        # per-scan filter figures
+        "diagnostics": None,
         "slam_config": jsonable(cfg.slam, nonfinite_as_none=True),
         "kernel_backend": jit.backend(KERNELS_MODULE),
         "replay": {"speed": speed, "served": serve},
@@ -236,6 +259,9 @@ async def replay_drive(
     }
     if rec.truth is not None and len(rec.truth):
         doc["truth"] = _truth_metrics(snap.t_s, snap.trajectory, rec.truth)
+    # the relation-free map check (as `carslam map` does): the drive decoded again, each scan
+    # at its final pose; off the event loop (the daemon has stopped, but the loop is ours)
+    doc["consistency"] = await asyncio.to_thread(_consistency, path, cfg, snap.t_s, snap.trajectory)
     (out / "stats.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return doc
 

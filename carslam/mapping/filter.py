@@ -61,6 +61,27 @@ from carslam.sensor.types import LaserScan, OdometryPose
 
 FloatArray = npt.NDArray[np.float64]
 
+#: what a processed scan's loop-closure search did (``SlamFilter.diagnostics()["loop_event"]``,
+#: the ``loop`` column of ``carslam map``'s ``scans.csv``)
+LOOP_NONE = 0  #: no search at this scan
+LOOP_SEARCHED = 1  #: searched: the best particle's match is (near) the best pose
+LOOP_FEW_BEAMS = 2  #: not searched: the best particle matched too few endpoints
+LOOP_FEWER_MATCHED = 3  #: rejected: the search's match explains fewer endpoints
+LOOP_MARGIN = 4  #: rejected: the search's match is not better by ``loop_search_margin``
+LOOP_CANDIDATE = 5  #: a candidate, waiting for confirmation
+LOOP_ACCEPTED = 6  #: confirmed: a loop closure was taken
+LOOP_EVENTS = (
+    "none",
+    "searched",
+    "few_beams",
+    "fewer_matched",
+    "margin",
+    "candidate",
+    "accepted",
+)
+#: how many loop-closure candidates ``SlamFilter.loop_log`` keeps (all are counted)
+LOOP_LOG_MAX = 500
+
 
 @dataclass(frozen=True, eq=False)
 class SlamUpdate:
@@ -108,6 +129,13 @@ class SlamFilter:
         self._lc_candidates: list[FloatArray] = []
         #: (source_index of the scan, correction) of every loop closure taken
         self._closures: list[tuple[int, FloatArray]] = []
+        #: what the last loop-closure search did (LOOP_EVENTS), for the per-scan diagnostics
+        self._loop_event = LOOP_NONE
+        self._scan_index = 0
+        #: the last processed scan's diagnostics (see :meth:`diagnostics`)
+        self._diag: dict[str, float] = {}
+        #: the loop-closure candidates and closures so far (scan, event, correction, gain)
+        self.loop_log: list[dict[str, Any]] = []
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -123,6 +151,11 @@ class SlamFilter:
             "loop_searches": 0,
             "loop_candidates": 0,
             "loop_closures": 0,
+            "loop_rejected_few_beams": 0,
+            "loop_rejected_no_move": 0,
+            "loop_rejected_fewer_matched": 0,
+            "loop_rejected_margin": 0,
+            "loop_chains_broken": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -319,6 +352,9 @@ class SlamFilter:
         cfg = self.config
         n = self.n_particles
         prepared = self._prepare(scan)
+        self._scan_index = scan.source_index
+        self._loop_event = LOOP_NONE
+        retries0 = self._counters["match_retries"]
         # every random number of this step, drawn before any kernel runs
         motion_noise = self.rng.standard_normal((n, 3))
         proposal_noise = self.rng.standard_normal((n, 3))
@@ -355,9 +391,13 @@ class SlamFilter:
         self.log_weights -= self.log_weights.max()
         weights = normalized(self.log_weights)
         self._neff = neff(weights)
-        best_pose = self.poses[int(np.argmax(self.log_weights))].copy()
+        best = int(np.argmax(self.log_weights))
+        best_pose = self.poses[best].copy()
         if on_pose is not None:
             on_pose(best_pose)
+        self._diag = self._step_diagnostics(
+            weights, best, result, prepared, self._counters["match_retries"] - retries0
+        )
 
         parents = np.arange(n, dtype=np.int64)
         resampled = False
@@ -375,6 +415,46 @@ class SlamFilter:
         self.tree.add(scan.source_index, parents, self.poses)
         self.tree.prune()
         return extra_cpu, resampled, best_pose
+
+    def _step_diagnostics(
+        self,
+        weights: FloatArray,
+        best: int,
+        result: MatchResult,
+        prepared: PreparedScan,
+        retries: float,
+    ) -> dict[str, float]:
+        """One processed scan's health figures (before resampling): see :meth:`diagnostics`."""
+        k = max(1, int(prepared.points.shape[0]))
+        # weighted circular spread of the headings, weighted spread of the positions
+        yaw = self.poses[:, 2]
+        r = abs(complex(float(weights @ np.cos(yaw)), float(weights @ np.sin(yaw))))
+        yaw_spread = math.sqrt(max(0.0, -2.0 * math.log(max(min(r, 1.0), 1e-12))))
+        xy = self.poses[:, :2]
+        mean = weights @ xy
+        xy_spread = math.sqrt(max(0.0, float(weights @ np.sum((xy - mean) ** 2, axis=1))))
+        return {
+            "neff": float(self._neff),
+            "particles": float(self.n_particles),
+            "loglik_per_beam": float(result.loglik[best]) / k,
+            "matched_fraction": float(result.matched[best]) / k,
+            "yaw_spread_rad": yaw_spread,
+            "xy_spread_m": xy_spread,
+            "retries": float(retries),
+            "loop_event": float(self._loop_event),
+        }
+
+    def diagnostics(self) -> dict[str, float]:
+        """The last processed scan's health figures (empty before the second scan).
+
+        ``neff`` (before resampling), ``particles``, ``loglik_per_beam`` and
+        ``matched_fraction`` (the most probable particle's match: observation log-likelihood
+        per matched-for endpoint, fraction of endpoints with a wall nearby), ``yaw_spread_rad``
+        (weighted circular standard deviation of the particles' headings), ``xy_spread_m``
+        (weighted RMS distance of their positions from the mean), ``retries`` (yaw retries of
+        this scan) and ``loop_event`` (an index into :data:`LOOP_EVENTS`).
+        """
+        return dict(self._diag)
 
     def _lead_pose(
         self,
@@ -431,6 +511,7 @@ class SlamFilter:
         pending, self._lc_candidates = self._lc_candidates, []
         b = self.best_index()
         if result.matched[b] < cfg.match_min_beams:
+            self._loop_reject(LOOP_FEW_BEAMS, "loop_rejected_few_beams", pending)
             return None
         found, _ = self.matcher.capture(self.maps, b, result.poses[b], prepared)
         move = between(result.poses[b], found)
@@ -438,16 +519,20 @@ class SlamFilter:
             math.hypot(move[0], move[1]) <= 1.5 * cfg.loop_search_step_m
             and abs(move[2]) <= 1.5 * cfg.loop_search_yaw_step_rad
         ):
-            return None  # the match is (near) the best pose: nothing to close
+            # the match is (near) the best pose: nothing to close
+            self._loop_reject(LOOP_SEARCHED, "loop_rejected_no_move", pending)
+            return None
         retry = np.ascontiguousarray(starts.copy())
         retry[b] = compose(found, between(result.poses[b], starts[b]))
         trial = MatchResult.empty(self.n_particles)
         self.matcher.match(self.maps, b, b + 1, retry, prepared, trial)
         gain = cfg.likelihood_gain
-        if not (
-            trial.matched[b] >= result.matched[b]
-            and (trial.loglik[b] - result.loglik[b]) / gain > cfg.loop_search_margin
-        ):
+        margin = float((trial.loglik[b] - result.loglik[b]) / gain)
+        if trial.matched[b] < result.matched[b]:
+            self._loop_reject(LOOP_FEWER_MATCHED, "loop_rejected_fewer_matched", pending)
+            return None
+        if not margin > cfg.loop_search_margin:
+            self._loop_reject(LOOP_MARGIN, "loop_rejected_margin", pending)
             return None
         # T with T (+) mode_old = mode_new
         shift = compose(trial.poses[b], between(result.poses[b], np.zeros(3)))
@@ -459,13 +544,36 @@ class SlamFilter:
             if math.hypot(dd[0], dd[1]) <= 2.0 * cfg.loop_search_step_m
             and abs(float(dd[2])) <= 2.0 * cfg.loop_search_yaw_step_rad
         ]
+        if pending and not agree:
+            self._counters["loop_chains_broken"] += 1
         self._lc_candidates = [*agree, shift]
-        if len(self._lc_candidates) < cfg.loop_search_confirm:
+        accepted = len(self._lc_candidates) >= cfg.loop_search_confirm
+        self._loop_event = LOOP_ACCEPTED if accepted else LOOP_CANDIDATE
+        if len(self.loop_log) < LOOP_LOG_MAX:
+            self.loop_log.append(
+                {
+                    "scan": int(self._scan_index),
+                    "event": LOOP_EVENTS[self._loop_event],
+                    "correction": [float(v) for v in shift],
+                    "move_m": float(math.hypot(move[0], move[1])),
+                    "move_rad": float(move[2]),
+                    "margin": margin,
+                    "matched": int(trial.matched[b]),
+                }
+            )
+        if not accepted:
             self._counters["loop_candidates"] += 1
             return None
         self._lc_candidates = []
         self._counters["loop_closures"] += 1
         return shift
+
+    def _loop_reject(self, event: int, counter: str, pending: list[FloatArray]) -> None:
+        """Count a loop-closure search that found no candidate (and the chain it broke)."""
+        self._loop_event = event
+        self._counters[counter] += 1
+        if pending:
+            self._counters["loop_chains_broken"] += 1
 
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""

@@ -30,6 +30,7 @@ STATS_KEYS = {
     "cpu_ms_per_processed_scan",
     "peak_rss_mb",
     "resamplings",
+    "consistency",
 }
 
 
@@ -186,6 +187,8 @@ def test_map_then_eval_with_stand_in(tmp_path: Path, log_setup: dict[str, Any]) 
     assert stats["input_stats"]["malformed_lines"] == 1
     assert stats["filter_stats"] == {"scans_seen": 40}
     assert stats["seed"] == 3
+    # the relation-free check runs on every map (perfect odometry: nothing inconsistent)
+    assert stats["consistency"]["inconsistent"] == 0 and stats["consistency"]["consistent"]
     occ, meta = load_map(out / "map.yaml")
     assert occ.shape == (60, 80) and meta.resolution_m == 0.1
     assert set(np.unique(occ).tolist()) == {-1, 0, 100}
@@ -263,6 +266,19 @@ def test_intel_stretch_end_to_end(tmp_path: Path, intel_dataset: tuple[Path, Pat
     stats = json.loads((out / "stats.json").read_text())
     assert stats["scans"] == 500 and 0 < stats["processed_scans"] <= 500
     assert stats["input_stats"]["flaser"] == 500  # reading stopped at the limit
+    # the consistency check read the log again, which did not add to the input's counters
+    cons = stats["consistency"]
+    assert cons["consistent"] is True and cons["checked_scans"] > 0, cons
+    assert {"inconsistent_fraction", "offset_m", "offset_deg", "worst"} <= set(cons)
+    # per-scan diagnostics: one row per scan, the filter's loop-closure searches by outcome
+    rows = (out / "scans.csv").read_text().splitlines()
+    assert rows[0].startswith("index,t,processed,resampled,cpu_ms,particles,neff,")
+    assert len(rows) == 501
+    diag = stats["diagnostics"]
+    assert diag["processed_scans"] == stats["processed_scans"]
+    searches = stats["filter_stats"]["loop_searches"]
+    assert sum(diag["loop_events"].values()) == searches > 0
+    assert 0.0 <= diag["yaw_spread_deg"]["median"] < 5.0
     result, _ = run_eval(out, relations=rel_path)
     assert result["relations_used"] >= 30  # 34 relations lie within the first 500 scans
     # a short stretch at the start of Intel: well within 0.1 m / 2 deg
