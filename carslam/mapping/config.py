@@ -224,6 +224,15 @@ class SlamConfig:
     threads: int = setting(
         0, min=0, max=64, doc="kernel threads (0 = from the budget: ceil(cpu_budget_cores))"
     )
+    # -- memory ------------------------------------------------------------------------------
+    map_memory_mb: float = setting(
+        200.0,
+        min=0.0,
+        max=1.0e6,
+        doc="the particles' maps may use this many MB of tiles: above 80 % the filter"
+        " resamples to fewer particles (counted in stats: memory_cuts), and lets the count"
+        " grow back below 50 % (0 = no limit)",
+    )
 
     def __post_init__(self) -> None:
         if self.particles_min > self.particles_max:

@@ -136,6 +136,11 @@ class SlamFilter:
         self._diag: dict[str, float] = {}
         #: the loop-closure candidates and closures so far (scan, event, correction, gain)
         self.loop_log: list[dict[str, Any]] = []
+        #: the map memory limit in tiles (0 = none) and the particle count it allows now
+        self._memory_limit_tiles = int(config.map_memory_mb * 2**20 / self.maps.tile_bytes)
+        self._memory_cap = 0  # 0 = no cap
+        self._memory_peak_tiles = 0
+        self._copy_tiles = 0.0  # tiles one particle's map update copies (decaying maximum)
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -156,6 +161,9 @@ class SlamFilter:
             "loop_rejected_fewer_matched": 0,
             "loop_rejected_margin": 0,
             "loop_chains_broken": 0,
+            "memory_cuts": 0,
+            "memory_resamplings": 0,
+            "memory_over_limit": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -257,6 +265,9 @@ class SlamFilter:
             map_bytes=int(self.maps.tiles.nbytes + self.maps.tables.nbytes),
             map_bytes_in_use=self.maps.bytes_in_use(),
             tree_nodes=self.tree.nodes,
+            map_tiles_peak=self._memory_peak_tiles,
+            map_memory_limit_tiles=self._memory_limit_tiles,
+            particles_memory_cap=self._memory_cap,
         )
         out.update(self.budget.stats())
         return out
@@ -321,6 +332,9 @@ class SlamFilter:
             rows=np.zeros(1, np.int64),
         )
         self.maps.share_from(0)
+        # one scan's tiles: what a particle's private copy of them will cost at the next step
+        self._copy_tiles = float(self.maps.tiles_in_use)
+        self._memory_peak_tiles = self.maps.tiles_in_use
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, np.full(self.n_particles, -1), self.poses)
         return 0.0
@@ -401,8 +415,13 @@ class SlamFilter:
 
         parents = np.arange(n, dtype=np.int64)
         resampled = False
-        if self._neff < cfg.resample_threshold * n:
-            n_new = self.budget.choose() if self.budget.enabled else n
+        over_memory = 0 < self._memory_plan(n) < n
+        if self._neff < cfg.resample_threshold * n or over_memory:
+            n_new = self.budget.choose() if self.budget.enabled else cfg.particles
+            if self._memory_cap:
+                n_new = min(n_new, self._memory_cap)
+            if over_memory and not self._neff < cfg.resample_threshold * n:
+                self._counters["memory_resamplings"] += 1
             parents = low_variance(weights, n_new, self.rng)
             self.poses = self.poses[parents]
             self.log_weights = np.zeros(n_new)
@@ -410,11 +429,56 @@ class SlamFilter:
             self._counters["resamplings"] += 1
             resampled = True
             self._neff = float(n_new)
-        self._integrate(prepared, parents if resampled else None)
+        before = self.maps.tiles_in_use
+        integrated = self._integrate(prepared, parents if resampled else None)
+        self._memory_account(before, integrated)
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, parents, self.poses)
         self.tree.prune()
         return extra_cpu, resampled, best_pose
+
+    def _memory_plan(self, n: int) -> int:
+        """The particle count the maps' memory allows for this step (0 = no limit needed).
+
+        ``map_memory_mb`` bounds the tiles in use: the map the particles share plus the
+        private copies that each integrated particle makes of the tiles its scan touches
+        (copy on write).  Only the copies scale with the count, so before the map update
+        the filter predicts ``in use + N x copies per particle`` (the copies of the recent
+        steps, a decaying maximum); if that would pass 90 % of the limit it resamples now to
+        the count that fits under the model ``shared + N x copies`` (``memory_cuts``; the
+        resampling is counted in ``memory_resamplings`` when Neff alone would not have
+        triggered it).  The cap is lifted by a quarter per step while the prediction
+        stays below 60 %.  A shared map alone above the limit cannot be helped by fewer
+        particles: the count goes to 1 and each such step is counted
+        (``memory_over_limit``).
+        """
+        limit = self._memory_limit_tiles
+        if limit <= 0:
+            return 0
+        est = max(self._copy_tiles, 1.0)
+        used = self.maps.tiles_in_use
+        cap = self._memory_cap
+        if used + n * est <= 0.9 * limit:
+            if cap and used + 1.25 * cap * est < 0.6 * limit:
+                grown = math.ceil(1.25 * cap)
+                self._memory_cap = 0 if grown >= self.config.particles else grown
+            return self._memory_cap
+        shared = int(np.count_nonzero(self.maps.tables[self.best_index()] >= 0))
+        if shared + est > limit:
+            self._counters["memory_over_limit"] += 1
+        fit = int(min(max(math.floor((0.9 * limit - shared) / est), 1), n))
+        if fit < n:
+            self._counters["memory_cuts"] += 1
+        self._memory_cap = min(fit, cap or fit)
+        return self._memory_cap
+
+    def _memory_account(self, before: int, integrated: int) -> None:
+        """After a map update of ``integrated`` particles: the copies per particle, the peak."""
+        used = self.maps.tiles_in_use
+        self._memory_peak_tiles = max(self._memory_peak_tiles, used)
+        if integrated > 0:
+            per = max(0, used - before) / integrated
+            self._copy_tiles = max(per, 0.95 * self._copy_tiles)
 
     def _step_diagnostics(
         self,
@@ -724,12 +788,13 @@ class SlamFilter:
             log_eta[p] = self.matcher.loglik(self.maps, grid, starts[p], prepared) / gain
         return poses, log_eta
 
-    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> None:
+    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> int:
         """Map update.  After resampling, the copies of one ancestor share grid and pose: the
-        first copy is integrated and the others take its table (its new tiles are shared)."""
+        first copy is integrated and the others take its table (its new tiles are shared).
+        Returns how many grids were integrated."""
         if parents is None:
             self.maps.integrate(self.poses, prepared.origin, prepared.ends, prepared.is_hit)
-            return
+            return self.n_particles
         leader_of: dict[int, int] = {}
         for k, a in enumerate(parents.tolist()):
             leader_of.setdefault(a, k)
@@ -744,6 +809,7 @@ class SlamFilter:
         follow = np.array([leader_of[a] for a in parents.tolist()], dtype=np.int64)
         self.maps.tables = np.ascontiguousarray(self.maps.tables[follow])
         self.maps.recount()
+        return int(leaders.shape[0])
 
 
 def spread_closures(

@@ -299,3 +299,24 @@ def test_no_loop_closure_on_a_good_track() -> None:
     st = f.stats()
     assert st["loop_searches"] > 50
     assert st["loop_closures"] == 0
+
+
+def test_map_memory_limit_cuts_particles_and_lets_them_grow_back() -> None:
+    """Below the limit nothing changes; a limit the private copies overrun makes the filter
+    resample to fewer particles (counted) and keeps the tiles near the limit."""
+    free, _, _ = _run(dataclasses.replace(CFG, particles=12, map_memory_mb=0.0))
+    st = free.stats()
+    assert st["memory_cuts"] == 0 and free.n_particles == 12
+    peak_free = st["map_tiles_peak"]
+    # a limit at 60 % of what 12 particles needed unlimited
+    limit_mb = 0.6 * peak_free * free.maps.tile_bytes / 2**20
+    f, truth, updates = _run(dataclasses.replace(CFG, particles=12, map_memory_mb=limit_mb))
+    st = f.stats()
+    assert st["memory_cuts"] >= 1
+    assert min(u.n_particles for u in updates) < 12
+    assert st["map_tiles_peak"] < peak_free
+    assert st["map_tiles_peak"] <= 1.1 * st["map_memory_limit_tiles"]
+    assert _aligned_error(f.best_trajectory(), truth).max() < 0.05  # still tracking
+    # the default limit is far above what this room needs: the count is untouched
+    d, _, _ = _run(dataclasses.replace(CFG, particles=12))
+    assert d.stats()["memory_cuts"] == 0 and d.n_particles == 12
