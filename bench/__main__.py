@@ -1,4 +1,7 @@
-"""``python -m bench``: run every benchmark module in bench/ (or the ones named)."""
+"""``python -m bench``: run every benchmark module in bench/ (or the one named).
+
+``sweep`` (logs x seeds x settings on Dask, :mod:`bench.sweep`) is a tool, not a fixed
+benchmark: it runs only when named."""
 
 from __future__ import annotations
 
@@ -6,6 +9,9 @@ import importlib
 import pkgutil
 import sys
 from pathlib import Path
+
+#: tools among the modules that only run when named (``python -m bench sweep ...``)
+NAMED_ONLY = frozenset({"sweep"})
 
 
 def main(argv: list[str]) -> int:
@@ -25,6 +31,8 @@ def main(argv: list[str]) -> int:
         return int(importlib.import_module(f"bench.{name}").main(options) or 0)
     rc = 0
     for name in available:
+        if name in NAMED_ONLY:
+            continue
         print(f"== bench.{name}")
         rc |= int(importlib.import_module(f"bench.{name}").main([]) or 0)
     return rc
