@@ -25,7 +25,9 @@ revisits, the offsets' distribution and the worst scans.  ``consistent`` is
 threshold was validated against the relations of Intel and ACES).
 
 Cost: one single-grid map update per scan and a search per checked scan; the number of
-checked scans is capped (``max_checks``, spread evenly over the run).
+checked scans is capped (``max_checks``, spread evenly over the run), and so is the number
+of scans waiting for the old map (``max_pending``: a robot that stands still does not grow
+the check's memory).
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ class ConsistencyOptions:
 
     exclude_travel_m: float = setting(
         10.0, min=0.0, doc="a scan enters the old map once the robot has travelled this far"
+    )
+    max_pending: int = setting(
+        2000, min=1, doc="at most this many scans wait for the old map (a robot standing still)"
     )
     every: int = setting(5, min=1, doc="check every n-th scan (at least)")
     beam_stride: int = setting(2, min=1, doc="the search scores every n-th endpoint")
@@ -127,7 +132,10 @@ class ConsistencyChecker:
         self._last_xy = pose[:2].copy()
         prepared = prepare_scan(scan, self.config)
         opt = self.options
-        while self._pending and self._travel_m - self._pending[0][0] >= opt.exclude_travel_m:
+        while self._pending and (
+            self._travel_m - self._pending[0][0] >= opt.exclude_travel_m
+            or len(self._pending) >= opt.max_pending
+        ):
             _, old, old_pose = self._pending.popleft()
             self._integrate(old, old_pose)
         if self._in_map and (self._count - 1) % self.every == 0:

@@ -158,3 +158,17 @@ def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, P
     order_check = sorted(runs, key=lambda n: fractions[n])
     assert order_rel == order_check, (errors, fractions)
     assert errors["good"] < errors["kicked hard"]
+
+
+def test_a_robot_standing_still_keeps_the_check_bounded(
+    loop_scans: tuple[np.ndarray, list[LaserScan]],
+) -> None:
+    from carslam.mapping.consistency import ConsistencyChecker, ConsistencyOptions
+
+    truth, scans = loop_scans
+    checker = ConsistencyChecker(SlamConfig(), ConsistencyOptions(max_pending=50))
+    for _ in range(200):  # the first view, over and over: no travel at all
+        checker.add(scans[0], truth[0])
+        assert len(checker._pending) <= 50
+    c = checker.summary()
+    assert c["revisits"] > 0 and c["inconsistent"] == 0  # the same view, seen again
