@@ -13,12 +13,15 @@ earlier pass, never the scans just before ``i``:
 1. the observation log-likelihood of the scan at its trajectory pose;
 2. the best pose near it: an exhaustive search (``+-search_radius_m``, ``+-search_yaw_rad``;
    :func:`carslam.mapping.kernels.capture_search`) and the scan matcher's Gauss-Newton from
-   there (:func:`carslam.mapping.kernels.match_particles`).
+   there (:func:`carslam.mapping.kernels.match_particles`);
+3. the endpoints at the trajectory pose that land in cells the old map observed (visited),
+   and those that land in its free space (visited twice or more, no wall in the 3x3 cells).
 
-A scan whose endpoints find walls of the old map (at the better of the two poses, at least
-``min_overlap`` of them) is a *revisit*; a revisit is *inconsistent* when its best match lies
-further than ``far_m`` / ``far_rad`` from its trajectory pose and explains the scan better by
-``margin`` (log-likelihood per endpoint).  The summary (``carslam map`` and ``carslam replay``
+A scan with at least ``min_overlap`` of its endpoints in cells the old map has observed is a
+*revisit*; a revisit is *inconsistent* when its best match lies further than ``far_m`` /
+``far_rad`` from its trajectory pose and explains the scan better by ``margin``
+(log-likelihood per endpoint), or when more than ``max_conflict`` of its endpoints fall where
+the old map saw only free space (3. below: not limited by the search window).  The summary (``carslam map`` and ``carslam replay``
 write it into stats.json as ``"consistency"``) gives the counts, the fraction of inconsistent
 revisits, the offsets' distribution and the worst scans.  ``consistent`` is
 ``inconsistent_fraction <= max_inconsistent_fraction`` (see docs/evaluation.md for how the
@@ -66,7 +69,7 @@ class ConsistencyOptions:
     beam_stride: int = setting(2, min=1, doc="the search scores every n-th endpoint")
     max_checks: int = setting(600, min=1, doc="at most this many checks, spread over the run")
     min_overlap: float = setting(
-        0.4, min=0.0, max=1.0, doc="a revisit: this fraction of the endpoints sees old walls"
+        0.4, min=0.0, max=1.0, doc="a revisit: this fraction of the endpoints is in the old map"
     )
     search_radius_m: float = setting(0.5, min=0.0, doc="search half-width, position")
     search_step_m: float = setting(0.05, min=0.005, doc="search grid step, position")
@@ -77,6 +80,12 @@ class ConsistencyOptions:
     margin: float = setting(
         0.5, min=0.0, doc="the offset pose must beat the trajectory pose by this per endpoint"
     )
+    max_conflict: float = setting(
+        0.15,
+        min=0.0,
+        max=1.0,
+        doc="inconsistent, too, when more endpoints than this fall where the old map is free",
+    )
     max_inconsistent_fraction: float = setting(
         0.05, min=0.0, max=1.0, doc="'consistent' when at most this fraction is inconsistent"
     )
@@ -86,6 +95,7 @@ class ConsistencyOptions:
 class _Check:
     index: int
     matched_fraction: float
+    conflict_fraction: float
     loglik_per_beam: float
     gain_per_beam: float
     offset_m: float
@@ -201,15 +211,16 @@ class ConsistencyChecker:
         offset_m = float(math.hypot(move[0], move[1]))
         offset_rad = float(abs(move[2]))
         matched_fraction = max(int(matched0), matched1) / k
-        revisit = matched_fraction >= opt.min_overlap
+        known, conflict = self._coverage(prepared, pose)
+        revisit = known >= opt.min_overlap
         gain = (lik1 - float(lik0)) / k
-        inconsistent = (
-            revisit and (offset_m > opt.far_m or offset_rad > opt.far_rad) and gain > opt.margin
-        )
+        offset = (offset_m > opt.far_m or offset_rad > opt.far_rad) and gain > opt.margin
+        inconsistent = revisit and (offset or conflict > opt.max_conflict)
         self.checks.append(
             _Check(
                 index=index,
                 matched_fraction=matched_fraction,
+                conflict_fraction=conflict,
                 loglik_per_beam=float(lik0) / k,
                 gain_per_beam=gain,
                 offset_m=offset_m,
@@ -218,6 +229,54 @@ class ConsistencyChecker:
                 inconsistent=inconsistent,
             )
         )
+
+    def _coverage(self, prepared: PreparedScan, pose: FloatArray) -> tuple[float, float]:
+        """``(known, conflict)``: the fractions of the scan's endpoints (at ``pose``) that fall
+        in cells the old map has observed, and that fall where the old map saw only free
+        space - an observed cell (two visits or more) with no wall in its 3x3 neighbourhood.
+        A wall drawn twice, a rotated or shifted pass, puts endpoints where the earlier passes
+        looked through; the search window does not limit this test."""
+        maps = self.maps
+        pts = prepared.points
+        if pts.shape[0] == 0:
+            return 0.0, 0.0
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        res = maps.res
+        cx = np.floor((pose[0] + c * pts[:, 0] - s * pts[:, 1]) / res).astype(np.int64)
+        cy = np.floor((pose[1] + s * pts[:, 0] + c * pts[:, 1]) / res).astype(np.int64)
+        fullness = float(self.matcher.params[kernels.P_FULLNESS])
+        wall_near = np.zeros(cx.shape, dtype=bool)
+        visits_here = np.zeros(cx.shape)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                h, v = self._lookup(cx + dx, cy + dy)
+                wall_near |= (h > 0.0) & (h > fullness * v)
+                if dx == 0 and dy == 0:
+                    visits_here = v
+        known = visits_here > 0.0
+        conflict = (visits_here >= 2.0) & ~wall_near
+        return float(known.mean()), float(conflict.mean())
+
+    def _lookup(
+        self, cx: npt.NDArray[np.int64], cy: npt.NDArray[np.int64]
+    ) -> tuple[FloatArray, FloatArray]:
+        """Hits and visits of the old map's cells ``(cx, cy)`` (0 where never observed)."""
+        maps = self.maps
+        table = maps.tables[0]
+        shift = maps.shift
+        mask = (1 << shift) - 1
+        ti = (cy >> shift) - maps.ty0
+        tj = (cx >> shift) - maps.tx0
+        inside = (ti >= 0) & (tj >= 0) & (ti < table.shape[0]) & (tj < table.shape[1])
+        tile = np.full(cx.shape, -1, dtype=np.int64)
+        tile[inside] = table[ti[inside], tj[inside]]
+        ok = tile >= 0
+        h = np.zeros(cx.shape)
+        v = np.zeros(cx.shape)
+        t, r, q = tile[ok], cy[ok] & mask, cx[ok] & mask
+        h[ok] = maps.tiles[t, kernels.HITS, r, q]
+        v[ok] = maps.tiles[t, kernels.VISITS, r, q]
+        return h, v
 
     def summary(self) -> dict[str, Any]:
         """The ``"consistency"`` block of stats.json."""
@@ -236,7 +295,7 @@ class ConsistencyChecker:
                 "max": float(v.max()),
             }
 
-        worst = sorted(bad, key=lambda c: -(c.offset_m + c.offset_rad))[:10]
+        worst = sorted(bad, key=lambda c: -(c.offset_m + c.offset_rad + c.conflict_fraction))[:10]
         return {
             "consistent": bool(frac <= opt.max_inconsistent_fraction),
             "inconsistent_fraction": frac,
@@ -247,6 +306,7 @@ class ConsistencyChecker:
             "offset_m": dist([c.offset_m for c in revisits]),
             "offset_deg": dist([math.degrees(c.offset_rad) for c in revisits]),
             "gain_per_beam": dist([c.gain_per_beam for c in revisits]),
+            "conflict_fraction": dist([c.conflict_fraction for c in revisits]),
             "loglik_per_beam": dist([c.loglik_per_beam for c in revisits]),
             "worst": [
                 {
@@ -254,6 +314,7 @@ class ConsistencyChecker:
                     "offset_m": round(c.offset_m, 4),
                     "offset_deg": round(math.degrees(c.offset_rad), 3),
                     "gain_per_beam": round(c.gain_per_beam, 3),
+                    "conflict_fraction": round(c.conflict_fraction, 3),
                 }
                 for c in worst
             ],
@@ -263,6 +324,7 @@ class ConsistencyChecker:
                 "far_m": opt.far_m,
                 "far_deg": math.degrees(opt.far_rad),
                 "margin": opt.margin,
+                "max_conflict": opt.max_conflict,
                 "max_inconsistent_fraction": opt.max_inconsistent_fraction,
             },
         }

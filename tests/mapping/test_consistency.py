@@ -1,18 +1,17 @@
 """The relation-free map-consistency check (carslam.mapping.consistency).
 
-Synthetic: scans of a room cast from the true poses of a drive that loops the room three
-times are consistent at those poses, and inconsistent once the trajectory carries the
+Synthetic: scans of a room cast from the true poses of a drive that loops the room more
+than twice are consistent at those poses, and inconsistent once the trajectory carries the
 failures that break real maps - a part of the run rotated against the rest (a "wing" turned at
 a junction) or shifted (a loop closed off).  With the data set: broken Intel runs (one
-particle, no loop search, odometry with yaw kicks) are ranked the way their relation errors
-rank them.
+particle that never matches, a good run with its second half turned) are told from the good
+one, and ranked the way their relation errors rank them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +20,12 @@ import pytest
 from carslam.evaluate.relations import evaluate_relations
 from carslam.io.carmen import CarmenReader, Relations, read_relations
 from carslam.mapping import SlamConfig, SlamFilter
-from carslam.mapping.consistency import check_consistency
-from carslam.mapping.motion import compose
-from carslam.sensor.types import LaserScan, OdometryPose
+from carslam.mapping.consistency import (
+    ConsistencyChecker,
+    ConsistencyOptions,
+    check_consistency,
+)
+from carslam.sensor.types import LaserScan
 from tests.mapping.synth import drive, make_scan, room_segments
 
 N_POSES = 700  # over two loops of the room's ellipse (about 12 m each)
@@ -92,79 +94,9 @@ def test_worse_breaks_rank_worse(loop_scans: tuple[np.ndarray, list[LaserScan]])
     assert offsets[0] < offsets[1] < offsets[2]
 
 
-# -- the real log ------------------------------------------------------------------------------
-
-N_INTEL = 1500
-
-
-def _kicked(log: Path, every: int, kick_rad: float) -> Iterator[tuple[LaserScan, OdometryPose]]:
-    """Intel's scans with its odometry given a yaw kick every ``every`` scans (broken odometry:
-    a turn the encoders missed)."""
-    acc: np.ndarray | None = None
-    prev: np.ndarray | None = None
-    for i, s in enumerate(CarmenReader(log)):
-        o = s.odom.as_array()
-        if prev is None or acc is None:
-            acc = o.copy()
-        else:
-            c, sn = math.cos(prev[2]), math.sin(prev[2])
-            d = o - prev
-            step = np.array(
-                [c * d[0] + sn * d[1], -sn * d[0] + c * d[1], math.remainder(d[2], 2 * math.pi)]
-            )
-            if every and i % every == 0:
-                step[2] += kick_rad
-            acc = compose(acc, step)
-        prev = o
-        yield s.scan, OdometryPose(t_s=s.scan.t_s, x_m=acc[0], y_m=acc[1], yaw_rad=acc[2])
-
-
-def _run(log: Path, config: SlamConfig, every: int, kick_rad: float) -> tuple[list, np.ndarray]:
-    f = SlamFilter(config, seed=0)
-    scans: list[LaserScan] = []
-    for k, (scan, odom) in enumerate(_kicked(log, every, kick_rad)):
-        if k >= N_INTEL:
-            break
-        f.process(scan, odom)
-        scans.append(scan)
-    poses = np.array([p for _, p in f.best_trajectory()])
-    f.close()
-    return scans, poses
-
-
-@pytest.mark.slow
-def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, Path]) -> None:
-    log, rel_path = intel_dataset
-    rel = read_relations(rel_path)
-    good = SlamConfig(particles=10)
-    poor = dataclasses.replace(SlamConfig(particles=1), loop_search_every=0)
-    runs = {
-        "good": (good, 0, 0.0),
-        "kicked": (poor, 150, math.radians(4.0)),
-        "kicked hard": (poor, 60, math.radians(8.0)),
-    }
-    errors, fractions = {}, {}
-    for name, (cfg, every, kick) in runs.items():
-        scans, poses = _run(log, cfg, every, kick)
-        t = np.array([s.t_s for s in scans])
-        keep = np.isin(rel.t1_s, t) & np.isin(rel.t2_s, t)
-        sub = Relations(rel.t1_s[keep], rel.t2_s[keep], rel.delta[keep])
-        errors[name] = evaluate_relations(t, poses, sub).trans_error_m_mean
-        c = check_consistency(zip(scans, poses), SlamConfig(), total_scans=len(scans))
-        fractions[name] = c["inconsistent_fraction"]
-        if name == "good":
-            assert c["consistent"] is True, c
-    order_rel = sorted(runs, key=lambda n: errors[n])
-    order_check = sorted(runs, key=lambda n: fractions[n])
-    assert order_rel == order_check, (errors, fractions)
-    assert errors["good"] < errors["kicked hard"]
-
-
 def test_a_robot_standing_still_keeps_the_check_bounded(
     loop_scans: tuple[np.ndarray, list[LaserScan]],
 ) -> None:
-    from carslam.mapping.consistency import ConsistencyChecker, ConsistencyOptions
-
     truth, scans = loop_scans
     checker = ConsistencyChecker(SlamConfig(), ConsistencyOptions(max_pending=50))
     for _ in range(200):  # the first view, over and over: no travel at all
@@ -172,3 +104,52 @@ def test_a_robot_standing_still_keeps_the_check_bounded(
         assert len(checker._pending) <= 50
     c = checker.summary()
     assert c["revisits"] > 0 and c["inconsistent"] == 0  # the same view, seen again
+
+
+# -- the real log ------------------------------------------------------------------------------
+
+N_INTEL = 2000
+
+
+@pytest.mark.slow
+def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, Path]) -> None:
+    """A good filter run is consistent; the same run with its second half turned by 1 or 3 deg
+    (a wing rotated at a junction), and dead reckoning (one particle that never matches), are
+    not; the turned runs rank as their relation errors rank them."""
+    log, rel_path = intel_dataset
+    rel = read_relations(rel_path)
+    items = [s for _, s in zip(range(N_INTEL), CarmenReader(log))]
+    scans = [s.scan for s in items]
+    t = np.array([s.t_s for s in scans])
+    keep = np.isin(rel.t1_s, t) & np.isin(rel.t2_s, t)
+    sub = Relations(rel.t1_s[keep], rel.t2_s[keep], rel.delta[keep])
+
+    def run(cfg: SlamConfig) -> np.ndarray:
+        f = SlamFilter(cfg, seed=0)
+        for s in items:
+            f.process(s.scan, s.odom)
+        f.close()
+        return np.array([p for _, p in f.best_trajectory()])
+
+    good = run(SlamConfig(particles=10))
+    runs = {
+        "good": good,
+        "turned 1 deg": _rotated_after(good, N_INTEL // 2, math.radians(1.0)),
+        "turned 3 deg": _rotated_after(good, N_INTEL // 2, math.radians(3.0)),
+        "dead reckoning": run(
+            dataclasses.replace(SlamConfig(particles=1), match_min_beams=10000, loop_search_every=0)
+        ),
+    }
+    errors, checks = {}, {}
+    for name, poses in runs.items():
+        errors[name] = evaluate_relations(t, poses, sub).trans_error_m_mean
+        checks[name] = check_consistency(zip(scans, poses), SlamConfig(), total_scans=N_INTEL)
+    assert checks["good"]["consistent"] is True, checks["good"]
+    assert checks["good"]["revisits"] >= 100
+    for name in ("turned 1 deg", "turned 3 deg", "dead reckoning"):
+        assert checks[name]["consistent"] is False, (name, checks[name])
+        assert errors[name] > 2 * errors["good"]
+    frac = {n: c["inconsistent_fraction"] for n, c in checks.items()}
+    turned = ["good", "turned 1 deg", "turned 3 deg"]
+    assert sorted(turned, key=errors.__getitem__) == turned
+    assert sorted(turned, key=frac.__getitem__) == turned, frac
