@@ -21,9 +21,10 @@ A scan with at least ``min_overlap`` of its endpoints in cells the old map has o
 *revisit*; a revisit is *inconsistent* when its best match lies further than ``far_m`` /
 ``far_rad`` from its trajectory pose and explains the scan better by ``margin``
 (log-likelihood per endpoint), or when more than ``max_conflict`` of its endpoints fall where
-the old map saw only free space (3. below: not limited by the search window).  The summary (``carslam map`` and ``carslam replay``
-write it into stats.json as ``"consistency"``) gives the counts, the fraction of inconsistent
-revisits, the offsets' distribution and the worst scans.  ``consistent`` is
+the old map saw only free space (3. above: not limited by the search window).  The summary
+(``carslam map`` and ``carslam replay`` write it into stats.json as ``"consistency"``) gives
+the counts, the fraction of inconsistent revisits, the offsets' distribution and the worst
+scans.  ``consistent`` is
 ``inconsistent_fraction <= max_inconsistent_fraction`` (see docs/evaluation.md for how the
 threshold was validated against the relations of Intel and ACES).
 
