@@ -20,8 +20,10 @@ earlier pass, never the scans just before ``i``:
 A scan with at least ``min_overlap`` of its endpoints in cells the old map has observed is a
 *revisit*; a revisit is *inconsistent* when its best match lies further than ``far_m`` /
 ``far_rad`` from its trajectory pose and explains the scan better by ``margin``
-(log-likelihood per endpoint), or when more than ``max_conflict`` of its endpoints fall where
-the old map saw only free space (3. above: not limited by the search window).  The summary
+(log-likelihood per endpoint).  The fraction of its endpoints that fall where the old map saw
+only free space (3. above) is reported; with ``max_conflict`` < 1 it makes a revisit
+inconsistent too (off by default: on a good Intel run its 95th percentile is 0.28 - people,
+doors, chair legs seen through).  The summary
 (``carslam map`` and ``carslam replay`` write it into stats.json as ``"consistency"``) gives
 the counts, the fraction of inconsistent revisits, the offsets' distribution and the worst
 scans.  ``consistent`` is
@@ -82,10 +84,11 @@ class ConsistencyOptions:
         0.5, min=0.0, doc="the offset pose must beat the trajectory pose by this per endpoint"
     )
     max_conflict: float = setting(
-        0.15,
+        1.0,
         min=0.0,
         max=1.0,
-        doc="inconsistent, too, when more endpoints than this fall where the old map is free",
+        doc="inconsistent, too, when more endpoints than this fall where the old map is free"
+        " (1 = reported only: a good Intel run has p95 0.28 - people, doors, chair legs)",
     )
     max_inconsistent_fraction: float = setting(
         0.05, min=0.0, max=1.0, doc="'consistent' when at most this fraction is inconsistent"
@@ -234,7 +237,9 @@ class ConsistencyChecker:
     def _coverage(self, prepared: PreparedScan, pose: FloatArray) -> tuple[float, float]:
         """``(known, conflict)``: the fractions of the scan's endpoints (at ``pose``) that fall
         in cells the old map has observed, and that fall where the old map saw only free
-        space - an observed cell (two visits or more) with no wall in its 3x3 neighbourhood.
+        space - an observed cell (two visits or more) with no hit at all in its 3x3
+        neighbourhood (not the matcher's fullness test: a wall seen at grazing angles keeps a
+        hit ratio below it).
         A wall drawn twice, a rotated or shifted pass, puts endpoints where the earlier passes
         looked through; the search window does not limit this test."""
         maps = self.maps
@@ -245,13 +250,12 @@ class ConsistencyChecker:
         res = maps.res
         cx = np.floor((pose[0] + c * pts[:, 0] - s * pts[:, 1]) / res).astype(np.int64)
         cy = np.floor((pose[1] + s * pts[:, 0] + c * pts[:, 1]) / res).astype(np.int64)
-        fullness = float(self.matcher.params[kernels.P_FULLNESS])
         wall_near = np.zeros(cx.shape, dtype=bool)
         visits_here = np.zeros(cx.shape)
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 h, v = self._lookup(cx + dx, cy + dy)
-                wall_near |= (h > 0.0) & (h > fullness * v)
+                wall_near |= h > 0.0
                 if dx == 0 and dy == 0:
                     visits_here = v
         known = visits_here > 0.0
