@@ -443,8 +443,8 @@ class SlamFilter:
         ``map_memory_mb`` bounds the tiles in use: the map the particles share plus the
         private copies that each integrated particle makes of the tiles its scan touches
         (copy on write).  Only the copies scale with the count, so before the map update
-        the filter predicts ``in use + N x copies per particle`` (the copies of the recent
-        steps, a decaying maximum); if that would pass 90 % of the limit it resamples now to
+        the filter predicts ``in use + N x copies per particle`` (1.5 x the copies of the
+        recent steps, a decaying maximum); if that would pass 90 % of the limit it resamples now to
         the count that fits under the model ``shared + N x copies`` (``memory_cuts``; the
         resampling is counted in ``memory_resamplings`` when Neff alone would not have
         triggered it).  The cap is lifted by a quarter per step while the prediction
@@ -455,7 +455,8 @@ class SlamFilter:
         limit = self._memory_limit_tiles
         if limit <= 0:
             return 0
-        est = max(self._copy_tiles, 1.0)
+        # the copies vary from step to step (a turn, an open door): half again as a margin
+        est = 1.5 * max(self._copy_tiles, 1.0)
         used = self.maps.tiles_in_use
         cap = self._memory_cap
         if used + n * est <= 0.9 * limit:
