@@ -74,8 +74,12 @@ class ConsistencyOptions:
     min_overlap: float = setting(
         0.4, min=0.0, max=1.0, doc="a revisit: this fraction of the endpoints is in the old map"
     )
-    search_radius_m: float = setting(0.5, min=0.0, doc="search half-width, position")
-    search_step_m: float = setting(0.05, min=0.005, doc="search grid step, position")
+    search_radius_m: float = setting(
+        1.0, min=0.0, doc="search half-width, position (ACES's loops drift 0.5-1 m)"
+    )
+    search_step_m: float = setting(
+        0.1, min=0.005, doc="search grid step, position (the matcher refines the best)"
+    )
     search_yaw_rad: float = setting(0.07, min=0.0, doc="search half-width, heading")
     search_yaw_step_rad: float = setting(0.00875, min=1e-4, doc="search grid step, heading")
     far_m: float = setting(0.15, min=0.0, doc="a best match further than this is an offset")

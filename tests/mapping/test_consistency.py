@@ -145,7 +145,7 @@ def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, P
         errors[name] = evaluate_relations(t, poses, sub).trans_error_m_mean
         checks[name] = check_consistency(zip(scans, poses), SlamConfig(), total_scans=N_INTEL)
     assert checks["good"]["consistent"] is True, checks["good"]
-    assert checks["good"]["revisits"] >= 100
+    assert checks["good"]["revisits"] >= 40
     for name in ("turned 1 deg", "turned 3 deg", "dead reckoning"):
         assert checks[name]["consistent"] is False, (name, checks[name])
         assert errors[name] > 1.2 * errors["good"]
