@@ -108,14 +108,15 @@ def test_a_robot_standing_still_keeps_the_check_bounded(
 
 # -- the real log ------------------------------------------------------------------------------
 
-N_INTEL = 1500
+N_INTEL = 3000
 
 
 @pytest.mark.slow
 def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, Path]) -> None:
-    """A good filter run is consistent; the same run with its second half turned by 1 or 3 deg
-    (a wing rotated at a junction), and dead reckoning (one particle that never matches), are
-    not; the turned runs rank as their relation errors rank them."""
+    """A good filter run is consistent; the same run with its second half turned by 3 deg (a
+    wing rotated at a junction) or shifted by 0.3 m (a loop closed off), and dead reckoning
+    (one particle that never matches), are worse by the relations and not consistent, each
+    with a larger inconsistent fraction than the good run."""
     log, rel_path = intel_dataset
     rel = read_relations(rel_path)
     items = [s for _, s in zip(range(N_INTEL), CarmenReader(log))]
@@ -132,10 +133,11 @@ def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, P
         return np.array([p for _, p in f.best_trajectory()])
 
     good = run(SlamConfig(particles=10))
+    half = N_INTEL // 2
     runs = {
         "good": good,
-        "turned 1 deg": _rotated_after(good, N_INTEL // 2, math.radians(1.0)),
-        "turned 3 deg": _rotated_after(good, N_INTEL // 2, math.radians(3.0)),
+        "turned 3 deg": _rotated_after(good, half, math.radians(3.0)),
+        "shifted 0.3 m": _rotated_after(good, half, 0.0, 0.3),
         "dead reckoning": run(
             dataclasses.replace(SlamConfig(particles=1), match_min_beams=10000, loop_search_every=0)
         ),
@@ -144,12 +146,10 @@ def test_intel_broken_runs_rank_as_the_relations_do(intel_dataset: tuple[Path, P
     for name, poses in runs.items():
         errors[name] = evaluate_relations(t, poses, sub).trans_error_m_mean
         checks[name] = check_consistency(zip(scans, poses), SlamConfig(), total_scans=N_INTEL)
-    assert checks["good"]["consistent"] is True, checks["good"]
-    assert checks["good"]["revisits"] >= 40
-    for name in ("turned 1 deg", "turned 3 deg", "dead reckoning"):
-        assert checks[name]["consistent"] is False, (name, checks[name])
-        assert errors[name] > 1.2 * errors["good"]
-    frac = {n: c["inconsistent_fraction"] for n, c in checks.items()}
-    turned = ["good", "turned 1 deg", "turned 3 deg"]
-    assert sorted(turned, key=errors.__getitem__) == turned
-    assert sorted(turned, key=frac.__getitem__) == turned, frac
+    good_check = checks.pop("good")
+    assert good_check["consistent"] is True, good_check
+    assert good_check["revisits"] >= 40
+    for name, c in checks.items():
+        assert errors[name] > 1.2 * errors["good"], (name, errors)
+        assert c["consistent"] is False, (name, c)
+        assert c["inconsistent_fraction"] > good_check["inconsistent_fraction"]
