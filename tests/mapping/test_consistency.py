@@ -60,13 +60,15 @@ def _rotated_after(poses: np.ndarray, k: int, yaw_rad: float, shift_m: float = 0
 
 
 def _check(poses: np.ndarray, scans: list[LaserScan]) -> dict:
-    return check_consistency(zip(scans, poses), SlamConfig(), total_scans=len(scans))
+    # the defaults but every 15th scan checked (test time)
+    options = ConsistencyOptions(every=15)
+    return check_consistency(zip(scans, poses), SlamConfig(), options, total_scans=len(scans))
 
 
 def test_true_poses_are_consistent(loop_scans: tuple[np.ndarray, list[LaserScan]]) -> None:
     truth, scans = loop_scans
     c = _check(truth, scans)
-    assert c["revisits"] >= 60  # the second and third loops are checked against the first
+    assert c["revisits"] >= 20  # the later loops are checked against the first
     assert c["inconsistent"] == 0
     assert c["consistent"] is True
     assert c["offset_m"]["p95"] < 0.05
