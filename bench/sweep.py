@@ -333,7 +333,9 @@ def main(argv: list[str]) -> int:
         help="a [slam] setting and its values (repeat for a cartesian product)",
     )
     ap.add_argument("--max-scans", type=int, help="only the first N scans of each log")
-    ap.add_argument("--work", type=Path, default=Path("sweep-runs"), help="job folders (resume)")
+    ap.add_argument(
+        "--work", type=Path, default=RESULTS / "sweep-runs", help="job folders (resume)"
+    )
     ap.add_argument("--results", type=Path, default=RESULTS, help="where the table goes")
     ap.add_argument("--name", default="sweep", help="file name of the table (default sweep)")
     ap.add_argument("--scheduler", metavar="tcp://HOST:8786", help="an existing Dask scheduler")
