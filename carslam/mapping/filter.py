@@ -62,6 +62,27 @@ from carslam.transform import between, compose, wrap
 
 FloatArray = npt.NDArray[np.float64]
 
+#: what a processed scan's loop-closure search did (``SlamFilter.diagnostics()["loop_event"]``,
+#: the ``loop`` column of ``carslam map``'s ``scans.csv``)
+LOOP_NONE = 0  #: no search at this scan
+LOOP_SEARCHED = 1  #: searched: the best particle's match is (near) the best pose
+LOOP_FEW_BEAMS = 2  #: not searched: the best particle matched too few endpoints
+LOOP_FEWER_MATCHED = 3  #: rejected: the search's match explains fewer endpoints
+LOOP_MARGIN = 4  #: rejected: the search's match is not better by ``loop_search_margin``
+LOOP_CANDIDATE = 5  #: a candidate, waiting for confirmation
+LOOP_ACCEPTED = 6  #: confirmed: a loop closure was taken
+LOOP_EVENTS = (
+    "none",
+    "searched",
+    "few_beams",
+    "fewer_matched",
+    "margin",
+    "candidate",
+    "accepted",
+)
+#: how many loop-closure candidates ``SlamFilter.loop_log`` keeps (all are counted)
+LOOP_LOG_MAX = 500
+
 
 @dataclass(frozen=True, eq=False)
 class SlamUpdate:
@@ -109,6 +130,18 @@ class SlamFilter:
         self._lc_candidates: list[FloatArray] = []
         #: (source_index of the scan, correction) of every loop closure taken
         self._closures: list[tuple[int, FloatArray]] = []
+        #: what the last loop-closure search did (LOOP_EVENTS), for the per-scan diagnostics
+        self._loop_event = LOOP_NONE
+        self._scan_index = 0
+        #: the last processed scan's diagnostics (see :meth:`diagnostics`)
+        self._diag: dict[str, float] = {}
+        #: the loop-closure candidates and closures so far (scan, event, correction, gain)
+        self.loop_log: list[dict[str, Any]] = []
+        #: the map memory limit in tiles (0 = none) and the particle count it allows now
+        self._memory_limit_tiles = int(config.map_memory_mb * 2**20 / self.maps.tile_bytes)
+        self._memory_cap = 0  # 0 = no cap
+        self._memory_peak_tiles = 0
+        self._copy_tiles = 0.0  # tiles one particle's map update copies (decaying maximum)
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -124,6 +157,14 @@ class SlamFilter:
             "loop_searches": 0,
             "loop_candidates": 0,
             "loop_closures": 0,
+            "loop_rejected_few_beams": 0,
+            "loop_rejected_no_move": 0,
+            "loop_rejected_fewer_matched": 0,
+            "loop_rejected_margin": 0,
+            "loop_chains_broken": 0,
+            "memory_cuts": 0,
+            "memory_resamplings": 0,
+            "memory_over_limit": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -225,6 +266,9 @@ class SlamFilter:
             map_bytes=int(self.maps.tiles.nbytes + self.maps.tables.nbytes),
             map_bytes_in_use=self.maps.bytes_in_use(),
             tree_nodes=self.tree.nodes,
+            map_tiles_peak=self._memory_peak_tiles,
+            map_memory_limit_tiles=self._memory_limit_tiles,
+            particles_memory_cap=self._memory_cap,
         )
         out.update(self.budget.stats())
         return out
@@ -305,6 +349,9 @@ class SlamFilter:
             rows=np.zeros(1, np.int64),
         )
         self.maps.share_from(0)
+        # one scan's tiles: what a particle's private copy of them will cost at the next step
+        self._copy_tiles = float(self.maps.tiles_in_use)
+        self._memory_peak_tiles = self.maps.tiles_in_use
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, np.full(self.n_particles, -1), self.poses)
         return 0.0
@@ -336,6 +383,9 @@ class SlamFilter:
         cfg = self.config
         n = self.n_particles
         prepared = self._prepare(scan)
+        self._scan_index = scan.source_index
+        self._loop_event = LOOP_NONE
+        retries0 = self._counters["match_retries"]
         # every random number of this step, drawn before any kernel runs
         motion_noise = self.rng.standard_normal((n, 3))
         proposal_noise = self.rng.standard_normal((n, 3))
@@ -372,14 +422,23 @@ class SlamFilter:
         self.log_weights -= self.log_weights.max()
         weights = normalized(self.log_weights)
         self._neff = neff(weights)
-        best_pose = self.poses[int(np.argmax(self.log_weights))].copy()
+        best = int(np.argmax(self.log_weights))
+        best_pose = self.poses[best].copy()
         if on_pose is not None:
             on_pose(best_pose)
+        self._diag = self._step_diagnostics(
+            weights, best, result, prepared, self._counters["match_retries"] - retries0
+        )
 
         parents = np.arange(n, dtype=np.int64)
         resampled = False
-        if self._neff < cfg.resample_threshold * n:
-            n_new = self.budget.choose() if self.budget.enabled else n
+        over_memory = 0 < self._memory_plan(n) < n
+        if self._neff < cfg.resample_threshold * n or over_memory:
+            n_new = self.budget.choose() if self.budget.enabled else cfg.particles
+            if self._memory_cap:
+                n_new = min(n_new, self._memory_cap)
+            if over_memory and not self._neff < cfg.resample_threshold * n:
+                self._counters["memory_resamplings"] += 1
             parents = low_variance(weights, n_new, self.rng)
             self.poses = self.poses[parents]
             self.log_weights = np.zeros(n_new)
@@ -387,11 +446,97 @@ class SlamFilter:
             self._counters["resamplings"] += 1
             resampled = True
             self._neff = float(n_new)
-        self._integrate(prepared, parents if resampled else None)
+        before = self.maps.tiles_in_use
+        integrated = self._integrate(prepared, parents if resampled else None)
+        self._memory_account(before, integrated)
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, parents, self.poses)
         self.tree.prune()
         return extra_cpu, resampled, best_pose
+
+    def _memory_plan(self, n: int) -> int:
+        """The particle count the maps' memory allows for this step (0 = no limit needed).
+
+        ``map_memory_mb`` bounds the tiles in use: the map the particles share plus the
+        private copies that each integrated particle makes of the tiles its scan touches
+        (copy on write).  Only the copies scale with the count, so before the map update
+        the filter predicts ``in use + N x copies per particle`` (1.5 x the copies of the
+        recent steps, a decaying maximum); if that would pass 90 % of the limit it resamples now to
+        the count that fits under the model ``shared + N x copies`` (``memory_cuts``; the
+        resampling is counted in ``memory_resamplings`` when Neff alone would not have
+        triggered it).  The cap is lifted by a quarter per step while the prediction
+        stays below 60 %.  A shared map alone above the limit cannot be helped by fewer
+        particles: the count goes to 1 and each such step is counted
+        (``memory_over_limit``).
+        """
+        limit = self._memory_limit_tiles
+        if limit <= 0:
+            return 0
+        # the copies vary from step to step (a turn, an open door): half again as a margin
+        est = 1.5 * max(self._copy_tiles, 1.0)
+        used = self.maps.tiles_in_use
+        cap = self._memory_cap
+        if used + n * est <= 0.9 * limit:
+            if cap and used + 1.25 * cap * est < 0.6 * limit:
+                grown = math.ceil(1.25 * cap)
+                self._memory_cap = 0 if grown >= self.config.particles else grown
+            return self._memory_cap
+        shared = int(np.count_nonzero(self.maps.tables[self.best_index()] >= 0))
+        if shared + est > limit:
+            self._counters["memory_over_limit"] += 1
+        fit = int(min(max(math.floor((0.9 * limit - shared) / est), 1), n))
+        if fit < n:
+            self._counters["memory_cuts"] += 1
+        self._memory_cap = min(fit, cap or fit)
+        return self._memory_cap
+
+    def _memory_account(self, before: int, integrated: int) -> None:
+        """After a map update of ``integrated`` particles: the copies per particle, the peak."""
+        used = self.maps.tiles_in_use
+        self._memory_peak_tiles = max(self._memory_peak_tiles, used)
+        if integrated > 0:
+            per = max(0, used - before) / integrated
+            self._copy_tiles = max(per, 0.95 * self._copy_tiles)
+
+    def _step_diagnostics(
+        self,
+        weights: FloatArray,
+        best: int,
+        result: MatchResult,
+        prepared: PreparedScan,
+        retries: float,
+    ) -> dict[str, float]:
+        """One processed scan's health figures (before resampling): see :meth:`diagnostics`."""
+        k = max(1, int(prepared.points.shape[0]))
+        # weighted circular spread of the headings, weighted spread of the positions
+        yaw = self.poses[:, 2]
+        r = abs(complex(float(weights @ np.cos(yaw)), float(weights @ np.sin(yaw))))
+        yaw_spread = math.sqrt(max(0.0, -2.0 * math.log(max(min(r, 1.0), 1e-12))))
+        xy = self.poses[:, :2]
+        mean = weights @ xy
+        xy_spread = math.sqrt(max(0.0, float(weights @ np.sum((xy - mean) ** 2, axis=1))))
+        return {
+            "neff": float(self._neff),
+            "particles": float(self.n_particles),
+            "loglik_per_beam": float(result.loglik[best]) / k,
+            "matched_fraction": float(result.matched[best]) / k,
+            "yaw_spread_rad": yaw_spread,
+            "xy_spread_m": xy_spread,
+            "retries": float(retries),
+            "loop_event": float(self._loop_event),
+        }
+
+    def diagnostics(self) -> dict[str, float]:
+        """The last processed scan's health figures (empty before the second scan).
+
+        ``neff`` (before resampling), ``particles``, ``loglik_per_beam`` and
+        ``matched_fraction`` (the most probable particle's match: observation log-likelihood
+        per matched-for endpoint, fraction of endpoints with a wall nearby), ``yaw_spread_rad``
+        (weighted circular standard deviation of the particles' headings), ``xy_spread_m``
+        (weighted RMS distance of their positions from the mean), ``retries`` (yaw retries of
+        this scan) and ``loop_event`` (an index into :data:`LOOP_EVENTS`).
+        """
+        return dict(self._diag)
 
     def _lead_pose(
         self,
@@ -448,6 +593,7 @@ class SlamFilter:
         pending, self._lc_candidates = self._lc_candidates, []
         b = self.best_index()
         if result.matched[b] < cfg.match_min_beams:
+            self._loop_reject(LOOP_FEW_BEAMS, "loop_rejected_few_beams", pending)
             return None
         found, _ = self.matcher.capture(self.maps, b, result.poses[b], prepared)
         move = between(result.poses[b], found)
@@ -455,16 +601,20 @@ class SlamFilter:
             math.hypot(move[0], move[1]) <= 1.5 * cfg.loop_search_step_m
             and abs(move[2]) <= 1.5 * cfg.loop_search_yaw_step_rad
         ):
-            return None  # the match is (near) the best pose: nothing to close
+            # the match is (near) the best pose: nothing to close
+            self._loop_reject(LOOP_SEARCHED, "loop_rejected_no_move", pending)
+            return None
         retry = np.ascontiguousarray(starts.copy())
         retry[b] = compose(found, between(result.poses[b], starts[b]))
         trial = MatchResult.empty(self.n_particles)
         self.matcher.match(self.maps, b, b + 1, retry, prepared, trial)
         gain = cfg.likelihood_gain
-        if not (
-            trial.matched[b] >= result.matched[b]
-            and (trial.loglik[b] - result.loglik[b]) / gain > cfg.loop_search_margin
-        ):
+        margin = float((trial.loglik[b] - result.loglik[b]) / gain)
+        if trial.matched[b] < result.matched[b]:
+            self._loop_reject(LOOP_FEWER_MATCHED, "loop_rejected_fewer_matched", pending)
+            return None
+        if not margin > cfg.loop_search_margin:
+            self._loop_reject(LOOP_MARGIN, "loop_rejected_margin", pending)
             return None
         # T with T (+) mode_old = mode_new
         shift = compose(trial.poses[b], between(result.poses[b], np.zeros(3)))
@@ -476,13 +626,36 @@ class SlamFilter:
             if math.hypot(dd[0], dd[1]) <= 2.0 * cfg.loop_search_step_m
             and abs(float(dd[2])) <= 2.0 * cfg.loop_search_yaw_step_rad
         ]
+        if pending and not agree:
+            self._counters["loop_chains_broken"] += 1
         self._lc_candidates = [*agree, shift]
-        if len(self._lc_candidates) < cfg.loop_search_confirm:
+        accepted = len(self._lc_candidates) >= cfg.loop_search_confirm
+        self._loop_event = LOOP_ACCEPTED if accepted else LOOP_CANDIDATE
+        if len(self.loop_log) < LOOP_LOG_MAX:
+            self.loop_log.append(
+                {
+                    "scan": int(self._scan_index),
+                    "event": LOOP_EVENTS[self._loop_event],
+                    "correction": [float(v) for v in shift],
+                    "move_m": float(math.hypot(move[0], move[1])),
+                    "move_rad": float(move[2]),
+                    "margin": margin,
+                    "matched": int(trial.matched[b]),
+                }
+            )
+        if not accepted:
             self._counters["loop_candidates"] += 1
             return None
         self._lc_candidates = []
         self._counters["loop_closures"] += 1
         return shift
+
+    def _loop_reject(self, event: int, counter: str, pending: list[FloatArray]) -> None:
+        """Count a loop-closure search that found no candidate (and the chain it broke)."""
+        self._loop_event = event
+        self._counters[counter] += 1
+        if pending:
+            self._counters["loop_chains_broken"] += 1
 
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""
@@ -633,12 +806,13 @@ class SlamFilter:
             log_eta[p] = self.matcher.loglik(self.maps, grid, starts[p], prepared) / gain
         return poses, log_eta
 
-    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> None:
+    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> int:
         """Map update.  After resampling, the copies of one ancestor share grid and pose: the
-        first copy is integrated and the others take its table (its new tiles are shared)."""
+        first copy is integrated and the others take its table (its new tiles are shared).
+        Returns how many grids were integrated."""
         if parents is None:
             self.maps.integrate(self.poses, prepared.origin, prepared.ends, prepared.is_hit)
-            return
+            return self.n_particles
         leader_of: dict[int, int] = {}
         for k, a in enumerate(parents.tolist()):
             leader_of.setdefault(a, k)
@@ -653,6 +827,7 @@ class SlamFilter:
         follow = np.array([leader_of[a] for a in parents.tolist()], dtype=np.int64)
         self.maps.tables = np.ascontiguousarray(self.maps.tables[follow])
         self.maps.recount()
+        return int(leaders.shape[0])
 
 
 def spread_closures(
