@@ -66,7 +66,7 @@ class ExploreConfig:
         0.5, min=0.0, max=100.0, doc="cost of a change between forward and reverse"
     )
     plan_max_expansions: int = setting(
-        30000, min=100, max=10_000_000, doc="a search that expands more nodes gives up"
+        20000, min=100, max=1_000_000, doc="a search that expands more nodes gives up"
     )
     goal_tolerance_m: float = setting(0.2, min=0.02, max=2.0, doc="goal reached within this")
     replan_period_s: float = setting(
@@ -93,10 +93,10 @@ class ExploreConfig:
     )
     decel_m_s2: float = setting(1.0, min=0.05, max=20.0, doc="braking deceleration assumed")
     stop_margin_m: float = setting(
-        0.12, min=0.0, max=2.0, doc="kept between the bumper and anything the lidar sees"
+        0.10, min=0.0, max=2.0, doc="kept between the body and anything the lidar sees, along the way"
     )
     lateral_margin_m: float = setting(
-        0.06, min=0.0, max=1.0, doc="corridor half width beyond the body's"
+        0.03, min=0.0, max=1.0, doc="kept beside the body (below the planner's inflation)"
     )
     scan_timeout_s: float = setting(
         0.6, min=0.05, max=10.0, doc="no scan for this long: stop (lidar or SLAM stalled)"

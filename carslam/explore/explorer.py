@@ -33,7 +33,7 @@ import numpy.typing as npt
 
 from carslam.explore import kernels
 from carslam.explore.config import ExploreConfig
-from carslam.explore.costmap import Costmap, build_costmap, find_frontiers, min_filter
+from carslam.explore.costmap import Costmap, build_costmap, find_frontiers
 from carslam.explore.follower import PurePursuit, steering_pct
 from carslam.explore.planner import HybridAStar, Path
 from carslam.explore.safety import SafetyLayer
@@ -43,6 +43,7 @@ STATES = ("idle", "exploring", "returning", "finished", "paused", "stopped")
 GOAL_TIMEOUT_S = 40.0  #: a goal not reached in this time is blacklisted
 DRIVEN_SPACING_M = 0.05  #: driven poses are kept this far apart (they clear the costmap)
 PLAN_CANDIDATES = 4  #: goals tried per re-plan, best first
+GOAL_TRIES_PER_FRONTIER = 5  #: frontier cells tried per cluster for a safe goal near them
 
 
 @dataclass(frozen=True)
@@ -204,37 +205,41 @@ class Explorer:
         if not frontiers:
             return []
         k = max(1, round(cfg.goal_search_m / cm.resolution_m))
-        best, _ = min_filter(geo, k)
         offs = np.arange(-k, k + 1)
         d_r, d_c = np.meshgrid(offs, offs, indexing="ij")
         disk = (d_r**2 + d_c**2) <= k * k
+        d_r, d_c = d_r[disk], d_c[disk]
         h, w = cm.shape
         out = []
         for f in frontiers:
-            vals = best[f.cells[:, 0], f.cells[:, 1]]
-            if not np.isfinite(vals).any():
-                continue
-            # the frontier cell nearest the cluster's centre among those with a safe cell near
+            # frontier cells from the cluster's centre outwards; the first with a safe cell
+            # near it gives the goal: that safe cell nearest to it (the car sees past it)
             cr, cc = f.cells.mean(axis=0)
-            dc = np.hypot(f.cells[:, 0] - cr, f.cells[:, 1] - cc)
-            dc[~np.isfinite(vals)] = np.inf
-            r, c = (int(v) for v in f.cells[int(np.argmin(dc))])
-            rr, ccs = r + d_r[disk], c + d_c[disk]
-            ok = (rr >= 0) & (rr < h) & (ccs >= 0) & (ccs < w)
-            rr, ccs = rr[ok], ccs[ok]
-            g = geo[rr, ccs]
-            fin = np.isfinite(g)
-            if not fin.any():
+            order = np.argsort(np.hypot(f.cells[:, 0] - cr, f.cells[:, 1] - cc))
+            picks = order[:: max(1, len(order) // GOAL_TRIES_PER_FRONTIER)][:GOAL_TRIES_PER_FRONTIER]
+            goal = None
+            for j0 in picks.tolist():
+                r, c = (int(v) for v in f.cells[j0])
+                rr, ccs = r + d_r, c + d_c
+                ok = (rr >= 0) & (rr < h) & (ccs >= 0) & (ccs < w)
+                rr, ccs = rr[ok], ccs[ok]
+                g = geo[rr, ccs]
+                fin = np.isfinite(g)
+                if not fin.any():
+                    continue
+                near = np.hypot(rr - r, ccs - c) + 1e-3 * np.where(fin, g, 0.0) / cm.resolution_m
+                near[~fin] = np.inf
+                j = int(np.argmin(near))
+                gxy = cm.center_of(int(rr[j]), int(ccs[j]))
+                if self._is_blacklisted(*gxy):
+                    continue
+                goal = (gxy, float(g[j]))
+                break
+            if goal is None:
                 continue
-            # the safe cell nearest the frontier (the car should see past it), then the nearest
-            near = np.hypot(rr - r, ccs - c) + 1e-3 * g / cm.resolution_m
-            near[~fin] = np.inf
-            j = int(np.argmin(near))
-            gxy = cm.center_of(int(rr[j]), int(ccs[j]))
-            if self._is_blacklisted(*gxy):
-                continue
-            score = cfg.gain_weight * f.size_m - cfg.distance_weight * float(g[j])
-            out.append((score, gxy, float(g[j])))
+            gxy, gdist = goal
+            score = cfg.gain_weight * f.size_m - cfg.distance_weight * gdist
+            out.append((score, gxy, gdist))
         out.sort(key=lambda t: -t[0])
         return out
 
@@ -360,7 +365,7 @@ class Explorer:
             self.follower.set_path(None)
             self._need_plan = True
             return ExploreCommand(0.0, 0.0, True, 0.0, 0.0, "off_path")
-        verdict = self.safety.limit(t_s, fc.speed_m_s, fc.curvature_1_m)
+        verdict = self.safety.limit(t_s, fc.speed_m_s, fc.curvature_1_m, fc.segment_left_m)
         speed = verdict.speed_m_s
         if verdict.reason in ("stop", "stale_scan", "stale_pose", "degraded"):
             if verdict.reason == "stop":

@@ -36,6 +36,7 @@ class FollowCommand:
     speed_m_s: float  #: signed: negative = reverse
     curvature_1_m: float
     status: str  #: "driving", "cusp" (stopping to change gear), "done", "off_path"
+    segment_left_m: float = 0.0  #: path length to the end of the segment being driven
 
 
 class PurePursuit:
@@ -123,10 +124,40 @@ class PurePursuit:
             v = min(v, math.sqrt(cfg.max_lateral_accel_m_s2 / abs(kappa)))
         v = min(v, math.sqrt(2.0 * ARRIVAL_DECEL_M_S2 * remaining) + 0.02)
         v = max(v, MIN_SPEED_M_S)
-        return FollowCommand(gear * v, kappa, "driving")
+        return FollowCommand(gear * v, kappa, "driving", remaining)
 
 
 def steering_pct(cfg: ExploreConfig, curvature_1_m: float) -> float:
     """The steering instruction (percent, positive left) for a path curvature."""
     delta_deg = math.degrees(math.atan(cfg.wheelbase_m * curvature_1_m))
     return max(-100.0, min(100.0, 100.0 * delta_deg / cfg.max_steering_deg))
+
+
+class SpeedEstimator:
+    """Signed speed from odometry poses: displacement along the heading over ``window_s``.
+
+    The per-sample speed of the odometry is quantised by the Hall pulses (2 cm); over 0.15 s
+    the displacement is a steady measure, signed by the heading (negative in reverse).
+    """
+
+    def __init__(self, window_s: float = 0.15) -> None:
+        self.window_s = window_s
+        self._hist: list[tuple[float, float, float, float]] = []
+
+    def update(self, t_s: float, x_m: float, y_m: float, yaw_rad: float) -> float:
+        h = self._hist
+        h.append((t_s, x_m, y_m, yaw_rad))
+        while len(h) > 2 and h[1][0] <= t_s - self.window_s:
+            h.pop(0)
+        return self.speed()
+
+    def speed(self) -> float:
+        h = self._hist
+        if len(h) < 2:
+            return 0.0
+        t0, x0, y0, _ = h[0]
+        t1, x1, y1, yaw1 = h[-1]
+        dt = t1 - t0
+        if dt <= 1e-6:
+            return 0.0
+        return ((x1 - x0) * math.cos(yaw1) + (y1 - y0) * math.sin(yaw1)) / dt

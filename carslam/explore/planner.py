@@ -23,7 +23,6 @@ start pose has, never below the bare body.
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass
 
@@ -39,6 +38,7 @@ HEURISTIC_WEIGHT = 1.5
 STEER_COST = 0.05  #: per metre and unit of |k| R
 SUBSTEP_M = 0.05
 START_RELAX_M = 0.5  #: path length over which the start's own clearance is accepted
+NODES_PER_EXPANSION = 4  #: node storage per allowed expansion (most children are pruned)
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,17 @@ class HybridAStar:
                 prims.append((gear, kappa, np.array(subs)))
         self.prims = prims
         self.n_sub = n_sub
+        self.prim_sub = np.ascontiguousarray(np.stack([p[2] for p in prims]))
+        self.prim_gear = np.array([float(p[0]) for p in prims])
+        self.prim_kappa = np.array([p[1] for p in prims])
+        self.prim_cost = np.array(
+            [
+                cfg.plan_step_m * (cfg.reverse_penalty if g < 0 else 1.0)
+                + STEER_COST * cfg.plan_step_m * abs(k) * self.radius_m
+                for g, k, _ in prims
+            ]
+        )
+        self.last_expansions = 0
 
     # ------------------------------------------------------------------ checks
     def pose_clearance(self, cm: Costmap, poses: FloatArray) -> FloatArray:
@@ -157,109 +168,55 @@ class HybridAStar:
         start_cl = float(self.pose_clearance(cm, np.array([start]))[0])
         floor_m = cfg.body_half_width_m + 0.01
         relaxed = max(min(self.required_m, start_cl - 0.005), floor_m)
-        gx, gy = goal_xy
-        cell, yaw_bin = cfg.plan_cell_m, 2.0 * math.pi / cfg.plan_yaw_bins
-        res = cm.resolution_m
-        ox, oy = cm.origin_xy_m
-        h_rows, h_cols = h_map.shape
+        rows, cols = cm.shape
+        key_cell = cfg.plan_cell_m
+        ky_n = math.ceil(rows * cm.resolution_m / key_cell) + 1
+        kx_n = math.ceil(cols * cm.resolution_m / key_cell) + 1
+        best_g = np.full((ky_n, kx_n, cfg.plan_yaw_bins), np.inf, dtype=np.float32)
+        closed = np.zeros((ky_n, kx_n, cfg.plan_yaw_bins), dtype=np.uint8)
+        max_nodes = limit * NODES_PER_EXPANSION + 1
+        nodes = np.empty((max_nodes, 7))
+        heap_f = np.empty(max_nodes)
+        heap_i = np.empty(max_nodes, dtype=np.int64)
+        stats = np.zeros(2, dtype=np.int64)
+        found = kernels.hybrid_astar(
+            np.ascontiguousarray(cm.clearance_m), cm.origin_xy_m[0], cm.origin_xy_m[1],
+            cm.resolution_m, np.ascontiguousarray(h_map), self.prim_sub, self.prim_gear,
+            self.prim_cost, self.axis, float(start[0]), float(start[1]), float(start[2]),
+            float(goal_xy[0]), float(goal_xy[1]), float(tol), float(self.required_m),
+            float(relaxed), START_RELAX_M, key_cell, cfg.plan_yaw_bins, cfg.plan_step_m,
+            cfg.switch_penalty_m, HEURISTIC_WEIGHT, int(limit), nodes, best_g, closed,
+            heap_f, heap_i, stats,
+        )  # fmt: skip
+        self.last_expansions = int(stats[0])
+        if found < 0:
+            return None
+        return Path(self._trace(nodes, int(found)), float(nodes[found, 5]), int(stats[0]))
 
-        def h(x: float, y: float) -> float:
-            r = int((y - oy) // res)
-            c = int((x - ox) // res)
-            e = math.hypot(gx - x, gy - y)
-            if 0 <= r < h_rows and 0 <= c < h_cols:
-                g = h_map[r, c]
-                if math.isfinite(g):
-                    return max(e, float(g))
-                return e + 50.0
-            return e + 50.0
-
-        def key(x: float, y: float, yaw: float) -> tuple[int, int, int]:
-            return (
-                int(math.floor(x / cell)),
-                int(math.floor(y / cell)),
-                int(math.floor((yaw % (2.0 * math.pi)) / yaw_bin)) % cfg.plan_yaw_bins,
-            )
-
-        # node arrays: x, y, yaw, gear, parent, g, travelled
-        nodes: list[tuple[float, float, float, int, int, float, float]] = [
-            (start[0], start[1], start[2], 0, -1, 0.0, 0.0)
-        ]
-        best_g: dict[tuple[int, int, int], float] = {key(*start): 0.0}
-        closed: set[tuple[int, int, int]] = set()
-        heap: list[tuple[float, int]] = [(HEURISTIC_WEIGHT * h(start[0], start[1]), 0)]
-        expansions = 0
-        n_prims = len(self.prims)
-        n_sub = self.n_sub
-        while heap and expansions < limit:
-            _, idx = heapq.heappop(heap)
-            x, y, yaw, gear, _, g, travelled = nodes[idx]
-            k0 = key(x, y, yaw)
-            if k0 in closed:
-                continue
-            closed.add(k0)
-            expansions += 1
-            if math.hypot(gx - x, gy - y) <= tol:
-                return Path(self._trace(nodes, idx), g, expansions)
-            c0, s0 = math.cos(yaw), math.sin(yaw)
-            # all primitives' substep poses in the world, checked in one lookup
-            poses = np.empty((n_prims * n_sub, 3))
-            for i, (_, _, subs) in enumerate(self.prims):
-                poses[i * n_sub : (i + 1) * n_sub, 0] = x + c0 * subs[:, 0] - s0 * subs[:, 1]
-                poses[i * n_sub : (i + 1) * n_sub, 1] = y + s0 * subs[:, 0] + c0 * subs[:, 1]
-                poses[i * n_sub : (i + 1) * n_sub, 2] = yaw + subs[:, 2]
-            clear = self.pose_clearance(cm, poses).reshape(n_prims, n_sub).min(axis=1)
-            req = relaxed if travelled < START_RELAX_M else self.required_m
-            for i, (pgear, kappa, _) in enumerate(self.prims):
-                if clear[i] < req:
-                    continue
-                nx, ny, nyaw = poses[(i + 1) * n_sub - 1]
-                step = cfg.plan_step_m
-                cost = step * (cfg.reverse_penalty if pgear < 0 else 1.0)
-                cost += STEER_COST * step * abs(kappa) * self.radius_m
-                if gear != 0 and pgear != gear:
-                    cost += cfg.switch_penalty_m
-                ng = g + cost
-                nk = key(nx, ny, nyaw)
-                if nk in closed or ng >= best_g.get(nk, math.inf):
-                    continue
-                best_g[nk] = ng
-                nodes.append((float(nx), float(ny), float(nyaw), pgear, idx, ng, travelled + step))
-                heapq.heappush(heap, (ng + HEURISTIC_WEIGHT * h(nx, ny), len(nodes) - 1))
-        return None
-
-    def _trace(
-        self, nodes: list[tuple[float, float, float, int, int, float, float]], idx: int
-    ) -> FloatArray:
+    def _trace(self, nodes: FloatArray, idx: int) -> FloatArray:
         chain = []
         while idx >= 0:
-            chain.append(nodes[idx])
-            idx = nodes[idx][4]
+            chain.append(idx)
+            idx = int(nodes[idx, 4])
         chain.reverse()
-        pts = [(chain[0][0], chain[0][1], chain[0][2], float(chain[1][3] if len(chain) > 1 else 1))]
-        for parent, node in zip(chain[:-1], chain[1:]):
-            gear = node[3]
-            prim = next(
-                p for p in self.prims if p[0] == gear and self._matches(parent, node, p[1])
-            )
-            c0, s0 = math.cos(parent[2]), math.sin(parent[2])
-            for dx, dy, dyaw in prim[2]:
-                pts.append(
-                    (parent[0] + c0 * dx - s0 * dy, parent[1] + s0 * dx + c0 * dy,
-                     parent[2] + dyaw, float(gear))
-                )  # fmt: skip
+        first_gear = float(nodes[chain[1], 3]) if len(chain) > 1 else 1.0
+        pts = [(nodes[chain[0], 0], nodes[chain[0], 1], nodes[chain[0], 2], first_gear)]
+        for a, b in zip(chain[:-1], chain[1:]):
+            gear = float(nodes[b, 3])
+            px, py, pyaw = nodes[a, 0], nodes[a, 1], nodes[a, 2]
+            dyaw = nodes[b, 2] - pyaw
+            # the primitive: the one of this gear whose end yaw change matches
+            best = 0
+            for p in range(len(self.prim_gear)):
+                if self.prim_gear[p] == gear and abs(self.prim_sub[p, -1, 2] - dyaw) < 1e-9:
+                    best = p
+                    break
+            c0, s0 = math.cos(pyaw), math.sin(pyaw)
+            for dx, dy, dy_aw in self.prim_sub[best]:
+                pts.append((px + c0 * dx - s0 * dy, py + s0 * dx + c0 * dy, pyaw + dy_aw, gear))
         arr = np.array(pts, dtype=np.float64)
         arr[:, 2] = np.arctan2(np.sin(arr[:, 2]), np.cos(arr[:, 2]))
         return arr
-
-    def _matches(
-        self,
-        parent: tuple[float, float, float, int, int, float, float],
-        node: tuple[float, float, float, int, int, float, float],
-        kappa: float,
-    ) -> bool:
-        x, y, yaw = arc(parent[0], parent[1], parent[2], kappa, node[3] * self.cfg.plan_step_m)
-        return abs(x - node[0]) < 1e-6 and abs(y - node[1]) < 1e-6
 
 
 def path_curvatures(points: FloatArray) -> FloatArray:

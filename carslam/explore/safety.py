@@ -1,14 +1,17 @@
 """The reactive safety layer beneath the planner: whatever the map says, never drive into a return.
 
 On every scan the layer keeps the lidar's returns in the car's frame (:meth:`SafetyLayer.on_scan`).
-For each command (:meth:`SafetyLayer.limit`) it takes the corridor the car will sweep on its
-commanded arc (curvature ``k``, the gear's direction): the points whose distance from that
-arc is below ``half_width + lateral_margin``, measured from the bumper (``body_front`` ahead,
-``body_rear`` behind) along the arc.  The nearest such point is the free distance ``d``.  The
+For each command (:meth:`SafetyLayer.limit`) it sweeps the car's capsule (its axis from
+``-body_rear`` to ``body_front``, radius ``half_width + lateral_margin``) along the commanded
+arc (curvature ``k``, the gear's direction) in 5 cm steps; the arc length driven before the
+capsule first touches a return is the free distance ``d`` (a return beside the car that does
+not come closer does not count).  The
 speed allowed is the largest ``v`` whose stopping distance ``v reaction_s + v^2 / (2 decel)``
 fits into ``d - stop_margin``; nothing fits: stop.  Inputs that are too old stop the car too:
 no scan for ``scan_timeout_s`` (lidar or receive path stalled), no SLAM pose for
-``pose_timeout_s`` (SLAM lost, a queue backlog), or the daemon DEGRADED.  The layer only ever
+``pose_timeout_s`` (SLAM lost, a queue backlog), or the daemon DEGRADED.  A return farther
+than the end of the path segment being driven (where the follower stops anyway) plus 5 cm
+does not slow the car: a goal in front of a wall is reached.  The layer only ever
 lowers the speed, keeps its sign and the steering; it never starts the car.
 """
 
@@ -23,6 +26,8 @@ import numpy.typing as npt
 from carslam.explore.config import ExploreConfig
 
 FloatArray = npt.NDArray[np.float64]
+HORIZON_MARGIN_M = 0.05
+SWEEP_STEP_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -54,33 +59,43 @@ def corridor_free_m(
     half_width_m: float,
     front_m: float,
     rear_m: float,
+    reach_m: float = 2.0,
 ) -> float:
-    """Free arc length ahead of the bumper (``gear`` +1) or behind the tail (-1)."""
+    """Arc length the car's capsule can drive on the arc before it comes within
+    ``half_width_m`` (the body's plus the margin) of a point, up to ``reach_m`` (inf: free).
+
+    The capsule is the body's axis from ``-rear_m`` to ``front_m`` with that radius, moved in
+    5 cm steps along the arc of ``curvature_1_m`` forward (``gear`` +1) or in reverse (-1).
+    A point that is already inside the margin and does not come closer (a wall beside the
+    car) does not count.
+    """
     if points.size == 0:
         return math.inf
-    x = points[:, 0] * gear  # mirrored when reversing: the direction of travel is +x
-    y = points[:, 1]
-    # reversing on curvature k sweeps the same circle (centre (0, 1/k)) as driving forward on
-    # k does in the mirrored frame, so k keeps its sign
+    n_steps = max(1, math.ceil(reach_m / SWEEP_STEP_M))
+    s = np.arange(1, n_steps + 1) * SWEEP_STEP_M
+    ds = gear * s
     k = curvature_1_m
-    bumper = front_m if gear > 0 else rear_m
     if abs(k) < 1e-6:
-        inside = (np.abs(y) <= half_width_m) & (x > 0.0)
-        s = x[inside] - bumper
+        px, py, pyaw = ds, np.zeros_like(ds), np.zeros_like(ds)
     else:
-        r = 1.0 / k
-        # the body's corner ahead sweeps a wider circle than the axle: widen the corridor
-        width = half_width_m + math.hypot(abs(r) + half_width_m, bumper) - abs(r) - half_width_m
-        rho = np.hypot(x, y - r)
-        lateral = np.abs(rho - abs(r))
-        # polar angle around the centre, from the car, in the direction of travel
-        theta = np.arctan2(x, (r - y) * math.copysign(1.0, r))
-        inside = (lateral <= width) & (theta > 0.0)
-        s = theta[inside] * abs(r) - bumper
-    s = s[s > -0.02]  # beside the body (behind the bumper) is not in the way
-    if s.size == 0:
+        pyaw = ds * k
+        px = np.sin(pyaw) / k
+        py = (1.0 - np.cos(pyaw)) / k
+    px = np.concatenate([[0.0], px])
+    py = np.concatenate([[0.0], py])
+    pyaw = np.concatenate([[0.0], pyaw])
+    # distance of every point to the axis segment of every pose: (poses, points)
+    c, sn = np.cos(pyaw)[:, None], np.sin(pyaw)[:, None]
+    dx = points[None, :, 0] - px[:, None]
+    dy = points[None, :, 1] - py[:, None]
+    along = np.clip(c * dx + sn * dy, -rear_m, front_m)
+    d = np.hypot(dx - along * c, dy - along * sn)
+    d0 = d[0]
+    hit = (d[1:] < half_width_m) & (d[1:] < d0[None, :] - 0.005)
+    rows = np.flatnonzero(hit.any(axis=1))
+    if rows.size == 0:
         return math.inf
-    return float(max(0.0, np.min(s)))
+    return float(s[rows[0]] - SWEEP_STEP_M)
 
 
 class SafetyLayer:
@@ -103,7 +118,12 @@ class SafetyLayer:
     def on_pose(self, t_s: float) -> None:
         self.pose_t_s = t_s
 
-    def limit(self, now_s: float, speed_m_s: float, curvature_1_m: float) -> SafetyVerdict:
+    def limit(
+        self, now_s: float, speed_m_s: float, curvature_1_m: float, horizon_m: float = math.inf
+    ) -> SafetyVerdict:
+        """The speed allowed now; ``horizon_m``: the car stops by itself after this distance
+        (the end of its path segment), so a return beyond it plus ``HORIZON_MARGIN_M`` is no
+        reason to brake."""
         cfg = self.cfg
         if self.degraded:
             return SafetyVerdict(0.0, 0.0, "degraded")
@@ -114,6 +134,8 @@ class SafetyLayer:
         if speed_m_s == 0.0:
             return SafetyVerdict(0.0, math.inf, "clear")
         gear = 1.0 if speed_m_s > 0 else -1.0
+        reach = stopping_distance_m(cfg, speed_m_s) + cfg.stop_margin_m + SWEEP_STEP_M
+        reach = min(reach, horizon_m + HORIZON_MARGIN_M)
         free = corridor_free_m(
             self.points,
             curvature_1_m,
@@ -121,7 +143,10 @@ class SafetyLayer:
             cfg.body_half_width_m + cfg.lateral_margin_m,
             cfg.body_front_m,
             cfg.body_rear_m,
+            reach_m=reach,
         )
+        if free > horizon_m:
+            return SafetyVerdict(speed_m_s, free, "clear")
         vmax = max_speed_for(cfg, free)
         if vmax <= 0.02:
             self.stops += 1

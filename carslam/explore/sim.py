@@ -31,6 +31,7 @@ from carslam.config import build, section_class
 from carslam.explore import kernels
 from carslam.explore.config import ExploreConfig
 from carslam.explore.explorer import Explorer
+from carslam.explore.follower import SpeedEstimator
 from carslam.explore.safety import scan_points_base
 from carslam.mapping.config import CAR_MOTION_NOISE
 from carslam.odometry.gateway import Gateway
@@ -202,6 +203,7 @@ class ExplorerDrive:
         self.slam_poses: list[tuple[float, float, float, float]] = []  #: t, x, y, yaw (map)
         self._started = False
         self.commands = 0
+        self.speed = SpeedEstimator()
 
     # -- Drive protocol ------------------------------------------------------------------------
     @property
@@ -224,7 +226,7 @@ class ExplorerDrive:
             self._started = True
         assert self.scan_odom is not None
         est = compose(self.scan_pose, between(self.scan_odom, self.odom.as_array()))
-        v = math.copysign(abs(self.odom.v_m_s), self.odom.v_m_s)
+        v = self.speed.speed()
         cmd = self.explorer.command(t_s, (float(est[0]), float(est[1]), float(est[2])), v)
         self.commands += 1
         if self.explorer.state == "finished" and self.finished_at is None:
@@ -235,6 +237,8 @@ class ExplorerDrive:
     def on_message(self, msg: can.Message) -> None:
         now_s = max(self.gateway.newest_frame_s, float(msg.timestamp or 0.0))
         poses, pairs = self.gateway.feed(msg, now_s)
+        for od in poses:
+            self.speed.update(od.t_s, od.x_m, od.y_m, od.yaw_rad)
         if poses:
             self.odom = poses[-1]
         for scan, odom in pairs:
