@@ -35,7 +35,7 @@ class ExploreConfig:
     body_half_width_m: float = setting(0.095, min=0.01, max=1.0, doc="half the body width")
     # -- costmap and frontiers ---------------------------------------------------------------
     inflation_m: float = setting(
-        0.08, min=0.0, max=1.0, doc="clearance kept between the body and any wall or unknown cell"
+        0.1, min=0.0, max=1.0, doc="clearance kept between the body and any wall or unknown cell"
     )
     frontier_min_size_m: float = setting(
         0.25, min=0.0, max=10.0, doc="frontiers shorter than this are ignored"
@@ -97,6 +97,12 @@ class ExploreConfig:
     )
     lateral_margin_m: float = setting(
         0.03, min=0.0, max=1.0, doc="kept beside the body (below the planner's inflation)"
+    )
+    dynamic_margin_m: float = setting(
+        0.3,
+        min=0.0,
+        max=3.0,
+        doc="more room for returns the map does not explain (people may walk into the way)",
     )
     scan_timeout_s: float = setting(
         0.6, min=0.05, max=10.0, doc="no scan for this long: stop (lidar or SLAM stalled)"

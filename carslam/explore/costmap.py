@@ -48,6 +48,7 @@ class Costmap:
     occupied: BoolArray
     blocked: BoolArray
     clearance_m: FloatArray
+    wall_distance_m: FloatArray  #: distance to the nearest occupied cell (unknown is not)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -66,6 +67,17 @@ class Costmap:
     def inside(self, row: int, col: int) -> bool:
         rows, cols = self.shape
         return 0 <= row < rows and 0 <= col < cols
+
+    def wall_distance_at(self, xy: FloatArray) -> FloatArray:
+        """Distance (m) to the nearest occupied cell at (n, 2) points; inf outside the grid."""
+        res = self.resolution_m
+        cols = np.floor((xy[:, 0] - self.origin_xy_m[0]) / res).astype(np.int64)
+        rows = np.floor((xy[:, 1] - self.origin_xy_m[1]) / res).astype(np.int64)
+        h, w = self.shape
+        ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        out = np.full(xy.shape[0], np.inf)
+        out[ok] = self.wall_distance_m[rows[ok], cols[ok]]
+        return out
 
     def clearance_at(self, xy: FloatArray) -> FloatArray:
         """Clearance (m) at (n, 2) points; 0 outside the grid."""
@@ -148,7 +160,10 @@ def build_costmap(
     c_idx = np.arange(cols)[None, :]
     edge = np.minimum(np.minimum(r_idx + 1, rows - r_idx), np.minimum(c_idx + 1, cols - c_idx))
     dist = np.minimum(dist, edge.astype(np.float64))
+    wall = np.empty(p.shape, dtype=np.float64)
+    kernels.obstacle_distance(np.ascontiguousarray(occupied), wall)
     return Costmap(
+        wall_distance_m=wall * resolution_m,
         origin_xy_m=(float(origin_xy_m[0]), float(origin_xy_m[1])),
         resolution_m=float(resolution_m),
         free=free,

@@ -40,6 +40,7 @@ from carslam.explore.safety import SafetyLayer
 
 FloatArray = npt.NDArray[np.float64]
 STATES = ("idle", "exploring", "returning", "finished", "paused", "stopped")
+EXPLAINED_M = 0.1  #: a return this close to an occupied map cell is a wall's
 GOAL_TIMEOUT_S = 40.0  #: a goal not reached in this time is blacklisted
 DRIVEN_SPACING_M = 0.05  #: driven poses are kept this far apart (they clear the costmap)
 PLAN_CANDIDATES = 4  #: goals tried per re-plan, best first
@@ -147,7 +148,7 @@ class Explorer:
         """
         c0 = time.thread_time()
         try:
-            self.safety.on_scan(t_s, points_base)
+            self.safety.on_scan(t_s, points_base, self._unexplained(pose, points_base))
             self.safety.on_pose(t_s)
             self.pose = pose
             if self.start_pose is None:
@@ -168,6 +169,19 @@ class Explorer:
                     self._update_plan(t_s)
         finally:
             self.stats.cpu_s += time.thread_time() - c0
+
+    def _unexplained(
+        self, pose: tuple[float, float, float], points_base: FloatArray
+    ) -> npt.NDArray[np.bool_]:
+        """Returns with no occupied map cell within ``EXPLAINED_M`` (all, without a map)."""
+        pts = np.asarray(points_base, dtype=np.float64).reshape(-1, 2)
+        if self.costmap is None or pts.size == 0:
+            return np.ones(pts.shape[0], dtype=bool)
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        xy = np.column_stack(
+            [pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]]
+        )
+        return self.costmap.wall_distance_at(xy) > EXPLAINED_M
 
     def replace_driven(self, poses: FloatArray) -> None:
         """The driven poses after a loop closure moved the trajectory (map frame)."""
@@ -273,7 +287,11 @@ class Explorer:
         if cm is None or self.pose is None:
             return
         following = self.follower.active
-        if self.goal is not None and t_s - self.goal_since_s > GOAL_TIMEOUT_S:
+        if (
+            self.state == "exploring"
+            and self.goal is not None
+            and t_s - self.goal_since_s > GOAL_TIMEOUT_S
+        ):
             self._ban(self.goal)
             self.goal = None
             self.follower.set_path(None)

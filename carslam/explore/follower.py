@@ -8,7 +8,8 @@ and steers on the circle through the rear axle, tangent to the car's heading, th
 point: curvature ``k = 2 y / (x^2 + y^2)`` with ``(x, y)`` the point in the car's frame -- the
 same formula forward and in reverse -- so ``delta = atan(l k)``, clamped to the steering limit.
 Speed: the segment's gear speed, reduced so that ``v^2 |k| <= max_lateral_accel`` and so that
-the car can stop at the segment's end (``v <= sqrt(2 a d)``); at a cusp it stops, waits until
+the car can stop at the segment's end (``v <= sqrt(2 a d)`` and ``v <= d / 0.8 s``: the
+motor's speed lag carries the car on after the command drops); at a cusp it stops, waits until
 it stands, then takes the next piece.  Farther than ``off_path_m`` from the path: it reports
 ``off_path`` (the explorer re-plans).
 """
@@ -28,6 +29,7 @@ FloatArray = npt.NDArray[np.float64]
 END_TOLERANCE_M = 0.08  #: a segment's end is reached this close (along the path)
 STAND_M_S = 0.03  #: below this the car stands (gear change allowed)
 ARRIVAL_DECEL_M_S2 = 0.4
+ARRIVAL_TIME_S = 0.8  #: v <= distance left / this (the speed lag, 0.35 s, and the pose's age)
 MIN_SPEED_M_S = 0.1  #: slowest speed while a segment is not finished
 
 
@@ -123,6 +125,7 @@ class PurePursuit:
         if abs(kappa) > 1e-6:
             v = min(v, math.sqrt(cfg.max_lateral_accel_m_s2 / abs(kappa)))
         v = min(v, math.sqrt(2.0 * ARRIVAL_DECEL_M_S2 * remaining) + 0.02)
+        v = min(v, remaining / ARRIVAL_TIME_S)  # the speed lag carries the car on
         v = max(v, MIN_SPEED_M_S)
         return FollowCommand(gear * v, kappa, "driving", remaining)
 

@@ -5,7 +5,9 @@ For each command (:meth:`SafetyLayer.limit`) it sweeps the car's capsule (its ax
 ``-body_rear`` to ``body_front``, radius ``half_width + lateral_margin``) along the commanded
 arc (curvature ``k``, the gear's direction) in 5 cm steps; the arc length driven before the
 capsule first touches a return is the free distance ``d`` (a return beside the car that does
-not come closer does not count).  The
+not come closer does not count).  Returns the map does not explain (no occupied cell within
+``EXPLAINED_M``: a person, a box moved in) may move towards the car: for them the capsule is
+``dynamic_margin_m`` wider and the free distance ``dynamic_margin_m`` shorter.  The
 speed allowed is the largest ``v`` whose stopping distance ``v reaction_s + v^2 / (2 decel)``
 fits into ``d - stop_margin``; nothing fits: stop.  Inputs that are too old stop the car too:
 no scan for ``scan_timeout_s`` (lidar or receive path stalled), no SLAM pose for
@@ -104,15 +106,25 @@ class SafetyLayer:
     def __init__(self, cfg: ExploreConfig) -> None:
         self.cfg = cfg
         self.points = np.zeros((0, 2))
+        self.dynamic = np.zeros(0, dtype=bool)
         self.scan_t_s: float | None = None
         self.pose_t_s: float | None = None
         self.degraded = False
         self.stops = 0  #: commands the layer set to 0 (not counting stale input)
         self.slowdowns = 0
 
-    def on_scan(self, t_s: float, points_base: FloatArray) -> None:
-        """A scan's returns as (n, 2) points in the car's (rear-axle) frame."""
+    def on_scan(
+        self, t_s: float, points_base: FloatArray, unexplained: npt.NDArray[np.bool_] | None = None
+    ) -> None:
+        """A scan's returns as (n, 2) points in the car's (rear-axle) frame.
+
+        ``unexplained``: returns the map does not explain (no wall near them): they may be
+        people and may move towards the car, so they get ``dynamic_margin_m`` more room.
+        """
         self.points = np.asarray(points_base, dtype=np.float64).reshape(-1, 2)
+        if unexplained is None:
+            unexplained = np.ones(self.points.shape[0], dtype=bool)
+        self.dynamic = np.asarray(unexplained, dtype=bool)
         self.scan_t_s = t_s
 
     def on_pose(self, t_s: float) -> None:
@@ -136,15 +148,17 @@ class SafetyLayer:
         gear = 1.0 if speed_m_s > 0 else -1.0
         reach = stopping_distance_m(cfg, speed_m_s) + cfg.stop_margin_m + SWEEP_STEP_M
         reach = min(reach, horizon_m + HORIZON_MARGIN_M)
-        free = corridor_free_m(
-            self.points,
-            curvature_1_m,
-            gear,
-            cfg.body_half_width_m + cfg.lateral_margin_m,
-            cfg.body_front_m,
-            cfg.body_rear_m,
-            reach_m=reach,
-        )
+        body = (cfg.body_front_m, cfg.body_rear_m)
+        static = self.points[~self.dynamic]
+        moving = self.points[self.dynamic]
+        w = cfg.body_half_width_m + cfg.lateral_margin_m
+        free = corridor_free_m(static, curvature_1_m, gear, w, *body, reach_m=reach)
+        if moving.size:
+            dm = cfg.dynamic_margin_m
+            free_dyn = corridor_free_m(
+                moving, curvature_1_m, gear, w + dm, *body, reach_m=reach + dm
+            )
+            free = min(free, max(0.0, free_dyn - dm))
         if free > horizon_m:
             return SafetyVerdict(speed_m_s, free, "clear")
         vmax = max_speed_for(cfg, free)

@@ -108,6 +108,42 @@ def map_to_world(start_pose: tuple[float, float, float], poses: FloatArray) -> F
     return compose(np.asarray(start_pose, dtype=np.float64), np.asarray(poses).reshape(-1, 3))
 
 
+def ghost_cells(world: World, grid: Any, obstacles: Any, wall_margin_m: float = 0.15) -> int:
+    """Cells the final map holds as occupied only because a moving obstacle was there.
+
+    An occupied cell of ``grid`` (placed in the world by the start pose) counts when it is
+    farther than ``wall_margin_m`` from every wall, within an obstacle's outline (plus 5 cm)
+    at some recorded position, and not at any obstacle's final position (it is still there).
+    """
+    prob = grid.probability
+    with np.errstate(invalid="ignore"):
+        rows, cols = np.nonzero(np.isfinite(prob) & (prob > grid.occupied_threshold))
+    if rows.size == 0:
+        return 0
+    res = grid.resolution_m
+    mx = grid.origin_xy_m[0] + (cols + 0.5) * res
+    my = grid.origin_xy_m[1] + (rows + 0.5) * res
+    w = map_to_world(world.start_pose, np.column_stack([mx, my, np.zeros_like(mx)]))
+    px, py = w[:, 0], w[:, 1]
+    dist = np.full(px.size, np.inf)
+    for x1, y1, x2, y2 in world.walls.tolist():
+        ab = np.array([x2 - x1, y2 - y1])
+        s = np.clip(((px - x1) * ab[0] + (py - y1) * ab[1]) / max(float(ab @ ab), 1e-18), 0, 1)
+        np.minimum(dist, np.hypot(x1 + s * ab[0] - px, y1 + s * ab[1] - py), out=dist)
+    cand = dist > wall_margin_m
+    hist = np.array([(i, x, y) for _, i, x, y in obstacles.history]).reshape(-1, 3)
+    touched = np.zeros(px.size, dtype=bool)
+    final = np.zeros(px.size, dtype=bool)
+    for i, o in enumerate(obstacles.obstacles):
+        track = hist[hist[:, 0] == i, 1:3]
+        reach = o.reach_m + 0.05
+        for x, y in track[:: max(1, len(track) // 2000)]:
+            touched |= np.hypot(px - x, py - y) <= reach
+        fx, fy = obstacles.positions[i]
+        final |= np.hypot(px - fx, py - fy) <= reach + 0.15
+    return int(np.sum(cand & touched & ~final))
+
+
 @dataclass
 class ExploreRun:
     """What :func:`explore_offline` measured."""
@@ -309,6 +345,12 @@ def explore_offline(
         ty = np.interp(sp[:, 0], truth[:, 0], truth[:, 2])
         e = np.hypot(w[:, 0] - tx, w[:, 1] - ty)
         err, final_err = float(e.mean()), float(e[-1])
+    ghosts = 0
+    history: list[tuple[float, int, float, float]] = []
+    obstacles = res.source.obstacles
+    if obstacles is not None:
+        history = obstacles.history
+        ghosts = ghost_cells(world, grid, obstacles)
     return ExploreRun(
         world=world.name,
         duration_s=res.duration_s,
@@ -325,6 +367,8 @@ def explore_offline(
         explorer=drive.explorer.stats.as_dict(),
         pose_error_m=err,
         final_pose_error_m=final_err,
+        ghost_cells=ghosts,
+        obstacle_truth=history,
         grid=grid,
         truth_xy=truth[:, 1:3].copy(),
         slam_xy=slam_xy,

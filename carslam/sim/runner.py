@@ -266,6 +266,8 @@ def run_offline(
         if writer is not None:
             writer.meta = meta
             writer.stop()
+        if out_dir is not None and source.obstacles is not None:
+            (Path(out_dir) / "obstacles.csv").write_text(source.obstacles.csv_text())
     return OfflineResult(
         duration_s=t_end,
         wall_s=time.perf_counter() - wall0,

@@ -115,6 +115,8 @@ class Lidar:
         rng_miss: np.random.Generator,
     ) -> None:
         self.car, self.terms, self.world = car, terms, world
+        #: what the rays hit: the world's walls (plus moving obstacles, if any)
+        self.walls = world.walls
         self.rng_range, self.rng_miss = rng_range, rng_miss
         #: revolution period as the header carries it (10 us units: 0.18182 s at 5.5 Hz)
         self.period_10us = round(1e5 / car.lidar_rate_hz)
@@ -170,7 +172,7 @@ class Lidar:
         incidence = np.empty(end - start)
         kernels.lidar_geometry(
             vehicle.hist, vehicle.k, DT_S, t, bins, n, self._mount,
-            terms.lidar_yaw_offset_rad, self.world.walls, poses, r_true, incidence,
+            terms.lidar_yaw_offset_rad, self.walls, poses, r_true, incidence,
         )  # fmt: skip
         if terms.has_dropout:
             hit = np.isfinite(r_true)

@@ -29,6 +29,7 @@ from carslam.errors import SimulationError
 from carslam.sim import kernels
 from carslam.sim.drives import AnyDrive, DriveCommand
 from carslam.sim.model import CarModel
+from carslam.sim.obstacles import MovingObstacles
 from carslam.sim.sensors import Gyro, Lidar, Revolution, WheelEncoders, noise_streams
 from carslam.sim.vehicle import Collision, Vehicle
 from carslam.sim.world import World
@@ -89,12 +90,24 @@ class SimSource:
         #: called with (t_s, x_m, y_m, yaw_rad) at every 10 ms of simulation time reached
         self.truth_listener: Callable[[float, float, float, float], None] | None = None
         self._truth_k = 0
+        #: the world's people and boxes (None: a world without ``obstacles``)
+        self.obstacles = MovingObstacles.from_world(world)
+        if self.obstacles is not None:
+            self.vehicle.walls = self.lidar.walls = self.obstacles.walls
 
     # -- SensorSource -------------------------------------------------------------------------
     def step(self, t_s: float) -> None:
         if t_s < self._t_s - 1e-9:
             raise SimulationError(f"step({t_s}) goes back in time (simulation is at {self._t_s})")
         self._t_s = max(self._t_s, float(t_s))
+        if self.obstacles is not None:
+            car = self.car
+            walls = self.obstacles.step(
+                self._t_s,
+                self.vehicle.pose(),
+                (car.body_rear_m, car.body_front_m, car.body_half_width_m),
+            )
+            self.vehicle.walls = self.lidar.walls = walls
         self.vehicle.advance_to(self._t_s)
         snapshot = (self._t_s, *self.vehicle.pose())
         with self._snapshot_lock:

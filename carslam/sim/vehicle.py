@@ -49,6 +49,8 @@ class Vehicle:
         self.car = car
         self.terms = terms
         self.world = world
+        #: what the car collides with: the world's walls (plus moving obstacles, if any)
+        self.walls = world.walls
         self.tau_v_s = terms.speed_tau_s(car.speed_tau_s)
         self.tau_delta_s = terms.steering_tau_s(car.steering_tau_s)
         self.body = np.array([car.body_rear_m, car.body_front_m, car.body_half_width_m])
@@ -91,7 +93,7 @@ class Vehicle:
             self.car.wheelbase_m,
             0.5 * self.car.rear_track_m,
             self.terms.slip_s,
-            self.world.walls,
+            self.walls,
             self.body,
             self.hist,
             self.k % HISTORY_STEPS,
@@ -113,7 +115,7 @@ class Vehicle:
         s, car = self.state, self.car
         return float(
             kernels.body_clearance(
-                s[kernels.X], s[kernels.Y], s[kernels.YAW], self.world.walls,
+                s[kernels.X], s[kernels.Y], s[kernels.YAW], self.walls,
                 car.body_rear_m, car.body_front_m,
             )
         )  # fmt: skip

@@ -116,6 +116,10 @@ def world_from_dict(doc: Any, source: str, name: str | None = None) -> World:
         start = _numbers(doc["start_pose"], 3, f"{source}: start_pose")
     else:
         start = (width / 2.0, height / 2.0, 0.0)
+    if "obstacles" in doc:  # moving people / boxes (carslam.sim.obstacles): checked here
+        from carslam.sim.obstacles import parse_obstacles
+
+        parse_obstacles(doc["obstacles"], source)
     known = {"name", "dimensions", "walls", "start_pose", "description"}
     extra = {k: v for k, v in doc.items() if k not in known}
     world = World(
