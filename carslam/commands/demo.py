@@ -114,6 +114,11 @@ def add_subparser(subparsers: Any) -> None:
     )
     p.add_argument("--report", type=Path, default=None, metavar="FILE", help="summary as JSON")
     p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.add_argument(
+        "--explore",
+        action="store_true",
+        help="the car explores --world (NAME or FILE.json) by itself: OUT/explore.json + map.png",
+    )
     p.set_defaults(func=_do_demo)
 
 
@@ -341,6 +346,10 @@ def print_summary(summary: dict[str, Any], out: TextIO) -> None:
 
 
 def _do_demo(args: argparse.Namespace) -> int:
+    if getattr(args, "explore", False):
+        from carslam.explore.demo import main as explore_main
+
+        return explore_main(args)
     if not args.decode_only:
         return _do_end_to_end(args)
     if args.duration is None:

@@ -168,6 +168,7 @@ class ExploreRun:
     grid: Any = None
     truth_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     slam_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    slam_map_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  #: map frame
 
     @property
     def explore_cpu_cores(self) -> float:
@@ -372,4 +373,5 @@ def explore_offline(
         grid=grid,
         truth_xy=truth[:, 1:3].copy(),
         slam_xy=slam_xy,
+        slam_map_xy=sp[:, 1:3].copy(),
     )
