@@ -39,6 +39,7 @@ SECTIONS: dict[str, str] = {
     "transport": "carslam.transport.config:TransportConfig",
     "teleop": "carslam.teleop_config:TeleopConfig",
     "daemon": "carslam.daemon_config:DaemonConfig",
+    "explore": "carslam.explore.config:ExploreConfig",
 }
 
 
@@ -162,6 +163,7 @@ class CarslamConfig:
     transport: Any
     teleop: Any
     daemon: Any
+    explore: Any = None
     source: str = "<defaults>"
 
 

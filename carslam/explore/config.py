@@ -93,7 +93,10 @@ class ExploreConfig:
     )
     decel_m_s2: float = setting(1.0, min=0.05, max=20.0, doc="braking deceleration assumed")
     stop_margin_m: float = setting(
-        0.10, min=0.0, max=2.0, doc="kept between the body and anything the lidar sees, along the way"
+        0.10,
+        min=0.0,
+        max=2.0,
+        doc="kept between the body and anything the lidar sees, along the way",
     )
     lateral_margin_m: float = setting(
         0.03, min=0.0, max=1.0, doc="kept beside the body (below the planner's inflation)"

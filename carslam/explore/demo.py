@@ -39,7 +39,9 @@ def load_any_world(name_or_path: str) -> Any:
     return load_world(name_or_path)
 
 
-def run_explore_demo(world_name: str, duration_s: float, out: Path, *, seed: int = 0) -> dict[str, Any]:
+def run_explore_demo(
+    world_name: str, duration_s: float, out: Path, *, seed: int = 0
+) -> dict[str, Any]:
     """Run the exploration demo; returns explore.json's content (also written to ``out``)."""
     from carslam.explore.sim import explore_offline
     from carslam.io.mapfiles import write_map_png

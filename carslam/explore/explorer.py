@@ -185,7 +185,9 @@ class Explorer:
 
     def replace_driven(self, poses: FloatArray) -> None:
         """The driven poses after a loop closure moved the trajectory (map frame)."""
-        self._driven = [tuple(map(float, p)) for p in np.asarray(poses).reshape(-1, 3)]
+        self._driven = [
+            (float(p[0]), float(p[1]), float(p[2])) for p in np.asarray(poses).reshape(-1, 3)
+        ]
 
     # ------------------------------------------------------------------ planning
     def _required_cells(self, cm: Costmap) -> npt.NDArray[np.bool_]:
@@ -199,7 +201,9 @@ class Explorer:
         self.blacklist.append(xy)
         self.stats.blacklisted += 1
 
-    def frontier_goals(self, cm: Costmap, pose: tuple[float, float, float]) -> list[tuple[float, tuple[float, float], float]]:
+    def frontier_goals(
+        self, cm: Costmap, pose: tuple[float, float, float]
+    ) -> list[tuple[float, tuple[float, float], float]]:
         """Reachable frontier goals, best first: (score, goal_xy, path_estimate_m)."""
         cfg = self.cfg
         passable = np.ascontiguousarray(self._required_cells(cm))
@@ -230,7 +234,9 @@ class Explorer:
             # near it gives the goal: that safe cell nearest to it (the car sees past it)
             cr, cc = f.cells.mean(axis=0)
             order = np.argsort(np.hypot(f.cells[:, 0] - cr, f.cells[:, 1] - cc))
-            picks = order[:: max(1, len(order) // GOAL_TRIES_PER_FRONTIER)][:GOAL_TRIES_PER_FRONTIER]
+            picks = order[:: max(1, len(order) // GOAL_TRIES_PER_FRONTIER)][
+                :GOAL_TRIES_PER_FRONTIER
+            ]
             goal = None
             for j0 in picks.tolist():
                 r, c = (int(v) for v in f.cells[j0])
@@ -257,7 +263,9 @@ class Explorer:
         out.sort(key=lambda t: -t[0])
         return out
 
-    def _plan_to(self, cm: Costmap, goal: tuple[float, float], tol: float | None = None) -> Path | None:
+    def _plan_to(
+        self, cm: Costmap, goal: tuple[float, float], tol: float | None = None
+    ) -> Path | None:
         assert self.pose is not None
         self.stats.plans += 1
         path = self.planner.plan(cm, self.pose, goal, tolerance_m=tol)
@@ -342,7 +350,10 @@ class Explorer:
         for _, gxy, _ in goals[:PLAN_CANDIDATES]:
             path = self._plan_to(cm, gxy)
             if path is not None:
-                if self.goal is None or math.hypot(gxy[0] - self.goal[0], gxy[1] - self.goal[1]) > 0.3:
+                if (
+                    self.goal is None
+                    or math.hypot(gxy[0] - self.goal[0], gxy[1] - self.goal[1]) > 0.3
+                ):
                     self.goal_since_s = t_s
                 self.goal = gxy
                 self.follower.set_path(path)
@@ -360,7 +371,9 @@ class Explorer:
         finally:
             self.stats.cpu_s += time.thread_time() - c0
 
-    def _command(self, t_s: float, pose: tuple[float, float, float], v_m_s: float) -> ExploreCommand:
+    def _command(
+        self, t_s: float, pose: tuple[float, float, float], v_m_s: float
+    ) -> ExploreCommand:
         cfg = self.cfg
         if not self.active:
             return ExploreCommand(0.0, 0.0, self.state == "paused", 0.0, 0.0, self.state)

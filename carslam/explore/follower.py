@@ -78,7 +78,7 @@ class PurePursuit:
         """The path points still ahead (for the explorer's re-checks on a new map)."""
         if not self.active:
             return np.zeros((0, 4))
-        parts = [self.segments[self.k][self.i :]] + self.segments[self.k + 1 :]
+        parts = [self.segments[self.k][self.i :], *self.segments[self.k + 1 :]]
         return np.concatenate(parts)
 
     def command(self, pose: tuple[float, float, float], v_m_s: float) -> FollowCommand:

@@ -192,8 +192,8 @@ def hybrid_astar_py(
     nodes[0, 6] = 0.0
     n_nodes = 1
     e = math.hypot(goal_x - start_x, goal_y - start_y)
-    hr = int(math.floor((start_y - origin_y) / res))
-    hc = int(math.floor((start_x - origin_x) / res))
+    hr = math.floor((start_y - origin_y) / res)
+    hc = math.floor((start_x - origin_x) / res)
     h0 = e + 50.0
     if 0 <= hr < h_rows and 0 <= hc < h_cols and h_map[hr, hc] < 1e300:
         h0 = max(e, h_map[hr, hc])
@@ -230,9 +230,9 @@ def hybrid_astar_py(
         gear = nodes[idx, 3]
         g = nodes[idx, 5]
         travelled = nodes[idx, 6]
-        kx = int(math.floor((x - origin_x) / key_cell))
-        ky = int(math.floor((y - origin_y) / key_cell))
-        kyaw = int(math.floor((yaw % two_pi) / yaw_bin)) % yaw_bins
+        kx = math.floor((x - origin_x) / key_cell)
+        ky = math.floor((y - origin_y) / key_cell)
+        kyaw = math.floor((yaw % two_pi) / yaw_bin) % yaw_bins
         if kx < 0 or ky < 0 or kx >= kx_n or ky >= ky_n:
             continue
         if closed[ky, kx, kyaw] != 0:
@@ -259,8 +259,8 @@ def hybrid_astar_py(
                 for a in range(n_axis):
                     qx = px + ca * axis[a]
                     qy = py + sa * axis[a]
-                    r = int(math.floor((qy - origin_y) / res))
-                    c = int(math.floor((qx - origin_x) / res))
+                    r = math.floor((qy - origin_y) / res)
+                    c = math.floor((qx - origin_x) / res)
                     if r < 0 or c < 0 or r >= rows or c >= cols or clearance[r, c] < req:
                         ok = False
                         break
@@ -275,9 +275,9 @@ def hybrid_astar_py(
             ng = g + prim_cost[p]
             if gear != 0.0 and pgear != gear:
                 ng += switch_penalty
-            nkx = int(math.floor((nx - origin_x) / key_cell))
-            nky = int(math.floor((ny - origin_y) / key_cell))
-            nkyaw = int(math.floor((nyaw % two_pi) / yaw_bin)) % yaw_bins
+            nkx = math.floor((nx - origin_x) / key_cell)
+            nky = math.floor((ny - origin_y) / key_cell)
+            nkyaw = math.floor((nyaw % two_pi) / yaw_bin) % yaw_bins
             if nkx < 0 or nky < 0 or nkx >= kx_n or nky >= ky_n:
                 continue
             if closed[nky, nkx, nkyaw] != 0 or ng >= best_g[nky, nkx, nkyaw]:
@@ -293,8 +293,8 @@ def hybrid_astar_py(
             nodes[n_nodes, 5] = ng
             nodes[n_nodes, 6] = travelled + step
             e = math.hypot(goal_x - nx, goal_y - ny)
-            hr = int(math.floor((ny - origin_y) / res))
-            hc = int(math.floor((nx - origin_x) / res))
+            hr = math.floor((ny - origin_y) / res)
+            hc = math.floor((nx - origin_x) / res)
             hv = e + 50.0
             if 0 <= hr < h_rows and 0 <= hc < h_cols and h_map[hr, hc] < 1e300:
                 hv = max(e, h_map[hr, hc])

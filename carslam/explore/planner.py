@@ -23,6 +23,7 @@ start pose has, never below the bare body.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -69,9 +70,7 @@ class Path:
         return [s for s in out if len(s) >= 2]
 
 
-def arc(
-    x: float, y: float, yaw: float, kappa: float, s: float
-) -> tuple[float, float, float]:
+def arc(x: float, y: float, yaw: float, kappa: float, s: float) -> tuple[float, float, float]:
     """Pose after driving the signed arc length ``s`` with curvature ``kappa``."""
     if abs(kappa) < 1e-9:
         return x + s * math.cos(yaw), y + s * math.sin(yaw), yaw
@@ -201,7 +200,7 @@ class HybridAStar:
         chain.reverse()
         first_gear = float(nodes[chain[1], 3]) if len(chain) > 1 else 1.0
         pts = [(nodes[chain[0], 0], nodes[chain[0], 1], nodes[chain[0], 2], first_gear)]
-        for a, b in zip(chain[:-1], chain[1:]):
+        for a, b in itertools.pairwise(chain):
             gear = float(nodes[b, 3])
             px, py, pyaw = nodes[a, 0], nodes[a, 1], nodes[a, 2]
             dyaw = nodes[b, 2] - pyaw

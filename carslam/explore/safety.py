@@ -172,7 +172,10 @@ class SafetyLayer:
 
 
 def scan_points_base(
-    ranges_m: FloatArray, angles_rad: FloatArray, hit: npt.NDArray[np.bool_], mount: tuple[float, float, float]
+    ranges_m: FloatArray,
+    angles_rad: FloatArray,
+    hit: npt.NDArray[np.bool_],
+    mount: tuple[float, float, float],
 ) -> FloatArray:
     """(n, 2) returns in the car's frame from a scan in the laser's frame."""
     r, a = ranges_m[hit], angles_rad[hit] + mount[2]

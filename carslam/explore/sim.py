@@ -319,12 +319,11 @@ def explore_offline(
     from carslam.sim.runner import run_offline
 
     model = model or CarModel()
-    drive = ExplorerDrive(
-        world, explore_config, slam_config, max_duration_s=duration_s, seed=seed
-    )
+    drive = ExplorerDrive(world, explore_config, slam_config, max_duration_s=duration_s, seed=seed)
     wall0 = time.perf_counter()
+    host: Any = drive  # a Drive by its protocol (name, duration_s, command, finished)
     res = run_offline(
-        world, model, drive, seed=seed, out_dir=out_dir, progress=progress,
+        world, model, host, seed=seed, out_dir=out_dir, progress=progress,
         on_message=drive.on_message,
     )  # fmt: skip
     wall = time.perf_counter() - wall0

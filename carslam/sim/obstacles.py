@@ -15,8 +15,9 @@ the first point before), back and forth (``loop`` true, the default) or once.  T
 are segments added to the walls at every simulation step, so the lidar ray-casts them and the
 car collides with them like with walls.  Pedestrians are polite: one whose next step would
 bring it within ``YIELD_M`` of the car's body waits (a person does not walk into a car; a car
-that drives into a person is still a collision), and after ``YIELD_WAIT_S`` turns back.  Their true positions are recorded at
-10 Hz (:attr:`MovingObstacles.history`; ``obstacles.csv`` of a recording).
+that drives into a person is still a collision), and after ``YIELD_WAIT_S`` turns back.
+Their true positions are recorded at 10 Hz (:attr:`MovingObstacles.history`;
+``obstacles.csv`` of a recording).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ YIELD_M = 0.15
 YIELD_WAIT_S = 2.0
 HISTORY_PERIOD_S = 0.1
 PERSON_SIDES = 12
+KEYS = {"kind", "path", "speed_m_s", "radius_m", "size_m", "start_s", "loop", "name"}
 
 
 @dataclass
@@ -104,7 +106,16 @@ def parse_obstacles(doc: Any, source: str) -> list[Obstacle]:
         where = f"{source}: obstacles[{i}]"
         if not isinstance(o, Mapping):
             raise InputError(f"{where}: must be an object")
-        unknown = set(o) - {"kind", "path", "speed_m_s", "radius_m", "size_m", "start_s", "loop", "name"}
+        unknown = set(o) - {
+            "kind",
+            "path",
+            "speed_m_s",
+            "radius_m",
+            "size_m",
+            "start_s",
+            "loop",
+            "name",
+        }
         if unknown:
             raise InputError(f"{where}: unknown key {sorted(unknown)[0]!r}")
         kind = o.get("kind", "person")
