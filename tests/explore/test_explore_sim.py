@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from carslam.explore.scenarios import office_with_people
@@ -55,5 +56,11 @@ def test_two_people_walking_through_the_office() -> None:
     assert run.ghost_cells == 0
     assert run.coverage >= 0.95
     assert run.pose_error_m <= MAX_POSITION_ERROR_M
-    # the people did walk, and through the space the car explored
+    # the people did walk, and close by the car: the explorer had to deal with them
     assert len({(round(x, 1), round(y, 1)) for _, _, x, y in run.obstacle_truth}) > 50
+    hist = np.array(run.obstacle_truth)
+    t_truth = np.arange(len(run.truth_xy)) * 0.01  # truth.csv: 100 Hz from t = 0
+    car_x = np.interp(hist[:, 0], t_truth, run.truth_xy[:, 0])
+    car_y = np.interp(hist[:, 0], t_truth, run.truth_xy[:, 1])
+    assert np.hypot(hist[:, 2] - car_x, hist[:, 3] - car_y).min() < 1.0
+    assert run.explorer["safety_stops"] > 0
