@@ -73,6 +73,7 @@ def run_explore_demo(
         "slam_cpu_cores": round(run.slam_cpu_s / max(run.duration_s, 1e-9), 4),
         "explorer": run.explorer,
         "coverage_series": [[round(t, 2), round(c, 4)] for t, c in run.coverage_series],
+        "slam_error_series": [[round(t, 2), round(e, 4)] for t, e in run.error_series],
     }
     (out / "explore-details.json").write_text(json.dumps(details, indent=2) + "\n", "utf-8")
     return doc

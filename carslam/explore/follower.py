@@ -7,7 +7,8 @@ along (past the segment's end: on the end's tangent, so the car arrives at the c
 and steers on the circle through the rear axle, tangent to the car's heading, through that
 point: curvature ``k = 2 y / (x^2 + y^2)`` with ``(x, y)`` the point in the car's frame -- the
 same formula forward and in reverse -- so ``delta = atan(l k)``, clamped to the steering limit.
-Speed: the segment's gear speed, reduced so that ``v^2 |k| <= max_lateral_accel`` and so that
+Speed: the segment's gear speed, reduced so that ``v^2 |k| <= max_lateral_accel``,
+``v |k| <= max_yaw_rate`` (a scan turning fast is blurred for SLAM) and so that
 the car can stop at the segment's end (``v <= sqrt(2 a d)`` and ``v <= d / 0.8 s``: the
 motor's speed lag carries the car on after the command drops); at a cusp it stops, waits until
 it stands, then takes the next piece.  Farther than ``off_path_m`` from the path: it reports
@@ -124,6 +125,7 @@ class PurePursuit:
         v = cfg.cruise_speed_m_s if gear > 0 else cfg.reverse_speed_m_s
         if abs(kappa) > 1e-6:
             v = min(v, math.sqrt(cfg.max_lateral_accel_m_s2 / abs(kappa)))
+            v = min(v, cfg.max_yaw_rate_rad_s / abs(kappa))  # scans blur in fast turns
         v = min(v, math.sqrt(2.0 * ARRIVAL_DECEL_M_S2 * remaining) + 0.02)
         v = min(v, remaining / ARRIVAL_TIME_S)  # the speed lag carries the car on
         v = max(v, MIN_SPEED_M_S)

@@ -169,6 +169,7 @@ class ExploreRun:
     truth_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     slam_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
     slam_map_xy: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))  #: map frame
+    error_series: list[tuple[float, float]] = field(default_factory=list)  #: (t_s, error_m)
 
     @property
     def explore_cpu_cores(self) -> float:
@@ -212,7 +213,7 @@ class ExplorerDrive:
         self.max_duration_s = float(max_duration_s)
         if slam_config is None:
             slam_config = build(
-                section_class("slam"), {"particles": 15, **CAR_MOTION_NOISE}, "slam"
+                section_class("slam"), {"particles": 30, **CAR_MOTION_NOISE}, "slam"
             )
         can_cfg = build(section_class("can"), {}, "can")
         odo_cfg = build(section_class("odometry"), {}, "odometry")
@@ -337,6 +338,7 @@ def explore_offline(
     # SLAM error against truth (the SLAM poses placed in the world by the start pose)
     sp = np.array(drive.slam_poses).reshape(-1, 4)
     err = final_err = float("nan")
+    error_series: list[tuple[float, float]] = []
     slam_xy = np.zeros((0, 2))
     if len(sp) and len(truth):
         w = map_to_world(world.start_pose, sp[:, 1:4])
@@ -345,6 +347,8 @@ def explore_offline(
         ty = np.interp(sp[:, 0], truth[:, 0], truth[:, 2])
         e = np.hypot(w[:, 0] - tx, w[:, 1] - ty)
         err, final_err = float(e.mean()), float(e[-1])
+        step = max(1, len(e) // 50)
+        error_series = [(float(t), float(v)) for t, v in zip(sp[::step, 0], e[::step])]
     ghosts = 0
     history: list[tuple[float, int, float, float]] = []
     obstacles = res.source.obstacles
@@ -373,4 +377,5 @@ def explore_offline(
         truth_xy=truth[:, 1:3].copy(),
         slam_xy=slam_xy,
         slam_map_xy=sp[:, 1:3].copy(),
+        error_series=error_series,
     )
