@@ -83,7 +83,10 @@ class ExploreConfig:
         0.8, min=0.05, max=10.0, doc="speed is reduced in curves to keep v^2 kappa below this"
     )
     max_yaw_rate_rad_s: float = setting(
-        0.8, min=0.05, max=10.0, doc="speed is reduced in curves to keep v |kappa| below this"
+        0.8,
+        min=0.05,
+        max=10.0,
+        doc="speed is reduced in curves to keep the yaw rate v kappa below this",
     )
     off_path_m: float = setting(0.35, min=0.05, max=5.0, doc="farther off the path: re-plan")
     command_period_s: float = setting(0.02, min=0.005, max=0.1, doc="command rate (50 Hz)")
