@@ -216,25 +216,3 @@ def find_frontiers(cm: Costmap, min_size_m: float) -> list[Frontier]:
         y = cm.origin_xy_m[1] + (cr + 0.5) * cm.resolution_m
         out.append(Frontier(arr, size_m, (float(x), float(y))))
     return out
-
-
-def min_filter(values: FloatArray, radius_cells: int) -> tuple[FloatArray, npt.NDArray[np.int64]]:
-    """Minimum of ``values`` over a square window, and the flat index where it is."""
-    h, w = values.shape
-    best = values.copy()
-    where = np.arange(h * w, dtype=np.int64).reshape(h, w)
-    k = radius_cells
-    padded = np.full((h + 2 * k, w + 2 * k), np.inf)
-    padded[k : k + h, k : k + w] = values
-    pidx = np.full((h + 2 * k, w + 2 * k), -1, dtype=np.int64)
-    pidx[k : k + h, k : k + w] = where
-    for dr in range(-k, k + 1):
-        for dc in range(-k, k + 1):
-            if dr * dr + dc * dc > k * k:
-                continue
-            v = padded[k + dr : k + dr + h, k + dc : k + dc + w]
-            better = v < best
-            if better.any():
-                best = np.where(better, v, best)
-                where = np.where(better, pidx[k + dr : k + dr + h, k + dc : k + dc + w], where)
-    return best, where
