@@ -12,11 +12,12 @@ keeps its goal) and ``stopped`` (drops it) from any state.
 
 Choosing a goal (explore_lite's recipe, with the car's reachability): the grid distance from
 the car through cells where its capsule fits (:func:`carslam.explore.kernels.geodesic`) is
-minimised over a disk of ``goal_search_m`` around every frontier cell
-(:func:`carslam.explore.costmap.min_filter`), so a frontier's goal is the nearest safe cell
-near it.  Each frontier cluster scores ``gain_weight * length_m - distance_weight *
-path_m``; the best is planned with :class:`~carslam.explore.planner.HybridAStar`; a goal
-whose plan fails, or that is not reached in time, is blacklisted (``blacklist_radius_m``).  The
+computed once per re-plan; a cluster's goal is the reachable safe cell within
+``goal_search_m`` of its central frontier cell that is nearest to that cell (the car stands
+where it sees past the frontier).  Each frontier cluster scores ``gain_weight * length_m -
+distance_weight * path_m``; the best is planned with
+:class:`~carslam.explore.planner.HybridAStar`; a goal whose plan fails, that is not reached in
+time, or that has been reached is blacklisted (``blacklist_radius_m``).  The
 goal and the path are re-checked on every new map: the path is kept while it stays safe and
 its goal stays a frontier, and replaced at least every ``replan_period_s``.
 """
