@@ -27,9 +27,10 @@ pytestmark = pytest.mark.slow
 
 
 LARGE_SLAM = pytest.mark.xfail(
-    reason="in the large world SLAM loses itself while exploring (mean position error 2.3 to "
-    "3.6 m against truth, its 30 m featureless corridor): 95 % coverage is reached (287-395 s), "
-    "but the drifted map keeps spurious frontiers and the SLAM bound fails",
+    reason="large: 95 % is reached (395 s) without a collision, but the explorer does not "
+    "finish by 450 s (coverage stalls at 88.6 % for 130 s before it goes for the 30 m "
+    "corridor), and in the deliberately featureless corridor SLAM's error jumps to ~0.9 m "
+    "(a 700 s run ended at 3.6 m mean): no return to the start",
     strict=False,
 )
 
