@@ -44,6 +44,8 @@ STATES = ("idle", "exploring", "returning", "finished", "paused", "stopped")
 EXPLAINED_M = 0.1  #: a return this close to an occupied map cell is a wall's
 GOAL_TIMEOUT_S = 40.0  #: a goal not reached in this time is blacklisted
 DRIVEN_SPACING_M = 0.05  #: driven poses are kept this far apart (they clear the costmap)
+RETURN_TOLERANCE_M = 0.6  #: the way back may end this far from the start if closer fails
+RETURN_ATTEMPTS = 10  #: failed plans back (one per map update) before it stands where it is
 PLAN_CANDIDATES = 4  #: goals tried per re-plan, best first
 GOAL_TRIES_PER_FRONTIER = 5  #: frontier cells tried per cluster for a safe goal near them
 
@@ -104,6 +106,7 @@ class Explorer:
         self._need_plan = True
         self.finished = False
         self.no_frontier = False  #: the last search found no reachable frontier
+        self._return_failures = 0
 
     # ------------------------------------------------------------------ control
     def start(self) -> None:
@@ -317,12 +320,17 @@ class Explorer:
         if self.state == "returning":
             assert self.start_pose is not None
             path = self._plan_to(cm, self.start_pose[:2], tol=0.25)
+            if path is None:  # near the start the map may be tight: accept a wider arrival
+                path = self._plan_to(cm, self.start_pose[:2], tol=RETURN_TOLERANCE_M)
             if path is not None:
                 self.follower.set_path(path)
                 self.goal = self.start_pose[:2]
+                self._return_failures = 0
             elif not following:
-                self.state = "finished"  # cannot get back: stand where it is
-                self.finished = True
+                self._return_failures += 1
+                if self._return_failures >= RETURN_ATTEMPTS:
+                    self.state = "finished"  # cannot get back: stand where it is
+                    self.finished = True
             return
         goals = self.frontier_goals(cm, self.pose)
         if not goals:
@@ -383,6 +391,11 @@ class Explorer:
             if self.follower.path is not None:
                 self.follower.set_path(None)
                 if self.state == "returning":
+                    assert self.start_pose is not None
+                    sx, sy = self.start_pose[:2]
+                    if math.hypot(pose[0] - sx, pose[1] - sy) > RETURN_TOLERANCE_M:
+                        self._need_plan = True  # not there yet: plan the rest of the way
+                        return ExploreCommand(0.0, 0.0, True, 0.0, 0.0, "waiting_for_plan")
                     self.state = "finished"
                     self.finished = True
                     return ExploreCommand(0.0, 0.0, False, 0.0, 0.0, "finished")

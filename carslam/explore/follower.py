@@ -32,6 +32,7 @@ STAND_M_S = 0.03  #: below this the car stands (gear change allowed)
 ARRIVAL_DECEL_M_S2 = 0.4
 ARRIVAL_TIME_S = 0.8  #: v <= distance left / this (the speed lag, 0.35 s, and the pose's age)
 MIN_SPEED_M_S = 0.1  #: slowest speed while a segment is not finished
+SEARCH_AHEAD_POINTS = 12  #: 0.6 m of path at the planner's 5 cm spacing
 
 
 @dataclass(frozen=True)
@@ -89,7 +90,9 @@ class PurePursuit:
         seg, cum = self.segments[self.k], self._cum[self.k]
         gear = 1.0 if seg[0, 3] >= 0 else -1.0
         x, y, yaw = pose
-        lo, hi = self.i, min(len(seg), self.i + 60)
+        # progress is searched a short way ahead only: a path that comes back near itself
+        # must not make the car skip the loop
+        lo, hi = self.i, min(len(seg), self.i + SEARCH_AHEAD_POINTS)
         d = np.hypot(seg[lo:hi, 0] - x, seg[lo:hi, 1] - y)
         j = int(np.argmin(d))
         self.i = lo + j
