@@ -31,6 +31,7 @@ from carslam.errors import ConfigError
 
 if TYPE_CHECKING:  # the section modules import this one; reading a config loads them lazily
     from carslam.daemon_config import DaemonConfig
+    from carslam.explore.config import ExploreConfig
     from carslam.mapping.config import SlamConfig
     from carslam.odometry.config import OdometryConfig
     from carslam.sensor.config import CanConfig
@@ -47,6 +48,7 @@ SECTIONS: dict[str, str] = {
     "transport": "carslam.transport.config:TransportConfig",
     "teleop": "carslam.teleop_config:TeleopConfig",
     "daemon": "carslam.daemon_config:DaemonConfig",
+    "explore": "carslam.explore.config:ExploreConfig",
 }
 
 
@@ -190,6 +192,7 @@ class CarslamConfig:
     transport: TransportConfig
     teleop: TeleopConfig
     daemon: DaemonConfig
+    explore: ExploreConfig
     source: str = "<defaults>"
 
 

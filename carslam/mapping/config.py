@@ -229,9 +229,9 @@ class SlamConfig:
         200.0,
         min=0.0,
         max=1.0e6,
-        doc="the particles' maps may use this many MB of tiles: above 80 % the filter"
+        doc="the particles' maps may use this many MB of tiles: above 90 % the filter"
         " resamples to fewer particles (counted in stats: memory_cuts), and lets the count"
-        " grow back below 50 % (0 = no limit)",
+        " grow back below 60 % (0 = no limit)",
     )
 
     def __post_init__(self) -> None:
