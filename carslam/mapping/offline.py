@@ -27,13 +27,13 @@ from carslam.io.inputs import MapInput
 from carslam.io.mapfiles import write_map, write_map_png
 from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb
 from carslam.io.trajectory import write_trajectory_csv
-from carslam.sensor.types import LaserScan
 from carslam.mapping.api import (
     FilterFactory,
     default_filter_factory,
     fill_trajectory,
 )
 from carslam.progress import Progress
+from carslam.sensor.types import LaserScan
 
 if TYPE_CHECKING:
     from carslam.mapping.config import SlamConfig
