@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+import pytest
 
 from carslam.sensor.config import CanConfig
 
@@ -37,12 +40,28 @@ def test_drop_in_raises_rmem_max_above_the_daemons_receive_buffer() -> None:
 def test_drop_in_keys_are_real_sysctls() -> None:
     proc = Path("/proc/sys/net/core")
     if not proc.is_dir():
-        return  # not Linux: nothing to compare with
+        pytest.skip("no /proc/sys/net/core: not Linux, no sysctl keys to compare with")
     for key in _sysctl_settings(DROP_IN):
         assert (Path("/proc/sys") / key.replace(".", "/")).exists(), key
 
 
-def test_deployment_doc_installs_the_drop_in() -> None:
+def test_deployment_doc_installs_every_systemd_file_that_exists() -> None:
+    """Each ``cp systemd/NAME DEST`` of docs/deployment.md copies a file of the tree, and
+    every unit, drop-in and network file in systemd/ is installed by one of them."""
     text = (ROOT / "docs" / "deployment.md").read_text("utf-8")
-    assert "cp systemd/60-carslam-can.conf /etc/sysctl.d/" in text
-    assert "sysctl --system" in text
+    copied = re.findall(r"^cp (systemd/\S+) (\S+)", text, flags=re.MULTILINE)
+    assert copied, "docs/deployment.md installs nothing from systemd/"
+    for src, dest in copied:
+        assert (ROOT / src).is_file(), f"docs/deployment.md copies {src}, which does not exist"
+        assert dest.startswith("/etc/"), f"{src} is copied to {dest}, not under /etc"
+    installed = {Path(src).name for src, _ in copied}
+    shipped = {
+        p.name
+        for p in (ROOT / "systemd").iterdir()
+        if p.suffix in {".service", ".conf", ".network", ".toml"}
+    }
+    assert shipped <= installed, (
+        f"not installed by docs/deployment.md: {sorted(shipped - installed)}"
+    )
+    # the drop-in only takes effect once sysctl reloads it
+    assert re.search(r"^sysctl --system", text, flags=re.MULTILINE)
