@@ -57,8 +57,10 @@ ALLOWED_SUBSCRIPTIONS: frozenset[bytes] = frozenset(
     for t in schema.TOPICS
     for n in range(len(t) + len(schema.TOPIC_SEP) + 1)
 )
-#: a subscription message (1 flag byte + the prefix) longer than this drops the peer (libzmq)
-MAX_SUBSCRIPTION_BYTES = 64
+#: a subscription message (1 flag byte + the prefix) longer than this drops the peer (libzmq).
+#: libzmq applies the same limit to the ZMTP handshake's commands, and CURVE's INITIATE (with
+#: its metadata) is a few hundred bytes: a smaller limit refuses every CURVE subscriber.
+MAX_SUBSCRIPTION_BYTES = 1024
 #: subscriptions are read at most this often (and at most 64 at a time) from the sends: a
 #: subscription flood costs the loop a bounded share
 SUBSCRIPTION_POLL_S = 0.02
