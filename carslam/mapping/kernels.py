@@ -85,59 +85,6 @@ P_PRIOR_XY = 17
 P_PRIOR_YAW = 18
 N_PARAMS = 19
 
-# -- cells ---------------------------------------------------------------------------------------
-
-
-@kernel
-def _tile_of(table: npt.NDArray[np.int32], tx0: int, ty0: int, shift: int, x: int, y: int) -> int:
-    """The tile holding global cell (x, y) in this grid; -1 outside it or never observed."""
-    i = (y >> shift) - ty0
-    j = (x >> shift) - tx0
-    if i < 0 or j < 0 or i >= table.shape[0] or j >= table.shape[1]:
-        return -1
-    return int(table[i, j])
-
-
-@kernel
-def _wall_point(
-    tiles: npt.NDArray[np.float32],
-    table: npt.NDArray[np.int32],
-    tx0: int,
-    ty0: int,
-    shift: int,
-    res: float,
-    fullness: float,
-    x: int,
-    y: int,
-    x_back: int,
-    y_back: int,
-) -> tuple[bool, float, float]:
-    """The matcher's wall point of cell (x, y): ``(usable, mx, my)``, its mean endpoint.
-
-    Usable when the cell is occupied (hits > 0, visits > 0, hits > ``fullness`` x visits) and passes
-    GMapping's free-cell test: the cell ``(x_back, y_back)`` one step back towards the sensor
-    is not occupied (not visited, or hits < ``fullness`` x visits).
-    """
-    tile = _tile_of(table, tx0, ty0, shift, x, y)
-    if tile < 0:
-        return False, 0.0, 0.0
-    mask = (1 << shift) - 1
-    cr = y & mask
-    cq = x & mask
-    hits = tiles[tile, HITS, cr, cq]
-    visits = tiles[tile, VISITS, cr, cq]
-    if hits <= 0.0 or visits <= 0.0 or hits <= fullness * visits:
-        return False, 0.0, 0.0
-    back = _tile_of(table, tx0, ty0, shift, x_back, y_back)
-    if back >= 0:
-        v2 = tiles[back, VISITS, y_back & mask, x_back & mask]
-        if v2 > 0.0 and tiles[back, HITS, y_back & mask, x_back & mask] >= fullness * v2:
-            return False, 0.0, 0.0
-    mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
-    my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
-    return True, mx, my
-
-
 # -- likelihood ---------------------------------------------------------------------------------
 
 
@@ -182,6 +129,9 @@ def _loglik_bounded(
     fullness = params[P_FULLNESS]
     two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
     null2 = params[P_LIK_NULL] ** 2
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
     c = math.cos(pose[2])
     s = math.sin(pose[2])
     total = 0.0
@@ -198,11 +148,33 @@ def _loglik_bounded(
         best = null2
         for dy in range(-1, 2):
             for dx in range(-1, 2):
-                ok, mx, my = _wall_point(
-                    tiles, table, tx0, ty0, shift, res, fullness, cx + dx, cy + dy, fx + dx, fy + dy
-                )
-                if not ok:
+                x = cx + dx
+                y = cy + dy
+                ti = (y >> shift) - ty0
+                tj = (x >> shift) - tx0
+                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
                     continue
+                tile = table[ti, tj]
+                if tile < 0:
+                    continue
+                cr = y & mask
+                cq = x & mask
+                hits = tiles[tile, HITS, cr, cq]
+                if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
+                    continue
+                # GMapping's free-cell test: the cell one step back is not occupied
+                x2 = fx + dx
+                y2 = fy + dy
+                ti = (y2 >> shift) - ty0
+                tj = (x2 >> shift) - tx0
+                if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
+                    tile2 = table[ti, tj]
+                    if tile2 >= 0:
+                        v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
+                        if v2 > 0.0 and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2:
+                            continue
+                mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
+                my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
                 d2 = (ex - mx) ** 2 + (ey - my) ** 2
                 if d2 < best:
                     best = d2
@@ -273,6 +245,9 @@ def _gauss_newton(
     inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
     inv_s2 = 1.0 / (sigma * sigma)
     line_spread2 = (0.25 * res) ** 2
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
     used = 0
     for _it in range(iterations):
         h[:, :] = 0.0
@@ -299,12 +274,36 @@ def _gauss_newton(
             syy = 0.0
             for dy in range(-radius, radius + 1):
                 for dx in range(-radius, radius + 1):
-                    ok, mx, my = _wall_point(
-                        tiles, table, tx0, ty0, shift, res, fullness,
-                        cx + dx, cy + dy, fx + dx, fy + dy,
-                    )  # fmt: skip
-                    if not ok:
+                    x = cx + dx
+                    y = cy + dy
+                    ti = (y >> shift) - ty0
+                    tj = (x >> shift) - tx0
+                    if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
                         continue
+                    tile = table[ti, tj]
+                    if tile < 0:
+                        continue
+                    cr = y & mask
+                    cq = x & mask
+                    hits = tiles[tile, HITS, cr, cq]
+                    if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
+                        continue
+                    # GMapping's free-cell test: the cell one step back is not occupied
+                    x2 = fx + dx
+                    y2 = fy + dy
+                    ti = (y2 >> shift) - ty0
+                    tj = (x2 >> shift) - tx0
+                    if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
+                        tile2 = table[ti, tj]
+                        if tile2 >= 0:
+                            v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
+                            if (
+                                v2 > 0.0
+                                and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2
+                            ):
+                                continue
+                    mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
+                    my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
                     qx = ex - mx
                     qy = ey - my
                     g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
@@ -600,7 +599,11 @@ def _is_wall(
     y: int,
 ) -> bool:
     """Cell (x, y) of this grid has hits > ``NO_RETURN_STOP`` x visits (no-return rays stop)."""
-    t = _tile_of(table, tx0, ty0, shift, x, y)
+    i = (y >> shift) - ty0
+    j = (x >> shift) - tx0
+    if i < 0 or j < 0 or i >= table.shape[0] or j >= table.shape[1]:
+        return False
+    t = table[i, j]
     if t < 0:
         return False
     mask = (1 << shift) - 1
@@ -773,33 +776,6 @@ def _occ_py(
     return float(cell[HITS] / cell[VISITS])
 
 
-def _wall_point_py(
-    tiles: np.ndarray,
-    table: np.ndarray,
-    tx0: int,
-    ty0: int,
-    shift: int,
-    res: float,
-    fullness: float,
-    x: int,
-    y: int,
-    x_back: int,
-    y_back: int,
-) -> tuple[bool, float, float]:
-    """Twin of :func:`_wall_point`."""
-    t = 1 << shift
-    cell = _cell_py(tiles, table, tx0, ty0, t, x, y)
-    if cell is None or cell[VISITS] <= 0 or cell[HITS] <= 0:
-        return False, 0.0, 0.0
-    if cell[HITS] <= fullness * cell[VISITS]:
-        return False, 0.0, 0.0
-    if _occ_py(tiles, table, tx0, ty0, t, x_back, y_back) >= fullness:
-        return False, 0.0, 0.0
-    mx = x * res + float(cell[SUM_DX] / cell[HITS])
-    my = y * res + float(cell[SUM_DY] / cell[HITS])
-    return True, mx, my
-
-
 def _walls_py(
     tiles: np.ndarray,
     table: np.ndarray,
@@ -812,16 +788,25 @@ def _walls_py(
     u: np.ndarray,
     radius: int,
 ) -> list[tuple[float, float]]:
+    t = 1 << shift
     cx, cy = math.floor(e[0] / res), math.floor(e[1] / res)
     fx, fy = math.floor((e[0] - u[0] * res) / res), math.floor((e[1] - u[1] * res) / res)
     walls = []
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
-            ok, mx, my = _wall_point_py(
-                tiles, table, tx0, ty0, shift, res, fullness, cx + dx, cy + dy, fx + dx, fy + dy
+            cell = _cell_py(tiles, table, tx0, ty0, t, cx + dx, cy + dy)
+            if cell is None or cell[VISITS] <= 0 or cell[HITS] <= 0:
+                continue
+            if cell[HITS] <= fullness * cell[VISITS]:
+                continue
+            if _occ_py(tiles, table, tx0, ty0, t, fx + dx, fy + dy) >= fullness:
+                continue
+            walls.append(
+                (
+                    (cx + dx) * res + float(cell[SUM_DX] / cell[HITS]),
+                    (cy + dy) * res + float(cell[SUM_DY] / cell[HITS]),
+                )
             )
-            if ok:
-                walls.append((mx, my))
     return walls
 
 

@@ -269,33 +269,9 @@ def _random_grid(rng: np.random.Generator, shift: int = 3, n_tiles: int = 6):
     return tiles, table
 
 
-def _compare_wall_points(tiles: np.ndarray, table: np.ndarray, shift: int, seed: int) -> int:
-    rng = np.random.default_rng(seed)
-    tx0, ty0, t = -1, -2, 1 << shift
-    lo_x, hi_x = tx0 * t - 2, (tx0 + table.shape[1]) * t + 2
-    lo_y, hi_y = ty0 * t - 2, (ty0 + table.shape[0]) * t + 2
-    usable = 0
-    for _ in range(600):
-        x, xb = (int(v) for v in rng.integers(lo_x, hi_x, 2))
-        y, yb = (int(v) for v in rng.integers(lo_y, hi_y, 2))
-        args = (tiles, table, tx0, ty0, shift, 0.05, 0.1, x, y, xb, yb)
-        got = kernels._wall_point(*args)
-        want = kernels._wall_point_py(*args)
-        assert got[0] == want[0], (x, y, xb, yb)
-        np.testing.assert_array_equal(np.array(got[1:]), np.array(want[1:]))
-        usable += int(got[0])
-    return usable
-
-
-def test_wall_point_matches_twin() -> None:
-    tiles, table = _random_grid(np.random.default_rng(11))
-    usable = _compare_wall_points(tiles, table, 3, seed=1)
-    assert 20 < usable < 580  # both answers occur
-
-
 def test_kernels_match_twins_on_nan_and_inf_cells() -> None:
     """A corrupted map (NaN or inf in a cell's channel) gives the kernel's and the twin's answer
-    the same: the cell test and the likelihood, value for value (NaN where NaN)."""
+    the same: the likelihood and the matched count, value for value (NaN where NaN)."""
     rng = np.random.default_rng(12)
     tiles, table = _random_grid(rng)
     # one bad channel in each of 120 cells
@@ -304,7 +280,6 @@ def test_kernels_match_twins_on_nan_and_inf_cells() -> None:
     for k, cell in enumerate(cells):
         i, r, q = cell // (t * t), (cell // t) % t, cell % t
         tiles[i, rng.integers(0, 4), r, q] = np.nan if k % 2 else np.inf
-    _compare_wall_points(tiles, table, 3, seed=2)
     cfg = SlamConfig(tile_cells=8)
     params = matcher_params(cfg)
     pts = rng.uniform(-0.3, 0.3, (40, 2))
