@@ -66,6 +66,8 @@ DEBIAN_DISTS = {
 }
 REQUIRED_FROM_DEBIAN = ("numba", "numpy")  # the point of the check
 PIP_REQUIREMENTS = ("cantools>=39,<40.5", "pytest>=7", "hypothesis>=6.60")
+#: test folders of laptop-side extras: not installed on the car, so not run on its packages
+LAPTOP_ONLY_TESTS = ("fox",)
 KERNEL_TEST_GLOBS = (
     "tests/mapping/test_kernels*.py",
     "tests/mapping/test_aot*.py",
@@ -242,6 +244,8 @@ def run_checks(venv: Path) -> dict[str, Any]:
                 "-m",
                 "not slow and not hil and not bench",
                 *(f"--ignore={p.relative_to(REPO)}" for p in files),
+                # laptop-side extras that Debian's car stack does not carry (carslam[foxglove])
+                *(f"--ignore=tests/{d}" for d in LAPTOP_ONLY_TESTS),
                 "tests",
             ],
             cwd=REPO,
