@@ -233,8 +233,10 @@ class StreamClient:
         if msg is None:
             return
         if isinstance(msg, schema.SnapshotReply):
-            pending = self._snapshot_pending
-            if pending is not None and msg.seq == pending[0]:
+            # any answer to one of our requests will do while we still need one: under load a
+            # reply can take longer than snapshot_retry_s, and insisting on the newest request's
+            # answer would then refuse every reply
+            if self._snapshot_pending is not None and self.map.need_snapshot:
                 self._snapshot_pending = None
                 self.map.on_snapshot(msg.map)
             else:

@@ -359,8 +359,10 @@ class MapAssembler:
             self._drain()
             return
         if st is None or st.stream != msg.stream or self.need_snapshot:
-            if st is not None and st.stream != msg.stream and not self.need_snapshot:
-                self.stats["stream_changes"] += 1
+            if not self.need_snapshot:
+                # a delta with no base: a restarted publisher, or the first keyframe was missed
+                # (a "no map yet" snapshot reply, then the SUB joined after the keyframe)
+                self.stats["stream_changes" if st is not None else "missed_keyframes"] += 1
                 self.need_snapshot = True
             self._buffer.append(msg)
             return

@@ -141,6 +141,27 @@ def test_late_joiner_gets_snapshot_then_buffered_deltas() -> None:
     assert asm.state is not None and asm.state.seq == 7
 
 
+def test_missed_first_keyframe_after_an_empty_snapshot_asks_again() -> None:
+    """A client that joins before the daemon has a map gets "no map yet"; if its SUB socket
+    then misses the first keyframe (slow joiner), the deltas alone must make it ask again."""
+    clock = Clock()
+    rng = np.random.default_rng(3)
+    t = tiler(clock, period=1e9)
+    asm = ms.MapAssembler()
+    asm.on_snapshot(None)
+    assert not asm.need_snapshot and asm.state is None
+    grid = np.full((32, 32), -1, np.int8)
+    publish(t, grid, (0.0, 0.0))  # the keyframe: missed
+    paint(rng, grid)
+    for m in publish(t, grid, (0.0, 0.0)):
+        asm.on_message(m)
+    assert asm.need_snapshot and asm.state is None and asm.stats["missed_keyframes"] == 1
+    state = t.snapshot()
+    assert state is not None
+    asm.on_snapshot(wire([ms.snapshot_message(state, t.tile_cells)])[0])
+    assert_same(asm, grid, (0.0, 0.0))
+
+
 def test_missed_delta_triggers_resync() -> None:
     clock = Clock()
     rng = np.random.default_rng(2)
