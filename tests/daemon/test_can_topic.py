@@ -101,6 +101,8 @@ def test_can_topic_carries_the_recordings_frames_to_a_subscriber(
     pub = doc["transport"]["pub"]
     assert batches and pub["sent_can"] >= len(batches) and pub.get("can_overflow", 0) == 0
     got: dict[str, int] = {}
+    first_ns: dict[str, int] = {}
+    last_ns: dict[str, int] = {}
     for b in batches:
         assert 0 < len(b) <= 512 and b.dropped == 0
         for name, series in b.frames.items():
@@ -111,11 +113,18 @@ def test_can_topic_carries_the_recordings_frames_to_a_subscriber(
                     expected[key]
                 ), key
                 got[name] = got.get(name, 0) + 1
+                first_ns[name] = min(first_ns.get(name, key[1]), key[1])
+                last_ns[name] = max(last_ns.get(name, key[1]), key[1])
     n_expected = {n: sum(1 for k in expected if k[0] == n) for n, _ in expected}
-    # the client subscribed before the replay started: it got (almost) every frame
-    assert got["ODOMETRY"] >= 0.9 * n_expected["ODOMETRY"] >= 0.9 * 100 * SECONDS * 0.9
-    assert got["STM32_STATUS"] >= 0.9 * n_expected["STM32_STATUS"]
-    assert got.get("DRIVE_CMD", 0) >= 0.9 * n_expected["DRIVE_CMD"]  # the recording's host
+    assert n_expected["ODOMETRY"] >= 0.9 * 100 * SECONDS
+    # the client subscribed before the replay started, but its SUB socket connects only once
+    # the replay has bound (ZeroMQ's slow joiner: a loaded machine loses the first few tenths
+    # of a second); from its first frame of a kind to its last (the replay's end may cut the
+    # last batch), it got every one of that kind
+    for name in ("ODOMETRY", "STM32_STATUS", "DRIVE_CMD"):  # DRIVE_CMD: the recording's host
+        assert got.get(name, 0) >= 0.75 * n_expected[name], (name, got, n_expected)
+        span = sum(1 for n, t in expected if n == name and first_ns[name] <= t <= last_ns[name])
+        assert got[name] == span, (name, got[name], span)
     assert "LIDAR_SEGMENT" not in got and client.stats["missed_can"] == 0
     # batched: about every 100 ms, not a message per frame
     assert len(batches) < sum(got.values()) / 5
