@@ -45,7 +45,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FunctionType, ModuleType
-from typing import Any, TypeVar
+from typing import Any, TypeVar, overload
 
 import numpy as np
 
@@ -54,6 +54,9 @@ log = logging.getLogger(__name__)
 F = TypeVar("F", bound=Callable[..., Any])
 
 JIT_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "error_model": "numpy"}
+#: the extra numba option of a helper kernel declared with ``@kernel(inline=True)``: numba
+#: inlines its IR into every kernel that calls it (no call; see :func:`kernel`)
+INLINE_OPTIONS: dict[str, Any] = {"inline": "always"}
 
 #: environment: auto | jit | aot
 ENV_BACKEND = "CARSLAM_KERNELS"
@@ -178,6 +181,7 @@ class ModuleKernels:
     extension: ModuleType | None = None  #: the AOT module in use
     extension_path: Path | None = None
     functions: dict[str, FunctionType] = field(default_factory=dict)  #: name -> Python function
+    inline: set[str] = field(default_factory=set)  #: the helper kernels numba inlines
     _jit: dict[str, Any] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -200,7 +204,7 @@ class ModuleKernels:
                     twin.__qualname__ = func.__qualname__
                     twin.__module__ = func.__module__
                     twin.__doc__ = func.__doc__
-                    self._jit[fname] = numba.njit(**JIT_OPTIONS)(twin)
+                    self._jit[fname] = numba.njit(**jit_options(fname in self.inline))(twin)
                 scope.update(self._jit)
             return self._jit[name]
 
@@ -494,18 +498,46 @@ class LazyKernel:
         return f"<LazyKernel {self._state.name}.{self.py_func.__name__}>"
 
 
-def kernel(func: F) -> F:
-    """Compile ``func`` with carslam's numba flags (or take it from the module's AOT build)."""
+def jit_options(inline: bool = False) -> dict[str, Any]:
+    """numba's options for a kernel: :data:`JIT_OPTIONS`, with :data:`INLINE_OPTIONS` if
+    ``inline``."""
+    return {**JIT_OPTIONS, **INLINE_OPTIONS} if inline else dict(JIT_OPTIONS)
+
+
+@overload
+def kernel(func: F, *, inline: bool = False) -> F: ...
+
+
+@overload
+def kernel(*, inline: bool = False) -> Callable[[F], F]: ...
+
+
+def kernel(func: F | None = None, *, inline: bool = False) -> F | Callable[[F], F]:
+    """Compile ``func`` with carslam's numba flags (or take it from the module's AOT build).
+
+    ``@kernel(inline=True)`` declares a helper kernel that numba inlines into the kernels
+    calling it, at the level of its IR (``inline="always"``, also in the AOT build), before
+    LLVM sees them.  Inside a hot loop a called helper costs: numba counts references to its
+    array arguments (atomic NRT increments and decrements) that LLVM cannot remove.  Inlined,
+    the arrays are still counted wherever the helper's control flow leaves them dead in
+    different branches; so an inline helper that takes arrays is one loop that keeps them
+    alive to its one exit (as :func:`carslam.mapping.kernels._wall_points`), not a per-cell
+    test with early returns (measured in docs/slam.md, "Helper kernels in the hot loops").
+    """
+    if func is None:
+        return functools.partial(kernel, inline=inline)
     state = _module_state(func.__module__)
     if not isinstance(func, FunctionType):
         raise TypeError(f"kernel: {func!r} is not a plain function")
     state.functions[func.__name__] = func
+    if inline:
+        state.inline.add(func.__name__)
     if state.backend == "aot":
         from carslam.mapping.signatures import EXPORTS
 
         aot = getattr(state.extension, func.__name__, None)
         if aot is not None and func.__name__ in EXPORTS[state.name].kernels:
-            return AotKernel(state, func, aot)  # type: ignore[return-value]
-        return LazyKernel(state, func)  # type: ignore[return-value]
+            return AotKernel(state, func, aot)
+        return LazyKernel(state, func)
     numba = _import_numba()
-    return numba.njit(**JIT_OPTIONS)(func)  # type: ignore[no-any-return,unused-ignore]
+    return numba.njit(**jit_options(inline))(func)  # type: ignore[no-any-return,unused-ignore]

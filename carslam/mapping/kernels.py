@@ -85,6 +85,77 @@ P_PRIOR_XY = 17
 P_PRIOR_YAW = 18
 N_PARAMS = 19
 
+# -- cells ---------------------------------------------------------------------------------------
+
+
+@kernel(inline=True)
+def _wall_points(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    res: float,
+    fullness: float,
+    cx: int,
+    cy: int,
+    fx: int,
+    fy: int,
+    radius: int,
+    out: FloatArray,
+) -> int:
+    """The matcher's wall points around an endpoint: writes them to ``out[:n]``, returns n.
+
+    The endpoint lies in cell ``(cx, cy)``, the cell one step back towards the sensor is
+    ``(fx, fy)``.  For each cell ``(cx + dx, cy + dy)`` of the window ``|dx|, |dy| <=
+    radius`` (row by row): the cell is a wall point if it is occupied (hits > 0, visits > 0, hits >
+    ``fullness`` x visits) and passes GMapping's free-cell test (its cell one step back, ``(fx
+    + dx, fy + dy)``, is not occupied: never seen, or hits < ``fullness`` x visits); its
+    mean endpoint ``corner + sum / hits`` goes to ``out`` (``(2 radius + 1)^2`` rows).
+
+    Inlined into :func:`_loglik_bounded` and :func:`_gauss_newton` (the one cell lookup and
+    free-cell test of both) at no measurable cost; the same test as a per-cell helper that
+    returns early, called or inlined, made the matcher 4-11x slower (docs/slam.md, "Helper
+    kernels in the hot loops").
+    """
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
+    n = 0
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            x = cx + dx
+            y = cy + dy
+            ti = (y >> shift) - ty0
+            tj = (x >> shift) - tx0
+            if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
+                continue
+            tile = table[ti, tj]
+            if tile < 0:
+                continue
+            cr = y & mask
+            cq = x & mask
+            hits = tiles[tile, HITS, cr, cq]
+            visits = tiles[tile, VISITS, cr, cq]
+            if hits <= 0.0 or visits <= 0.0 or hits <= fullness * visits:
+                continue
+            # GMapping's free-cell test: the cell one step back is not occupied
+            x2 = fx + dx
+            y2 = fy + dy
+            ti = (y2 >> shift) - ty0
+            tj = (x2 >> shift) - tx0
+            if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
+                tile2 = table[ti, tj]
+                if tile2 >= 0:
+                    v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
+                    if v2 > 0.0 and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2:
+                        continue
+            out[n, 0] = x * res + tiles[tile, SUM_DX, cr, cq] / hits
+            out[n, 1] = y * res + tiles[tile, SUM_DY, cr, cq] / hits
+            n += 1
+    return n
+
+
 # -- likelihood ---------------------------------------------------------------------------------
 
 
@@ -106,7 +177,10 @@ def pose_loglik(
     where ``d`` is the distance to the nearest valid wall point in the 3x3 cells around the
     endpoint.
     """
-    return _loglik_bounded(tiles, table, tx0, ty0, shift, pose, points, dirs, params, -math.inf)
+    walls = np.empty((9, 2))
+    return _loglik_bounded(
+        tiles, table, tx0, ty0, shift, pose, points, dirs, params, -math.inf, walls
+    )
 
 
 @kernel
@@ -121,6 +195,7 @@ def _loglik_bounded(
     dirs: FloatArray,
     params: FloatArray,
     floor: float,
+    walls: FloatArray,
 ) -> tuple[float, int]:
     """:func:`pose_loglik`, given up (log-likelihood -inf) as soon as the partial sum drops to
     ``floor`` or below: every endpoint's term is <= 0, so the pose cannot beat ``floor`` any
@@ -129,9 +204,6 @@ def _loglik_bounded(
     fullness = params[P_FULLNESS]
     two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2
     null2 = params[P_LIK_NULL] ** 2
-    mask = (1 << shift) - 1
-    nty = table.shape[0]
-    ntx = table.shape[1]
     c = math.cos(pose[2])
     s = math.sin(pose[2])
     total = 0.0
@@ -146,38 +218,15 @@ def _loglik_bounded(
         fx = math.floor((ex - ux * res) / res)
         fy = math.floor((ey - uy * res) / res)
         best = null2
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                x = cx + dx
-                y = cy + dy
-                ti = (y >> shift) - ty0
-                tj = (x >> shift) - tx0
-                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
-                    continue
-                tile = table[ti, tj]
-                if tile < 0:
-                    continue
-                cr = y & mask
-                cq = x & mask
-                hits = tiles[tile, HITS, cr, cq]
-                if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
-                    continue
-                # GMapping's free-cell test: the cell one step back is not occupied
-                x2 = fx + dx
-                y2 = fy + dy
-                ti = (y2 >> shift) - ty0
-                tj = (x2 >> shift) - tx0
-                if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
-                    tile2 = table[ti, tj]
-                    if tile2 >= 0:
-                        v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
-                        if v2 > 0.0 and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2:
-                            continue
-                mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
-                my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
-                d2 = (ex - mx) ** 2 + (ey - my) ** 2
-                if d2 < best:
-                    best = d2
+        n_walls = _wall_points(
+            tiles, table, tx0, ty0, shift, res, fullness, cx, cy, fx, fy, 1, walls
+        )
+        for iw in range(n_walls):
+            mx = walls[iw, 0]
+            my = walls[iw, 1]
+            d2 = (ex - mx) ** 2 + (ey - my) ** 2
+            if d2 < best:
+                best = d2
         if best < null2:
             matched += 1
         total -= best / two_s2
@@ -245,9 +294,7 @@ def _gauss_newton(
     inv_two_s2 = 1.0 / (2.0 * sigma * sigma)
     inv_s2 = 1.0 / (sigma * sigma)
     line_spread2 = (0.25 * res) ** 2
-    mask = (1 << shift) - 1
-    nty = table.shape[0]
-    ntx = table.shape[1]
+    walls = np.empty(((2 * radius + 1) ** 2, 2))
     used = 0
     for _it in range(iterations):
         h[:, :] = 0.0
@@ -272,49 +319,23 @@ def _gauss_newton(
             sxx = 0.0
             sxy = 0.0
             syy = 0.0
-            for dy in range(-radius, radius + 1):
-                for dx in range(-radius, radius + 1):
-                    x = cx + dx
-                    y = cy + dy
-                    ti = (y >> shift) - ty0
-                    tj = (x >> shift) - tx0
-                    if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
-                        continue
-                    tile = table[ti, tj]
-                    if tile < 0:
-                        continue
-                    cr = y & mask
-                    cq = x & mask
-                    hits = tiles[tile, HITS, cr, cq]
-                    if hits <= 0.0 or hits <= fullness * tiles[tile, VISITS, cr, cq]:
-                        continue
-                    # GMapping's free-cell test: the cell one step back is not occupied
-                    x2 = fx + dx
-                    y2 = fy + dy
-                    ti = (y2 >> shift) - ty0
-                    tj = (x2 >> shift) - tx0
-                    if ti >= 0 and tj >= 0 and ti < nty and tj < ntx:
-                        tile2 = table[ti, tj]
-                        if tile2 >= 0:
-                            v2 = tiles[tile2, VISITS, y2 & mask, x2 & mask]
-                            if (
-                                v2 > 0.0
-                                and tiles[tile2, HITS, y2 & mask, x2 & mask] >= fullness * v2
-                            ):
-                                continue
-                    mx = x * res + tiles[tile, SUM_DX, cr, cq] / hits
-                    my = y * res + tiles[tile, SUM_DY, cr, cq] / hits
-                    qx = ex - mx
-                    qy = ey - my
-                    g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
-                    if g < 1e-6:
-                        continue
-                    sw += g
-                    sx += g * mx
-                    sy += g * my
-                    sxx += g * mx * mx
-                    sxy += g * mx * my
-                    syy += g * my * my
+            n_walls = _wall_points(
+                tiles, table, tx0, ty0, shift, res, fullness, cx, cy, fx, fy, radius, walls
+            )
+            for iw in range(n_walls):
+                mx = walls[iw, 0]
+                my = walls[iw, 1]
+                qx = ex - mx
+                qy = ey - my
+                g = math.exp(-(qx * qx + qy * qy) * inv_two_s2)
+                if g < 1e-6:
+                    continue
+                sw += g
+                sx += g * mx
+                sy += g * my
+                sxx += g * mx * mx
+                sxy += g * mx * my
+                syy += g * my * my
             if sw <= 0.0:
                 continue
             used += 1
@@ -541,6 +562,7 @@ def capture_search(
     kxy = math.floor(radius_m / step_m + 1e-9)
     kt = math.floor(yaw_rad / yaw_step_rad + 1e-9) if yaw_step_rad > 0.0 else 0
     trial = np.empty(3)
+    walls = np.empty((9, 2))
     out_pose[:] = pose
     best, _ = pose_loglik(tiles, table, tx0, ty0, shift, pose, points, dirs, params)
     for k in range(-kt, kt + 1):
@@ -550,7 +572,7 @@ def capture_search(
             for j in range(-kxy, kxy + 1):
                 trial[1] = pose[1] + j * step_m
                 lik, _ = _loglik_bounded(
-                    tiles, table, tx0, ty0, shift, trial, points, dirs, params, best
+                    tiles, table, tx0, ty0, shift, trial, points, dirs, params, best, walls
                 )
                 if lik > best:
                     best = lik
@@ -776,7 +798,7 @@ def _occ_py(
     return float(cell[HITS] / cell[VISITS])
 
 
-def _walls_py(
+def _wall_points_py(
     tiles: np.ndarray,
     table: np.ndarray,
     tx0: int,
@@ -784,13 +806,14 @@ def _walls_py(
     shift: int,
     res: float,
     fullness: float,
-    e: np.ndarray,
-    u: np.ndarray,
+    cx: int,
+    cy: int,
+    fx: int,
+    fy: int,
     radius: int,
 ) -> list[tuple[float, float]]:
+    """Twin of :func:`_wall_points`: the list of wall points."""
     t = 1 << shift
-    cx, cy = math.floor(e[0] / res), math.floor(e[1] / res)
-    fx, fy = math.floor((e[0] - u[0] * res) / res), math.floor((e[1] - u[1] * res) / res)
     walls = []
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
@@ -808,6 +831,23 @@ def _walls_py(
                 )
             )
     return walls
+
+
+def _walls_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    res: float,
+    fullness: float,
+    e: np.ndarray,
+    u: np.ndarray,
+    radius: int,
+) -> list[tuple[float, float]]:
+    cx, cy = math.floor(e[0] / res), math.floor(e[1] / res)
+    fx, fy = math.floor((e[0] - u[0] * res) / res), math.floor((e[1] - u[1] * res) / res)
+    return _wall_points_py(tiles, table, tx0, ty0, shift, res, fullness, cx, cy, fx, fy, radius)
 
 
 def _turn(yaw: float, v: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -203,6 +204,30 @@ def test_kernels_are_compiled_nogil() -> None:
     assert math.isfinite(float(kernels.N_PARAMS))
 
 
+@pytest.mark.slow
+def test_wall_point_helper_is_inlined_without_reference_counting() -> None:
+    """The hot loops call no function for their cells: ``_wall_points`` is inlined into them
+    and leaves no reference counting of its arrays in the loop (the 4-11x of docs/slam.md,
+    "Helper kernels in the hot loops")."""
+    if kernels.BACKEND != "jit":
+        pytest.skip(f"the {kernels.BACKEND} backend: no numba dispatchers to inspect")
+    import numba
+
+    assert kernels._wall_points.targetoptions.get("inline") == "always"
+    cfg, maps, segs, truth = _built_maps()
+    prep = prepare_scan(synth.make_scan(segs, truth[1], n_bins=90), cfg)
+    # a fresh compilation (the cached one keeps no IR), with the kernels' flags
+    loglik = numba.njit(nogil=True, error_model="numpy")(kernels._loglik_bounded.py_func)
+    args = (maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, truth[1])
+    got = loglik(*args, prep.points, prep.dirs, matcher_params(cfg), -math.inf, np.empty((9, 2)))
+    want = kernels.pose_loglik(*args, prep.points, prep.dirs, matcher_params(cfg))
+    assert got == want
+    ir = loglik.inspect_llvm(loglik.signatures[0])
+    assert not re.search(r"^.*\b(call|declare)\b.*_wall_points", ir, re.M)  # no call to it
+    # the function's own arguments, counted once at its entry (5 arrays + the scratch array)
+    assert ir.count("NRT_incref") <= 1 and ir.count("NRT_decref") <= 15
+
+
 @pytest.mark.parametrize("tile_cells", [8, 32])
 def test_capture_search_matches_twin(tile_cells: int) -> None:
     cfg, maps, segs, truth = _built_maps(tile_cells=tile_cells)
@@ -247,7 +272,8 @@ def test_bounded_loglik_is_pose_loglik_or_gives_up() -> None:
         want, want_matched = kernels.pose_loglik_py(*args, prep.points, prep.dirs, params)
 
         def bounded(floor: float, args: tuple = args) -> tuple[float, int]:
-            return kernels._loglik_bounded(*args, prep.points, prep.dirs, params, floor)
+            walls = np.empty((9, 2))
+            return kernels._loglik_bounded(*args, prep.points, prep.dirs, params, floor, walls)
 
         got, matched = bounded(-math.inf)
         assert got == pytest.approx(want, rel=1e-9, abs=1e-9) and matched == want_matched
@@ -267,6 +293,47 @@ def _random_grid(rng: np.random.Generator, shift: int = 3, n_tiles: int = 6):
     tiles[:, kernels.SUM_DY] = hits * rng.uniform(0.0, 0.05, (n_tiles, t, t))
     table = np.array([[0, 1, -1], [2, -1, 3], [4, 5, -1]], dtype=np.int32)
     return tiles, table
+
+
+def _compare_wall_points(tiles: np.ndarray, table: np.ndarray, shift: int, seed: int) -> int:
+    """The helper kernel against its twin on random windows (in, across and outside the
+    grid); returns how many wall points were found."""
+    rng = np.random.default_rng(seed)
+    tx0, ty0, t = -1, -2, 1 << shift
+    lo_x, hi_x = tx0 * t - 3, (tx0 + table.shape[1]) * t + 3
+    lo_y, hi_y = ty0 * t - 3, (ty0 + table.shape[0]) * t + 3
+    found = 0
+    for k in range(400):
+        radius = 1 + k % 3
+        cx, fx = (int(v) for v in rng.integers(lo_x, hi_x, 2))
+        cy, fy = (int(v) for v in rng.integers(lo_y, hi_y, 2))
+        if k % 2:  # the usual case: the cell one step back is a neighbour
+            fx, fy = cx + int(rng.integers(-1, 2)), cy + int(rng.integers(-1, 2))
+        out = np.full(((2 * radius + 1) ** 2, 2), -7.0)
+        args = (tiles, table, tx0, ty0, shift, 0.05, 0.1, cx, cy, fx, fy, radius)
+        n = kernels._wall_points(*args, out)
+        want = np.array(kernels._wall_points_py(*args)).reshape(-1, 2)
+        assert n == len(want), (cx, cy, fx, fy, radius)
+        np.testing.assert_array_equal(out[:n], want)
+        assert np.all(out[n:] == -7.0)  # nothing written past the n points
+        found += n
+    return found
+
+
+def test_wall_points_matches_twin() -> None:
+    tiles, table = _random_grid(np.random.default_rng(11))
+    assert _compare_wall_points(tiles, table, 3, seed=1) > 200
+
+
+def test_wall_points_matches_twin_on_nan_and_inf_cells() -> None:
+    """A NaN or inf channel in a cell: the same wall points (NaN where NaN), the same count."""
+    rng = np.random.default_rng(13)
+    tiles, table = _random_grid(rng)
+    n, _, t, _ = tiles.shape
+    for k, cell in enumerate(rng.choice(n * t * t, 120, replace=False)):
+        i, r, q = cell // (t * t), (cell // t) % t, cell % t
+        tiles[i, rng.integers(0, 4), r, q] = (np.nan, np.inf, -np.inf)[k % 3]
+    assert _compare_wall_points(tiles, table, 3, seed=2) > 200
 
 
 def test_kernels_match_twins_on_nan_and_inf_cells() -> None:
