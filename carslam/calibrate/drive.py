@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from carslam import reference_car as car
 from carslam.errors import CarslamError, InputError
 
 FloatArray = npt.NDArray[np.float64]
@@ -280,9 +281,9 @@ def load_drive(path: str | Path, world: Any = None) -> Drive:
         mount=can_cfg.lidar_mount,
         n_bins=n_bins,
         world=w,
-        wheelbase_m=_number(meta, "wheelbase_m", 0.26),
-        rear_track_m=_number(meta, "rear_track_m", 0.16),
-        pulse_m=_number(meta, "pulse_m", 0.0204),
+        wheelbase_m=_number(meta, "wheelbase_m", car.WHEELBASE_M),
+        rear_track_m=_number(meta, "rear_track_m", car.REAR_TRACK_M),
+        pulse_m=_number(meta, "pulse_m", car.WHEEL_CIRCUMFERENCE_M / car.MAGNETS_PER_WHEEL),
         t0_s=t0,
         damage=damage,
         gateway_stats=stats,

@@ -1,8 +1,9 @@
 """``[explore]``'s settings (:class:`ExploreConfig`): autonomous frontier exploration.
 
-Imports nothing but :mod:`carslam.config`, so reading a config file stays cheap.  The car's
-geometry (wheelbase, steering limit, body) is the reference car's (docs/reference-car.md);
-docs/explore.md explains every key.
+Imports nothing but :mod:`carslam.config` and :mod:`carslam.reference_car`, so reading a
+config file stays cheap.  The car's defaults (wheelbase, steering limit, throttle table, body)
+are the reference car's, from :mod:`carslam.reference_car`; docs/explore.md explains every
+key.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from carslam import reference_car as car
 from carslam.config import setting
 from carslam.errors import ConfigError
 
@@ -20,19 +22,28 @@ class ExploreConfig:
 
     enabled: bool = setting(True, doc="accept the explore command from clients at all")
     # -- the car -----------------------------------------------------------------------------
-    wheelbase_m: float = setting(0.26, min=0.05, max=2.0, doc="wheelbase l of the bicycle")
+    wheelbase_m: float = setting(
+        car.WHEELBASE_M, min=0.05, max=2.0, doc="wheelbase l of the bicycle"
+    )
     max_steering_deg: float = setting(
-        45.0, min=5.0, max=80.0, doc="wheel angle at +-100 % steering (the servo's limit)"
+        car.MAX_STEERING_DEG,
+        min=5.0,
+        max=80.0,
+        doc="wheel angle at +-100 % steering (the servo's limit)",
     )
     throttle_table_pct: tuple[float, ...] = setting(
-        (0.0, 5.0, 10.0, 15.0, 20.0, 100.0), doc="throttle points of the speed table"
+        car.THROTTLE_TABLE_PCT, doc="throttle points of the speed table"
     )
     throttle_table_m_s: tuple[float, ...] = setting(
-        (0.0, 0.0982, 0.233, 0.36, 0.49, 2.45), doc="speed at those points (m/s)"
+        car.THROTTLE_TABLE_M_S, doc="speed at those points (m/s)"
     )
-    body_rear_m: float = setting(0.06, min=0.0, max=2.0, doc="body behind the rear axle")
-    body_front_m: float = setting(0.34, min=0.0, max=3.0, doc="body ahead of the rear axle")
-    body_half_width_m: float = setting(0.095, min=0.01, max=1.0, doc="half the body width")
+    body_rear_m: float = setting(car.BODY_REAR_M, min=0.0, max=2.0, doc="body behind the rear axle")
+    body_front_m: float = setting(
+        car.BODY_FRONT_M, min=0.0, max=3.0, doc="body ahead of the rear axle"
+    )
+    body_half_width_m: float = setting(
+        car.BODY_HALF_WIDTH_M, min=0.01, max=1.0, doc="half the body width"
+    )
     # -- costmap and frontiers ---------------------------------------------------------------
     inflation_m: float = setting(
         0.1, min=0.0, max=1.0, doc="clearance kept between the body and any wall or unknown cell"

@@ -1,13 +1,15 @@
 """``[odometry]``: car geometry, sensor scales and the gyro-bias / distance fusion parameters.
 
-Defaults are the reference car (docs/reference-car.md): wheelbase 0.26 m, track 0.16 m, wheel
-circumference 0.204 m with 10 magnets (0.0204 m per Hall pulse), MPU-9250 at 131 LSB per deg/s.
+Defaults are the reference car (docs/reference-car.md, :mod:`carslam.reference_car`):
+wheelbase 0.26 m, track 0.16 m, wheel circumference 0.204 m with 10 magnets (0.0204 m per Hall
+pulse), MPU-9250 at 131 LSB per deg/s.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+from carslam import reference_car as car
 from carslam.config import setting
 
 
@@ -15,13 +17,15 @@ from carslam.config import setting
 class OdometryConfig:
     """How gyro and Hall-encoder samples become a dead-reckoned pose."""
 
-    wheelbase_m: float = setting(0.26, min=0.05, max=2.0, doc="front-to-rear axle distance, m")
-    track_m: float = setting(0.16, min=0.02, max=2.0, doc="rear wheel track, m")
+    wheelbase_m: float = setting(
+        car.WHEELBASE_M, min=0.05, max=2.0, doc="front-to-rear axle distance, m"
+    )
+    track_m: float = setting(car.REAR_TRACK_M, min=0.02, max=2.0, doc="rear wheel track, m")
     wheel_circumference_m: float = setting(
-        0.204, min=0.01, max=5.0, doc="rolling circumference of a rear wheel, m"
+        car.WHEEL_CIRCUMFERENCE_M, min=0.01, max=5.0, doc="rolling circumference of a rear wheel, m"
     )
     pulses_per_revolution: int = setting(
-        10, min=1, max=1000, doc="Hall magnets per wheel (pulses per revolution)"
+        car.MAGNETS_PER_WHEEL, min=1, max=1000, doc="Hall magnets per wheel (pulses per revolution)"
     )
     gyro_scale: float = setting(
         1.0, min=0.5, max=1.5, doc="calibrated gyro scale factor (true = measured / scale)"

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from carslam import reference_car as car
 from carslam.config import setting
 from carslam.errors import ConfigError
 
@@ -48,11 +49,16 @@ class CanConfig:
         doc="a scan is dropped when fewer than this fraction of its bins arrived",
     )
     lidar_mount_x_m: float = setting(
-        0.10, min=-2.0, max=2.0, doc="lidar x in the base (rear-axle) frame, m"
+        car.LIDAR_MOUNT[0], min=-2.0, max=2.0, doc="lidar x in the base (rear-axle) frame, m"
     )
-    lidar_mount_y_m: float = setting(0.0, min=-2.0, max=2.0, doc="lidar y in the base frame, m")
+    lidar_mount_y_m: float = setting(
+        car.LIDAR_MOUNT[1], min=-2.0, max=2.0, doc="lidar y in the base frame, m"
+    )
     lidar_mount_yaw_rad: float = setting(
-        0.0, min=-3.15, max=3.15, doc="lidar yaw in the base frame, rad (CCW positive)"
+        car.LIDAR_MOUNT[2],
+        min=-3.15,
+        max=3.15,
+        doc="lidar yaw in the base frame, rad (CCW positive)",
     )
     range_min_m: float = setting(0.15, min=0.0, max=5.0, doc="shortest valid lidar range, m")
     range_max_m: float = setting(12.0, min=0.5, max=100.0, doc="longest valid lidar range, m")

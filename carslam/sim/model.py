@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from carslam import reference_car as car
 from carslam.config import build, setting
 from carslam.errors import ConfigError, InputError, SimulationError
 from carslam.sim.effects import Effect, Terms, make_effect, parse_effect
@@ -43,23 +44,30 @@ PROFILES = ("ideal", "noisy")
 
 @dataclass(frozen=True)
 class CarParams:
-    """The reference car (docs/reference-car.md); units in the names."""
+    """The reference car (docs/reference-car.md); units in the names.  Its geometry and drive
+    defaults are :mod:`carslam.reference_car`'s (shared with ``[odometry]`` and ``[explore]``)."""
 
-    wheelbase_m: float = setting(0.26, min=0.05, max=2.0, doc="wheelbase l")
-    rear_track_m: float = setting(0.16, min=0.01, max=2.0, doc="rear track")
-    wheel_circumference_m: float = setting(0.204, min=0.01, max=5.0, doc="rear wheel")
-    magnets_per_wheel: int = setting(10, min=1, max=255, doc="Hall magnets per wheel")
+    wheelbase_m: float = setting(car.WHEELBASE_M, min=0.05, max=2.0, doc="wheelbase l")
+    rear_track_m: float = setting(car.REAR_TRACK_M, min=0.01, max=2.0, doc="rear track")
+    wheel_circumference_m: float = setting(
+        car.WHEEL_CIRCUMFERENCE_M, min=0.01, max=5.0, doc="rear wheel"
+    )
+    magnets_per_wheel: int = setting(
+        car.MAGNETS_PER_WHEEL, min=1, max=255, doc="Hall magnets per wheel"
+    )
     lidar_mount: tuple[float, float, float] = setting(
-        (0.10, 0.0, 0.0), doc="lidar x_m, y_m, yaw_rad relative to the rear-axle centre"
+        car.LIDAR_MOUNT, doc="lidar x_m, y_m, yaw_rad relative to the rear-axle centre"
     )
     throttle_table_pct: tuple[float, ...] = setting(
-        (0.0, 5.0, 10.0, 15.0, 20.0, 100.0), doc="throttle instruction points (thesis Tab. 6.3)"
+        car.THROTTLE_TABLE_PCT, doc="throttle instruction points (thesis Tab. 6.3)"
     )
     throttle_table_m_s: tuple[float, ...] = setting(
-        (0.0, 0.0982, 0.233, 0.36, 0.49, 2.45), doc="speed at those points, m/s"
+        car.THROTTLE_TABLE_M_S, doc="speed at those points, m/s"
     )
     speed_tau_s: float = setting(0.35, min=0.0, max=10.0, doc="speed first-order lag")
-    max_steering_deg: float = setting(45.0, min=1.0, max=80.0, doc="wheel angle at +-100 %")
+    max_steering_deg: float = setting(
+        car.MAX_STEERING_DEG, min=1.0, max=80.0, doc="wheel angle at +-100 %"
+    )
     steering_tau_s: float = setting(0.12, min=0.0, max=10.0, doc="servo first-order lag")
     gyro_noise_dps: float = setting(0.1, min=0.0, max=100.0, doc="gyro sigma per sample")
     gyro_lsb_per_dps: float = setting(131.0, min=1.0, max=1000.0, doc="gyro sensitivity")
@@ -75,9 +83,13 @@ class CarParams:
     lidar_range_min_m: float = setting(0.15, min=0.0, max=100.0, doc="shortest return")
     lidar_range_max_m: float = setting(12.0, min=0.1, max=100.0, doc="longest return")
     lidar_miss_probability: float = setting(0.01, min=0.0, max=1.0, doc="per-bin miss")
-    body_rear_m: float = setting(0.06, min=0.0, max=2.0, doc="body behind the rear axle")
-    body_front_m: float = setting(0.34, min=0.0, max=3.0, doc="body ahead of the rear axle")
-    body_half_width_m: float = setting(0.095, min=0.01, max=1.0, doc="half the body width")
+    body_rear_m: float = setting(car.BODY_REAR_M, min=0.0, max=2.0, doc="body behind the rear axle")
+    body_front_m: float = setting(
+        car.BODY_FRONT_M, min=0.0, max=3.0, doc="body ahead of the rear axle"
+    )
+    body_half_width_m: float = setting(
+        car.BODY_HALF_WIDTH_M, min=0.01, max=1.0, doc="half the body width"
+    )
     battery_mv: float = setting(8200.0, min=0.0, max=65535.0, doc="battery at boot, mV")
     battery_drain_mv_per_s: float = setting(0.5, min=0.0, max=1000.0, doc="discharge")
     battery_empty_mv: float = setting(6000.0, min=0.0, max=65535.0, doc="discharge stops here")
