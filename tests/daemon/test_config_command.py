@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from carslam.cli import main
-from carslam.commands.config import defaults_toml
-from carslam.config import SECTIONS, config_from_mapping, section_class
+from carslam.commands.config import _toml_value, defaults_toml
+from carslam.config import SECTIONS, build, config_from_mapping, section_class
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -79,12 +82,51 @@ def test_example_config_has_every_section_and_key_and_checks_ok(
     assert "OK" in capsys.readouterr().out
 
 
-def test_configuration_doc_lists_every_key_of_the_daemon_sections() -> None:
-    text = (REPO / "docs" / "configuration.md").read_text(encoding="utf-8")
-    for name in ("can", "odometry", "teleop", "daemon"):
-        assert f"## [{name}]" in text
-        for f in dataclasses.fields(section_class(name)):
-            assert f"| `{f.name}` |" in text, f"docs/configuration.md lacks {name}.{f.name}"
+#: the sections docs/configuration.md documents key by key ([slam]: docs/slam.md)
+DOCUMENTED = ("can", "odometry", "teleop", "daemon", "explore")
+
+
+def _doc_rows(text: str, name: str) -> dict[str, tuple[str, tuple[float, float] | str]]:
+    """key -> (default, range) of the table under ``## [name]`` in docs/configuration.md."""
+    start = text.index(f"## [{name}]")
+    end = text.find("\n## ", start + 1)
+    rows = re.findall(r"^\| `([a-z_0-9]+)` \| `(.*?)` \|(.*?)\|", text[start:end], re.M)
+    return {key: (default, _range(rng.strip())) for key, default, rng in rows}
+
+
+def _number(text: str) -> float:
+    """A documented bound: ``0.05``, ``1e9`` or ``2^50``."""
+    base, _, exp = text.partition("^")
+    return float(base) ** int(exp) if exp else float(base)
+
+
+def _range(text: str) -> tuple[float, float] | str:
+    lo, sep, hi = text.partition("..")
+    return (_number(lo), _number(hi)) if sep and '"' not in text else text
+
+
+def _code_range(meta: Mapping[str, Any]) -> tuple[float, float] | str:
+    if meta.get("choices") is not None:
+        return ", ".join(_toml_value(c) for c in meta["choices"])
+    lo, hi = meta.get("min"), meta.get("max")
+    return (float(lo), float(hi)) if lo is not None and hi is not None else ""
+
+
+@pytest.mark.parametrize("name", DOCUMENTED)
+def test_configuration_doc_gives_each_keys_default_and_range_as_the_code(name: str) -> None:
+    """Every key of the section has a row, and its default and range are the code's (the
+    tables are what ``carslam config defaults`` prints, so an edited default shows here)."""
+    rows = _doc_rows((REPO / "docs" / "configuration.md").read_text(encoding="utf-8"), name)
+    cls = section_class(name)
+    defaults = build(cls, {}, name)
+    fields = dataclasses.fields(cls)
+    assert sorted(rows) == sorted(f.name for f in fields), f"docs/configuration.md [{name}]"
+    wrong = []
+    for f in fields:
+        want = (_toml_value(getattr(defaults, f.name)), _code_range(f.metadata))
+        if rows[f.name] != want:
+            wrong.append(f"{name}.{f.name}: documented {rows[f.name]}, code {want}")
+    assert not wrong, "docs/configuration.md:\n" + "\n".join(wrong)
 
 
 def test_example_command_is_the_example_file(capsys: pytest.CaptureFixture[str]) -> None:
