@@ -47,5 +47,13 @@ def test_firmware_protocol_never_imports_carslam() -> None:
     # the walk really found the package's modules (a broken walk must not pass vacuously)
     for name in ("codec", "receiver", "recording", "stm32", "bus", "faults", "source"):
         assert f"firmware_protocol.{name}" in result["modules"]
+    # ... and every module file of the package, none left out
+    package = ROOT / "firmware_protocol"
+    files = {
+        "firmware_protocol." + ".".join(p.relative_to(package).with_suffix("").parts)
+        for p in package.rglob("*.py")
+        if p.name != "__init__.py" and "__pycache__" not in p.parts
+    }
+    assert files <= set(result["modules"]), sorted(files - set(result["modules"]))
     assert result["offenders"] == {}, result["offenders"]
     assert result["carslam"] == []
