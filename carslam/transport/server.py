@@ -16,7 +16,9 @@ version, type, field types and ranges.  **An ``estop`` is accepted before any ot
 sequence number, per **session** -- one ZMTP connection, i.e. one ROUTER routing id: a
 command not newer than the session's last is ``stale_seq``, and a client that restarts (same
 CURVE key, new connection) starts a new session with ``seq`` from 1.  Teleop is arbitrated by
-a lease on the *client* (the CURVE key, or without CURVE the connection): the client that
+a lease on the *client* (the CURVE key, or without CURVE the connection: its routing id tagged
+with a random tag of this server's run, as libzmq's routing ids repeat from run to run, so a
+connection of an earlier run is never taken for one of this run): the client that
 drives keeps control while it sends commands at least every ``teleop_lease_s``; others get
 ``not_in_control``.  Every rejection is answered with its reason and counted in
 :attr:`CommandServer.stats` as ``rejected_<reason>``; nothing a client sends can crash the
@@ -31,6 +33,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import os
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
@@ -245,6 +248,11 @@ class CommandServer:
         self.closed = False
         self._clock = clock
         self._buckets = TokenBuckets(PEER_RATE_HZ, PEER_BURST)
+        #: without CURVE a client is its connection, named by the routing id libzmq gave it;
+        #: those ids repeat from run to run (the first peer of every fresh ROUTER gets
+        #: 006b8b4567), so each is tagged with this run's random tag: an identity saved by an
+        #: earlier run (the e-stop latch's ``by``) never matches a connection of this one
+        self.run_tag = os.urandom(4).hex()
         self._since_yield = 0
         self._burst_start: float | None = None
 
@@ -311,7 +319,7 @@ class CommandServer:
             reply = self.handler._error("malformed", f"{len(frames)} frames, expected 1 body")
             await self._reply(envelope=[identity], reply=reply)
             return None
-        session = client = identity.hex()
+        session = client = f"{identity.hex()}.{self.run_tag}"
         if self._security is not None:
             with contextlib.suppress(zmq.ZMQError, AttributeError):
                 client = body_frame.get("User-Id")

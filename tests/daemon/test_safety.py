@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import json
 import subprocess
 import sys
 import textwrap
@@ -168,6 +169,63 @@ def test_estop_latch_survives_graceful_restart_and_a_kill(tmp_path: Path) -> Non
             assert not h4.daemon.teleop.estop_latched and h4.daemon.teleop.rearm_required
 
     asyncio.run(main())
+
+
+RESTART_CLIENT = textwrap.dedent(
+    """
+    import asyncio, json, sys
+    sys.path.insert(0, sys.argv[1])
+    from pathlib import Path
+    from harness import Harness, make_config
+    from carslam.transport.client import StreamClient
+    tmp, port, press = Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "press"
+    pub, router = f"tcp://127.0.0.1:{port}", f"tcp://127.0.0.1:{port + 1}"
+    cfg = make_config(
+        transport={"pub_endpoint": pub, "router_endpoint": router, "teleop_enabled": True}
+    )
+    async def main():
+        async with Harness(tmp, config=cfg, serve=True) as h:
+            await h.run_for(0.3)
+            with StreamClient(pub, router) as client:  # the new ROUTER's first peer
+                if press:
+                    client.send_command(estop=True)
+                    await h.run_for(0.3)
+                else:
+                    client.send_command(enable=False)  # a release, then drive
+                    for _ in range(15):
+                        client.send_command(throttle_pct=30, enable=True)
+                        await h.run_for(0.04)
+            teleop = h.daemon.teleop
+            result = dict(
+                latched=teleop.estop_latched, by=teleop.estop_by,
+                refused=teleop.counters.refused_release,
+                enabled=sum(1 for r in h.drive_frames() if r.frame.enable),
+            )
+        print(json.dumps(result))
+    asyncio.run(main())
+    """
+)
+
+
+def test_latch_outlives_a_restart_over_the_router_without_curve(tmp_path: Path) -> None:
+    """Without CURVE a client is its connection; libzmq gives the first peer of every fresh
+    ROUTER process the same routing id (006b8b4567), so after a restart the first client to
+    connect -- anyone -- looked like the one that pressed the e-stop, and its enable 0 released
+    it (found end to end on vcan0, tests/hil/guest_daemon.py).  Each daemon is a process of its
+    own here, as on the car; the identity is tagged per run now."""
+    port = free_port_pair()
+
+    def run(mode: str) -> dict[str, Any]:
+        argv = [sys.executable, "-c", RESTART_CLIENT, str(Path(__file__).resolve().parent)]
+        argv += [str(tmp_path), str(port), mode]
+        proc = subprocess.run(argv, capture_output=True, text=True, timeout=120, check=False)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+    pressed = run("press")
+    assert pressed["latched"], pressed
+    after = run("drive")
+    assert after["latched"] and after["refused"] >= 1 and after["enabled"] == 0, (pressed, after)
 
 
 def test_kill_minus_9_keeps_the_latch(tmp_path: Path) -> None:
