@@ -387,6 +387,12 @@ async def _end_to_end(
     say = (lambda text: (log.write(text + "\n"), log.flush())) if log is not None else None
     if say:
         say("demo: loading the SLAM kernels (the first run compiles them) ...")
+    # The simulator's kernels are loaded before the daemon starts, not by the simulator's
+    # thread after READY=1: loading them (numba's cache, LLVM) holds the GIL for tenths of a
+    # second, which the daemon's loop would wait for between its DRIVE_CMD ticks
+    from carslam.sim import kernels as sim_kernels
+
+    await asyncio.to_thread(sim_kernels.warm_up)
     host_bus = open_bus("virtual", channel)
     daemon = Daemon(cfg, bus=host_bus, serve=True, state_dir=out, notify=lambda **_k: False)
     task = asyncio.create_task(daemon.run(), name="daemon")
@@ -401,7 +407,7 @@ async def _end_to_end(
             await task
             raise CarslamError("the daemon stopped before it was ready")
         sim = _Simulator(channel, world, seed, faults, record)
-        sim.start()
+        await asyncio.to_thread(sim.start)  # it waits for the simulator: not on the loop
         viewer_proc = _start_viewer(pub, out, duration_s + 3.0, viewer)
         route = load_drive(drive, sim.model.car)
         pilot = ScriptedPilot(pub, router, route, sim.state, duration_s)

@@ -31,6 +31,9 @@ def test_end_to_end_maps_the_office_and_matches_the_truth(tmp_path: Path) -> Non
     assert summary["accuracy"]["ate_rmse_m"] < 0.3
     assert summary["teleop_commands"] >= 100  # 20 Hz over ZeroMQ, like the viewer
     assert summary["receive_stats"]["lost_frames"] == 0
+    # the daemon's loop from READY=1 on: no hold-up near the firmware's 200 ms deadman (the
+    # simulator's kernels, once loaded by its thread after READY=1, held it 0.24-0.6 s)
+    assert summary["daemon"]["teleop"]["loop_longest_gap_s"] < 0.15
     rec = Recording.open(out / "recording")
     assert rec.truth is not None and len(rec.truth) > 1000 and rec.world is not None
     assert "driving the 'office' route" in log.getvalue()
