@@ -177,10 +177,19 @@ def test_exit_status_cwd_environment_and_hostfs(tmp_path: Path) -> None:
         'test "$CARSLAM_HIL_PROBE" = "a b;c" || exit 11; '
         'test "$CARSLAM_UML_GUEST" = 1 || exit 12; '
         'test -z "${LD_PRELOAD:-}" || exit 13; '
+        'grep -qxF "$EXPECT_MODEL" /proc/cpuinfo || exit 15; '  # the host's CPU, not "UML"
         "ip link show vcan0 >/dev/null || exit 14; "
         "uname -r > from-guest.txt; echo guest-says-hello; exit 7"
     )
-    env = dict(os.environ, EXPECT_CWD=str(tmp_path), CARSLAM_HIL_PROBE="a b;c")
+    model = next(
+        (
+            line
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        "",
+    )
+    env = dict(os.environ, EXPECT_CWD=str(tmp_path), CARSLAM_HIL_PROBE="a b;c", EXPECT_MODEL=model)
     result = umlcan.run(["bash", "-c", script], cwd=tmp_path, env=env, capture=True)
     assert result.reported and result.returncode == 7, result.boot_log[-20:]
     assert result.output == ["guest-says-hello"]
