@@ -97,6 +97,9 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
     argv = [sys.executable, "-m", "pytest", "-q", "--color=no", "-p", "no:cacheprovider"]
     argv += ["-m", "not without_socketcan"]  # the guest has SocketCAN: those only skip there
     argv += ["-o", "junit_family=xunit2", f"--junitxml={junit}", f"--rootdir={REPO}"]
+    # the guest's tmp_path folders on the host (hostfs), kept for a look after a failure: e.g.
+    # guest_daemon.py's session (CARSLAM_HIL_DAEMON_SESSION=<its daemon0> judges it again)
+    argv += [f"--basetemp={out / (label + '-tmp')}"]
     argv += [str(m) for m in modules]
     with log.open("w", encoding="utf-8") as fh:
         result = umlcan.run(argv, cwd=REPO, env=env, output=fh, options=options)
@@ -160,6 +163,10 @@ def test_receive_buffer_decides_burst_loss(guest: GuestSession) -> None:
 
 def test_fake_stm32_captured_with_candump_and_cantools(guest: GuestSession) -> None:
     assert_all_passed(guest, "guest_capture", at_least=8)
+
+
+def test_daemon_end_to_end_on_vcan0(guest: GuestSession) -> None:
+    assert_all_passed(guest, "guest_daemon", at_least=11)
 
 
 @pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])
