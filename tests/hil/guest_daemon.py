@@ -5,15 +5,17 @@ On ``vcan0``, each in its own process, as on the car:
 - ``carslam run --config carslam.toml`` (the daemon; a small test config: 4 particles, its
   ZeroMQ streams on 127.0.0.1, teleop on, ``NOTIFY_SOCKET`` pointing at a socket of this
   module, so ``READY=1`` is seen as systemd would see it);
-- ``carslam sim --world small --bus socketcan:vcan0 --drive live --record DIR --faults
-  reset@R,silence=D@S``: the fake STM32 fed by the simulator, obeying the bus's DRIVE_CMD,
-  recording its ground truth; the fault SPEC resets the STM32 and silences the board mid-drive;
+- ``carslam fake-stm32 --source circle --n-bins 90 --record DIR --faults silence=D@S``: the
+  fake STM32 with its built-in car (obeying the bus's DRIVE_CMD, its ground truth recorded);
+  SIGUSR1 resets it, the fault SPEC silences the board mid-drive.  (``carslam sim --bus``, the
+  full simulator, needs more CPU than the one-CPU guest has beside the daemon: it fell 20 s
+  behind real time there.)
 - ``tests/hil/daemon_client.py``: a teleop client (a StreamClient), driving a shuttle at 20 Hz;
-- ``candump -l vcan0`` (every frame, the record the checks read) and ``candump vcan0,080:7FF``
-  (DRIVE_CMD only, decoded afterwards by ``python -m cantools decode dbc/carslam.dbc``).
+- ``candump -l vcan0``: every frame, the record the checks read; its DRIVE_CMD lines are decoded
+  afterwards by ``python -m cantools decode dbc/carslam.dbc`` too.
 
 One session, timed on the fake STM32's clock (emulator seconds since its first frame):
-client A drives; the STM32 resets at ``RESET_AT_S`` and the board is silent from
+client A drives; the STM32 is reset after ``RESET_AT_S`` and the board is silent from
 ``SILENCE_AT_S`` for ``SILENCE_S``; client A is SIGKILLed; client B drives; the daemon is
 SIGKILLed while it drives (the fake STM32's own 200 ms deadman must stop the car); a second
 daemon starts (re-arm required), client B re-arms and drives, presses the e-stop, the daemon is
@@ -220,7 +222,7 @@ class Session:
     daemons: list[DaemonRun]
     status: list[tuple[float, int, int]]
     times: dict[str, float]
-    sim_summary: dict[str, Any]
+    stm32_report: dict[str, Any]
     truth: Any
     stats: dict[str, Any]
     notes: list[str] = field(default_factory=list)
@@ -302,12 +304,9 @@ def run_session(out: Path) -> None:
         return start(argv, out / f"client_{name}.log")
 
     watcher: StatusWatcher | None = None
-    dump = logger = sim = None
+    logger = stm = None
     try:
         logger = start(["candump", *rcvbuf, "-l", CHANNEL], out / "candump-l.out")
-        with (out / "drive_cmd.txt").open("wb") as fh:
-            dump = subprocess.Popen(["candump", *rcvbuf, f"{CHANNEL},080:7FF"], stdout=fh)
-        procs.append(dump)
         wait_for_raw_receivers(CHANNEL, 1)
         watcher = StatusWatcher()
         d1 = start_daemon()
@@ -328,17 +327,17 @@ def run_session(out: Path) -> None:
                     CHANNEL, "--source", "circle", "--n-bins", str(N_BINS), "--seed", "1",
                     "--faults", faults, "--record", str(out / "rec"),
                     "--report", str(out / "stm32.json")]  # fmt: skip
-        sim = start(stm_argv, out / "stm32.out")
+        stm = start(stm_argv, out / "stm32.out")
         times["stm32_started"] = time.time()
-        wait_until(lambda: watcher.epoch, 60, "the fake STM32's first STATUS", alive=[sim])
-        alive = [sim, d1.proc, a, b]
+        wait_until(lambda: watcher.epoch, 60, "the fake STM32's first STATUS", alive=[stm])
+        alive = [stm, d1.proc, a, b]
         at = watcher.emulator_s
         wait_until(lambda: at() >= RESET_AT_S, 60, "client A's drive", alive=alive)
         wait_until(
             lambda: watcher.items[-1][1] == Stm32State.DRIVING, 20, "driving before the reset"
         )
         times["stm32_reset"] = time.time()
-        sim.send_signal(signal.SIGUSR1)  # the fake STM32 resets (as a brown-out would)
+        stm.send_signal(signal.SIGUSR1)  # the fake STM32 resets (as a brown-out would)
         t_reset = times["stm32_reset"]
         wait_until(
             lambda: Stm32State.DRIVING in watcher.state_since(t_reset + 0.3),
@@ -353,7 +352,7 @@ def run_session(out: Path) -> None:
         )
         t_kill = times["client_a_killed"] = sigkill(a)
         b.send_signal(signal.SIGUSR2)  # client B connects and drives
-        alive = [sim, d1.proc, b]
+        alive = [stm, d1.proc, b]
         wait_until(lambda: at() >= KILL_DAEMON_AT_S, 60, "client B's start", alive=alive)
         wait_until(
             lambda: (
@@ -367,7 +366,7 @@ def run_session(out: Path) -> None:
         d1.killed = sigkill(d1.proc)
         d2 = start_daemon()
         wait_ready(d2)
-        alive = [sim, d2.proc, b]
+        alive = [stm, d2.proc, b]
         assert d2.ready is not None
         ready2 = d2.ready
         wait_until(
@@ -387,10 +386,10 @@ def run_session(out: Path) -> None:
         wait_ready(d3)
         time.sleep(4.0)
         times["end"] = time.time()
-        for proc in (b, d3.proc, sim):
+        for proc in (b, d3.proc, stm):
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)
-        times["stm32_rc"] = float(sim.returncode)
+        times["stm32_rc"] = float(stm.returncode)
         times["daemon3_rc"] = float(d3.proc.returncode)
         time.sleep(0.3)
     finally:
@@ -398,7 +397,7 @@ def run_session(out: Path) -> None:
             watcher.close()
         for proc in reversed(procs):
             if proc.poll() is None:
-                proc.send_signal(signal.SIGINT if proc in (logger, dump) else signal.SIGKILL)
+                proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
         for proc in procs:
             proc.wait(timeout=60)
         for d in daemons:
@@ -420,14 +419,15 @@ def load_session(out: Path) -> Session:
     assert len(logs) == 1, f"candump -l wrote {logs}"
     with can.CanutilsLogReader(str(logs[0])) as reader:
         messages = list(reader)
-    with (out / "drive_cmd.txt").open("rb") as fh:
-        decoded = subprocess.run(
-            [sys.executable, "-m", "cantools", "decode", str(DBC)],
-            stdin=fh,
-            capture_output=True,
-            timeout=300,
-            check=True,
-        ).stdout.decode()
+    # the log's DRIVE_CMD lines through the cantools CLI (it reads candump -l lines too)
+    drive_lines = [ln for ln in logs[0].read_text().splitlines() if f" {DRIVE_CMD:03X}#" in ln]
+    decoded = subprocess.run(
+        [sys.executable, "-m", "cantools", "decode", str(DBC)],
+        input="\n".join(drive_lines).encode() + b"\n",
+        capture_output=True,
+        timeout=300,
+        check=True,
+    ).stdout.decode()
     from firmware_protocol.recording import Recording
 
     report_path = out / "stm32.json"
@@ -445,7 +445,7 @@ def load_session(out: Path) -> Session:
         daemons=[DaemonRun(**d) for d in record["daemons"]],
         status=status,  # type: ignore[arg-type]
         times=record["times"],
-        sim_summary=summary,
+        stm32_report=summary,
         truth=Recording.open(out / "rec").truth,
         stats=stats,
     )
@@ -511,7 +511,7 @@ def test_client_commands_are_drive_cmd_frames_on_the_bus(session: Session) -> No
     assert {int(d["throttle"]) for d in driving} <= {THROTTLE_PCT, -THROTTLE_PCT, 0}
     assert {int(d["throttle"]) for d in driving} >= {THROTTLE_PCT, -THROTTLE_PCT}
     assert {int(d["steering"]) for d in driving} == {STEERING_PCT}
-    # the CLI decoder names as many DRIVE_CMD frames as candump -l logged
+    # the CLI decoder names every DRIVE_CMD frame candump -l logged
     assert session.decoded.count("DRIVE_CMD(") == len(drive), (len(drive), session.decoded[-500:])
     assert "enable: enabled" in session.decoded and f"throttle: {THROTTLE_PCT} %" in session.decoded
 
@@ -571,7 +571,7 @@ def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None
     sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= d2_ready)
     moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
     assert sel.sum() > 50 and moved_m < 0.01, f"the car still moved {moved_m:.3f} m"
-    assert session.sim_summary["emulator"]["deadman_trips"] >= 1
+    assert session.stm32_report["emulator"]["deadman_trips"] >= 1
 
 
 def test_a_restarted_daemon_needs_a_rearm(session: Session) -> None:
@@ -626,10 +626,15 @@ def test_stm32_reset_mid_drive_is_survived_and_reported(session: Session) -> Non
 
 
 def test_bus_silence_mid_drive_is_survived_and_reported(session: Session) -> None:
-    s0, s1 = session.epoch + SILENCE_AT_S, session.epoch + SILENCE_AT_S + SILENCE_S
-    assert not [
-        m for m in session.messages if m.arbitration_id == STATUS and s0 < m.timestamp < s1 - 0.05
+    # the silence as the bus shows it: the longest STATUS gap around the SPEC's window (a fake
+    # STM32 held up by the guest's CPU sends late, so the window is not taken from its clock)
+    around = [
+        t
+        for t, _, _ in session.status
+        if session.epoch + SILENCE_AT_S - 1.0 <= t <= session.epoch + SILENCE_AT_S + SILENCE_S + 1.0
     ]
+    s0, s1 = max(itertools.pairwise(around), key=lambda ab: ab[1] - ab[0])
+    assert s1 - s0 >= SILENCE_S - 0.1, f"no {SILENCE_S:g} s silence on the bus: {s1 - s0:.2f} s"
     beats = session.frames(HEARTBEAT, s0 + 0.7, s1)
     assert beats and all(f.host_state == HostState.DEGRADED for _, f in beats), beats[:3]
     drive = [t for t, _ in session.frames(DRIVE_CMD, s0, s1)]
