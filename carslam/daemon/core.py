@@ -532,7 +532,7 @@ class Daemon:
             ctx = zmq.asyncio.Context()
             cleanup.append(("ZeroMQ context", lambda: ctx.term()))
         tcfg = self.config.transport
-        self.publisher = StreamPublisher(ctx, tcfg)
+        self.publisher = StreamPublisher(ctx, tcfg, threaded=True)
         self.slam.publisher = self.publisher
         cleanup.append(("PUB socket", self.publisher.close))
         self._open_can_stream(self.publisher)

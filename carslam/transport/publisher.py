@@ -32,8 +32,9 @@ import dataclasses
 import logging
 import math
 import secrets
+import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
@@ -124,7 +125,17 @@ def close_bound(
 
 
 class StreamPublisher:
-    """``StreamPublisher(ctx, config)``: bind the PUB endpoint and publish the four topics."""
+    """``StreamPublisher(ctx, config)``: bind the PUB endpoint and publish the four topics.
+
+    ``threaded=True`` (the daemon): the XPUB socket is served by a thread of its own; the
+    ``publish_*`` calls encode the message and queue the frame (at most ``send_hwm`` frames;
+    beyond that it is dropped and counted, ``dropped_<topic>``), the thread sends them and
+    applies the subscriptions.  Every libzmq call on the socket is then off the caller's thread:
+    under a subscription flood with connection churn those calls slow to milliseconds, and
+    the daemon's event loop, which used to make them, stalled for seconds
+    (``python -m bench faults``, "subscription flood").  ``sent_<topic>`` counts what the socket
+    took; a frame it refused (a full subscriber, ``XPUB_NODROP``) is ``dropped_<topic>``.
+    """
 
     def __init__(
         self,
@@ -134,6 +145,7 @@ class StreamPublisher:
         stream_id: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        threaded: bool = False,
     ) -> None:
         self.config = config
         self.stream_id = secrets.randbits(32) if stream_id is None else int(stream_id)
@@ -173,6 +185,16 @@ class StreamPublisher:
         self.subscriptions: Counter[str] = Counter()
         self._last_poll_s = -math.inf
         self.closed = False
+        self._stats_lock = threading.Lock()
+        #: frames waiting for the socket's thread (threaded mode), oldest first
+        self._out: deque[tuple[str, bytes]] = deque()
+        self._out_max = max(16, int(config.send_hwm))
+        self._wake = threading.Event()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._pump, name="carslam-pub", daemon=True)
+            self._thread.start()
 
     # ------------------------------------------------------------------ topics
 
@@ -190,7 +212,7 @@ class StreamPublisher:
         """Publish the pose unless less than 1/pose_rate_hz after the last one (by ``t_s``).
         ``odom``: the odometry pose it was computed from (schema 1.1's optional odom keys)."""
         if self._last_pose_t_s <= t_s < self._last_pose_t_s + self._pose_interval_s * 0.999:
-            self.stats["pose_rate_limited"] += 1
+            self._count("pose_rate_limited")
             return False
         msg = schema.PoseMsg(
             self.stream_id, self._seq["pose"] + 1, t_s, x_m, y_m, yaw_rad, v_m_s, yaw_rate_rad_s
@@ -267,7 +289,7 @@ class StreamPublisher:
 
     def subscribed(self, topic: str) -> bool:
         """Some subscriber is subscribed to ``topic`` (its own prefix ``topic\\0``)."""
-        self.poll_subscriptions()
+        self.poll_subscriptions()  # threaded: the socket's thread does it every 20 ms
         return self.subscriptions[topic] > 0
 
     def publish_can(
@@ -285,7 +307,8 @@ class StreamPublisher:
 
     def diag(self) -> dict[str, int]:
         """Counters: sent_<topic>, dropped_<topic>, invalid_<topic>, map keyframes/deltas..."""
-        out = dict(self.stats)
+        with self._stats_lock:
+            out = dict(self.stats)
         out.update({f"map_{k}": v for k, v in self.tiler.stats.items()})
         out["map_seq"] = self.tiler.seq
         return out
@@ -297,11 +320,14 @@ class StreamPublisher:
         count them in :attr:`subscriptions` (topic -> net count); refuse and count the others.
 
         With ``XPUB_MANUAL`` a subscription takes effect only here, for the peer that sent it
-        (libzmq's "last pipe"), so this is called before every send."""
+        (libzmq's "last pipe"), so this is called before every send.  Threaded, only the
+        socket's own thread does it (a call from elsewhere returns at once)."""
+        if self._thread is not None and threading.current_thread() is not self._thread:
+            return
         t_end = time.monotonic() + SUBSCRIPTION_POLL_BUDGET_S
         for _ in range(max_events):
             if time.monotonic() > t_end:  # a flood: the rest waits for the next poll
-                self.stats["subscription_polls_cut"] += 1
+                self._count("subscription_polls_cut")
                 return
             try:
                 event = self._sock.recv(zmq.NOBLOCK)
@@ -309,8 +335,7 @@ class StreamPublisher:
                 return
             prefix = event[1:]
             if not event or event[0] not in (0, 1) or prefix not in ALLOWED_SUBSCRIPTIONS:
-                self.stats["subscriptions_refused"] += 1
-                n = self.stats["subscriptions_refused"]
+                n = self._count("subscriptions_refused")
                 if n & (n - 1) == 0:
                     log.warning(
                         "transport: refused a subscription to %r (%d so far): not a topic",
@@ -341,6 +366,26 @@ class StreamPublisher:
         if len(frame) > self.config.max_message_bytes:
             self._reject(topic, f"{len(frame)} bytes exceed max_message_bytes", reason="oversized")
             return False
+        if self._thread is not None:
+            if len(self._out) >= self._out_max:
+                self._count(f"dropped_{topic}")
+                return False
+            self._out.append((topic, frame))
+            self._seq[topic] += 1 if topic != "map" else 0  # the message carries its seq
+            self._wake.set()
+            return True
+        if self._transmit(topic, frame):
+            self._seq[topic] += 1 if topic != "map" else 0
+            return True
+        return False
+
+    def _count(self, key: str, n: int = 1) -> int:
+        with self._stats_lock:
+            self.stats[key] += n
+            return self.stats[key]
+
+    def _transmit(self, topic: str, frame: bytes) -> bool:
+        """One frame onto the socket (the subscriptions applied first when due)."""
         now = time.monotonic()
         if now - self._last_poll_s >= SUBSCRIPTION_POLL_S:
             self._last_poll_s = now
@@ -348,20 +393,36 @@ class StreamPublisher:
         try:
             self._sock.send(frame, zmq.NOBLOCK)
         except zmq.Again:
-            self.stats[f"dropped_{topic}"] += 1
+            self._count(f"dropped_{topic}")
             return False
         except zmq.ZMQError as exc:
             self._reject(topic, f"send failed: {exc}", reason="send_error")
             return False
-        self._seq[topic] += 1 if topic != "map" else 0
-        self.stats[f"sent_{topic}"] += 1
-        self.stats["sent_bytes"] += len(frame)
+        self._count(f"sent_{topic}")
+        self._count("sent_bytes", len(frame))
         return True
 
+    def _pump(self) -> None:
+        """Threaded mode: the socket's own thread (sends, subscriptions every 20 ms)."""
+        while not self._stopping:
+            self._wake.wait(SUBSCRIPTION_POLL_S)
+            self._wake.clear()
+            if self._stopping:
+                break
+            try:
+                now = time.monotonic()
+                if now - self._last_poll_s >= SUBSCRIPTION_POLL_S:
+                    self._last_poll_s = now
+                    self.poll_subscriptions()
+                while self._out and not self._stopping:
+                    topic, frame = self._out.popleft()
+                    self._transmit(topic, frame)
+            except zmq.ZMQError as exc:  # pragma: no cover - the context went away
+                log.error("transport: the PUB socket's thread stops: %s", exc)
+                return
+
     def _reject(self, topic: str, detail: str, *, reason: str = "invalid") -> None:
-        key = f"{reason}_{topic}"
-        self.stats[key] += 1
-        n = self.stats[key]
+        n = self._count(f"{reason}_{topic}")
         if n & (n - 1) == 0:  # 1st, 2nd, 4th, 8th... occurrence
             log.warning(
                 "transport: not publishing %s (%s, %d so far): %s", topic, reason, n, detail
@@ -371,6 +432,10 @@ class StreamPublisher:
         if self.closed:
             return
         self.closed = True
+        if self._thread is not None:
+            self._stopping = True
+            self._wake.set()
+            self._thread.join(timeout=5.0)
         close_bound(self._ctx, self._sock, self._security)
 
     def __enter__(self) -> StreamPublisher:

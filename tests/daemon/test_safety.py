@@ -171,6 +171,47 @@ def test_estop_latch_survives_graceful_restart_and_a_kill(tmp_path: Path) -> Non
     asyncio.run(main())
 
 
+SUBSCRIPTION_CHURN = textwrap.dedent(
+    """
+    import os, sys, time, zmq
+    ctx = zmq.Context(); end = time.monotonic() + float(sys.argv[2]); i = 0
+    while time.monotonic() < end:
+        s = ctx.socket(zmq.XSUB); s.setsockopt(zmq.LINGER, 0); s.connect(sys.argv[1])
+        for k in range(200):
+            i += 1; s.send(b"\\x01" + b"%08d" % i + os.urandom(50))
+        time.sleep(0.01); s.close(0)
+    """
+)
+
+
+def test_subscription_flood_with_churn_does_not_stall_the_loop(tmp_path: Path) -> None:
+    """Clients connecting, sending hundreds of junk subscriptions and leaving, 100 times a
+    second: every libzmq call on the XPUB slows to milliseconds.  The PUB socket is served by
+    its own thread, so DRIVE_CMD keeps its 20 ms cadence (it stalled 3.3 s on the loop)."""
+
+    async def main() -> None:
+        cfg, pub, _router = _serve_config()
+        async with Harness(tmp_path, config=cfg, serve=True) as h:
+            await h.run_for(0.5)
+            flood = subprocess.Popen([sys.executable, "-c", SUBSCRIPTION_CHURN, pub, "2.5"])
+            try:
+                t0 = time.monotonic()
+                h.daemon.take_command(TeleopCommand(seq=1, enable=False))
+                for seq in range(2, 60):
+                    h.daemon.take_command(TeleopCommand(seq=seq, throttle_pct=20, enable=True))
+                    await h.run_for(0.05)
+                t1 = time.monotonic()
+            finally:
+                flood.wait(timeout=30)
+            assert h.daemon.publisher is not None
+            refused = h.daemon.publisher.diag().get("subscriptions_refused", 0)
+        gap = _gaps(h.drive_frames(), t0 + 0.5, t1)
+        assert refused > 1000, refused  # the flood reached the socket
+        assert gap <= 0.06, f"longest DRIVE_CMD gap {gap * 1000:.0f} ms under the flood"
+
+    asyncio.run(main())
+
+
 RESTART_CLIENT = textwrap.dedent(
     """
     import asyncio, json, sys
