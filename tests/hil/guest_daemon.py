@@ -467,10 +467,12 @@ def test_the_session_ran(session: Session) -> None:
 
 
 def _steady(session: Session, n: int) -> tuple[float, float]:
-    """Daemon ``n``'s window from READY=1 + 1 s to its kill (or the session's end)."""
+    """Daemon ``n``'s window from READY=1 + 1 s (half its life if it was shorter) to its kill
+    (or the session's end)."""
     d = session.daemons[n]
     assert d.ready is not None
-    return d.ready + 1.0, (d.killed or session.times["end"])
+    end = d.killed or session.times["end"]
+    return d.ready + min(1.0, (end - d.ready) / 2), end
 
 
 def pose_error(session: Session, poses: list[dict[str, Any]]) -> Any:
