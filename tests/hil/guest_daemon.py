@@ -22,7 +22,10 @@ daemon starts (re-arm required), client B re-arms and drives, presses the e-stop
 SIGKILLed again; a third daemon starts with the e-stop latched although client B tries to drive.
 The tests below judge what the bus, the clients and the daemons recorded.  The same scenarios
 on python-can's virtual bus, in one process: tests/daemon/test_safety.py and
-test_reliability.py.  Not collected on the host; see tests/hil/test_hil_vcan.py.
+test_reliability.py.  Not collected on the host; see tests/hil/test_hil_vcan.py.  Everything a
+session records stays in its folder (with ``session.json``, the times of its steps):
+``CARSLAM_HIL_DAEMON_SESSION=<folder> pytest tests/hil/guest_daemon.py`` judges it again, no
+guest needed.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -225,7 +228,6 @@ class Session:
     stm32_report: dict[str, Any]
     truth: Any
     stats: dict[str, Any]
-    notes: list[str] = field(default_factory=list)
 
     def frames(self, frame_id: int, t0: float = 0.0, t1: float = float("inf")) -> list[Any]:
         return [
