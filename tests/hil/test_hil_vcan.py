@@ -97,6 +97,9 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
     argv = [sys.executable, "-m", "pytest", "-q", "--color=no", "-p", "no:cacheprovider"]
     argv += ["-m", "not without_socketcan"]  # the guest has SocketCAN: those only skip there
     argv += ["-o", "junit_family=xunit2", f"--junitxml={junit}", f"--rootdir={REPO}"]
+    # the guest's tmp_path folders on the host (hostfs), kept for a look after a failure: e.g.
+    # guest_daemon.py's session (CARSLAM_HIL_DAEMON_SESSION=<its daemon0> judges it again)
+    argv += [f"--basetemp={out / (label + '-tmp')}"]
     argv += [str(m) for m in modules]
     with log.open("w", encoding="utf-8") as fh:
         result = umlcan.run(argv, cwd=REPO, env=env, output=fh, options=options)
@@ -162,6 +165,10 @@ def test_fake_stm32_captured_with_candump_and_cantools(guest: GuestSession) -> N
     assert_all_passed(guest, "guest_capture", at_least=8)
 
 
+def test_daemon_end_to_end_on_vcan0(guest: GuestSession) -> None:
+    assert_all_passed(guest, "guest_daemon", at_least=11)
+
+
 @pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])
 def test_stm32_bus_tests_on_socketcan(stm32_guest: GuestSession, module: str) -> None:
     assert_all_passed(stm32_guest, module, at_least=1)
@@ -177,10 +184,19 @@ def test_exit_status_cwd_environment_and_hostfs(tmp_path: Path) -> None:
         'test "$CARSLAM_HIL_PROBE" = "a b;c" || exit 11; '
         'test "$CARSLAM_UML_GUEST" = 1 || exit 12; '
         'test -z "${LD_PRELOAD:-}" || exit 13; '
+        'grep -qxF "$EXPECT_MODEL" /proc/cpuinfo || exit 15; '  # the host's CPU, not "UML"
         "ip link show vcan0 >/dev/null || exit 14; "
         "uname -r > from-guest.txt; echo guest-says-hello; exit 7"
     )
-    env = dict(os.environ, EXPECT_CWD=str(tmp_path), CARSLAM_HIL_PROBE="a b;c")
+    model = next(
+        (
+            line
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        "",
+    )
+    env = dict(os.environ, EXPECT_CWD=str(tmp_path), CARSLAM_HIL_PROBE="a b;c", EXPECT_MODEL=model)
     result = umlcan.run(["bash", "-c", script], cwd=tmp_path, env=env, capture=True)
     assert result.reported and result.returncode == 7, result.boot_log[-20:]
     assert result.output == ["guest-says-hello"]
