@@ -48,6 +48,7 @@ from firmware_protocol.frames import DriveCmd, HostState
 
 if TYPE_CHECKING:
     from carslam.config import CarslamConfig
+    from carslam.daemon.explore import ExploreDriver
     from carslam.transport.canstream import CanBatcher
     from carslam.transport.publisher import StreamPublisher
     from carslam.transport.server import CommandServer
@@ -139,6 +140,8 @@ class Daemon:
         self.publisher: StreamPublisher | None = None
         self.server: CommandServer | None = None
         self.can_stream: CanBatcher | None = None  #: the ``can`` topic (when serving)
+        #: the explorer (``[explore] enabled`` and not read-only; made in _start)
+        self.explore: ExploreDriver | None = None
         self._stm32_resets_seen = 0
         self._proc: Any = None  #: psutil.Process of this daemon (made in _start)
         self.errors: list[BaseException] = []
@@ -334,6 +337,8 @@ class Daemon:
             out["transport"] = {"pub": self.publisher.diag()}
         if self.server is not None:
             out.setdefault("transport", {})["router"] = dict(self.server.stats)
+        if self.explore is not None:
+            out["explore"] = self.explore.status()
         return out
 
     def _loop_share_cpu_s(self) -> float:
@@ -475,6 +480,8 @@ class Daemon:
                 return  # stop requested while waiting for the bus
             cleanup.append(("CAN bus", self.bus.shutdown))
         self.tx.bus = self.bus
+        if self.config.explore.enabled and not self.read_only:
+            await self._open_explorer(cleanup)
         rec_path = self.config.can.record_file(self.state_dir)
         if rec_path is not None:
             self._recorder = RotatingCandumpRecorder(
@@ -503,6 +510,17 @@ class Daemon:
         self._proc.cpu_percent(None)
         self.health.started_s = self.now()
         self.health.host_state = HostState.RUNNING
+
+    async def _open_explorer(self, cleanup: Cleanup) -> None:
+        """The explorer (carslam.daemon.explore): its kernels compiled or loaded off the loop;
+        closed after the transport (no more requests), before SLAM (its map's source)."""
+        from carslam.daemon.explore import ExploreDriver
+        from carslam.explore import kernels
+
+        self._notify(STATUS="loading the explorer's kernels")
+        await asyncio.get_running_loop().run_in_executor(self._io_exec, kernels.warm_up)
+        self.explore = ExploreDriver(self, self.config.explore, threaded=True)
+        cleanup.append(("explorer", self.explore.close))
 
     async def _open_bus_retrying(self) -> can.BusABC | None:
         """Open the configured bus; while it cannot be opened, say why and retry every 2 s."""
@@ -542,6 +560,8 @@ class Daemon:
             log.warning("carslam.transport.server is not available: no ROUTER socket")
             return
         self.server = CommandServer(ctx, tcfg, self.publisher.map_snapshot)
+        if self.explore is not None:
+            self.server.handler.explore = self.explore.request
         cleanup.append(("ROUTER socket", self.server.close))
 
     def _open_can_stream(self, publisher: StreamPublisher) -> None:
@@ -567,6 +587,9 @@ class Daemon:
                     tg.create_task(self.tx.drive_loop(), name="teleop")
                 if self.server is not None:
                     tg.create_task(self.tx.command_loop(self.server), name="commands")
+                if self.explore is not None:
+                    tg.create_task(self.explore.command_loop(), name="explore")
+                    tg.create_task(self.explore.map_loop(), name="explore-map")
         except* _StopRequestedError:
             pass
 

@@ -18,7 +18,10 @@ from carslam.errors import ConfigError
 class ExploreConfig:
     """``[explore]``: frontier exploration, planner, follower and the reactive safety layer."""
 
-    enabled: bool = setting(True, doc="accept the explore command from clients at all")
+    enabled: bool = setting(
+        True,
+        doc="the daemon runs the explorer and obeys the explore request (start needs teleop on)",
+    )
     # -- the car -----------------------------------------------------------------------------
     wheelbase_m: float = setting(0.26, min=0.05, max=2.0, doc="wheelbase l of the bicycle")
     max_steering_deg: float = setting(

@@ -8,7 +8,7 @@
   counted as ``missed_<topic>``) -- and ``can`` while :meth:`StreamClient.subscribe_can` is
   on (the daemon batches its CAN frames only while someone subscribes: off by default; the
   batches wait in :attr:`StreamClient.can`, bounded, oldest dropped and counted),
-- a DEALER to the ROUTER for snapshot requests and teleop commands.
+- a DEALER to the ROUTER for snapshot requests, teleop commands and explore requests.
 
 The map is rebuilt with :class:`~carslam.transport.mapstream.MapAssembler` (the clone
 pattern): whenever it needs a snapshot — at start, after a gap, after a daemon restart — one is
@@ -100,6 +100,8 @@ class StreamClient:
         self.last_ack: schema.AckReply | None = None
         self.pong: schema.PongReply | None = None
         self.last_error: schema.ErrorReply | None = None
+        #: the newest answer to :meth:`explore` (schema 1.2)
+        self.explore_status: schema.ExploreReply | None = None
         self._last_seq: dict[str, tuple[int, int]] = {}
         self._req_seq = 0
         self._cmd_seq = 0
@@ -227,7 +229,7 @@ class StreamClient:
                 data,
                 max_bytes=self.max_message_bytes,
                 where="daemon reply",
-                allowed=("snapshot", "pong", "ack", "error"),
+                allowed=("snapshot", "pong", "ack", "explore_status", "error"),
             )
         )
         if msg is None:
@@ -244,6 +246,9 @@ class StreamClient:
         elif isinstance(msg, schema.AckReply):
             self.last_ack = msg
             self.stats["acks" if msg.accepted else f"nacks_{msg.reason}"] += 1
+        elif isinstance(msg, schema.ExploreReply):
+            self.explore_status = msg
+            self.stats["explore_replies" if msg.accepted else f"explore_nacks_{msg.reason}"] += 1
         elif isinstance(msg, schema.PongReply):
             self.pong = msg
         elif isinstance(msg, schema.ErrorReply):
@@ -289,6 +294,17 @@ class StreamClient:
         if self._send(cmd):
             self.stats["commands_sent"] += 1
         return cmd
+
+    def explore(self, action: str) -> schema.ExploreRequest:
+        """Ask the daemon's explorer to ``start`` / ``pause`` / ``stop``, or for its ``status``;
+        the answer arrives in :attr:`explore_status` (its ``seq`` is the request's).  Shares the
+        sequence numbers of :meth:`send_command` (the daemon checks them per session)."""
+        self._cmd_seq += 1
+        req = schema.ExploreRequest(self._cmd_seq, action)
+        schema.encode(req)  # an unknown action raises SchemaError here, before anything is sent
+        if self._send(req):
+            self.stats["explore_requests"] += 1
+        return req
 
     # ------------------------------------------------------------------ lifetime
 

@@ -32,7 +32,7 @@ from carslam.errors import TransportError
 from carslam.teleop import TeleopCommand
 
 #: the schema version this code speaks: (major, minor)
-SCHEMA_VERSION: tuple[int, int] = (1, 1)
+SCHEMA_VERSION: tuple[int, int] = (1, 2)
 #: PUB topics; the frame starts with ``topic + TOPIC_SEP``
 #: (``can`` since 1.1: sent only while a subscriber is subscribed to it)
 TOPICS: tuple[str, ...] = ("pose", "scan", "map", "diag", "can")
@@ -51,6 +51,10 @@ MAX_CAN_FRAMES = 4_096
 MAX_CAN_NAMES = 64
 MAX_CAN_SIGNALS = 64
 MAX_CAN_NAME_CHARS = 64
+#: the ``explore`` request's actions (1.2)
+EXPLORE_ACTIONS: tuple[str, ...] = ("start", "pause", "stop", "status")
+#: an ``explore_status`` reply's ``counters`` holds at most this many entries
+MAX_EXPLORE_COUNTERS = 64
 
 
 class SchemaError(TransportError):
@@ -217,6 +221,15 @@ class PingRequest:
 
 
 @dataclass(frozen=True)
+class ExploreRequest:
+    """Start, pause, stop the daemon's explorer or ask for its state (1.2)."""
+
+    seq: int
+    action: str
+    TYPE = "explore"
+
+
+@dataclass(frozen=True)
 class SnapshotReply:
     """Answer to :class:`SnapshotRequest`: a ``key`` map message, or ``None`` (no map yet)."""
 
@@ -243,6 +256,19 @@ class AckReply:
 
 
 @dataclass(frozen=True)
+class ExploreReply:
+    """Answer to :class:`ExploreRequest`: accepted (or why not), the explorer's state and its
+    counters (numbers, strings, bools, ``None``: the ``status`` of the daemon's driver)."""
+
+    seq: int
+    accepted: bool
+    reason: str
+    state: str
+    counters: dict[str, Any] = field(default_factory=dict)
+    TYPE = "explore_status"
+
+
+@dataclass(frozen=True)
 class ErrorReply:
     """The request could not be read; ``reason`` is one of REJECT_REASONS."""
 
@@ -252,8 +278,8 @@ class ErrorReply:
 
 
 PubMessage: TypeAlias = PoseMsg | ScanMsg | MapMsg | DiagMsg | CanMsg
-Request: TypeAlias = TeleopCommand | SnapshotRequest | PingRequest
-Reply: TypeAlias = SnapshotReply | PongReply | AckReply | ErrorReply
+Request: TypeAlias = TeleopCommand | SnapshotRequest | PingRequest | ExploreRequest
+Reply: TypeAlias = SnapshotReply | PongReply | AckReply | ExploreReply | ErrorReply
 Message: TypeAlias = PubMessage | Request | Reply
 
 _TELEOP_BOOLS = (
@@ -397,6 +423,21 @@ def _body(msg: Message, compression: str) -> dict[str, Any]:
         return body
     if isinstance(msg, SnapshotRequest | PingRequest):
         return {"seq": int(msg.seq)}
+    if isinstance(msg, ExploreRequest):
+        if msg.action not in EXPLORE_ACTIONS:
+            raise SchemaError(
+                "invalid",
+                f"explore action {msg.action!r:.40} is not one of {', '.join(EXPLORE_ACTIONS)}",
+            )
+        return {"seq": int(msg.seq), "action": str(msg.action)}
+    if isinstance(msg, ExploreReply):
+        return {
+            "seq": int(msg.seq),
+            "accepted": bool(msg.accepted),
+            "reason": str(msg.reason),
+            "state": str(msg.state),
+            "counters": plain(msg.counters, "counters"),
+        }
     if isinstance(msg, SnapshotReply):
         return {
             "seq": int(msg.seq),
@@ -678,6 +719,29 @@ def _decode_body(kind: str, body: Mapping[str, Any], where: str) -> Message:
         return SnapshotRequest(seq=_int(body, "seq", w, 0, MAX_SEQ))
     if kind == "ping":
         return PingRequest(seq=_int(body, "seq", w, 0, MAX_SEQ))
+    if kind == "explore":
+        action = _need(body, "action", w)
+        if not isinstance(action, str):
+            raise SchemaError("malformed", f"{w}.action: expected a string, got {action!r:.40}")
+        if action not in EXPLORE_ACTIONS:
+            raise SchemaError(
+                "invalid", f"{w}.action {action!r:.40} is not one of {', '.join(EXPLORE_ACTIONS)}"
+            )
+        return ExploreRequest(seq=_int(body, "seq", w, 0, MAX_SEQ), action=action)
+    if kind == "explore_status":
+        counters = body.get("counters", {})
+        if not isinstance(counters, Mapping) or len(counters) > MAX_EXPLORE_COUNTERS:
+            raise SchemaError(
+                "malformed", f"{w}.counters: expected a map of <= {MAX_EXPLORE_COUNTERS} entries"
+            )
+        reason, state = body.get("reason", ""), _need(body, "state", w)
+        return ExploreReply(
+            seq=_int(body, "seq", w, 0, MAX_SEQ),
+            accepted=_bool(body, "accepted", w),
+            reason=reason if isinstance(reason, str) else repr(reason),
+            state=state if isinstance(state, str) else repr(state),
+            counters=dict(counters),
+        )
     if kind == "snapshot":
         raw_map = _need(body, "map", w)
         return SnapshotReply(

@@ -5,7 +5,8 @@ docs/transport.md): ``snapshot_req`` is answered here from the snapshot provider
 guide's clone pattern: the reply is a keyframe tagged with the map sequence number the
 subscriber continues from), ``ping`` with the schema version and whether teleop is on, and
 ``teleop`` with an ``ack`` — and, if accepted, the :class:`~carslam.transport.schema.TeleopCommand`
-is what :meth:`CommandServer.recv` returns to the daemon.
+is what :meth:`CommandServer.recv` returns to the daemon — and ``explore`` (schema 1.2) with an
+``explore_status`` from the daemon's :data:`ExploreHook` (:attr:`CommandHandler.explore`).
 
 Every message is checked before it is used: its size before it is copied
 (:data:`MAX_REQUEST_BYTES`; libzmq itself drops a peer sending more, ``ZMQ_MAXMSGSIZE``), the
@@ -23,6 +24,13 @@ drives keeps control while it sends commands at least every ``teleop_lease_s``; 
 server, and a flood cannot hold the event loop: :meth:`CommandServer.recv` yields to it every
 :data:`YIELD_EVERY` messages.  With CURVE (carslam.transport.curve) unknown clients cannot
 even connect, and the command's ``client`` is the client's Z85 public key.
+
+``explore`` is authorised like teleop: ``status`` is always answered (it changes nothing);
+``pause`` and ``stop`` are accepted before any other check, as an e-stop is (stopping is always
+allowed); ``start`` needs ``teleop_enabled``, a sequence number newer than the session's last
+(teleop and explore share it) and that no other client holds the teleop lease -- it does not
+take the lease itself, so any human command afterwards reaches the daemon and pauses the
+explorer.  The hook has the last word (an e-stop latched: ``estop_latched``).
 """
 
 from __future__ import annotations
@@ -48,12 +56,15 @@ from carslam.transport.publisher import ZMTP_HEARTBEAT_OPTIONS, close_bound, ope
 log = logging.getLogger(__name__)
 
 SnapshotProvider = Callable[[], MapState | None]
+#: the daemon's side of ``explore``: ``hook(action, client)`` -> (accepted, reason, state,
+#: counters); ``action`` is one of :data:`~carslam.transport.schema.EXPLORE_ACTIONS`
+ExploreHook = Callable[[str, str], tuple[bool, str, str, dict[str, Any]]]
 #: how many clients' last sequence numbers are remembered
 MAX_CLIENTS = 64
-REQUEST_TYPES = ("teleop", "snapshot_req", "ping")
+REQUEST_TYPES = ("teleop", "snapshot_req", "ping", "explore")
 #: replies queued per client at most (further replies are dropped and counted)
 ROUTER_SNDHWM = 20
-#: the largest request (teleop, snapshot_req, ping are all < 300 bytes): a bigger one is
+#: the largest request (teleop, snapshot_req, ping, explore are all < 300 bytes): a bigger one is
 #: answered ``oversized`` without being copied; libzmq drops a peer sending more than
 #: :data:`MAX_WIRE_BYTES` before storing it (ZMQ_MAXMSGSIZE)
 MAX_REQUEST_BYTES = 4096
@@ -117,6 +128,8 @@ class CommandHandler:
         self.controller: str | None = None
         self._controller_t_s = -1e300
         self._snapshot_cache: tuple[int, int, bytes] | None = None
+        #: the daemon's explorer (None: ``explore`` is answered ``explore_unavailable``)
+        self.explore: ExploreHook | None = None
 
     def handle(
         self, body: bytes, client: str, *, session: str | None = None
@@ -140,8 +153,47 @@ class CommandHandler:
         if isinstance(req, schema.PingRequest):
             self.stats["pings"] += 1
             return schema.encode(schema.PongReply(req.seq, self.config.teleop_enabled)), None
+        if isinstance(req, schema.ExploreRequest):
+            return self._explore(req, client, client if session is None else session), None
         assert isinstance(req, schema.TeleopCommand)
         return self._teleop(req, client, client if session is None else session)
+
+    def _lease_free(self, client: str) -> bool:
+        return (
+            self.controller is None
+            or self.controller == client
+            or self.clock() - self._controller_t_s > self.config.teleop_lease_s
+        )
+
+    def _explore(self, req: schema.ExploreRequest, client: str, session: str) -> bytes:
+        self.stats["explore_requests"] += 1
+        hook = self.explore
+        if hook is None:
+            self.stats["rejected_explore_unavailable"] += 1
+            return schema.encode(
+                schema.ExploreReply(req.seq, False, "explore_unavailable", "unavailable")
+            )
+        last = self._last_seq.get(session)
+        reason = ""
+        if req.action in ("pause", "stop"):  # stopping is always allowed
+            self._remember(session, max(req.seq, last if last is not None else req.seq))
+        elif req.action == "start":
+            if not self.config.teleop_enabled:
+                reason = "teleop_disabled"
+            elif last is not None and req.seq <= last:
+                reason = "stale_seq"
+            elif not self._lease_free(client):
+                reason = "not_in_control"
+            else:
+                self._remember(session, req.seq)
+        if reason:
+            self.stats[f"rejected_{reason}"] += 1
+            _, _, state, counters = hook("status", client)
+            return schema.encode(schema.ExploreReply(req.seq, False, reason, state, counters))
+        accepted, reason, state, counters = hook(req.action, client)
+        if not accepted:
+            self.stats[f"rejected_{reason}"] += 1
+        return schema.encode(schema.ExploreReply(req.seq, accepted, reason, state, counters))
 
     def _teleop(
         self, cmd: schema.TeleopCommand, client: str, session: str
@@ -157,16 +209,10 @@ class CommandHandler:
             return self._nack(cmd.seq, "teleop_disabled"), None
         if last is not None and cmd.seq <= last:
             return self._nack(cmd.seq, "stale_seq"), None
-        now = self.clock()
-        free = (
-            self.controller is None
-            or self.controller == client
-            or now - self._controller_t_s > self.config.teleop_lease_s
-        )
-        if not free:
+        if not self._lease_free(client):
             return self._nack(cmd.seq, "not_in_control"), None
         self._remember(session, cmd.seq)
-        self.controller, self._controller_t_s = client, now
+        self.controller, self._controller_t_s = client, self.clock()
         self.stats["accepted"] += 1
         return schema.encode(schema.AckReply(cmd.seq, True)), accepted
 

@@ -152,7 +152,7 @@ def test_rejection_reasons() -> None:
 
 def test_version_mismatch_is_refused_clearly() -> None:
     data = msgpack.packb({"v": [2, 0], "type": "pose"})
-    with pytest.raises(s.VersionMismatchError, match=r"schema 2\.0.*speaks 1\.1") as info:
+    with pytest.raises(s.VersionMismatchError, match=r"schema 2\.0.*speaks 1\.2") as info:
         s.decode(data, max_bytes=MAX)
     assert info.value.reason == "version" and info.value.peer_version == (2, 0)
     assert isinstance(info.value, TransportError)
@@ -207,7 +207,7 @@ def test_random_bytes_never_crash(data) -> None:
 def test_pose_odom_keys_round_trip(seq, t, odom) -> None:
     msg = s.PoseMsg(1, seq, t, 1.0, 2.0, 0.5, 0.3, 0.1, odom)
     body = msgpack.unpackb(s.encode(msg))
-    assert body["v"] == [1, 1]
+    assert body["v"] == list(s.SCHEMA_VERSION) and s.SCHEMA_VERSION[0] == 1
     assert (body["odom_x_m"], body["odom_y_m"], body["odom_yaw_rad"]) == odom
     assert s.decode_pub(s.encode_pub(msg), max_bytes=MAX) == msg
 
@@ -260,3 +260,37 @@ def test_can_batch_is_validated() -> None:
     assert _reason(_raw(**{**body, "frames": [1, 2]})) == "malformed"
     with pytest.raises(s.SchemaError):  # the sender refuses an oversized batch too
         s.encode(s.CanMsg(1, 1, 0.0, {"X": s.CanSeries([0.0] * (s.MAX_CAN_FRAMES + 1), {})}))
+
+
+# ---------------------------------------------------------------- schema 1.2: explore
+
+
+@given(seqs, st.sampled_from(s.EXPLORE_ACTIONS))
+def test_explore_request_round_trip(seq, action) -> None:
+    msg = s.ExploreRequest(seq, action)
+    assert s.decode(s.encode(msg), max_bytes=MAX, allowed=("explore",)) == msg
+
+
+def test_explore_reply_round_trip_and_bad_explore_requests_are_refused() -> None:
+    reply = s.ExploreReply(3, False, "estop_latched", "paused", {"commands": 7, "goal": None})
+    assert s.decode(s.encode(reply), max_bytes=MAX) == reply
+    with pytest.raises(s.SchemaError) as info:
+        s.encode(s.ExploreRequest(1, "fly"))
+    assert info.value.reason == "invalid"
+    for body, reason in (
+        ({"seq": 1, "action": "fly"}, "invalid"),
+        ({"seq": 1, "action": 3}, "malformed"),
+        ({"seq": 1}, "malformed"),
+        ({"seq": -1, "action": "start"}, "invalid"),
+    ):
+        raw = msgpack.packb({"v": [1, 2], "type": "explore", **body})
+        with pytest.raises(s.SchemaError) as info:
+            s.decode(raw, max_bytes=MAX)
+        assert info.value.reason == reason, body
+    too_many = {f"k{i}": i for i in range(s.MAX_EXPLORE_COUNTERS + 1)}
+    raw = msgpack.packb(
+        {"v": [1, 2], "type": "explore_status", "seq": 1, "accepted": True, "state": "idle",
+         "counters": too_many}
+    )  # fmt: skip
+    with pytest.raises(s.SchemaError):
+        s.decode(raw, max_bytes=MAX)
