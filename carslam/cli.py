@@ -31,6 +31,7 @@ COMMANDS: dict[str, str] = {
     "fake_stm32": "the fake STM32 (odometry, lidar, status) in real time on a CAN bus",
     "config": "check a configuration file, or print the defaults",
     "viewer": "show map/pose/scan/diag of a running daemon and drive the car",
+    "explore": "start, pause or stop a running daemon's explorer, or show its state",
     "foxglove": "serve a running daemon's streams to the Foxglove app (WebSocket bridge)",
     "export": "write a recorded drive (and its map/trajectory) as an MCAP file for Foxglove",
     "demo": "simulator + fake STM32 + daemon + viewer end to end (make demo): drive, map, compare",

@@ -27,7 +27,10 @@ def add_subparser(subparsers: Any) -> None:
         "viewer",
         description=(__doc__ or "").replace("``", ""),
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="keys: arrows/WASD drive, space estop, e enable, l lights, h hazard, b buzzer",
+        epilog=(
+            "keys: arrows/WASD drive, space estop, e enable, l lights, h hazard, b buzzer,"
+            " x explore (start / pause)"
+        ),
     )
     where = p.add_argument_group("endpoints")
     where.add_argument(

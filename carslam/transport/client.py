@@ -320,3 +320,53 @@ class StreamClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def explore_request(
+    router_endpoint: str,
+    action: str,
+    *,
+    security: ClientSecurity | None = None,
+    timeout_s: float = 3.0,
+    ctx: zmq.Context[Any] | None = None,
+) -> schema.ExploreReply:
+    """One ``explore`` request on a fresh DEALER connection (``carslam explore``): the reply.
+
+    A new connection is a new session, so its ``seq`` starts at 1.  Raises
+    :class:`TransportError` when no answer comes within ``timeout_s`` (daemon not running,
+    wrong endpoint, or CURVE keys it does not accept: then it never answers) or the daemon
+    answered with an ``error``."""
+    req = schema.ExploreRequest(1, action)
+    body = schema.encode(req)  # an unknown action raises SchemaError before anything is sent
+    own = ctx is None
+    context: zmq.Context[Any] = zmq.Context() if ctx is None else sync_context(ctx)
+    sock = context.socket(zmq.DEALER)
+    try:
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.MAXMSGSIZE, 1 << 20)
+        if security is not None:
+            security.apply(sock)
+        StreamClient._connect(sock, router_endpoint)
+        sock.send(body)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not sock.poll(int(left * 1000) + 1, zmq.POLLIN):
+                raise TransportError(
+                    f"no answer from {router_endpoint} within {timeout_s:g} s (is the daemon "
+                    "running there? with CURVE: are the keys right?)"
+                )
+            msg = schema.decode(
+                sock.recv(),
+                max_bytes=1 << 20,
+                where="daemon reply",
+                allowed=("explore_status", "error"),
+            )
+            if isinstance(msg, schema.ErrorReply):
+                raise TransportError(f"the daemon refused the request: {msg.reason}: {msg.detail}")
+            if isinstance(msg, schema.ExploreReply) and msg.seq == req.seq:
+                return msg
+    finally:
+        sock.close(0)
+        if own:
+            context.term()

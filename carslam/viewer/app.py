@@ -56,6 +56,22 @@ def run_headless(
     return 0
 
 
+#: the reply to the viewer's own explore request is the explorer's state this long; then diag's
+EXPLORE_REPLY_S = 2.0
+
+
+def explore_state(client: StreamClient, reply_fresh: bool) -> str | None:
+    """The daemon's explorer state as the viewer knows it: the answer to its last request while
+    fresh, else the 1 Hz ``diag`` (``explore.state``), else None."""
+    if reply_fresh and client.explore_status is not None:
+        return client.explore_status.state
+    if client.diag is not None:
+        explore = client.diag.data.get("explore")
+        if isinstance(explore, dict) and isinstance(explore.get("state"), str):
+            return str(explore["state"])
+    return None
+
+
 class WindowController:
     """What the window's events do, without the window (the tests drive it directly)."""
 
@@ -63,6 +79,7 @@ class WindowController:
         self.client = client
         self.teleop = teleop
         self.view = view
+        self._explore_sent_s = -1e300
 
     def send_due(self, now_s: float) -> None:
         if self.teleop is None:
@@ -84,6 +101,11 @@ class WindowController:
             self.teleop.press(key)
         else:
             self.teleop.release(key)
+        fresh = now_s - self._explore_sent_s < EXPLORE_REPLY_S
+        action = self.teleop.explore_action(explore_state(self.client, fresh))
+        if action is not None:
+            self.client.explore(action)
+            self._explore_sent_s = now_s
         self.send_due(now_s)
 
     def on_leave(self, now_s: float) -> None:

@@ -69,6 +69,10 @@ def status_lines(client: StreamClient, teleop: KeyboardTeleop | None = None) -> 
         ack = client.last_ack
         verdict = "" if ack is None else ("  ok" if ack.accepted else f"  REFUSED {ack.reason}")
         lines.append(teleop.status() + verdict)
+        ex = client.explore_status
+        if ex is not None:
+            verdict = "" if ex.accepted else f"  REFUSED {ex.reason}"
+            lines.append(f"explore {ex.state}{verdict}  (x: start / pause)")
     if client.diag is not None:
         digest: list[str] = []
         data = {k: v for k, v in client.diag.data.items() if k != "transport"}

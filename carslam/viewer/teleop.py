@@ -2,7 +2,9 @@
 
 Keys (matplotlib key names): arrows or WASD drive (up/w forward, down/s reverse, left/a steer
 left, right/d steer right; opposite keys cancel), ``space`` emergency stop, ``e`` toggles
-enable, ``l`` headlights, ``h`` hazard lights, ``b`` buzzer (beep / off).
+enable, ``l`` headlights, ``h`` hazard lights, ``b`` buzzer (beep / off), ``x`` toggles the
+daemon's explorer (start, or pause while it explores: :meth:`KeyboardTeleop.explore_action`;
+it sends no teleop command, and any drive key afterwards pauses the explorer -- a human wins).
 
 Safety model: commands are sent only while a drive key is held, every ``send_period_s``
 (default 40 ms = 25 Hz, above the 20 Hz the daemon expects).  Releasing the last key sends one
@@ -31,7 +33,12 @@ DRIVE_KEYS: dict[str, tuple[int, int]] = {
 #: extra periods an estop is repeated for (a lost message must not lose the stop)
 ESTOP_REPEATS = 5
 
-HELP = "arrows/WASD drive  space estop  e enable  l lights  h hazard  b buzzer  (release = stop)"
+HELP = (
+    "arrows/WASD drive  space estop  e enable  l lights  h hazard  b buzzer  x explore"
+    "  (release = stop)"
+)
+#: explorer states in which ``x`` pauses (otherwise it starts)
+EXPLORE_ACTIVE = ("exploring", "returning", "starting")
 
 
 @dataclass
@@ -54,6 +61,7 @@ class KeyboardTeleop:
         self._stop_pending = False
         self._urgent = False
         self._last_send_s = -1e300
+        self._explore_pending = False
 
     # ------------------------------------------------------------------ events
 
@@ -79,6 +87,16 @@ class KeyboardTeleop:
         elif k == "b":
             self.buzzer = 0 if self.buzzer else 2
             self._urgent = True
+        elif k == "x":
+            self._explore_pending = True
+
+    def explore_action(self, state: str | None) -> str | None:
+        """After ``x``: the explore request to send for the explorer's known ``state`` (pause
+        while it explores, else start), once; None when ``x`` was not pressed."""
+        if not self._explore_pending:
+            return None
+        self._explore_pending = False
+        return "pause" if state in EXPLORE_ACTIVE else "start"
 
     def release(self, key: str | None) -> None:
         k = (key or "").lower()

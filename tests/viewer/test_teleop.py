@@ -91,3 +91,16 @@ def test_aux_toggles_send_immediately() -> None:
 def test_limits_validated() -> None:
     with pytest.raises(ValueError, match="max_throttle_pct"):
         KeyboardTeleop(max_throttle_pct=150)
+
+
+def test_x_toggles_the_explorer_and_sends_no_teleop_command() -> None:
+    t = KeyboardTeleop()
+    assert t.explore_action("idle") is None  # x not pressed
+    t.press("x")
+    assert _run(t, 0.0, 0.5) == []  # no teleop command (it would pause the explorer)
+    assert t.explore_action("idle") == "start"
+    assert t.explore_action("idle") is None  # once per press
+    for state, action in (("exploring", "pause"), ("returning", "pause"), ("starting", "pause"),
+                          ("paused", "start"), ("stopped", "start"), (None, "start")):  # fmt: skip
+        t.press("x")
+        assert t.explore_action(state) == action, state

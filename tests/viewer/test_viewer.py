@@ -203,3 +203,42 @@ def test_window_controller_drives_through_the_daemon(ctx, server_factory) -> Non
 
 def view_text(controller) -> str:
     return controller.view.text.get_text()
+
+
+def test_x_starts_and_pauses_the_daemons_explorer(ctx, server_factory) -> None:
+    """The viewer's ``x``: an explore request to the daemon's ROUTER, start then pause."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from carslam.viewer.app import WindowController
+    from carslam.viewer.teleop import KeyboardTeleop
+
+    calls: list[str] = []
+    state = ["idle"]
+
+    def hook(action: str, client: str):
+        calls.append(action)
+        if action != "status":
+            state[0] = {"start": "exploring", "pause": "paused", "stop": "stopped"}[action]
+        return True, "", state[0], {"commands": 3}
+
+    config = make_config(teleop_enabled=True)
+    with StreamPublisher(ctx, config) as pub:
+        srv = server_factory(config, pub.map_snapshot)
+        srv.server.handler.explore = hook
+        client = StreamClient(pub.endpoint, srv.endpoint, ctx=ctx)
+        fig = Figure()
+        FigureCanvasAgg(fig)
+        controller = WindowController(client, KeyboardTeleop(), MapView(fig.add_subplot(1, 1, 1)))
+        controller.on_key("x", True, 0.0)
+        assert wait_for(lambda: client.explore_status is not None, step=lambda: client.poll(0.01))
+        assert calls == ["start"] and client.explore_status.state == "exploring"
+        controller.on_key("x", False, 0.1)
+        controller.on_key("x", True, 0.5)
+        assert wait_for(
+            lambda: client.explore_status.state == "paused", step=lambda: client.poll(0.01)
+        )
+        assert calls == ["start", "pause"] and srv.commands == []  # no teleop command at all
+        controller.on_timer(1.0)  # the text panel shows it
+        assert "explore paused" in view_text(controller)
+        client.close()
