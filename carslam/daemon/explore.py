@@ -232,6 +232,8 @@ class ExploreDriver:
                 ex.resume()
             else:
                 ex.start()
+                if ex.pose is not None:  # "back to the start": where this exploration began
+                    ex.start_pose = ex.pose
             self._start_pending = False
 
     # ------------------------------------------------------------------ hooks

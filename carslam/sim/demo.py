@@ -258,7 +258,7 @@ def _viewer_available() -> bool:
     return importlib.util.find_spec("carslam.commands.viewer") is not None
 
 
-class _Simulator:
+class LiveSimulator:
     """The simulated car behind the fake STM32 on the bus, in real time, recorded (both
     directions): :func:`carslam.sim.online.run_online` on a thread, with the daemon as the host.
     """
@@ -390,7 +390,7 @@ async def _end_to_end(
     host_bus = open_bus("virtual", channel)
     daemon = Daemon(cfg, bus=host_bus, serve=True, state_dir=out, notify=lambda **_k: False)
     task = asyncio.create_task(daemon.run(), name="daemon")
-    sim: _Simulator | None = None
+    sim: LiveSimulator | None = None
     pilot: ScriptedPilot | None = None
     viewer_proc: subprocess.Popen[bytes] | None = None
     t_start = time.monotonic()
@@ -400,7 +400,7 @@ async def _end_to_end(
         if task.done():
             await task
             raise CarslamError("the daemon stopped before it was ready")
-        sim = _Simulator(channel, world, seed, faults, record)
+        sim = LiveSimulator(channel, world, seed, faults, record)
         sim.start()
         viewer_proc = _start_viewer(pub, out, duration_s + 3.0, viewer)
         route = load_drive(drive, sim.model.car)
