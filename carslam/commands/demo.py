@@ -105,6 +105,11 @@ def add_subparser(subparsers: Any) -> None:
         action="store_true",
         help="the car explores --world (NAME or FILE.json) by itself: OUT/explore.json + map.png",
     )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="with --explore: in real time, the daemon's own explorer started over its ROUTER",
+    )
     p.set_defaults(func=_do_demo)
 
 
@@ -135,6 +140,8 @@ def print_summary(summary: dict[str, Any], out: TextIO) -> None:
 
 
 def _do_demo(args: argparse.Namespace) -> int:
+    if getattr(args, "live", False) and not getattr(args, "explore", False):
+        raise ConfigError("--live goes with --explore (carslam demo --explore --live)")
     if getattr(args, "explore", False):
         from carslam.explore.demo import main as explore_main
 

@@ -18,6 +18,13 @@ never), ``path_length_m``, ``finished`` (no reachable frontier left) and
 ``explore_cpu_cores`` (the explorer's own CPU per simulated second), ``DIR/map.png`` (the final
 map with the SLAM path), ``DIR/explore-details.json`` (per-world figures: coverage over time,
 SLAM error, explorer counters) and the recording in ``DIR/recording``.
+
+``--live`` (:func:`carslam.explore.live.explore_live`): the same in real time, with the daemon
+itself (``carslam run``'s :class:`~carslam.daemon.Daemon`, its explorer, its ZeroMQ streams on
+127.0.0.1 -- watch with ``carslam viewer --connect`` the printed endpoint) and the fake STM32
+fed by the simulator on a virtual bus; the exploration is started over the ROUTER like
+``carslam explore start`` does, after the car stood still for 2 s.  The same files, with the
+same keys (``time_to_95_s`` and ``explore_cpu_cores`` then in wall-clock seconds).
 """
 
 from __future__ import annotations
@@ -80,10 +87,21 @@ def run_explore_demo(
 
 
 def main(args: argparse.Namespace) -> int:
-    """The ``--explore`` branch of ``carslam demo`` (its arguments: world, duration, out)."""
+    """The ``--explore`` branch of ``carslam demo`` (its arguments: world, duration, out, live)."""
     duration = DEFAULT_DURATION_S if args.duration is None else float(args.duration)
     out = Path(args.out)
-    doc = run_explore_demo(str(args.world), duration, out, seed=int(getattr(args, "seed", 0)))
+    seed = int(getattr(args, "seed", 0))
+    if getattr(args, "live", False):
+        from carslam.explore.live import explore_live
+
+        if not duration > 0:
+            raise ConfigError(f"--duration must be positive, got {duration}")
+        load_any_world(str(args.world))  # a wrong name fails before anything starts
+        quiet = bool(getattr(args, "quiet", False))
+        doc = explore_live(str(args.world), duration, out, seed=seed,
+                           log=None if quiet else sys.stdout)  # fmt: skip
+    else:
+        doc = run_explore_demo(str(args.world), duration, out, seed=seed)
     for k, v in doc.items():
         print(f"{k:20s} {v}")
     print(f"wrote {out / 'explore.json'} and {out / 'map.png'}", file=sys.stderr)

@@ -177,6 +177,13 @@ async def _explore_live(
     world: str, duration_s: float, out: Path, seed: int, log: TextIO | None
 ) -> dict[str, Any]:
     async with LiveExplore(out, world=world, seed=seed) as run:
+        if log is not None:
+            log.write(
+                f"explore live: the '{world}' world in real time; streams on {run.pub} "
+                f"(carslam viewer --connect {run.pub}; carslam explore --connect {run.pub} "
+                "status)\n"
+            )
+            log.flush()
         await asyncio.sleep(STAND_S)
         reply = await run.request("start")
         if not reply.accepted:
