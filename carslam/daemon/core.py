@@ -342,9 +342,10 @@ class Daemon:
         return out
 
     def _loop_share_cpu_s(self) -> float:
-        """On the loop: CPU so far of what the filter's budget does not measure (this thread's
-        and the map exports')."""
-        return time.thread_time() + self.slam.map_cpu_s
+        """On the loop: CPU so far of what the filter's budget does not measure (this thread's,
+        the map exports' and the explorer thread's)."""
+        explore = self.explore.thread_cpu_s if self.explore is not None else 0.0
+        return time.thread_time() + self.slam.map_cpu_s + explore
 
     async def _housekeeping_loop(self) -> None:
         """1 Hz-ish: health, CPU, diag, watchdog, notifier supervision."""

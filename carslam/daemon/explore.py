@@ -115,6 +115,8 @@ class ExploreDriver:
         self._executor = (
             ThreadPoolExecutor(1, thread_name_prefix="carslam-explore") if threaded else None
         )
+        #: CPU of the explorer's thread so far (the daemon's budget share counts it)
+        self.thread_cpu_s = 0.0
         self.closed = False
         daemon.on_pose.append(self._on_pose)
         daemon.on_scan_update.append(self._on_scan_update)
@@ -189,6 +191,7 @@ class ExploreDriver:
             "finished": bool(self.explorer.finished),
             **self.counters,
             **self.explorer.stats.as_dict(),
+            "thread_cpu_s": round(self.thread_cpu_s, 3),
         }
 
     def _next_seq(self) -> int:
@@ -277,12 +280,14 @@ class ExploreDriver:
                 if job is None:
                     self._busy = False
                     return
+            c0 = time.thread_time()
             try:
                 with self._lock:
                     self.explorer.on_scan(*job)
             except Exception:
                 self.counters["update_errors"] += 1
                 log.exception("explore: the update failed")
+            self.thread_cpu_s += time.thread_time() - c0
 
     # ------------------------------------------------------------------ loops
     def _map(self) -> GridFromOccupancy | None:

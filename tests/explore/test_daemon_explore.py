@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from carslam.daemon.explore import CLIENT, ExploreDriver, GridFromOccupancy
+from carslam.daemon.explore import CLIENT, HOLD_LAST_S, ExploreDriver, GridFromOccupancy
+from carslam.explore.config import ExploreConfig
 from carslam.explore.planner import Path
 from carslam.teleop import TeleopCommand, TeleopController
 from carslam.teleop_config import TeleopConfig
@@ -93,3 +95,106 @@ def test_an_estop_pauses_the_explorer_and_degraded_stops_the_car() -> None:
     drv.control("start")
     assert drv.tick(0.05) is None and drv.explorer.state == "paused"  # the latch holds it
     assert d.teleop.drive_frame(0.06).throttle_pct == 0
+
+
+def test_while_a_plan_holds_the_explorer_the_last_command_is_repeated_then_the_car_held() -> None:
+    d = _Daemon()
+    drv = _driving(d)
+    first = drv.tick(0.02)
+    assert first is not None and first.throttle_pct > 0
+    with drv._lock:  # what the explorer's thread holds while it plans
+        rep = drv.tick(0.04)
+        assert rep is not None and rep.throttle_pct == first.throttle_pct and rep.enable
+        held = drv.tick(0.02 + HOLD_LAST_S + 0.02)
+        assert held is not None and held.throttle_pct == 0 and held.enable
+        assert held.steering_pct == first.steering_pct
+    assert drv.counters["ticks_repeated"] == 1 and drv.counters["ticks_held"] == 1
+    assert drv.tick(0.2) is not None and d.tx.taken[-1].client == CLIENT
+
+
+def test_a_pause_on_the_loop_is_not_undone_by_the_planning_thread() -> None:
+    d = _Daemon()
+    drv = _driving(d)
+    drv.tick(0.02)
+    with drv._lock:  # a plan is running
+        d.tx.take_command(TeleopCommand(seq=1, enable=True, client="laptop"))
+        assert drv.state == "paused" and drv.explorer.state == "exploring"  # not synced yet
+        drv.explorer.state = "returning"  # what the plan may decide meanwhile
+        n = len(d.tx.taken)
+        assert drv.tick(0.04) is None and len(d.tx.taken) == n  # nothing sent while paused
+    assert drv.tick(0.06) is None
+    assert drv.explorer.state == "paused" and drv.state == "paused"
+    assert drv.human_overrides == 1
+
+
+def test_pause_and_stop_send_one_neutral_command_at_once() -> None:
+    d = _Daemon()
+    drv = _driving(d)
+    assert drv.tick(0.02) is not None
+    assert drv.control("stop") == (True, "")
+    last = d.tx.taken[-1]
+    assert last.client == CLIENT and last.throttle_pct == 0 and not last.enable
+    assert d.teleop.drive_frame(0.03).enable == 0  # the car stops now, not after the deadman
+    assert drv.state == "stopped" and drv.tick(0.04) is None
+    n = len(d.tx.taken)
+    assert drv.control("pause") == (True, "") and len(d.tx.taken) == n  # nothing to neutralise
+    assert drv.control("start") == (True, "") and drv.state == "exploring"
+
+
+def test_start_is_refused_when_disabled_and_rearms_after_an_stm32_restart() -> None:
+    d = _Daemon()
+    off = ExploreDriver(d, ExploreConfig(enabled=False))
+    assert off.control("start") == (False, "explore_disabled") and off.state == "idle"
+    off.close()
+    d.teleop.stm32_restarted()
+    drv = ExploreDriver(d)
+    assert drv.control("start") == (True, "")
+    assert not d.teleop.rearm_required and drv.counters["rearms"] == 1
+    rearm = d.tx.taken[-1]
+    assert rearm.client == CLIENT and not rearm.enable  # enable 0 first: the re-arm rule
+    d.teleop.stm32_restarted()  # while exploring: it pauses, a new start is needed
+    drv.tick(0.1)
+    assert drv.state == "paused" and drv.counters["rearm_pauses"] == 1
+
+
+@dataclass
+class _Scan:
+    ranges_m: Any
+    status: Any
+    mount: tuple[float, float, float] = (0.1, 0.0, 0.0)
+
+    def angles_rad(self) -> Any:
+        return np.linspace(-np.pi, np.pi, len(self.ranges_m), endpoint=False)
+
+
+@dataclass
+class _Upd:
+    pose: tuple[float, float, float]
+
+
+def test_updates_run_on_the_explorers_thread_newest_first_and_keep_their_map() -> None:
+    d = _Daemon()
+    drv = ExploreDriver(d, threaded=True)
+    seen: list[tuple[float, Any]] = []
+    done = threading.Event()
+    real = drv.explorer.on_scan
+
+    def on_scan(t_s, pose, pts, grid=None):  # type: ignore[no-untyped-def]
+        seen.append((t_s, grid))
+        real(t_s, pose, pts, grid)
+        if len(seen) == 2:
+            done.set()
+
+    drv.explorer.on_scan = on_scan  # type: ignore[method-assign]
+    scan = _Scan(np.full(8, 2.0, np.float32), np.zeros(8, np.uint8))
+    grid = GridFromOccupancy(np.zeros((40, 40), dtype=np.int8), (-1.0, -1.0), 0.05)
+    with drv._lock:  # the first update waits for the lock on the thread
+        for i in range(4):
+            drv.grid = grid if i == 2 else None
+            drv._on_scan_update(scan, _Upd((0.0, 0.0, 0.0)), float(i))
+        assert drv.counters["scans_skipped"] == 2  # updates 1 and 2 were replaced by newer ones
+    assert done.wait(10)
+    assert [t for t, _ in seen] == [0.0, 3.0]  # the oldest (taken at once), then the newest
+    assert seen[1][1] is grid  # the skipped update's map came along with the newest
+    drv.close()
+    assert drv._on_scan_update not in d.on_scan_update and d.tx.take_command == drv._take
