@@ -383,16 +383,22 @@ class ExploreDriver:
         return out
 
     async def command_loop(self) -> None:
-        """:meth:`tick` every ``command_period_s`` on the daemon's clock (until cancelled)."""
+        """:meth:`tick` every ``command_period_s`` on a fixed monotonic grid (a late wake-up
+        does not delay the next tick; one a whole period behind restarts the grid), with the
+        daemon's clock as the command's time (until cancelled)."""
         period = self.cfg.command_period_s
+        due = time.monotonic()
         while True:
-            start = self.daemon.now()
             try:
-                self.tick(start)
+                self.tick(self.daemon.now())
             except Exception:
                 log.exception("explore: command failed; pausing")
                 self._pause("update_errors", "explore: command failed")
-            await asyncio.sleep(max(0.0, period - (self.daemon.now() - start)))
+            due += period
+            now = time.monotonic()
+            if due < now - period:
+                due = now
+            await asyncio.sleep(max(0.0, due - now))
 
     def close(self) -> None:
         """Detach from the daemon and end the explorer's thread (the daemon's cleanup)."""

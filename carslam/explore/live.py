@@ -233,6 +233,9 @@ async def _explore_live(
             "explored_s": round(elapsed, 2),
             "explorer": status,
             "daemon_cpu_pct": run.daemon.health.cpu_pct,
+            "explore_commands_per_s": round(status["commands"] / max(elapsed, 1e-9), 1),
+            "loop_longest_gap_s": round(run.daemon.tx.longest_gap_s, 4),
+            "slam_processed": run.daemon.stats()["slam"].get("processed"),
             "coverage_series": [[round(t, 2), round(c, 4)] for t, c in series],
         }
         snap = await run.daemon.take_snapshot()

@@ -1,0 +1,72 @@
+"""``python -m bench explore_live [WORLD...]``: exploration in real time, through the daemon.
+
+Per world (default: office and small; medium takes about 3 minutes): ``carslam demo --explore
+--live`` (:func:`carslam.explore.live.explore_live`): the daemon with its explorer, the fake
+STM32 fed by the simulator on a virtual bus, the exploration started over the ROUTER.  Wall-clock
+time to 95 % of the reachable free area, coverage, path length, collisions, the firmware's
+deadman trips, whether it finished, the explorer's CPU (cores, its thread and its 50 Hz
+commands), the daemon's whole CPU, the explorer's command rate and how often a plan made it
+hold the car, and the drive loop's longest gap.  Maps to ``bench/results/explore-live-WORLD.png``,
+the table to ``bench/results/explore_live.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from bench._report import RESULTS, table, write_json
+from carslam.explore.live import explore_live
+
+WORLDS = ["office", "small"]
+LIMIT_S = {"office": 120.0, "small": 300.0, "medium": 400.0}
+
+
+def main(argv: list[str]) -> int:
+    worlds = argv or WORLDS
+    rows: list[dict[str, Any]] = []
+    for name in worlds:
+        out = Path(tempfile.mkdtemp(prefix=f"explore-live-{name}-"))
+        try:
+            doc = explore_live(name, LIMIT_S.get(name, 600.0), out)
+            details = json.loads((out / "explore-details.json").read_text(encoding="utf-8"))
+            RESULTS.mkdir(parents=True, exist_ok=True)
+            if (out / "map.png").is_file():
+                shutil.copy(out / "map.png", RESULTS / f"explore-live-{name}.png")
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+        ex = details["explorer"]
+        rows.append(
+            {
+                "world": name,
+                "time_to_95_s": doc["time_to_95_s"],
+                "coverage": doc["coverage"],
+                "path_m": doc["path_length_m"],
+                "collisions": doc["collisions"],
+                "deadman": doc["deadman_trips"],
+                "finished": doc["finished"],
+                "explored_s": details["explored_s"],
+                "explore_cores": doc["explore_cpu_cores"],
+                "daemon_cpu_pct": details["daemon_cpu_pct"],
+                "cmd_hz": details["explore_commands_per_s"],
+                "ticks_held": ex["ticks_held"],
+                "ticks_repeated": ex["ticks_repeated"],
+                "loop_gap_s": details["loop_longest_gap_s"],
+                "plans": ex["plans"],
+            }
+        )
+        print(table(rows[-1:]), flush=True)
+    print()
+    print(table(rows))
+    path = write_json("explore_live", {"rows": rows})
+    print(f"wrote {path}")
+    bad = any(r["collisions"] or r["deadman"] or (r["coverage"] < 0.95) for r in rows)
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
