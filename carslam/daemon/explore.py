@@ -45,6 +45,7 @@ from carslam.explore.follower import SpeedEstimator
 from carslam.explore.safety import scan_points_base
 from carslam.sensor.types import BinStatus, LaserScan
 from carslam.teleop import TeleopCommand
+from carslam.transform import between_pose
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +118,9 @@ class ExploreDriver:
         )
         #: CPU of the explorer's thread so far (the daemon's budget share counts it)
         self.thread_cpu_s = 0.0
+        #: age of the newest SLAM update's scan (its first bin) when it reached the driver
+        self.scan_age_s = 0.0
+        self.scan_age_max_s = 0.0
         self.closed = False
         daemon.on_pose.append(self._on_pose)
         daemon.on_scan_update.append(self._on_scan_update)
@@ -192,6 +196,8 @@ class ExploreDriver:
             **self.counters,
             **self.explorer.stats.as_dict(),
             "thread_cpu_s": round(self.thread_cpu_s, 3),
+            "scan_age_s": round(self.scan_age_s, 3),
+            "scan_age_max_s": round(self.scan_age_max_s, 3),
         }
 
     def _next_seq(self) -> int:
@@ -249,13 +255,22 @@ class ExploreDriver:
         self.pose = pose_map
         self.pose_t_s = t_s
         self._pose_mono = time.monotonic()
-        self.speed.update(t_s, *pose_map)
+        # the speed from the odometry frame: the map-frame pose jumps when SLAM re-anchors it
+        gateway = getattr(self.daemon, "gateway", None)
+        odom = gateway.latest_pose() if gateway is not None else None
+        if odom is not None:
+            self.speed.update(odom.t_s, odom.x_m, odom.y_m, odom.yaw_rad)
+        else:
+            self.speed.update(t_s, *pose_map)
 
     def _on_scan_update(self, scan: LaserScan, upd: Any, now_s: float) -> None:
         pose = tuple(float(v) for v in upd.pose)
         hit = scan.status == BinStatus.HIT
         pts = scan_points_base(scan.ranges_m, scan.angles_rad(), hit, scan.mount)
         grid, self.grid = self.grid, None
+        age = max(0.0, now_s - float(scan.t_s))
+        self.scan_age_s = age
+        self.scan_age_max_s = max(self.scan_age_max_s, age)
         job: _Job = (now_s, (pose[0], pose[1], pose[2]), pts, grid)
         if self._executor is None:
             with self._lock:
@@ -334,6 +349,8 @@ class ExploreDriver:
             self.explorer.safety.degraded = bool(self.daemon.degraded_reasons)
             if not self.explorer.active or self.pose is None:
                 return None
+            if self.explorer.pose is not None:  # the returns moved into the car's frame now
+                self.explorer.safety.set_motion(between_pose(self.pose, self.explorer.pose))
             cmd = self.explorer.command(now_s, self.pose, self.speed.speed())
         finally:
             self._lock.release()

@@ -148,12 +148,13 @@ class LiveExplore:
         """The daemon's map against the world's truth (:class:`TruthCoverage`), 0..1."""
         from carslam.explore.sim import TruthCoverage
 
-        if not hasattr(self, "_truth"):
-            self._truth = TruthCoverage(self.sim.world)
-        drv = self.daemon.explore
         loop = asyncio.get_running_loop()
-        grid = await loop.run_in_executor(self.daemon.slam.executor, drv._map)
-        return 0.0 if grid is None else float(self._truth.coverage(grid))
+        if not hasattr(self, "_truth"):  # (all of it off the loop: it must not stall DRIVE_CMD)
+            self._truth = await loop.run_in_executor(None, TruthCoverage, self.sim.world)
+        grid = await loop.run_in_executor(self.daemon.slam.executor, self.daemon.explore._map)
+        if grid is None:
+            return 0.0
+        return float(await loop.run_in_executor(None, self._truth.coverage, grid))
 
     async def __aexit__(self, *exc: object) -> None:
         await self._close()
@@ -237,6 +238,10 @@ async def _explore_live(
             "loop_longest_gap_s": round(run.daemon.tx.longest_gap_s, 4),
             "slam_processed": run.daemon.stats()["slam"].get("processed"),
             "coverage_series": [[round(t, 2), round(c, 4)] for t, c in series],
+            "collision_poses": [
+                [round(c.t_s, 2), round(c.x_m, 3), round(c.y_m, 3), round(c.yaw_rad, 3)]
+                for c in run.sim.source.collisions
+            ],
         }
         snap = await run.daemon.take_snapshot()
     from carslam.io.mapfiles import write_map_png

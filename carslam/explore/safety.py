@@ -15,6 +15,11 @@ no scan for ``scan_timeout_s`` (lidar or receive path stalled), no SLAM pose for
 than the end of the path segment being driven (where the follower stops anyway) plus 5 cm
 does not slow the car: a goal in front of a wall is reached.  The layer only ever
 lowers the speed, keeps its sign and the steering; it never starts the car.
+
+The returns are in the car's frame *at the scan*.  A caller whose scans arrive late (the
+daemon: SLAM's processing time, the explorer's thread) tells the layer where that frame is now
+(:meth:`SafetyLayer.set_motion`: the scan's pose in the car's current frame, from odometry), and
+the returns are moved into the current frame before every check.
 """
 
 from __future__ import annotations
@@ -112,6 +117,8 @@ class SafetyLayer:
         self.degraded = False
         self.stops = 0  #: commands the layer set to 0 (not counting stale input)
         self.slowdowns = 0
+        #: the scan's frame in the car's current frame (None: the car is where it scanned)
+        self.motion: tuple[float, float, float] | None = None
 
     def on_scan(
         self, t_s: float, points_base: FloatArray, unexplained: npt.NDArray[np.bool_] | None = None
@@ -126,6 +133,21 @@ class SafetyLayer:
             unexplained = np.ones(self.points.shape[0], dtype=bool)
         self.dynamic = np.asarray(unexplained, dtype=bool)
         self.scan_t_s = t_s
+        self.motion = None
+
+    def set_motion(self, scan_in_car: tuple[float, float, float] | None) -> None:
+        """Where the last scan's frame is now: its pose (x_m, y_m, yaw_rad) in the car's
+        current frame (``between(pose_now, pose_at_scan)``); None: where it was."""
+        self.motion = scan_in_car
+
+    def current_points(self) -> FloatArray:
+        """The last scan's returns in the car's current frame (see :meth:`set_motion`)."""
+        if self.motion is None or self.points.size == 0:
+            return self.points
+        x, y, yaw = self.motion
+        c, s = math.cos(yaw), math.sin(yaw)
+        p = self.points
+        return np.column_stack([x + c * p[:, 0] - s * p[:, 1], y + s * p[:, 0] + c * p[:, 1]])
 
     def on_pose(self, t_s: float) -> None:
         self.pose_t_s = t_s
@@ -149,8 +171,9 @@ class SafetyLayer:
         reach = stopping_distance_m(cfg, speed_m_s) + cfg.stop_margin_m + SWEEP_STEP_M
         reach = min(reach, horizon_m + HORIZON_MARGIN_M)
         body = (cfg.body_front_m, cfg.body_rear_m)
-        static = self.points[~self.dynamic]
-        moving = self.points[self.dynamic]
+        points = self.current_points()
+        static = points[~self.dynamic]
+        moving = points[self.dynamic]
         w = cfg.body_half_width_m + cfg.lateral_margin_m
         free = corridor_free_m(static, curvature_1_m, gear, w, *body, reach_m=reach)
         if moving.size:

@@ -162,6 +162,7 @@ class _Scan:
     ranges_m: Any
     status: Any
     mount: tuple[float, float, float] = (0.1, 0.0, 0.0)
+    t_s: float = 0.0
 
     def angles_rad(self) -> Any:
         return np.linspace(-np.pi, np.pi, len(self.ranges_m), endpoint=False)

@@ -127,14 +127,12 @@ def test_explore_on_the_live_daemon_drives_pauses_for_a_human_and_an_estop(
                 assert drv.counters["human_overrides"] == 1
                 # the human hands back: explore start from the same client (it holds the lease)
                 human.explore("start")
-                assert await _wait(
-                    lambda: (
-                        human.poll(0.0) >= 0
-                        and human.explore_status is not None
-                        and human.explore_status.accepted
-                    ),
-                    5,
-                )
+                end = time.monotonic() + 5  # (the client polls off the daemon's loop)
+                while time.monotonic() < end and not (
+                    human.explore_status is not None and human.explore_status.accepted
+                ):
+                    await loop.run_in_executor(None, human.poll, 0.05)
+                assert human.explore_status is not None and human.explore_status.accepted
                 t_again = time.monotonic()
                 assert await _wait(lambda: len(_moving(run.frames_since(t_again))) > 10, 15)
                 # 3. an e-stop stops it; explore start does not clear the latch

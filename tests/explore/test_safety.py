@@ -92,3 +92,20 @@ def test_explorer_stops_for_an_obstacle_that_is_not_in_the_map() -> None:
     ex.on_scan(0.1, pose, person)  # no map update: the map still says free
     cmd = ex.command(0.12, pose, 0.3)
     assert cmd.speed_m_s == 0.0 and cmd.throttle_pct == 0.0 and cmd.reason == "stop"
+
+
+def test_a_late_scan_is_moved_into_the_cars_frame_now() -> None:
+    cfg = ExploreConfig()
+    s = SafetyLayer(cfg)
+    s.on_scan(0.0, _wall_ahead(cfg.body_front_m + 1.0), np.zeros(41, dtype=bool))
+    s.on_pose(0.0)
+    assert s.limit(0.1, 0.4, 0.0).reason == "clear"
+    # the car drove 0.9 m on since the scan: the wall is 0.1 m ahead of the bumper now
+    s.set_motion((-0.9, 0.0, 0.0))
+    assert s.limit(0.1, 0.4, 0.0).speed_m_s == 0.0
+    np.testing.assert_allclose(s.current_points()[:, 0], cfg.body_front_m + 0.1)
+    # turned 90 deg left on the spot: the wall is to the right now, not in the way
+    s.set_motion((0.0, 0.0, -math.pi / 2))
+    assert s.limit(0.1, 0.4, 0.0).reason == "clear"
+    s.on_scan(0.2, _wall_ahead(3.0), np.zeros(41, dtype=bool))  # a new scan: no motion yet
+    assert s.motion is None
