@@ -317,11 +317,12 @@ class ExploreDriver:
         )
 
     async def map_loop(self) -> None:
-        """The best particle's map for the explorer, every ``MAP_PERIOD_S`` while active."""
+        """The best particle's map for the explorer, every ``MAP_PERIOD_S`` while it explores
+        or returns (not while idle, paused, stopped or finished)."""
         loop = asyncio.get_running_loop()
         while True:
             await asyncio.sleep(MAP_PERIOD_S)
-            if self.mode != "run":
+            if self.mode != "run" or not (self.explorer.active or self._start_pending):
                 continue
             try:
                 self.grid = await loop.run_in_executor(self.daemon.slam.executor, self._map)
