@@ -1,13 +1,14 @@
 """``python -m bench explore_live [WORLD...]``: exploration in real time, through the daemon.
 
-Per world (default: office and small; medium takes about 3 minutes): ``carslam demo --explore
---live`` (:func:`carslam.explore.live.explore_live`): the daemon with its explorer, the fake
-STM32 fed by the simulator on a virtual bus, the exploration started over the ROUTER.  Wall-clock
-time to 95 % of the reachable free area, coverage, path length, collisions, the firmware's
-deadman trips, whether it finished, the explorer's CPU (cores, its thread and its 50 Hz
-commands), the daemon's whole CPU, the explorer's command rate and how often a plan made it
-hold the car, and the drive loop's longest gap.  Maps to ``bench/results/explore-live-WORLD.png``,
-the table to ``bench/results/explore_live.json``.
+Per world (default: office, small and the office with two people walking through it; medium
+takes about 3 minutes): ``carslam demo --explore --live``
+(:func:`carslam.explore.live.explore_live`): the daemon with its explorer, the fake STM32 fed by
+the simulator on a virtual bus, the exploration started over the ROUTER.  Wall-clock time to
+95 % of the reachable free area, coverage, path length, collisions, the firmware's deadman
+trips, whether it finished, the explorer's CPU (cores, its thread and its 50 Hz commands), the
+daemon's whole CPU, the explorer's command rate and how often a plan made it hold the car, the
+drive loop's longest gap and the oldest scan the explorer got.  Maps to
+``bench/results/explore-live-WORLD.png``, the table to ``bench/results/explore_live.json``.
 """
 
 from __future__ import annotations
@@ -21,9 +22,10 @@ from typing import Any
 
 from bench._report import RESULTS, table, write_json
 from carslam.explore.live import explore_live
+from carslam.explore.scenarios import office_with_people
 
-WORLDS = ["office", "small"]
-LIMIT_S = {"office": 120.0, "small": 300.0, "medium": 400.0}
+WORLDS = ["office", "small", "office_people"]
+LIMIT_S = {"office": 120.0, "office_people": 120.0, "small": 300.0, "medium": 400.0}
 
 
 def main(argv: list[str]) -> int:
@@ -32,11 +34,15 @@ def main(argv: list[str]) -> int:
     for name in worlds:
         out = Path(tempfile.mkdtemp(prefix=f"explore-live-{name}-"))
         try:
-            doc = explore_live(name, LIMIT_S.get(name, 600.0), out)
-            details = json.loads((out / "explore-details.json").read_text(encoding="utf-8"))
+            world = name
+            if name == "office_people":  # a world.json like any other
+                world = str(out / "office_people.json")
+                Path(world).write_text(json.dumps(office_with_people().to_json_dict()), "utf-8")
+            doc = explore_live(world, LIMIT_S.get(name, 600.0), out / "run")
+            details = json.loads((out / "run" / "explore-details.json").read_text("utf-8"))
             RESULTS.mkdir(parents=True, exist_ok=True)
-            if (out / "map.png").is_file():
-                shutil.copy(out / "map.png", RESULTS / f"explore-live-{name}.png")
+            if (out / "run" / "map.png").is_file():
+                shutil.copy(out / "run" / "map.png", RESULTS / f"explore-live-{name}.png")
         finally:
             shutil.rmtree(out, ignore_errors=True)
         ex = details["explorer"]
@@ -57,6 +63,7 @@ def main(argv: list[str]) -> int:
                 "ticks_repeated": ex["ticks_repeated"],
                 "loop_gap_s": details["loop_longest_gap_s"],
                 "plans": ex["plans"],
+                "scan_age_max_s": ex["scan_age_max_s"],
             }
         )
         print(table(rows[-1:]), flush=True)

@@ -5,6 +5,7 @@
     carslam demo [--duration 40] [--world office] [--drive office] [--out demo-out]
                  [--viewer auto|on|headless|off] [--faults SPEC] [--seed N] [--report FILE]
     carslam demo --decode-only [--duration 10] [--faults SPEC] [--record DIR]
+    carslam demo --explore [--live] [--world NAME|FILE.json] [--duration S] [--out DIR]
 
 End to end (the default), in one process on an in-process python-can ``virtual`` bus:
 
