@@ -9,7 +9,7 @@ import pytest
 
 from carslam.errors import ConfigError, TransportError
 from carslam.transport import curve, schema
-from carslam.transport.client import StreamClient
+from carslam.transport.client import StreamClient, explore_request
 from carslam.transport.publisher import StreamPublisher
 from carslam.transport.server import CommandServer
 from tests.transport.conftest import make_config, wait_for
@@ -176,3 +176,33 @@ def test_keys_from_systemd_credentials(tmp_path, monkeypatch) -> None:
     monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(creds))
     sec = server_security(cfg)
     assert sec is not None and len(sec.allowed) == 1
+
+
+def test_explore_requests_need_an_allowed_curve_key(ctx, server_factory, keys, capsys) -> None:
+    """``carslam explore`` with CURVE keys: the allowed key's request reaches the explorer with
+    its public key as the client; an unlisted key, or none, gets no answer at all."""
+    from carslam.cli import main
+
+    calls: list[tuple[str, str]] = []
+
+    def hook(action: str, client: str):
+        calls.append((action, client))
+        return True, "", "exploring" if action == "start" else "idle", {}
+
+    config = _curve_config(keys)
+    with StreamPublisher(ctx, config):
+        srv = server_factory(config)
+        srv.server.handler.explore = hook
+        curve_args = ["--server-key", str(keys / "server.key"), "--client-key"]
+        base = ["explore", "--router", srv.endpoint, "--timeout", "1"]
+        assert main([*base, *curve_args, str(keys / "viewer.key_secret"), "start"]) == 0
+        assert "explore start: accepted; the explorer is exploring" in capsys.readouterr().out
+        viewer_key = curve.load_public_key(keys / "viewer.key").decode()
+        assert calls == [("start", viewer_key)]
+        assert main([*base, *curve_args, str(keys / "intruder.key_secret"), "stop"]) == 2
+        assert main([*base, "stop"]) == 2  # no CURVE at all
+        assert "no answer from" in capsys.readouterr().err
+        assert calls == [("start", viewer_key)]
+        sec = curve.client_security(keys / "server.key", keys / "intruder.key_secret")
+        with pytest.raises(TransportError, match="no answer"):
+            explore_request(srv.endpoint, "status", security=sec, timeout_s=0.5, ctx=ctx)
