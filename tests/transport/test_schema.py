@@ -294,3 +294,30 @@ def test_explore_reply_round_trip_and_bad_explore_requests_are_refused() -> None
     )  # fmt: skip
     with pytest.raises(s.SchemaError):
         s.decode(raw, max_bytes=MAX)
+
+
+_junk = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8)
+    | st.binary(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
+                                                                 max_size=4),
+    max_leaves=10,
+)  # fmt: skip
+
+
+@given(
+    st.sampled_from(["explore", "explore_status"]),
+    st.dictionaries(
+        st.sampled_from(["seq", "action", "accepted", "reason", "state", "counters", "x"]), _junk
+    ),
+)
+def test_junk_explore_messages_are_refused_never_crash(kind, body) -> None:  # fmt: skip
+    raw = msgpack.packb({"v": [1, 2], "type": kind, **body}, use_bin_type=True)
+    try:
+        msg = s.decode(raw, max_bytes=MAX)
+    except s.SchemaError as exc:
+        assert exc.reason in s.REJECT_REASONS
+    else:
+        assert isinstance(msg, s.ExploreRequest | s.ExploreReply)
+        if isinstance(msg, s.ExploreRequest):
+            assert msg.action in s.EXPLORE_ACTIONS
