@@ -61,6 +61,13 @@ WINDOW_SCANS = 4  #: scan intervals per comparison window
 #: does not grow with the window, while slip's excess grows with a whole acceleration phase
 WHEEL_WINDOW_SCANS = 8
 STILL_HOLD_S = 0.5
+#: the wheel_speed_steps segments: from STEP_PRE_S before a throttle step to STEP_POST_S
+#: after it (about 3 speed lags: the rise's shape pins the reading's scale); steps of the
+#: model's |acceleration| smaller than STEP_MIN_M_S2 are not used
+STEP_PRE_S = 0.3
+STEP_POST_S = 1.0
+STEP_MIN_M_S2 = 0.2
+ODOMETRY_PERIOD_S = 0.01
 #: the reference's path error per window end beyond its covariance (interpolation between
 #: the scan and the odometry sample it is snapped to), m
 PATH_FLOOR_M = 0.002
@@ -233,6 +240,26 @@ def trunc_abs_mean(mu: FloatArray, sigma: float) -> FloatArray:
     return out
 
 
+def trunc_abs_var(mu: FloatArray, sigma: float) -> FloatArray:
+    """Var[floor(|mu + N(0, sigma)|)], elementwise: ``sigma^2 + 1/12`` when moving, much less
+    at standstill (0.33 for sigma 1: the reading is 0 two thirds of the time)."""
+    mu = np.abs(np.asarray(mu, dtype=np.float64))
+    out = np.full(mu.shape, sigma**2 + 1.0 / 12.0)
+    if sigma <= 0:
+        return np.full(mu.shape, 1.0 / 12.0)
+    small = mu < 6.0 * sigma + 1.0
+    if np.any(small):
+        m = mu[small][:, None]
+        k = np.arange(1, int(12 * sigma + 14))[None, :]
+        p = 0.5 * (
+            _erfc((k - m) / (sigma * math.sqrt(2))) + _erfc((k + m) / (sigma * math.sqrt(2)))
+        )
+        # X >= 0 integer: E[X] = sum P(X >= k), E[X^2] = sum (2k - 1) P(X >= k)
+        e1 = p.sum(axis=1)
+        out[small] = np.maximum(((2 * k - 1) * p).sum(axis=1) - e1**2, 1e-3)
+    return out
+
+
 def _erfc(x: FloatArray) -> FloatArray:
     """Complementary error function (W. J. Cody's rational approximation via math.erfc)."""
     return np.vectorize(math.erfc, otypes=[np.float64])(x)
@@ -298,6 +325,43 @@ def predicted_speed(drive: Drive, model: CarModel) -> FloatArray:
     return lag_response(
         _command_times(drive), target, terms.speed_tau_s(car.speed_tau_s), drive.t_s
     )
+
+
+def _speed_target(drive: Drive, model: CarModel) -> tuple[FloatArray, FloatArray, float]:
+    """The command times, the model's target speed from each on, and its lag ``tau_s``."""
+    car, terms = model.car, model.terms()
+    cmd = drive.commands
+    target = np.where(cmd[:, 3] > 0, _throttle_speed(car, cmd[:, 1]), 0.0)
+    return _command_times(drive), target, terms.speed_tau_s(car.speed_tau_s)
+
+
+def predicted_acceleration(drive: Drive, model: CarModel) -> FloatArray:
+    """The model's acceleration at the odometry times, exact: ``(target - v) / tau`` of the
+    command in force (it jumps at a throttle step; a finite difference of the 100 Hz speed
+    would spread that jump over two samples at half its height)."""
+    tc, target, tau_s = _speed_target(drive, model)
+    v = lag_response(tc, target, tau_s, drive.t_s)
+    if tc.size == 0:
+        return np.zeros(drive.t_s.size)
+    j = np.searchsorted(tc, drive.t_s, side="right") - 1
+    u = np.where(j >= 0, target[np.maximum(j, 0)], 0.0)
+    if tau_s <= 0:
+        return np.zeros(drive.t_s.size)
+    out: FloatArray = (u - v) / tau_s
+    return out
+
+
+def acceleration_steps(drive: Drive, model: CarModel, min_step_m_s2: float) -> FloatArray:
+    """Times at which the model's |acceleration| jumps by at least ``min_step_m_s2`` (a
+    throttle step: the speed is continuous there, its rate of change is not)."""
+    tc, target, tau_s = _speed_target(drive, model)
+    if tc.size < 2 or tau_s <= 0:
+        return np.zeros(0)
+    ch = np.flatnonzero(np.diff(target) != 0) + 1
+    v = lag_response(tc, target, tau_s, tc[ch])
+    step = np.abs(np.abs(target[ch] - v) - np.abs(target[ch - 1] - v)) / tau_s
+    out: FloatArray = tc[ch][step >= min_step_m_s2]
+    return out
 
 
 def predicted_speed_variation(drive: Drive, model: CarModel) -> FloatArray:
@@ -399,7 +463,7 @@ def _wheel_parts(
     key = ("accel", i, LidarParams.from_model(model), tau_s, WHEEL_WINDOW_SCANS)
     if key not in ctx.cache:
         if d.commands.shape[0]:
-            a = np.abs(np.gradient(predicted_speed(d, model), d.t_s))
+            a = np.abs(predicted_acceleration(d, model))
             cum = predicted_speed_variation(d, model)
         else:
             a = np.abs(w.a_ref)
@@ -459,6 +523,93 @@ class PulsesSignal:
             raws.append(r)
             xs.append(_xvars(d, w))
         return SignalResult(self.name, np.concatenate(zs), np.concatenate(raws), "m", _concat(xs))
+
+
+class WheelSpeedStepsSignal:
+    """wheel_speed sample by sample around every throttle step.
+
+    At a step the car's speed is continuous but its acceleration jumps, so a slipping wheel's
+    reading jumps by ``s slip |delta a|`` (7 cm/s for slip 0.05 s at 1.4 m/s^2) while the
+    speed itself only starts to move: the 100 Hz readings, 1 cm/s of noise each, see the jump
+    directly, where the window signals see slip only through the path's few mm of error over
+    a whole acceleration phase (a tour at constant speed has two: the start and the stop).
+
+    Segment: ``STEP_PRE_S`` before to ``STEP_POST_S`` after each step of the model's |a| by at
+    least ``STEP_MIN_M_S2`` (overlapping ones merged, none across an STM32 reset).  Fitted per
+    segment with two free nuisance terms, ``c0 + c1 E[trunc(|s 100 (|v| + slip |a|) + N|)]``
+    (``v``, ``a``: the model's speed and acceleration under the recorded commands; the
+    weighted least squares under the truncated reading's own variance): the reading's level
+    and scale are the path signals' business (encoder_scale, the throttle table), only the
+    *shape* is compared -- a jump at the step for slip, the rise's time constant for
+    velocity_lag.  The residuals are scaled by ``sqrt(n / (n - 2))`` so that their chi2 has
+    expectation n under the model."""
+
+    name = "wheel_speed_steps"
+    depends_on = ("encoder_scale", "wheel_slip", "velocity_lag")
+
+    def evaluate(self, ctx: Context, model: CarModel) -> SignalResult | None:
+        car, terms = model.car, model.terms()
+        sig = car.wheel_speed_noise_cm_s
+        zs, raws, xs = [], [], []
+        for i, d in enumerate(ctx.drives):
+            if d.commands.shape[0] == 0:
+                continue
+            segs = self._segments(ctx, i, model)
+            if not segs:
+                continue
+            v = np.abs(predicted_speed(d, model))
+            a = np.abs(predicted_acceleration(d, model))
+            mu = terms.wheel_speed_scale * 100.0 * (v + terms.slip_s * a)
+            for lo, hi in segs:
+                m = mu[lo:hi]
+                g = np.minimum(trunc_abs_mean(m, sig), 255.0)
+                wgt = 1.0 / np.sqrt(trunc_abs_var(m, sig))
+                meas = d.wheel_speed_cm_s[lo:hi]
+                X = np.stack([np.ones(g.size), g], axis=1) * wgt[:, None]
+                beta, *_ = np.linalg.lstsq(X, meas * wgt, rcond=None)
+                n = g.size
+                zn = (meas * wgt - X @ beta) * math.sqrt(n / (n - 2.0))
+                zs.append(zn)
+                raws.append(zn / wgt)
+                xs.append(
+                    {
+                        "speed_m_s": v[lo:hi],
+                        "accel_m_s2": a[lo:hi],
+                        "boot_s": d.boot_s[lo:hi],
+                    }
+                )
+        if not zs:
+            return None
+        return SignalResult(
+            self.name, np.concatenate(zs), np.concatenate(raws), "cm/s", _concat(xs)
+        )
+
+    @staticmethod
+    def _segments(ctx: Context, i: int, model: CarModel) -> list[tuple[int, int]]:
+        """Index ranges [lo, hi) of the drive's odometry samples around the throttle steps
+        (they depend on the model's speed lag only: cached per it)."""
+        d = ctx.drives[i]
+        tau_s = model.terms().speed_tau_s(model.car.speed_tau_s)
+        key = ("steps", i, tau_s)
+        if key not in ctx.cache:
+            steps = acceleration_steps(d, model, STEP_MIN_M_S2)
+            spans: list[list[float]] = []
+            for tc in steps:
+                if spans and tc - STEP_PRE_S <= spans[-1][1]:
+                    spans[-1][1] = tc + STEP_POST_S
+                else:
+                    spans.append([tc - STEP_PRE_S, tc + STEP_POST_S])
+            out = []
+            for t0, t1 in spans:
+                lo, hi = (int(k) for k in np.searchsorted(d.t_s, [t0, t1]))
+                expected = (t1 - t0) / ODOMETRY_PERIOD_S
+                # a reset inside (its samples' dt_s = 0) breaks the speed's continuity; a
+                # segment with most samples lost says too little
+                if hi - lo >= max(20, 0.8 * expected) and np.all(d.dt_s[lo + 1 : hi] > 0):
+                    out.append((lo, hi))
+            ctx.cache[key] = out
+        segs: list[tuple[int, int]] = ctx.cache[key]
+        return segs
 
 
 class SpeedResponseSignal:
@@ -553,6 +704,7 @@ for _sig in (
     GyroSignal(),
     WheelSpeedSignal(),
     PulsesSignal(),
+    WheelSpeedStepsSignal(),
     SpeedResponseSignal(),
     YawResponseSignal(),
     HeadingSignal(),
@@ -683,10 +835,15 @@ def _ratio_evidence(ctx: Context, x: float) -> str:
 
 
 def _slip_evidence(ctx: Context, x: float) -> str:
+    n_steps = sum(
+        len(WheelSpeedStepsSignal._segments(ctx, i, ctx.model)) for i in range(len(ctx.drives))
+    )
     return (
         f"both wheel_speed and the Hall pulses over-read the reference distance in proportion "
-        f"to |acceleration| (slip_s {x:.3f} s); their ratio stays 1: not encoder_scale; the car's "
-        "speed follows the commands as the model predicts: not velocity_lag"
+        f"to |acceleration| (slip_s {x:.3f} s), and around {n_steps} throttle step(s) "
+        "wheel_speed jumps with the acceleration while the speed itself rises smoothly; their "
+        "ratio stays 1: not encoder_scale; the car's speed follows the commands as the model "
+        "predicts: not velocity_lag"
     )
 
 
@@ -731,7 +888,8 @@ _FITTERS: list[Fitter] = [
     LinearGyroFitter("gyro_scale", "scale", 1.0),
     LinearGyroFitter("gyro_bias_drift", "drift_dps_per_min", 0.0),
     ScalarFitter("encoder_scale", "scale", 0.05, 3.0, ("wheel_speed",), _ratio_evidence),
-    ScalarFitter("wheel_slip", "slip_s", 0.0, 0.6, ("wheel_speed", "pulses"), _slip_evidence),
+    ScalarFitter("wheel_slip", "slip_s", 0.0, 0.6,
+                 ("wheel_speed", "pulses", "wheel_speed_steps"), _slip_evidence),
     ScalarFitter("velocity_lag", "tau_s", 0.02, 4.0, ("speed_response",), _vlag_evidence),
     ScalarFitter("steering_offset", "offset_deg", -12.0, 12.0, ("yaw_response",),
                  _steer_off_evidence),

@@ -54,14 +54,7 @@ def check_found(report: dict[str, Any], effects: dict[str, dict[str, float]]) ->
     assert report["gap_after"] <= 0.2 * report["gap_before"], report["signals"]
 
 
-#: a known miss: on one ~100 s tour the slip estimate is only good to ~15 % (the reference's
-#: path error, ~3.5 mm per window, against the few acceleration phases of a tour)
-SLIP_MISS = pytest.mark.xfail(reason="slip_s recovered to ~15 %, not 10 %, on one tour")
-
-
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=SLIP_MISS) if n == "wheel_slip" else n for n in MY_EFFECTS]
-)
+@pytest.mark.parametrize("name", MY_EFFECTS)
 def test_hidden_effect_is_named(name: str, tmp_path: Path) -> None:
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     params = draw_effect(name, rng)
