@@ -60,6 +60,9 @@ RANGE_SIGMA_FLOOR_M = 0.005
 GN_ITERATIONS = 8
 #: a scan whose position is less certain than this (a featureless corridor) is not used
 MAX_POSITION_SD_M = 0.015
+#: the prior on a scan's predicted pose in the Gauss-Newton steps (x, y, yaw): weak next to
+#: what walls say (mm), it keeps an unpinned direction at the prediction
+PRIOR_SD = (0.1, 0.1, math.radians(5.0))
 #: the SLAM reference's uncertainty per scan (its errors are not known per scan; they are
 #: correlated along the path, and a few % of scale over a window is common)
 SLAM_POSITION_SD_M = 0.05
@@ -279,9 +282,18 @@ def endpoints(pose: FloatArray, pts: ScanPoints) -> tuple[FloatArray, FloatArray
 def _gauss_newton(
     pose: FloatArray, pts: ScanPoints, walls: FloatArray, iterations: int = GN_ITERATIONS
 ) -> tuple[FloatArray, FloatArray, float, int]:
-    """Refine ``pose``; return (pose, covariance 3x3, normalised rms, matched points)."""
+    """Refine ``pose``; return (pose, covariance 3x3, normalised rms, matched points).
+
+    The steps are taken with a weak prior on the starting pose (``PRIOR_SD``): where the walls
+    do not pin a direction (along a featureless corridor) the pose stays at the prediction
+    instead of sliding along it, step by step and scan by scan, onto a feature that looks the
+    same metres away.  Where the walls pin the pose (a few mm) the prior moves it by a
+    ten-thousandth of its distance from the start.  The covariance returned is the walls'
+    alone (the gate ``MAX_POSITION_SD_M`` asks what the walls say)."""
     sigma = np.maximum(0.01 * np.abs(pts.ranges_m), RANGE_SIGMA_FLOOR_M)
-    p = pose.astype(np.float64).copy()
+    start = pose.astype(np.float64).copy()
+    prior = np.diag(1.0 / np.asarray(PRIOR_SD) ** 2)
+    p = start.copy()
     cov = np.full((3, 3), np.nan)
     rms = math.inf
     used = 0
@@ -303,7 +315,7 @@ def _gauss_newton(
         h = jac.T @ (jac * w[:, None])
         g = jac.T @ (w * d[ok])
         try:
-            step = -np.linalg.solve(h, g)
+            step = -np.linalg.solve(h + prior, g + prior @ (p - start))
         except np.linalg.LinAlgError:
             return p, cov, math.inf, used
         p += step
