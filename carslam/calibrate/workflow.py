@@ -66,6 +66,10 @@ MIN_CHANGE: dict[str, tuple[str, float, float]] = {
     "lidar_yaw_offset": ("offset_deg", 0.0, 0.3),
     "lidar_range_bias": ("bias_m", 0.0, 0.005),
     "lidar_latency": ("latency_s", 0.0, 0.008),
+    # the miss probability added at the end of the scale (90 deg, 12 m): below 5 points it is
+    # smaller than what the base rate (1 %) and the range limits already explain at the edges
+    "lidar_incidence_dropout": ("slope", 0.0, 0.05),
+    "lidar_range_dropout": ("slope", 0.0, 0.05),
 }
 
 
@@ -271,7 +275,7 @@ def calibrate(
         reference["not_checked"] = list(LIDAR_EFFECTS)
         reference["note"] = (
             "no world.json: the reference is the SLAM trajectory, which carries the lidar's own "
-            "errors; the lidar effects could not be checked"
+            "errors; the lidar effects could not be checked: " + ", ".join(LIDAR_EFFECTS)
         )
     effects = []
     for a in accepted:

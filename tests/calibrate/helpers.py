@@ -112,4 +112,29 @@ def rel_error(got: float, want: float) -> float:
     return abs(got - want) / max(abs(want), 1e-12)
 
 
-__all__ = ["WORLDS", "draw_effect", "math", "nonlinear_gyro", "rel_error", "simulate"]
+#: parameters whose size is their distance from the no-effect value
+NEUTRAL = {("gyro_scale", "scale"): 1.0}
+
+
+def param_error(name: str, param: str, got: float, want: float) -> float:
+    zero = NEUTRAL.get((name, param), 0.0)
+    return rel_error(got - zero, want - zero)
+
+
+def check_found(report: dict[str, Any], effects: dict[str, dict[str, float]]) -> None:
+    named = {e["name"]: e for e in report["effects"]}
+    assert report["verdict"] == "effects_found", report
+    assert set(named) == set(effects), (sorted(named), report["unexplained"])
+    for name, params in effects.items():
+        for k, v in params.items():
+            got = named[name]["parameters"][k]
+            tol = 0.25 if k == "slope" else 0.10
+            assert param_error(name, k, got, v) <= tol, (name, k, got, v)
+        assert named[name]["evidence"]
+    assert report["gap_after"] <= 0.2 * report["gap_before"], report["signals"]
+
+
+__all__ = [
+    "WORLDS", "check_found", "draw_effect", "math", "nonlinear_gyro", "param_error",
+    "rel_error", "simulate",
+]  # fmt: skip

@@ -11,15 +11,15 @@ import json
 import shutil
 import zlib
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
 from carslam.calibrate.workflow import calibrate, write_outputs
 from carslam.cli import main
+from carslam.sim.effects import EFFECTS
 from carslam.sim.model import load_model
-from tests.calibrate.helpers import WORLDS, draw_effect, nonlinear_gyro, rel_error, simulate
+from tests.calibrate.helpers import WORLDS, check_found, draw_effect, nonlinear_gyro, simulate
 
 pytestmark = pytest.mark.slow
 
@@ -27,31 +27,10 @@ MY_EFFECTS = (
     "gyro_bias", "gyro_scale", "gyro_bias_drift", "encoder_scale", "wheel_slip",
     "velocity_lag", "steering_offset", "steering_lag",
 )  # fmt: skip
-#: parameters whose size is their distance from the no-effect value
-NEUTRAL = {("gyro_scale", "scale"): 1.0}
-
 REPORT_KEYS = {
     "verdict", "effects", "unexplained", "gap_before", "gap_after", "signals", "reference",
     "datasets", "wall_s",
 }  # fmt: skip
-
-
-def param_error(name: str, param: str, got: float, want: float) -> float:
-    zero = NEUTRAL.get((name, param), 0.0)
-    return rel_error(got - zero, want - zero)
-
-
-def check_found(report: dict[str, Any], effects: dict[str, dict[str, float]]) -> None:
-    named = {e["name"]: e for e in report["effects"]}
-    assert report["verdict"] == "effects_found", report
-    assert set(named) == set(effects), (sorted(named), report["unexplained"])
-    for name, params in effects.items():
-        for k, v in params.items():
-            got = named[name]["parameters"][k]
-            tol = 0.25 if k == "slope" else 0.10
-            assert param_error(name, k, got, v) <= tol, (name, k, got, v)
-        assert named[name]["evidence"]
-    assert report["gap_after"] <= 0.2 * report["gap_before"], report["signals"]
 
 
 @pytest.mark.parametrize("name", MY_EFFECTS)
@@ -132,6 +111,14 @@ def test_damaged_log_still_calibrates(tmp_path: Path) -> None:
     assert dmg["lost_frames"] > 0 and dmg["crc_errors"] > 0 and dmg["stm32_resets"] >= 1, dmg
 
 
+#: what a SLAM reference cannot check: it is in the map's own frame and carries the lidar's
+#: errors (docs/calibrate.md)
+LIDAR_EFFECTS = {
+    "lidar_yaw_offset", "lidar_range_bias", "lidar_latency", "motion_skew",
+    "lidar_incidence_dropout", "lidar_range_dropout",
+}  # fmt: skip
+
+
 def test_without_world_the_reference_is_slam(short_drive: Path, tmp_path: Path) -> None:
     drive = tmp_path / "noworld"
     shutil.copytree(short_drive, drive)
@@ -141,9 +128,24 @@ def test_without_world_the_reference_is_slam(short_drive: Path, tmp_path: Path) 
     assert res.report["verdict"] == "no_significant_discrepancy", res.report["signals"]
     ref = res.report["reference"]
     assert ref["source"] == "slam"
-    assert "lidar_yaw_offset" in ref["not_checked"]
+    # every lidar effect of the catalogue, and nothing else, is listed as not checked
+    assert set(ref["not_checked"]) == LIDAR_EFFECTS
+    assert {n for n in EFFECTS if n.startswith("lidar_") or n == "motion_skew"} == LIDAR_EFFECTS
     write_outputs(res, tmp_path / "out")
-    assert "SLAM" in (tmp_path / "out" / "report.md").read_text()
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "SLAM" in md and all(n in md for n in LIDAR_EFFECTS)
+
+
+def test_without_world_odometry_effects_are_still_named(tmp_path: Path) -> None:
+    """A SLAM reference still names the odometry effects (here two at once, 40 s of the small
+    tour: the mechanics, not the sensitivity, which is coarser than with a world)."""
+    effects = {"gyro_bias": {"bias_dps": 1.5}, "encoder_scale": {"scale": 0.43}}
+    drive = simulate(tmp_path / "nw", "small", effects, seed=72, duration_s=40.0)
+    (drive / "world.json").unlink()
+    r = calibrate([drive], progress=False).report
+    assert r["reference"]["source"] == "slam"
+    assert set(r["reference"]["not_checked"]) == LIDAR_EFFECTS
+    check_found(r, effects)
 
 
 def test_several_drives_are_fitted_jointly(tmp_path: Path) -> None:
