@@ -7,27 +7,32 @@ rear-axle centre (from the localised poses, no odometry sensor involved) and, fr
 reference, the speed profile and the total variation of the speed (``int |a| dt``).  Standstill
 samples (no Hall pulse on either wheel for 0.5 s around them) are where the car cannot turn.
 
-=================  =========================================================================
-signal             measured vs. the model's prediction (its own noise in the sigma)
-=================  =========================================================================
-``gyro``           standstill samples: gyro vs ``offsets(t)`` (sigma 0.1 deg/s); moving
-                   windows: mean gyro vs ``scale * dyaw_ref / T + offsets(t_mid)`` (sigma:
-                   gyro noise / sqrt(n) and the reference's yaw uncertainty / T)
-``wheel_speed``    mean over the window of ``E[trunc(|s 100 v_seen + N(0, 1)|)]`` with
-                   ``v_seen = |v_ref| + slip |a_ref|`` (the truncation toward zero is in the
-                   prediction: 0.37 cm/s at standstill, -0.5 cm/s when moving)
-``pulses``         mean of both wheels' pulse distance vs reference path + ``slip int|a|``
-                   (sigma: the floor quantisation, 0.29 pulse, and the reference's path error)
-``speed_response`` reference mean speed vs the model's speed under the recorded DRIVE_CMDs
-                   (throttle table -> target, first-order lag ``speed_tau_s``; enable = 0 ->
-                   0)
-``yaw_response``   reference yaw rate vs ``v_ref tan(delta) / l`` with ``delta`` the model's
-                   wheel angle under the recorded steering (0.45 deg/% + offset, lag
-                   ``steering_tau_s``)
-``heading``        direction of travel in the reference's (lidar's) heading frame vs half the
-                   yaw change (the rear-axle centre moves along its heading): 0 unless the
-                   lidar's yaw is wrong
-=================  =========================================================================
+=====================  =====================================================================
+signal                 measured vs. the model's prediction (its own noise in the sigma)
+=====================  =====================================================================
+``gyro``               standstill samples: gyro vs ``offsets(t)`` (sigma 0.1 deg/s); moving
+                       windows: mean gyro vs ``scale * dyaw_ref / T + offsets(t_mid)`` (sigma:
+                       gyro noise / sqrt(n) and the reference's yaw uncertainty / T)
+``wheel_speed``        mean over the window of ``E[trunc(|s 100 v_seen + N(0, 1)|)]`` with
+                       ``v_seen = |v_ref| + slip |a_ref|`` (the truncation toward zero is in the
+                       prediction: 0.37 cm/s at standstill, -0.5 cm/s when moving)
+``pulses``             mean of both wheels' pulse distance vs reference path + ``slip int|a|``
+                       (sigma: the floor quantisation, 0.29 pulse, and the reference's path error)
+``wheel_speed_steps``  the 100 Hz wheel_speed around each throttle step vs
+                       ``c0 + c1 E[trunc(...)]`` of the model's ``|v| + slip |a|`` under the
+                       recorded commands (``c0``, ``c1`` fitted per segment: only the shape;
+                       slip makes the reading jump at the step, see
+                       :class:`WheelSpeedStepsSignal`)
+``speed_response``     reference mean speed vs the model's speed under the recorded DRIVE_CMDs
+                       (throttle table -> target, first-order lag ``speed_tau_s``; enable = 0 ->
+                       0)
+``yaw_response``       reference yaw rate vs ``v_ref tan(delta) / l`` with ``delta`` the model's
+                       wheel angle under the recorded steering (0.45 deg/% + offset, lag
+                       ``steering_tau_s``)
+``heading``            direction of travel in the reference's (lidar's) heading frame vs half the
+                       yaw change (the rear-axle centre moves along its heading): 0 unless the
+                       lidar's yaw is wrong
+=====================  =====================================================================
 """
 
 from __future__ import annotations
