@@ -62,7 +62,7 @@ GN_ITERATIONS = 8
 MAX_POSITION_SD_M = 0.015
 #: the prior on a scan's predicted pose in the Gauss-Newton steps (x, y, yaw): weak next to
 #: what walls say (mm), it keeps an unpinned direction at the prediction
-PRIOR_SD = (0.1, 0.1, math.radians(5.0))
+PRIOR_SD = (0.3, 0.3, math.radians(5.0))
 #: the SLAM reference's uncertainty per scan (its errors are not known per scan; they are
 #: correlated along the path, and a few % of scale over a window is common)
 SLAM_POSITION_SD_M = 0.05
