@@ -19,9 +19,9 @@ With a world (``world.json`` or ``--world``) every scan is *localised* against t
    (``max(0.01 r, 5 mm)``), end points farther than 0.25 m from any wall ignored; up to 8
    iterations, each step with a weak prior on the predicted pose (``PRIOR_SD``: an unpinned
    direction stays at the prediction).  The pose ``P`` is the car's rear-axle pose at
-   ``tau``.  A scan with fewer than 40 matched bins, a normalised residual above 4, or a position standard deviation above
-   1.5 cm (a featureless corridor: the walls do not pin the pose) is flagged ``ok = False``
-   and not used.
+   ``tau``.  A scan with fewer than 40 matched bins, a normalised residual above 4, or a
+   position standard deviation above 1.5 cm (a featureless corridor: the walls do not pin
+   the pose) is flagged ``ok = False`` and not used.
 4. **Between scans** the 100 Hz pose at each odometry time is the dead-reckoned motion from the
    scan before, blended linearly in time with the dead-reckoned motion back from the scan
    after (so the reference goes through every localised pose and follows the odometry's shape
