@@ -30,8 +30,17 @@ kernels-if-needed: $(STAMP)
 demo: kernels-if-needed
 	$(VENV)/bin/carslam demo
 
+# `make test` runs in two parts.  The long tests that run in simulated time and assert nothing
+# about wall-clock time (calibration, exploration in the simulator, the consistency check on the
+# Intel log) are spread over every core (pytest-xdist); everything else -- the daemon, the
+# transport, the HIL guest, whose deadlines and cadences are measured -- runs after them, alone.
+PARALLEL_TESTS := tests/calibrate tests/explore/test_explore_sim.py tests/mapping/test_consistency.py
+
 test: kernels-if-needed
-	$(PY) -m pytest -m "not bench"
+	rc=0; \
+	$(PY) -m pytest -m "not bench" -n auto $(PARALLEL_TESTS) || rc=$$?; \
+	$(PY) -m pytest -m "not bench" $(addprefix --ignore=,$(PARALLEL_TESTS)) || rc=$$?; \
+	exit $$rc
 
 test-fast: kernels-if-needed
 	$(PY) -m pytest -m "not slow and not hil and not bench"
