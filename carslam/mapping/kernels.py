@@ -199,7 +199,8 @@ def _loglik_bounded(
 ) -> tuple[float, int]:
     """:func:`pose_loglik`, given up (log-likelihood -inf) as soon as the partial sum drops to
     ``floor`` or below: every endpoint's term is <= 0, so the pose cannot beat ``floor`` any
-    more (exact, the bound of the loop-closure search; ``floor = -inf`` never gives up)."""
+    more (exact, the bound of the loop-closure search; ``floor = -inf`` never gives up).
+    ``walls`` (9 x 2) is the scratch array of :func:`_wall_points`."""
     res = params[P_RES]
     fullness = params[P_FULLNESS]
     two_s2 = 2.0 * params[P_LIK_SIGMA] ** 2

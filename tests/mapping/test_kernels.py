@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+from types import FunctionType
 
 import numpy as np
 import pytest
@@ -208,20 +209,26 @@ def test_kernels_are_compiled_nogil() -> None:
 def test_wall_point_helper_is_inlined_without_reference_counting() -> None:
     """The hot loops call no function for their cells: ``_wall_points`` is inlined into them
     and leaves no reference counting of its arrays in the loop (the 4-11x of docs/slam.md,
-    "Helper kernels in the hot loops")."""
-    if kernels.BACKEND != "jit":
-        pytest.skip(f"the {kernels.BACKEND} backend: no numba dispatchers to inspect")
+    "Helper kernels in the hot loops").  Compiled afresh with the kernels' options (a cached
+    or AOT kernel keeps no IR), whichever backend the module uses."""
+    if kernels.BACKEND == "python":
+        pytest.skip("NUMBA_DISABLE_JIT: nothing is compiled")
     import numba
 
-    assert kernels._wall_points.targetoptions.get("inline") == "always"
+    from carslam import jit
+
+    assert "_wall_points" in jit._MODULES[kernels.__name__].inline
+    helper = numba.njit(**{**jit.jit_options(inline=True), "cache": False})
+    scope = {**vars(kernels), "_wall_points": helper(kernels._wall_points.py_func)}
+    func = kernels._loglik_bounded.py_func
+    loglik = numba.njit(**{**jit.jit_options(), "cache": False})(
+        FunctionType(func.__code__, scope, func.__name__)
+    )
     cfg, maps, segs, truth = _built_maps()
     prep = prepare_scan(synth.make_scan(segs, truth[1], n_bins=90), cfg)
-    # a fresh compilation (the cached one keeps no IR), with the kernels' flags
-    loglik = numba.njit(nogil=True, error_model="numpy")(kernels._loglik_bounded.py_func)
     args = (maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, truth[1])
     got = loglik(*args, prep.points, prep.dirs, matcher_params(cfg), -math.inf, np.empty((9, 2)))
-    want = kernels.pose_loglik(*args, prep.points, prep.dirs, matcher_params(cfg))
-    assert got == want
+    assert got == kernels.pose_loglik(*args, prep.points, prep.dirs, matcher_params(cfg))
     ir = loglik.inspect_llvm(loglik.signatures[0])
     assert not re.search(r"^.*\b(call|declare)\b.*_wall_points", ir, re.M)  # no call to it
     # the function's own arguments, counted once at its entry (5 arrays + the scratch array)
