@@ -241,8 +241,7 @@ class ExploreDriver:
                 ex.resume()
             else:
                 ex.start()
-                if ex.pose is not None:  # "back to the start": where this exploration began
-                    ex.start_pose = ex.pose
+                ex.start_pose = None  # "back to the start": the next scan's, where it began
             self._start_pending = False
 
     # ------------------------------------------------------------------ hooks
@@ -264,6 +263,8 @@ class ExploreDriver:
             self.speed.update(t_s, *pose_map)
 
     def _on_scan_update(self, scan: LaserScan, upd: Any, now_s: float) -> None:
+        if self.mode != "run":  # idle, paused, stopped: nothing to plan, nothing to keep
+            return
         pose = tuple(float(v) for v in upd.pose)
         hit = scan.status == BinStatus.HIT
         pts = scan_points_base(scan.ranges_m, scan.angles_rad(), hit, scan.mount)

@@ -44,6 +44,9 @@ STATES = ("idle", "exploring", "returning", "finished", "paused", "stopped")
 EXPLAINED_M = 0.1  #: a return this close to an occupied map cell is a wall's
 GOAL_TIMEOUT_S = 40.0  #: a goal not reached in this time is blacklisted
 DRIVEN_SPACING_M = 0.05  #: driven poses are kept this far apart (they clear the costmap)
+#: the newest driven poses kept (1 km of driving; the oldest matter least: the lidar has seen
+#: those cells since), so a long run does not grow the memory without bound
+MAX_DRIVEN = 20_000
 RETURN_TOLERANCE_M = 0.6  #: the way back may end this far from the start if closer fails
 RETURN_ATTEMPTS = 10  #: failed plans back (one per map update) before it stands where it is
 PLAN_CANDIDATES = 4  #: goals tried per re-plan, best first
@@ -160,6 +163,8 @@ class Explorer:
             last = self._driven[-1] if self._driven else None
             if last is None or math.hypot(pose[0] - last[0], pose[1] - last[1]) > DRIVEN_SPACING_M:
                 self._driven.append(pose)
+                if len(self._driven) > MAX_DRIVEN:
+                    del self._driven[: len(self._driven) - MAX_DRIVEN]
             if grid is not None:
                 self.costmap = build_costmap(
                     grid.probability,

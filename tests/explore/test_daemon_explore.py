@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pytest
 
 from carslam.daemon.explore import CLIENT, HOLD_LAST_S, ExploreDriver, GridFromOccupancy
 from carslam.explore.config import ExploreConfig
@@ -188,6 +189,9 @@ def test_updates_run_on_the_explorers_thread_newest_first_and_keep_their_map() -
 
     drv.explorer.on_scan = on_scan  # type: ignore[method-assign]
     scan = _Scan(np.full(8, 2.0, np.float32), np.zeros(8, np.uint8))
+    drv._on_scan_update(scan, _Upd((0.0, 0.0, 0.0)), -1.0)
+    assert drv._next is None and not drv._busy  # idle: updates are not even queued
+    drv.control("start")
     grid = GridFromOccupancy(np.zeros((40, 40), dtype=np.int8), (-1.0, -1.0), 0.05)
     with drv._lock:  # the first update waits for the lock on the thread
         for i in range(4):
@@ -199,3 +203,13 @@ def test_updates_run_on_the_explorers_thread_newest_first_and_keep_their_map() -
     assert seen[1][1] is grid  # the skipped update's map came along with the newest
     drv.close()
     assert drv._on_scan_update not in d.on_scan_update and d.tx.take_command == drv._take
+
+
+def test_the_driven_poses_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    from carslam.explore import explorer as explorer_module
+
+    monkeypatch.setattr(explorer_module, "MAX_DRIVEN", 5)
+    ex = explorer_module.Explorer()
+    for i in range(12):
+        ex.on_scan(float(i), (0.1 * i, 0.0, 0.0), np.zeros((0, 2)))
+    assert len(ex._driven) == 5 and ex._driven[-1][0] == pytest.approx(1.1)
