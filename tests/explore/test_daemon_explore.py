@@ -213,3 +213,15 @@ def test_the_driven_poses_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
     for i in range(12):
         ex.on_scan(float(i), (0.1 * i, 0.0, 0.0), np.zeros((0, 2)))
     assert len(ex._driven) == 5 and ex._driven[-1][0] == pytest.approx(1.1)
+
+
+def test_the_status_fits_the_explore_reply() -> None:
+    from carslam.transport import schema
+
+    drv = _driving(_Daemon())
+    drv.tick(0.02)
+    accepted, reason, state, counters = drv.request("status", "laptop")
+    assert accepted and state == "exploring" and len(counters) <= schema.MAX_EXPLORE_COUNTERS
+    reply = schema.ExploreReply(1, accepted, reason, state, counters)
+    back = schema.decode(schema.encode(reply), max_bytes=1 << 16)
+    assert isinstance(back, schema.ExploreReply) and back.counters["commands"] == 1
