@@ -129,7 +129,7 @@ class StreamPublisher:
 
     ``threaded=True`` (the daemon): the XPUB socket is served by a thread of its own; the
     ``publish_*`` calls encode the message and queue the frame (at most ``send_hwm`` frames;
-    beyond that it is dropped and counted, ``dropped_<topic>``), the thread sends them and
+    beyond that the oldest is dropped and counted, ``dropped_<topic>``), the thread sends them and
     applies the subscriptions.  Every libzmq call on the socket is then off the caller's thread:
     under a subscription flood with connection churn those calls slow to milliseconds, and
     the daemon's event loop, which used to make them, stalled for seconds
@@ -367,9 +367,13 @@ class StreamPublisher:
             self._reject(topic, f"{len(frame)} bytes exceed max_message_bytes", reason="oversized")
             return False
         if self._thread is not None:
-            if len(self._out) >= self._out_max:
-                self._count(f"dropped_{topic}")
-                return False
+            if len(self._out) >= self._out_max:  # the socket's thread is behind: drop oldest
+                try:
+                    old_topic, _ = self._out.popleft()
+                except IndexError:  # the thread took it meanwhile
+                    pass
+                else:
+                    self._count(f"dropped_{old_topic}")
             self._out.append((topic, frame))
             self._seq[topic] += 1 if topic != "map" else 0  # the message carries its seq
             self._wake.set()

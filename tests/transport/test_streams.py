@@ -258,3 +258,30 @@ def test_bad_input_to_publisher_is_counted_not_raised(ctx) -> None:
         assert d["invalid_pose"] == 2 and d["invalid_scan"] == 1
         assert d["invalid_map"] == 1 and d["invalid_diag"] == 2
         assert pub.publish_pose(1.0, 0.0, 0.0, 0.0)  # still works
+
+
+def test_threaded_publisher_drops_the_oldest_when_its_thread_is_behind(ctx) -> None:
+    """The daemon's publisher (``threaded=True``): while the socket's thread is held up, the
+    queue keeps the newest ``send_hwm`` frames; the older ones are dropped and counted."""
+    import threading
+
+    with StreamPublisher(ctx, make_config(pose_rate_hz=1000.0, send_hwm=16), threaded=True) as pub:
+        gate, taken = threading.Event(), threading.Event()
+        sent_x: list[float] = []
+        transmit = pub._transmit
+
+        def held(topic: str, frame: bytes) -> bool:
+            taken.set()
+            gate.wait(5.0)
+            sent_x.append(schema.decode_pub(frame, max_bytes=1 << 20).x_m)  # type: ignore[union-attr]
+            return transmit(topic, frame)
+
+        pub._transmit = held  # type: ignore[method-assign]
+        assert pub.publish_pose(1.0, 0.0, 0.0, 0.0)
+        assert taken.wait(5.0)  # the thread holds the first frame
+        for i in range(1, 41):
+            assert pub.publish_pose(1.0 + i, float(i), 0.0, 0.0)
+        gate.set()
+        assert wait_for(lambda: len(sent_x) == 17, 5.0)
+        assert sent_x == [0.0, *map(float, range(25, 41))]  # the first, then the newest 16
+        assert pub.diag()["dropped_pose"] == 24 and pub.diag()["sent_pose"] == 17
