@@ -51,3 +51,19 @@ def test_hidden_effect_battery(name: str, seed: int, tmp_path: Path) -> None:
     (drive / "truth.csv").unlink()  # a real car has none
     report = calibrate([drive], progress=False).report
     check_found(report, {name: params})
+
+
+#: negative controls: reference-model drives (nothing hidden) on their own seeds and worlds
+NEGATIVE_SEEDS = (101, 102, 103, 104)
+
+
+@pytest.mark.parametrize("seed", NEGATIVE_SEEDS)
+def test_negative_control_battery(seed: int, tmp_path: Path) -> None:
+    """The reference model's own noise must not look like an effect, whatever the seed."""
+    rng = np.random.default_rng([zlib.crc32(b"negative"), seed])
+    world = WORLDS[int(rng.integers(len(WORLDS)))]
+    drive = simulate(tmp_path / "drive", world, None, seed=int(rng.integers(10_000)))
+    (drive / "truth.csv").unlink()
+    r = calibrate([drive], progress=False).report
+    assert r["verdict"] == "no_significant_discrepancy", (world, r["effects"], r["unexplained"])
+    assert r["effects"] == [] and r["unexplained"] == []
