@@ -263,6 +263,19 @@ class _AllowList:
         return ok
 
 
+def _discard(auth: ThreadAuthenticator) -> None:
+    """Close what a failed ``auth.start()`` left open.  pyzmq < 25 binds its control pipe
+    first: left as it is, the authenticator's ``__del__`` would block for ever sending
+    TERMINATE into a pipe nobody reads, in whichever thread happens to collect it."""
+    zap = getattr(auth, "zap_socket", None)
+    if zap is not None:
+        zap.close(0)
+    pipe = auth.__dict__.get("pipe")
+    if pipe is not None:
+        pipe.close(0)
+        auth.pipe = None
+
+
 class _Registry:
     """One ZAP authenticator per ZeroMQ context, shared by its sockets (reference counted)."""
 
@@ -296,11 +309,12 @@ class _Registry:
             try:
                 auth.start()
                 return auth
-            except zmq.ZMQError as exc:
-                zap = getattr(auth, "zap_socket", None)
-                if zap is not None:
-                    zap.close(0)
-                if exc.errno != zmq.EADDRINUSE or attempt == ZAP_BIND_ATTEMPTS - 1:
+            except (zmq.ZMQError, RuntimeError) as exc:
+                _discard(auth)
+                # pyzmq < 25 binds the ZAP socket in the authenticator's thread: a taken
+                # endpoint is then "Authenticator thread failed to start" after 10 s
+                retry = isinstance(exc, zmq.ZMQError) and exc.errno == zmq.EADDRINUSE
+                if not retry or attempt == ZAP_BIND_ATTEMPTS - 1:
                     raise TransportSecurityError(
                         f"transport: cannot start the CURVE authenticator: {exc}"
                     ) from None

@@ -141,6 +141,28 @@ def test_authenticator_is_shared_and_released(ctx, keys) -> None:
         assert ctx.underlying in curve.AUTHENTICATORS._auth
 
 
+def test_an_authenticator_that_could_not_start_is_collected_without_blocking(ctx) -> None:
+    """The ZAP endpoint taken (a socket closed just before is unbound asynchronously): the
+    start fails; the failed authenticator must then be collectable. pyzmq < 25 bound its
+    control pipe first, and its ``__del__`` blocked for ever sending into that pipe."""
+    import gc
+    import threading
+
+    import zmq
+
+    holder = ctx.socket(zmq.REP)
+    holder.bind("inproc://zeromq.zap.01")
+    try:
+        with pytest.raises(curve.TransportSecurityError, match="authenticator"):
+            curve.AUTHENTICATORS._start(ctx)
+    finally:
+        holder.close(0)
+    collector = threading.Thread(target=gc.collect, daemon=True)
+    collector.start()
+    collector.join(10.0)
+    assert not collector.is_alive(), "collecting the failed authenticator blocked"
+
+
 def test_a_failed_bind_closes_the_socket_and_releases_the_authenticator(ctx, keys) -> None:
     config = _curve_config(keys)
     with StreamPublisher(ctx, config) as pub:
