@@ -84,7 +84,7 @@ class ExploreDriver:
         self, daemon: Any, config: ExploreConfig | None = None, *, threaded: bool = False
     ) -> None:
         self.daemon = daemon
-        self.cfg = config or ExploreConfig()
+        self.cfg = config or ExploreConfig(enabled=True)
         self.explorer = Explorer(self.cfg)
         self.speed = SpeedEstimator()
         self.pose: tuple[float, float, float] | None = None

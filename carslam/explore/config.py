@@ -21,8 +21,9 @@ class ExploreConfig:
     """``[explore]``: frontier exploration, planner, follower and the reactive safety layer."""
 
     enabled: bool = setting(
-        True,
-        doc="the daemon runs the explorer and obeys the explore request (start needs teleop on)",
+        False,
+        doc="the daemon runs the explorer and obeys the explore request (start needs teleop "
+        "on); off, the daemon loads none of its kernels",
     )
     # -- the car -----------------------------------------------------------------------------
     wheelbase_m: float = setting(

@@ -82,6 +82,7 @@ class LiveExplore:
                 "teleop_enabled": True,
             },
             "daemon": {"save_period_s": 0.0, "seed": self.seed},
+            "explore": {"enabled": True},
         }
         for name, values in self.overrides.items():
             data.setdefault(name, {}).update(values)

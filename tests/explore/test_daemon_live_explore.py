@@ -39,7 +39,7 @@ def test_explore_request_reaches_the_daemons_explorer_and_never_clears_an_estop(
     tmp_path: Path,
 ) -> None:
     async def main() -> None:
-        cfg = make_config(transport={**ROUTER, "teleop_enabled": True})
+        cfg = make_config(transport={**ROUTER, "teleop_enabled": True}, explore={"enabled": True})
         async with Harness(tmp_path, config=cfg, serve=True) as h:
             d = h.daemon
             assert d.explore is not None and d.server is not None
@@ -68,7 +68,7 @@ def test_explore_request_reaches_the_daemons_explorer_and_never_clears_an_estop(
 
 def test_explore_start_needs_teleop_on(tmp_path: Path) -> None:
     async def main() -> None:
-        cfg = make_config(transport=ROUTER)  # teleop_enabled = false (the default)
+        cfg = make_config(transport=ROUTER, explore={"enabled": True})  # teleop off (the default)
         async with Harness(tmp_path, config=cfg, serve=True) as h:
             assert h.daemon.server is not None
             r = await _ask(h.daemon.server.endpoint, "start")
