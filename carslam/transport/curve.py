@@ -273,7 +273,7 @@ def _discard(auth: ThreadAuthenticator) -> None:
     pipe = auth.__dict__.get("pipe")
     if pipe is not None:
         pipe.close(0)
-        auth.pipe = None
+        auth.pipe = None  # type: ignore[assignment]
 
 
 class _Registry:
