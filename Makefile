@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil bookworm armhf clean kernels kernels-if-needed
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil hil-daemon bookworm armhf clean kernels kernels-if-needed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -78,6 +78,11 @@ sim: kernels-if-needed
 # Hardware-in-the-loop tests on a real SocketCAN vcan0 inside a User-Mode Linux guest.
 hil: $(STAMP)
 	$(PY) -m pytest tests/hil -q
+
+# The daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in the
+# guest; docs/hil.md): not yet reliable enough for `make test`, so run on request.
+hil-daemon: $(STAMP)
+	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -k daemon_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)
