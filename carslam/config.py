@@ -130,6 +130,13 @@ def _check_value(where: str, value: Any, tp: Any, meta: Mapping[str, Any]) -> An
     return value
 
 
+#: keys of earlier versions that now live elsewhere: an old config gets told where
+MOVED_KEYS = {
+    "odometry.wheelbase_m": "set [explore] wheelbase_m (the explorer's steering is the only "
+    "user of the wheelbase; odometry never used it)",
+}
+
+
 def build(cls: type[T], mapping: Mapping[str, Any] | None = None, where: str = "") -> T:
     """Build the frozen dataclass ``cls`` from ``mapping``, validating every key."""
     mapping = dict(mapping or {})
@@ -137,6 +144,9 @@ def build(cls: type[T], mapping: Mapping[str, Any] | None = None, where: str = "
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     prefix = f"{where}." if where else ""
     unknown = sorted(set(mapping) - set(fields))
+    for name in unknown:
+        if f"{prefix}{name}" in MOVED_KEYS:
+            raise ConfigError(f"{prefix}{name} has moved: {MOVED_KEYS[prefix + name]}")
     if unknown:
         known = ", ".join(sorted(fields))
         raise ConfigError(f"unknown key {prefix}{unknown[0]} (known keys: {known})")

@@ -17,9 +17,6 @@ from carslam.config import setting
 class OdometryConfig:
     """How gyro and Hall-encoder samples become a dead-reckoned pose."""
 
-    wheelbase_m: float = setting(
-        car.WHEELBASE_M, min=0.05, max=2.0, doc="front-to-rear axle distance, m"
-    )
     track_m: float = setting(car.REAR_TRACK_M, min=0.02, max=2.0, doc="rear wheel track, m")
     wheel_circumference_m: float = setting(
         car.WHEEL_CIRCUMFERENCE_M, min=0.01, max=5.0, doc="rolling circumference of a rear wheel, m"

@@ -38,8 +38,7 @@ def test_explorer_throttle_gives_the_simulated_cars_speed(speed_m_s: float) -> N
 
 def test_every_section_describing_the_car_defaults_to_the_reference_car() -> None:
     sim, explore, odo, can = CarParams(), ExploreConfig(), OdometryConfig(), CanConfig()
-    for value in (sim.wheelbase_m, explore.wheelbase_m, odo.wheelbase_m):
-        assert value == car.WHEELBASE_M
+    assert sim.wheelbase_m == explore.wheelbase_m == car.WHEELBASE_M
     assert sim.rear_track_m == odo.track_m == car.REAR_TRACK_M
     assert sim.wheel_circumference_m == odo.wheel_circumference_m == car.WHEEL_CIRCUMFERENCE_M
     assert sim.magnets_per_wheel == odo.pulses_per_revolution == car.MAGNETS_PER_WHEEL
@@ -83,3 +82,22 @@ def test_reading_the_explore_section_stays_cheap() -> None:
         "carslam.odometry.config",
         "carslam.reference_car",
     }
+
+
+def test_no_car_number_is_set_in_two_config_sections() -> None:
+    """A car that differs from the reference sets each number once."""
+    import dataclasses
+
+    from carslam.config import SECTIONS, section_class
+
+    car_keys = {"wheelbase_m", "track_m", "wheel_circumference_m", "pulses_per_revolution",
+                "lidar_mount_x_m", "lidar_mount_y_m", "lidar_mount_yaw_rad", "max_steering_deg",
+                "throttle_table_pct", "throttle_table_m_s",
+                "body_rear_m", "body_front_m", "body_half_width_m"}  # fmt: skip
+    where: dict[str, list[str]] = {}
+    for name in SECTIONS:
+        for f in dataclasses.fields(section_class(name)):
+            if f.name in car_keys:
+                where.setdefault(f.name, []).append(name)
+    assert where.keys() == car_keys
+    assert {k: v for k, v in where.items() if len(v) > 1} == {}

@@ -32,7 +32,8 @@ def test_check_ok_prints_summary(tmp_path: Path, capsys: pytest.CaptureFixture[s
     ("text", "needle"),
     [
         ("[can]\nchanel = 1\n", "unknown key can.chanel"),
-        ("[odometry]\nwheelbase_m = 9.0\n", "odometry.wheelbase_m = 9.0 is above the maximum"),
+        ("[explore]\nwheelbase_m = 9.0\n", "explore.wheelbase_m = 9.0 is above the maximum"),
+        ("[odometry]\nwheelbase_m = 0.26\n", "odometry.wheelbase_m has moved: set [explore]"),
         ("[teleop]\ndeadman_s = 'soon'\n", "teleop.deadman_s: expected a number"),
         ("[daemon]\nslam_queue_size = 0\n", "daemon.slam_queue_size = 0 is below the minimum"),
         ("[nope]\n", "unknown section [nope]"),
