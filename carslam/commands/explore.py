@@ -10,7 +10,8 @@
 ``--connect tcp://HOST:PORT`` means the ROUTER on PORT + 1 (``ipc://PATH``: ``PATH.router``),
 as for ``carslam viewer``; ``--router`` gives it directly.  Exit status 0 when the daemon
 accepted the request, 1 when it refused it (the reason is printed: ``teleop_disabled``,
-``not_in_control``, ``estop_latched`` ...), 2 when it did not answer.
+``not_in_control``, ``estop_latched``, ``explore_unavailable`` -- the daemon runs no explorer,
+``[explore] enabled = false``, the default ...), 2 when it did not answer.
 """
 
 from __future__ import annotations
