@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from harness import Harness, make_config
 
+from bench.faults import SUBFLOOD  # the fault battery's subscription churn
 from carslam.teleop import TeleopCommand
 from carslam.transport.client import StreamClient
 from carslam.transport.config import free_port_pair
@@ -171,19 +172,6 @@ def test_estop_latch_survives_graceful_restart_and_a_kill(tmp_path: Path) -> Non
     asyncio.run(main())
 
 
-SUBSCRIPTION_CHURN = textwrap.dedent(
-    """
-    import os, sys, time, zmq
-    ctx = zmq.Context(); end = time.monotonic() + float(sys.argv[2]); i = 0
-    while time.monotonic() < end:
-        s = ctx.socket(zmq.XSUB); s.setsockopt(zmq.LINGER, 0); s.connect(sys.argv[1])
-        for k in range(200):
-            i += 1; s.send(b"\\x01" + b"%08d" % i + os.urandom(50))
-        time.sleep(0.01); s.close(0)
-    """
-)
-
-
 def test_subscription_flood_with_churn_does_not_stall_the_loop(tmp_path: Path) -> None:
     """Clients connecting, sending hundreds of junk subscriptions and leaving, 100 times a
     second: every libzmq call on the XPUB slows to milliseconds.  The PUB socket is served by
@@ -193,7 +181,7 @@ def test_subscription_flood_with_churn_does_not_stall_the_loop(tmp_path: Path) -
         cfg, pub, _router = _serve_config()
         async with Harness(tmp_path, config=cfg, serve=True) as h:
             await h.run_for(0.5)
-            flood = subprocess.Popen([sys.executable, "-c", SUBSCRIPTION_CHURN, pub, "2.5"])
+            flood = subprocess.Popen([sys.executable, "-c", SUBFLOOD, pub, "2.5"])
             try:
                 t0 = time.monotonic()
                 h.daemon.take_command(TeleopCommand(seq=1, enable=False))
