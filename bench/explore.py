@@ -25,6 +25,31 @@ WORLDS = ["office", "small", "medium", "large", "office_people"]
 LIMIT_S = {"large": 900.0}
 
 
+def explore_row(world: str, doc: dict[str, Any]) -> dict[str, Any]:
+    """The columns every exploration table starts with, from an ``explore.json``."""
+    return {
+        "world": world,
+        "time_to_95_s": doc["time_to_95_s"],
+        "coverage": doc["coverage"],
+        "path_m": doc["path_length_m"],
+        "collisions": doc["collisions"],
+        "deadman": doc["deadman_trips"],
+        "finished": doc["finished"],
+        "explore_cores": doc["explore_cpu_cores"],
+    }
+
+
+def report(name: str, rows: list[dict[str, Any]]) -> int:
+    """Print the table, write ``bench/results/NAME.json``; non-zero when a run collided,
+    tripped the deadman or stayed under 95 % coverage."""
+    print()
+    print(table(rows))
+    path = write_json(name, {"rows": rows})
+    print(f"wrote {path}")
+    bad = any(r["collisions"] or r["deadman"] or (r["coverage"] < 0.95) for r in rows)
+    return 1 if bad else 0
+
+
 def main(argv: list[str]) -> int:
     worlds = argv or WORLDS
     rows: list[dict[str, Any]] = []
@@ -40,29 +65,17 @@ def main(argv: list[str]) -> int:
         )
         rows.append(
             {
-                "world": name,
-                "time_to_95_s": doc["time_to_95_s"],
-                "coverage": doc["coverage"],
-                "path_m": doc["path_length_m"],
-                "collisions": doc["collisions"],
-                "deadman": doc["deadman_trips"],
-                "finished": doc["finished"],
+                **explore_row(name, doc),
                 "sim_s": round(run.duration_s, 1),
                 "ghost_cells": run.ghost_cells,
                 "slam_err_m": round(run.pose_error_m, 3),
-                "explore_cores": doc["explore_cpu_cores"],
                 "slam_cores": round(run.slam_cpu_s / max(run.duration_s, 1e-9), 3),
                 "wall_s": round(run.wall_s, 1),
                 "plans": run.explorer["plans"],
             }
         )
         print(table(rows[-1:]), flush=True)
-    print()
-    print(table(rows))
-    path = write_json("explore", {"rows": rows})
-    print(f"wrote {path}")
-    bad = any(r["collisions"] or r["deadman"] or (r["coverage"] < 0.95) for r in rows)
-    return 1 if bad else 0
+    return report("explore", rows)
 
 
 if __name__ == "__main__":

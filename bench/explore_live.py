@@ -20,7 +20,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from bench._report import RESULTS, table, write_json
+from bench._report import RESULTS, table
+from bench.explore import explore_row, report
 from carslam.explore.live import explore_live
 from carslam.explore.scenarios import office_with_people
 
@@ -48,15 +49,8 @@ def main(argv: list[str]) -> int:
         ex = details["explorer"]
         rows.append(
             {
-                "world": name,
-                "time_to_95_s": doc["time_to_95_s"],
-                "coverage": doc["coverage"],
-                "path_m": doc["path_length_m"],
-                "collisions": doc["collisions"],
-                "deadman": doc["deadman_trips"],
-                "finished": doc["finished"],
+                **explore_row(name, doc),
                 "explored_s": details["explored_s"],
-                "explore_cores": doc["explore_cpu_cores"],
                 "daemon_cpu_pct": details["daemon_cpu_pct"],
                 "cmd_hz": details["explore_commands_per_s"],
                 "ticks_held": ex["ticks_held"],
@@ -67,12 +61,7 @@ def main(argv: list[str]) -> int:
             }
         )
         print(table(rows[-1:]), flush=True)
-    print()
-    print(table(rows))
-    path = write_json("explore_live", {"rows": rows})
-    print(f"wrote {path}")
-    bad = any(r["collisions"] or r["deadman"] or (r["coverage"] < 0.95) for r in rows)
-    return 1 if bad else 0
+    return report("explore_live", rows)
 
 
 if __name__ == "__main__":
