@@ -54,14 +54,12 @@ def add_subparser(subparsers: Any) -> None:
 
 def _do_explore(args: argparse.Namespace) -> int:
     from carslam.transport.client import derive_endpoints, explore_request
-    from carslam.transport.curve import client_security
+    from carslam.transport.curve import client_security_from_options
 
-    if bool(args.server_key) != bool(args.client_key):
-        raise TransportError("--server-key and --client-key go together (CURVE needs both)")
+    security = client_security_from_options(args.server_key, args.client_key)
     if not args.timeout > 0:
         raise TransportError(f"--timeout {args.timeout} must be > 0 seconds")
     router = args.router or derive_endpoints(args.connect)[1]
-    security = client_security(args.server_key, args.client_key) if args.server_key else None
     reply = explore_request(router, args.action, security=security, timeout_s=args.timeout)
     if args.json:
         out = {"accepted": reply.accepted, "reason": reply.reason, "state": reply.state}

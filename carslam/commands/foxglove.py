@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Any
 
-from carslam.errors import ConfigError, TransportError
+from carslam.errors import ConfigError
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -71,12 +71,11 @@ def _open_can(spec: str) -> Any:
 
 
 def _do_foxglove(args: argparse.Namespace) -> int:
-    if bool(args.server_key) != bool(args.client_key):
-        raise TransportError("--server-key and --client-key go together (CURVE needs both)")
-    from carslam.foxglove.bridge import Bridge
-    from carslam.transport.curve import client_security
+    from carslam.transport.curve import client_security_from_options
 
-    security = client_security(args.server_key, args.client_key) if args.server_key else None
+    security = client_security_from_options(args.server_key, args.client_key)
+    from carslam.foxglove.bridge import Bridge
+
     can_bus = _open_can(args.can) if args.can else None
     stop = threading.Event()
 

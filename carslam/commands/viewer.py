@@ -101,18 +101,16 @@ def _do_viewer(args: argparse.Namespace) -> int:
     if args.keygen is not None:
         return _keygen(args)
     from carslam.transport.client import StreamClient, derive_endpoints
-    from carslam.transport.curve import client_security
+    from carslam.transport.curve import client_security_from_options
     from carslam.viewer.teleop import KeyboardTeleop
 
-    if bool(args.server_key) != bool(args.client_key):
-        raise TransportError("--server-key and --client-key go together (CURVE needs both)")
+    security = client_security_from_options(args.server_key, args.client_key)
     if args.headless and args.out is None:
         raise TransportError("--headless needs --out FILE.png")
     if args.duration is not None and args.duration <= 0:
         raise TransportError(f"--duration {args.duration} must be > 0 seconds")
     pub, router = derive_endpoints(args.connect)
     pub, router = args.pub or pub, args.router or router
-    security = client_security(args.server_key, args.client_key) if args.server_key else None
     teleop = None
     if not args.view_only and not args.headless:
         try:

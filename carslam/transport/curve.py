@@ -227,6 +227,18 @@ def client_security(server_key: str | Path, client_secret_file: str | Path) -> C
     return ClientSecurity(load_public_key(server_key, "server key"), public, secret)
 
 
+def client_security_from_options(
+    server_key: str | Path | None, client_key: str | Path | None
+) -> ClientSecurity | None:
+    """A client command's ``--server-key`` and ``--client-key``: both (CURVE) or neither (None,
+    plain TCP); one without the other is an error."""
+    if bool(server_key) != bool(client_key):
+        raise TransportError("--server-key and --client-key go together (CURVE needs both)")
+    if not server_key or not client_key:
+        return None
+    return client_security(server_key, client_key)
+
+
 def generate_keys(directory: str | Path, names: Iterable[str]) -> list[tuple[Path, Path]]:
     """Create ``NAME.key`` + ``NAME.key_secret`` pairs in ``directory``; never overwrite."""
     d = Path(directory)
