@@ -100,6 +100,13 @@ class DaemonConfig:
         doc="[slam] cpu_budget_cores is the whole daemon's: the filter gets what the event "
         "loop (CAN, odometry, ZeroMQ; ~0.1 core) leaves of it",
     )
+    slam_nice: int = setting(
+        5,
+        min=0,
+        max=19,
+        doc="the SLAM threads run this much nicer than the daemon's loop (Linux: per thread), "
+        "so the loop's DRIVE_CMD ticks win the CPU",
+    )
     warm_up_kernels: bool = setting(
         True, doc="run one scan through the filter before READY=1 (compiles/loads kernels)"
     )

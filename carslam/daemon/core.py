@@ -35,8 +35,14 @@ from carslam.daemon.persist import (
     write_stats,
 )
 from carslam.daemon.poses import PoseAnchor
-from carslam.daemon.receive import CallbackListener, NotifierSupervisor, open_bus
+from carslam.daemon.receive import (
+    CallbackListener,
+    NotifierSupervisor,
+    discard_queued,
+    open_bus,
+)
 from carslam.daemon.slam_worker import RecordHistory, SlamWorker
+from carslam.daemon.stalls import StallTracer
 from carslam.daemon.transmit import Transmitter
 from carslam.errors import CarslamError, DaemonError
 from carslam.mapping.api import FilterFactory, UpdateLike, default_filter_factory
@@ -143,6 +149,7 @@ class Daemon:
         #: the explorer (``[explore] enabled`` and not read-only; made in _start)
         self.explore: ExploreDriver | None = None
         self._stm32_resets_seen = 0
+        self._rx_lag_max_s = 0.0  #: the most a frame waited to be read, from READY=1 on
         self._proc: Any = None  #: psutil.Process of this daemon (made in _start)
         self.errors: list[BaseException] = []
         #: hooks for tests and the replay/bench: called on the loop
@@ -220,6 +227,9 @@ class Daemon:
         self.counters.frames_received += 1
         if msg.timestamp and msg.timestamp > self._data_now_s:
             self._data_now_s = float(msg.timestamp)
+        if msg.timestamp and not self.data_clock and self.ready.is_set():
+            # how far behind the bus this loop reads (receive timestamps are wall clock)
+            self._rx_lag_max_s = max(self._rx_lag_max_s, time.time() - msg.timestamp)
         poses, pairs = self.gateway.feed(msg, self.now())
         info = self.gateway.stm32_state()
         if info.resets != self._stm32_resets_seen:
@@ -313,7 +323,7 @@ class Daemon:
             "host_state": self.host_state.name,
             "degraded": list(self.degraded_reasons),
             **self.gateway.stats(),
-            "daemon": self.counters.as_dict(),
+            "daemon": {**self.counters.as_dict(), "rx_lag_max_s": round(self._rx_lag_max_s, 4)},
             "teleop": {
                 **self.teleop.counters.as_dict(),
                 "estop_latched": self.teleop.estop_latched,
@@ -440,6 +450,10 @@ class Daemon:
                 cleanup.append(
                     (f"signal {sig.name}", functools.partial(loop.remove_signal_handler, sig))
                 )
+        tracer = StallTracer.from_environment(loop)
+        if tracer is not None:
+            tracer.start()
+            cleanup.append(("stall tracer", tracer.stop))
         try:
             await self._start(cleanup)
             if not self._stop.is_set():
@@ -498,17 +512,19 @@ class Daemon:
             cleanup.append(("bus recording", self._recorder.stop))
         if self.serve:
             self._open_transport(cleanup)
-        listeners: list[can.Listener] = [CallbackListener(self._on_message, self._on_receive_error)]
-        if self._recorder is not None:
-            listeners.append(self._recorder)
-        self._rx = NotifierSupervisor(self.bus, listeners)
-        self._rx.start()
-        cleanup.append(("CAN notifier", self._rx.stop))
         # psutil's import and first sample before READY=1, not in the first housekeeping step
         import psutil
 
         self._proc = psutil.Process()
         self._proc.cpu_percent(None)
+        # the last step before READY=1: what queued in the socket meanwhile is stale
+        listeners: list[can.Listener] = [CallbackListener(self._on_message, self._on_receive_error)]
+        if self._recorder is not None:
+            listeners.append(self._recorder)
+        self._rx = NotifierSupervisor(self.bus, listeners)
+        self.counters.frames_dropped_at_start += discard_queued(self.bus)
+        self._rx.start()
+        cleanup.append(("CAN notifier", self._rx.stop))
         self.health.started_s = self.now()
         self.health.host_state = HostState.RUNNING
 

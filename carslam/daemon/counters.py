@@ -10,6 +10,8 @@ class DaemonCounters:
     """The daemon's own counters (the receiver's are in ReceiveStats)."""
 
     frames_received: int = 0
+    #: frames that queued in the socket while the daemon started, dropped unread (stale)
+    frames_dropped_at_start: int = 0
     frames_sent: int = 0
     send_failures: int = 0
     receive_errors: int = 0

@@ -3,6 +3,12 @@
 - **No reader thread on SocketCAN**: ``can.Notifier(bus, ..., loop=loop)`` uses
   ``loop.add_reader(bus.fileno())``; buses without a file descriptor (``virtual``) get
   python-can's thread, which hands each message to the loop.
+- **A wake-up takes what is queued** (:class:`DrainingNotifier`): python-can's notifier reads
+  one frame per readiness callback, so every frame cost a turn of the event loop (an
+  ``epoll_wait`` more); a loop that fell behind then caught up slowly and saw the STM32 late (a
+  reset's BOOT status 1.4 s late in the one-CPU test guest).  Here a callback reads up to
+  :data:`MAX_FRAMES_PER_WAKEUP` frames, then yields to the loop's other work (teleop ticks,
+  commands) -- a bus flood cannot hold the loop longer than that.
 - A receive error that kills the notifier is counted (``receive_errors``) and
   :class:`NotifierSupervisor` re-creates the notifier (``notifier_restarts``).
 
@@ -74,6 +80,40 @@ class CallbackListener(can.Listener):
         self._on_error(exc)
 
 
+#: frames one readiness callback reads before it gives the loop back (at ~50 us a frame on
+#: the car, ~2 ms: well under one 20 ms DRIVE_CMD period)
+MAX_FRAMES_PER_WAKEUP = 40
+
+
+class DrainingNotifier(can.Notifier):
+    """``can.Notifier`` whose loop callback reads every queued frame, up to
+    :data:`MAX_FRAMES_PER_WAKEUP`, instead of one (threads: unchanged)."""
+
+    def _on_message_available(self, bus: can.BusABC) -> None:
+        for _ in range(MAX_FRAMES_PER_WAKEUP):
+            msg = bus.recv(0)
+            if msg is None:
+                return
+            self._on_message_received(msg)
+
+
+def discard_queued(bus: can.BusABC, limit: int = 100_000) -> int:
+    """Read and drop what queued in the bus's socket (a bus with a file descriptor only);
+    the number dropped.  The daemon opens the bus before its transport and recorder, so the
+    frames of that time wait in the socket: by READY=1 they are stale, and reading them all
+    at once held the loop up (0.1-0.4 s in the one-CPU test guest, DRIVE_CMD meanwhile late)."""
+    try:
+        fd = bus.fileno()
+    except NotImplementedError:
+        return 0
+    if fd < 0:
+        return 0
+    n = 0
+    while n < limit and bus.recv(0) is not None:
+        n += 1
+    return n
+
+
 class NotifierSupervisor:
     """Owns the ``can.Notifier`` on the running loop; :meth:`restart` re-creates it when a
     receive error killed it (:meth:`dead`)."""
@@ -87,7 +127,7 @@ class NotifierSupervisor:
         self._notifier = self._make()
 
     def _make(self) -> can.Notifier:
-        return can.Notifier(
+        return DrainingNotifier(
             self.bus, list(self.listeners), timeout=0.1, loop=asyncio.get_running_loop()
         )
 

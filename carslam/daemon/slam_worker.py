@@ -19,6 +19,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -44,6 +45,21 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 Pair = tuple[LaserScan, OdometryPose]
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Make the calling thread ``nice`` steps nicer (Linux: a thread's own nice value, which the
+    threads it starts inherit -- the filter's particle threads).  The daemon's loop sends
+    DRIVE_CMD every 20 ms: when the CPU is short, it should win over the SLAM work, which only
+    falls behind (its queue drops the oldest scan, counted).  Elsewhere, or without the right,
+    nothing changes."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + nice)
+    except OSError as exc:
+        log.debug("SLAM thread priority unchanged: %s", exc)
 
 
 @dataclass
@@ -185,7 +201,12 @@ class SlamWorker:
 
     def open(self) -> None:
         """The thread and the queue (on the loop, before :meth:`build_filter`)."""
-        self.executor = ThreadPoolExecutor(1, thread_name_prefix="carslam-slam")
+        self.executor = ThreadPoolExecutor(
+            1,
+            thread_name_prefix="carslam-slam",
+            initializer=lower_thread_priority,
+            initargs=(self.dcfg.slam_nice,),
+        )
         self.queue = DropOldestQueue(self.dcfg.slam_queue_size)
 
     async def build_filter(self) -> None:
