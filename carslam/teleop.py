@@ -142,6 +142,10 @@ class TeleopController:
         self.estop_by: str | None = None
         #: told every latch change: ``on_latch(latched, by)``
         self.on_latch: Callable[[bool, str], None] | None = None
+        #: how late the caller's recent ticks came (the daemon's drive loop sets it): the
+        #: deadman fires that much earlier, so that a throttle-0 frame as late still reaches
+        #: the bus within ``deadman_s`` (capped: :meth:`live`)
+        self.tick_lateness_s = 0.0
 
     # -- input ------------------------------------------------------------------------------
     def command(self, cmd: TeleopCommand, now_s: float) -> bool:
@@ -236,11 +240,15 @@ class TeleopController:
         A frame at ``now_s`` drives only if the one after next (two ``drive_period_s`` later)
         would still be within ``deadman_s`` of the last command: the first throttle-0 DRIVE_CMD
         is due ``deadman_s - drive_period_s`` after the command stopped (230 ms), so even a
-        frame a whole period late reaches the bus within ``deadman_s``."""
+        frame a whole period late reaches the bus within ``deadman_s``.  A caller whose ticks
+        have recently come late (:attr:`tick_lateness_s`) gets that much more margin, up to
+        half of ``deadman_s``: a loaded machine stops the car earlier, never later."""
         if self._last_cmd_s is None:
             return False
-        margin_s = 2 * self.config.drive_period_s
-        return now_s - self._last_cmd_s < self.config.deadman_s - margin_s
+        cfg = self.config
+        base_s = 2 * cfg.drive_period_s
+        extra_s = min(max(self.tick_lateness_s, 0.0), max(cfg.deadman_s / 2 - base_s, 0.0))
+        return now_s - self._last_cmd_s < cfg.deadman_s - base_s - extra_s
 
     def drive_frame(self, now_s: float) -> DriveCmd:
         """The DRIVE_CMD the car should get right now."""

@@ -17,6 +17,14 @@ the loop was held up (a tick more than :data:`STALL_S` after the one before), a 
 while or just after that happened may have waited in the socket all along, so it is aged from
 the tick before the hold-up (:meth:`Transmitter.arrival_s`).  A 150 ms stall thus no longer
 lets the car drive 400 ms after the last command.
+
+**A late loop stops the car earlier**: the drive loop measures how late its ticks come (the
+gap to the tick before, beyond ``drive_period_s``) and tells the controller the most of the
+last :data:`LATENESS_WINDOW_S` (:attr:`carslam.teleop.TeleopController.tick_lateness_s`): the
+deadman fires that much earlier (up to half of ``deadman_s``), so the throttle-0 frame, if it
+comes as late, still reaches the bus within ``deadman_s`` of the last command.  Measured in
+the one-CPU test guest: 247 ms from a client's last command to throttle 0 on the bus before,
+with DRIVE_CMD gaps up to 76 ms (docs/hil.md).
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import asyncio
 import dataclasses
 import logging
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -48,6 +56,29 @@ HostFrame = DriveCmd | AuxCmd | HostHeartbeat
 #: a gap between two ticks of the drive loop longer than this is a hold-up of the loop (well
 #: above the jitter of a busy machine, well below the 250 ms deadman)
 STALL_S = 0.1
+#: how long a late tick of the drive loop keeps the deadman's extra margin
+LATENESS_WINDOW_S = 10.0
+
+
+class LatenessWindow:
+    """The largest lateness noted in the last ``window_s`` (a few entries: only the times it
+    grew are kept)."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._items: deque[tuple[float, float]] = deque()  # (time, lateness), lateness falling
+
+    def note(self, now_s: float, late_s: float) -> None:
+        if late_s <= 0.0:
+            return
+        while self._items and self._items[-1][1] <= late_s:
+            self._items.pop()  # a larger, later lateness outlives the smaller ones before it
+        self._items.append((now_s, late_s))
+
+    def max_s(self, now_s: float) -> float:
+        while self._items and now_s - self._items[0][0] > self.window_s:
+            self._items.popleft()
+        return self._items[0][1] if self._items else 0.0
 
 
 class Transmitter:
@@ -75,6 +106,7 @@ class Transmitter:
         self.bus: can.BusABC | None = None
         self.recorder: RotatingCandumpRecorder | None = None
         self.ticks = 0  #: teleop loop iterations (the watchdog's "the loop runs")
+        self.lateness = LatenessWindow(LATENESS_WINDOW_S)
         self._tx_counter: Counter[int] = Counter()
 
     def send(self, frame: HostFrame) -> bool:
@@ -108,6 +140,8 @@ class Transmitter:
                 self.longest_gap_s = max(self.longest_gap_s, gap)
                 if gap > STALL_S:
                     self._stall = (self._tick_s, now)
+                self.lateness.note(now, gap - self.config.teleop.drive_period_s)
+                self.teleop.tick_lateness_s = self.lateness.max_s(now)
             self._tick_s = now
             for frame in self.teleop.due(now):
                 self.send(frame)

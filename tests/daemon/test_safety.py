@@ -315,6 +315,45 @@ def test_deadman_counts_from_arrival_across_a_stalled_loop(tmp_path: Path) -> No
     asyncio.run(main())
 
 
+def test_a_loop_that_keeps_coming_late_stops_the_car_earlier(tmp_path: Path) -> None:
+    """The loop is held up 70 ms of every 90 (other work on a starved CPU): the deadman's
+    throttle-0 frame comes that late too, so the deadman must fire earlier for the car to
+    stop within 250 ms of the client's last command."""
+
+    async def hog() -> None:
+        while True:
+            time.sleep(0.07)
+            await asyncio.sleep(0.02)
+
+    async def main() -> tuple[float, list[Any]]:
+        cfg, pub, router = _serve_config()
+        async with Harness(tmp_path, config=cfg, serve=True) as h:
+            await h.run_for(0.3)
+            task = asyncio.get_running_loop().create_task(hog())
+            client = StreamClient(pub, router)
+            try:
+                client.send_command(enable=False)
+                await asyncio.sleep(0.05)
+                for _ in range(30):
+                    client.send_command(throttle_pct=30, enable=True)
+                    last = time.monotonic()
+                    await asyncio.sleep(0.05)
+                await asyncio.sleep(0.6)
+            finally:
+                task.cancel()
+                client.close()
+            assert h.daemon.teleop.tick_lateness_s > 0.04
+            return last, h.drive_frames()
+
+    for _ in range(3):  # three clients vanishing at different phases of the hold-ups
+        last, drives = asyncio.run(main())
+        moving = [r for r in drives if r.frame.enable and r.frame.throttle == 30]
+        assert moving, "the car never drove"
+        stop = next(r for r in drives if r.t_mono > moving[-1].t_mono)
+        assert stop.frame.throttle == 0 and stop.t_mono > last
+        assert stop.t_mono - last <= 0.25, f"throttle 0 {1000 * (stop.t_mono - last):.0f} ms late"
+
+
 class SteppedClock:
     """The wall clock, stepped back by ``step_s`` once :attr:`stepped` is set (NTP, an RTC)."""
 

@@ -50,6 +50,31 @@ def test_deadman_zeroes_throttle_within_250_ms() -> None:
     assert ctl.counters.deadman_trips == 1
 
 
+def test_late_ticks_make_the_deadman_fire_earlier_up_to_half_of_it() -> None:
+    ctl = _ctl()
+    ctl.command(TeleopCommand(seq=1, throttle_pct=30, enable=False), 0.0)
+    ctl.command(TeleopCommand(seq=2, throttle_pct=30, enable=True), 0.01)
+    assert ctl.live(0.01 + 0.2) and not ctl.live(0.01 + 0.21)  # 250 ms - two 20 ms periods
+    ctl.tick_lateness_s = 0.06  # the caller's ticks came up to 60 ms late lately
+    assert ctl.live(0.01 + 0.14) and not ctl.live(0.01 + 0.151)
+    ctl.tick_lateness_s = 5.0  # capped: a live command still drives for half the deadman
+    assert ctl.live(0.01 + 0.12) and not ctl.live(0.01 + 0.126)
+
+
+def test_lateness_window_keeps_the_largest_of_its_window() -> None:
+    from carslam.daemon.transmit import LatenessWindow
+
+    w = LatenessWindow(10.0)
+    assert w.max_s(0.0) == 0.0
+    for t, late in ((0.0, 0.03), (1.0, 0.08), (2.0, -0.01), (3.0, 0.05), (4.0, 0.02)):
+        w.note(t, late)
+    assert w.max_s(4.0) == 0.08
+    assert w.max_s(11.5) == 0.05  # the 80 ms at t = 1 is out of the window
+    assert w.max_s(13.5) == 0.02
+    assert w.max_s(14.5) == 0.0
+    assert len(w._items) == 0
+
+
 def test_estop_latches_until_enable_goes_zero() -> None:
     ctl = _ctl()
     ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
