@@ -79,10 +79,10 @@ sim: kernels-if-needed
 hil: $(STAMP)
 	$(PY) -m pytest tests/hil -q
 
-# The daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in the
-# guest; docs/hil.md): not yet reliable enough for `make test`, so run on request.
+# Only the daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in
+# the guest; docs/hil.md); `make test` runs it with the rest of tests/hil.
 hil-daemon: $(STAMP)
-	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -k daemon_end_to_end
+	$(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)

@@ -82,15 +82,23 @@ RESET_AT_S, SILENCE_AT_S, SILENCE_S = 6.0, 15.0, 2.0
 #: client A is killed at this emulator time (driving by then); the daemon no earlier than this
 KILL_CLIENT_AT_S, KILL_DAEMON_AT_S = 20.0, 24.0
 THROTTLE_PCT, STEERING_PCT = 15, 40
-#: lidar bins a revolution: 90 (32 frames a revolution, ~290 frames/s on the bus in all) rather
-#: than the car's 360 (~780 frames/s): in the one-CPU guest, where every system call traps
-#: into the UML kernel, receiving a frame through python-can costs the daemon ~1 ms
-N_BINS = 90
+#: lidar bins a revolution: 45 (17 frames a revolution, ~270 frames/s on the bus in all, the
+#: host's included) rather than the car's 360 (~850 frames/s): in the one-CPU guest, where
+#: every system call traps into the UML kernel, each frame costs its sender and every reader
+#: system calls (the guest spent twice as long in the kernel as in user space at 90 bins, the
+#: fake STM32 and the daemon ~45 % and ~60 % of the CPU each)
+N_BINS = 45
 #: the bounds the tests state
 CLIENT_STOP_S = 0.25  # client killed -> throttle 0 on the bus (teleop.deadman_s)
 FIRMWARE_DEADMAN_S = 0.2
 STATUS_PERIOD_S = 0.1
 MAX_POSE_ERROR_M = 0.3  # client's pose vs the simulator's truth (anchored at the first pose)
+#: scheduling priorities (nice) in the one-CPU guest, standing for the machines each process
+#: runs on: the car (the daemon; the STM32, a microcontroller of its own; the bus analyser
+#: candump) before the laptop (the clients).  With everything at nice 0 the clients' share
+#: left the fake STM32 seconds behind its schedule: it read the daemon's commands up to 1 s
+#: late and tripped its deadman on them, a fault of the test bench, not of the daemon
+NICE_CAR, NICE_LAPTOP = -5, 5
 
 CONFIG = """\
 [can]
@@ -108,6 +116,15 @@ teleop_enabled = true
 diag_period_s = 0.5
 save_period_s = 60.0
 """
+
+
+def cpu_s(proc: subprocess.Popen[bytes]) -> float | None:
+    """CPU seconds (user + system) ``proc`` has used so far; None once it has been reaped."""
+    try:
+        fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def bin_path(name: str) -> str:
@@ -273,19 +290,28 @@ def run_session(out: Path) -> None:
     daemons: list[Daemon] = []
     rcvbuf = ["-r", str(CAPTURE_RCVBUF_BYTES)]
 
-    def start(argv: list[str], log: Path, **kw: Any) -> subprocess.Popen[bytes]:
+    def start(argv: list[str], log: Path, nice: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
         with log.open("wb") as fh:
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, cwd=out, **kw)
+            proc = subprocess.Popen(
+                argv,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                cwd=out,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None,
+                **kw,
+            )
         procs.append(proc)
+        names[proc.pid] = log.stem
         return proc
 
     def start_daemon() -> Daemon:
         n = len(daemons) + 1
         notify = Notifications(out / f"notify{n}.sock")
         env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
+        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")  # who held the loop up, in the log
         argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", str(out / "state")]
-        d = Daemon(start(argv, out / f"daemon{n}.log", env=env), notify, out / f"daemon{n}.log",
-                   time.time())  # fmt: skip
+        log = out / f"daemon{n}.log"
+        d = Daemon(start(argv, log, nice=NICE_CAR, env=env), notify, log, time.time())
         daemons.append(d)
         return d
 
@@ -293,7 +319,11 @@ def run_session(out: Path) -> None:
         wait_until(lambda: d.notify.first("READY=1"), 120, "daemon READY=1", alive=[d.proc])
         d.ready = d.notify.first("READY=1")
 
+    cpu: dict[str, float | None] = {}  # each process's CPU seconds, taken before it ends
+    names: dict[int, str] = {}
+
     def sigkill(proc: subprocess.Popen[bytes]) -> float:
+        cpu[names[proc.pid]] = cpu_s(proc)
         t = time.time()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
@@ -303,12 +333,12 @@ def run_session(out: Path) -> None:
         argv = [sys.executable, str(REPO / "tests" / "hil" / "daemon_client.py"), "--pub", pub,
                 "--log", str(out / f"client_{name}.jsonl"), "--throttle", str(THROTTLE_PCT),
                 "--steering", str(STEERING_PCT), *extra]  # fmt: skip
-        return start(argv, out / f"client_{name}.log")
+        return start(argv, out / f"client_{name}.log", nice=NICE_LAPTOP)
 
     watcher: StatusWatcher | None = None
     logger = stm = None
     try:
-        logger = start(["candump", *rcvbuf, "-l", CHANNEL], out / "candump-l.out")
+        logger = start(["candump", *rcvbuf, "-l", CHANNEL], out / "candump-l.out", nice=NICE_CAR)
         wait_for_raw_receivers(CHANNEL, 1)
         watcher = StatusWatcher()
         d1 = start_daemon()
@@ -329,7 +359,7 @@ def run_session(out: Path) -> None:
                     CHANNEL, "--source", "circle", "--n-bins", str(N_BINS), "--seed", "1",
                     "--faults", faults, "--record", str(out / "rec"),
                     "--report", str(out / "stm32.json")]  # fmt: skip
-        stm = start(stm_argv, out / "stm32.out")
+        stm = start(stm_argv, out / "stm32.out", nice=NICE_CAR)
         times["stm32_started"] = time.time()
         wait_until(lambda: watcher.epoch, 60, "the fake STM32's first STATUS", alive=[stm])
         alive = [stm, d1.proc, a, b]
@@ -388,6 +418,9 @@ def run_session(out: Path) -> None:
         wait_ready(d3)
         time.sleep(4.0)
         times["end"] = time.time()
+        for proc in procs:
+            if proc.poll() is None:
+                cpu[names[proc.pid]] = cpu_s(proc)
         for proc in (b, d3.proc, stm):
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)
@@ -406,6 +439,7 @@ def run_session(out: Path) -> None:
             d.notify.close()
         record = {
             "times": times,
+            "cpu_s": cpu,
             "daemons": [
                 {"started": d.started, "ready": d.ready, "killed": d.killed, "log": d.log.name}
                 for d in daemons
@@ -466,6 +500,9 @@ def test_the_session_ran(session: Session) -> None:
         "daemon READY after "
         + ", ".join(f"{d.ready - d.started:.1f} s" for d in session.daemons if d.ready)
     )
+    cpu = json.loads((session.out / "session.json").read_text())["cpu_s"]
+    wall = session.times["end"] - session.epoch
+    print(f"CPU seconds in {wall:.0f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items() if v))
 
 
 def _steady(session: Session, n: int) -> tuple[float, float]:
