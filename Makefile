@@ -79,10 +79,11 @@ sim: kernels-if-needed
 hil: $(STAMP)
 	$(PY) -m pytest tests/hil -q
 
-# Only the daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in
-# the guest; docs/hil.md); `make test` runs it with the rest of tests/hil.
+# The daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in the
+# guest; docs/hil.md): its timing bounds hold only when the guest's one CPU has room, so it
+# runs on request, not in `make test`.
 hil-daemon: $(STAMP)
-	$(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
+	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)

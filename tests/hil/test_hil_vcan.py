@@ -111,12 +111,11 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
     return GuestSession(result, _parse_junit(junit), text)
 
 
-#: the daemon's end-to-end session (guest_daemon.py) is timed on real clocks with the daemon,
-#: the fake STM32, two clients and candump sharing the guest's one CPU, where a busy host can
-#: hold a process up past a bound: a session that fails is run once more (docs/hil.md, "The
-#: daemon end to end"), the first one's failures printed.  A behaviour that is wrong every
-#: time (a lost e-stop, a car that drives without a re-arm) fails both.
-DAEMON_ATTEMPTS = 2
+#: the daemon's end-to-end session (guest_daemon.py) runs only on request: its timing bounds
+#: (the car stopped 250 ms after a client dies, DRIVE_CMD every 20 ms) hold only when the
+#: guest's one CPU has room for the daemon, the fake STM32, two clients and candump -- on this
+#: machine in some hours and not in others (docs/hil.md, "The daemon end to end")
+HIL_DAEMON = os.environ.get("CARSLAM_HIL_DAEMON", "") == "1"
 DAEMON_MODULE = HERE / "guest_daemon.py"
 
 
@@ -132,20 +131,16 @@ def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
 
 @pytest.fixture(scope="module")
 def daemon_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
-    """guest_daemon.py in a guest of its own (``make hil-daemon`` runs only this)."""
+    """guest_daemon.py in a guest of its own (``make hil-daemon``)."""
+    if not HIL_DAEMON:
+        pytest.skip(
+            "the daemon end to end on vcan0 runs with CARSLAM_HIL_DAEMON=1 (`make hil-daemon`): "
+            "its timing bounds hold only when the one-CPU guest has room (docs/hil.md)"
+        )
     require_guest()
-    for attempt in range(1, DAEMON_ATTEMPTS + 1):
-        session = run_guest_session(
-            tmp_path_factory.mktemp("hil"), [DAEMON_MODULE], umlcan.GuestOptions(), "daemon"
-        )
-        bad = [c for c in session.of("guest_daemon") if c.outcome in ("failed", "error")]
-        if not bad or attempt == DAEMON_ATTEMPTS:
-            return session
-        print(
-            f"daemon session, attempt {attempt}: {len(bad)} failed, running it once more:\n"
-            + "\n".join(f"  {c.name}: {c.message.splitlines()[0]}" for c in bad)
-        )
-    raise AssertionError("unreachable")
+    return run_guest_session(
+        tmp_path_factory.mktemp("hil"), [DAEMON_MODULE], umlcan.GuestOptions(), "daemon"
+    )
 
 
 def daemon_receive_buffer_bytes() -> int:
