@@ -88,6 +88,7 @@ class TeleopCounters:
     estops: int = 0
     deadman_trips: int = 0  #: transitions from driving to deadman-stopped
     rearms: int = 0  #: STM32 restarts / firmware deadman trips that required enable 0 -> 1
+    bus_lag_holds: int = 0  #: times the daemon held the car while it read the bus too late
     drive_frames: int = 0
     aux_frames: int = 0
     heartbeat_frames: int = 0
@@ -146,6 +147,10 @@ class TeleopController:
         #: deadman fires that much earlier, so that a throttle-0 frame as late still reaches
         #: the bus within ``deadman_s`` (capped: :meth:`live`)
         self.tick_lateness_s = 0.0
+        #: the daemon reads the bus ``max_rx_lag_s`` or more behind it (it sets this): the car
+        #: is held (enable 0) -- a reset of the STM32 would be seen that late
+        self.bus_late = False
+        self._was_bus_late = False
 
     # -- input ------------------------------------------------------------------------------
     def command(self, cmd: TeleopCommand, now_s: float) -> bool:
@@ -257,10 +262,13 @@ class TeleopController:
         if self._was_live and not live:
             self.counters.deadman_trips += 1
         self._was_live = live
+        if self.bus_late and not self._was_bus_late:
+            self.counters.bus_lag_holds += 1
+        self._was_bus_late = self.bus_late
         if self.estop_latched:
             return DriveCmd(throttle=0, steering=0, enable=0, estop=1)
         cmd = self._last
-        if not live or cmd is None or not cmd.enable or self.rearm_required:
+        if not live or cmd is None or not cmd.enable or self.rearm_required or self.bus_late:
             return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
         return DriveCmd(
             throttle=_clamp(cmd.throttle_pct, cfg.max_throttle_pct),

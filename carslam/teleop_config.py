@@ -26,6 +26,13 @@ class TeleopConfig:
         max=2.0,
         doc="no fresh client command for this long -> throttle 0, enable 0",
     )
+    max_rx_lag_s: float = setting(
+        0.15,
+        min=0.0,
+        max=10.0,
+        doc="while the daemon reads the bus (SocketCAN) this much later than frames arrive, it"
+        " sends enable 0: it would see an STM32 reset that late (0 = off)",
+    )
     aux_period_s: float = setting(
         0.5, min=0.05, max=5.0, doc="AUX_CMD is repeated at least this often"
     )

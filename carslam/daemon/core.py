@@ -39,6 +39,7 @@ from carslam.daemon.receive import (
     CallbackListener,
     NotifierSupervisor,
     discard_queued,
+    has_socket,
     open_bus,
 )
 from carslam.daemon.slam_worker import RecordHistory, SlamWorker
@@ -150,6 +151,8 @@ class Daemon:
         self.explore: ExploreDriver | None = None
         self._stm32_resets_seen = 0
         self._rx_lag_max_s = 0.0  #: the most a frame waited to be read, from READY=1 on
+        #: the bus stamps frames when they arrive (a socket: SocketCAN), not when handed over
+        self._kernel_stamps = False
         self._proc: Any = None  #: psutil.Process of this daemon (made in _start)
         self.errors: list[BaseException] = []
         #: hooks for tests and the replay/bench: called on the loop
@@ -229,7 +232,11 @@ class Daemon:
             self._data_now_s = float(msg.timestamp)
         if msg.timestamp and not self.data_clock and self.ready.is_set():
             # how far behind the bus this loop reads (receive timestamps are wall clock)
-            self._rx_lag_max_s = max(self._rx_lag_max_s, time.time() - msg.timestamp)
+            lag_s = time.time() - msg.timestamp
+            self._rx_lag_max_s = max(self._rx_lag_max_s, lag_s)
+            if self._kernel_stamps:
+                limit_s = self.config.teleop.max_rx_lag_s
+                self.teleop.bus_late = limit_s > 0 and lag_s >= limit_s
         poses, pairs = self.gateway.feed(msg, self.now())
         info = self.gateway.stm32_state()
         if info.resets != self._stm32_resets_seen:
@@ -329,6 +336,7 @@ class Daemon:
                 "estop_latched": self.teleop.estop_latched,
                 "estop_by": self.teleop.estop_by,
                 "rearm_required": self.teleop.rearm_required,
+                "bus_late": self.teleop.bus_late,
                 "loop_longest_gap_s": round(self.tx.longest_gap_s, 4),
             },
             "queues": {
@@ -523,6 +531,7 @@ class Daemon:
             listeners.append(self._recorder)
         self._rx = NotifierSupervisor(self.bus, listeners)
         self.counters.frames_dropped_at_start += discard_queued(self.bus)
+        self._kernel_stamps = has_socket(self.bus)
         self._rx.start()
         cleanup.append(("CAN notifier", self._rx.stop))
         self.health.started_s = self.now()

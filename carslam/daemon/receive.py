@@ -97,16 +97,21 @@ class DrainingNotifier(can.Notifier):
             self._on_message_received(msg)
 
 
+def has_socket(bus: can.BusABC) -> bool:
+    """The bus reads from a file descriptor (SocketCAN): its frames carry the kernel's receive
+    time, so ``now - msg.timestamp`` is how long a frame waited to be read."""
+    try:
+        return bus.fileno() >= 0
+    except NotImplementedError:
+        return False
+
+
 def discard_queued(bus: can.BusABC, limit: int = 100_000) -> int:
     """Read and drop what queued in the bus's socket (a bus with a file descriptor only);
     the number dropped.  The daemon opens the bus before its transport and recorder, so the
     frames of that time wait in the socket: by READY=1 they are stale, and reading them all
     at once held the loop up (0.1-0.4 s in the one-CPU test guest, DRIVE_CMD meanwhile late)."""
-    try:
-        fd = bus.fileno()
-    except NotImplementedError:
-        return 0
-    if fd < 0:
+    if not has_socket(bus):
         return 0
     n = 0
     while n < limit and bus.recv(0) is not None:

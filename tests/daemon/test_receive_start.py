@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import logging
 import os
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import can
@@ -109,3 +111,26 @@ def test_slam_threads_run_nicer_than_the_loop_and_pass_it_on() -> None:
         child = pool.submit(lambda: ThreadPoolExecutor(1).submit(nice_of_this_thread).result())
         assert worker == min(base + 5, 19) and child.result() == worker
     assert nice_of_this_thread() == base  # the loop's thread is untouched
+
+
+def test_frames_read_late_from_a_socket_hold_the_car(tmp_path: Any) -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from harness import make_config
+
+    from carslam.daemon.core import Daemon
+
+    bus = QueuedBus(0)
+    daemon = Daemon(make_config(), bus=bus, serve=False, state_dir=tmp_path)
+    daemon._kernel_stamps = True  # what _start finds for a bus with a socket (SocketCAN)
+    daemon.ready.set()
+    late = can.Message(arbitration_id=0x7FF, data=bytes(8), timestamp=time.time() - 0.4)
+    daemon._on_message(late)
+    assert daemon.teleop.bus_late and daemon.stats()["teleop"]["bus_late"]
+    assert daemon.stats()["daemon"]["rx_lag_max_s"] >= 0.4
+    daemon._on_message(can.Message(arbitration_id=0x7FF, data=bytes(8), timestamp=time.time()))
+    assert not daemon.teleop.bus_late
+    # a bus without kernel stamps (python-can's virtual bus, a replay) never holds
+    daemon._kernel_stamps = False
+    daemon._on_message(late)
+    assert not daemon.teleop.bus_late
+    bus.shutdown()

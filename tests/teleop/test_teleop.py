@@ -61,6 +61,22 @@ def test_late_ticks_make_the_deadman_fire_earlier_up_to_half_of_it() -> None:
     assert ctl.live(0.01 + 0.12) and not ctl.live(0.01 + 0.126)
 
 
+def test_a_daemon_that_reads_the_bus_late_holds_the_car() -> None:
+    ctl = _ctl()
+    ctl.command(TeleopCommand(seq=1, enable=False), 0.0)
+    ctl.command(TeleopCommand(seq=2, throttle_pct=30, enable=True), 0.01)
+    assert ctl.drive_frame(0.02).enable == 1
+    ctl.bus_late = True  # a fresh command, but the STM32's state is seen late
+    assert ctl.drive_frame(0.03) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+    assert ctl.drive_frame(0.04).enable == 0 and ctl.counters.bus_lag_holds == 1
+    ctl.bus_late = False
+    ctl.command(TeleopCommand(seq=3, throttle_pct=30, enable=True), 0.05)
+    assert ctl.drive_frame(0.06).throttle == 30
+    ctl.command(TeleopCommand(seq=4, estop=True), 0.07)
+    ctl.bus_late = True  # the e-stop frame is never replaced by a plain stop
+    assert ctl.drive_frame(0.08).estop == 1 and ctl.counters.bus_lag_holds == 2
+
+
 def test_lateness_window_keeps_the_largest_of_its_window() -> None:
     from carslam.daemon.transmit import LatenessWindow
 
