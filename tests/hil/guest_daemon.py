@@ -572,7 +572,9 @@ def test_the_simulated_car_moves(session: Session) -> None:
 def test_killing_the_client_stops_the_car_within_250_ms(session: Session) -> None:
     t_kill = session.times["client_a_killed"]
     last_cmd = max(c["wall"] for c in session.client("a", "cmd"))
-    assert last_cmd <= t_kill
+    # the kill's time is taken just before the signal is sent: on a busy guest the client may
+    # log one more command before the signal lands (the stop is timed from that command)
+    assert last_cmd <= t_kill + 0.1
     before = [f for t, f in session.frames(DRIVE_CMD, t_kill - 0.1, t_kill)]
     assert before and before[-1].enable and before[-1].throttle != 0, "not driving at the kill"
     stop = next(t for t, f in session.frames(DRIVE_CMD, t_kill) if f.throttle == 0)
