@@ -124,15 +124,6 @@ obstacle_distance = kernel(obstacle_distance_py)
 geodesic = kernel(geodesic_py)
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) both kernels on a tiny grid."""
-    occ = np.zeros((3, 3), dtype=np.bool_)
-    occ[0, 0] = True
-    out = np.empty((3, 3))
-    obstacle_distance(occ, out)
-    geodesic(~occ, 1, 1, 4, out)
-
-
 def hybrid_astar_py(
     clearance: npt.NDArray[np.float64],
     origin_x: float,
@@ -319,3 +310,22 @@ def hybrid_astar_py(
 
 
 hybrid_astar = kernel(hybrid_astar_py)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the three kernels on a tiny grid, with the argument
+    types of their callers (costmap, explorer, planner), so that the first plan does not wait
+    for a compile (the daemon calls this off its loop before READY=1)."""
+    occ = np.zeros((3, 3), dtype=np.bool_)
+    occ[0, 0] = True
+    out = np.empty((3, 3))
+    obstacle_distance(occ, out)
+    geodesic(~occ, 1, 1, 4, out)
+    n = 5
+    hybrid_astar(
+        out, 0.0, 0.0, 0.05, np.zeros((3, 3)), np.zeros((1, 1, 3)), np.ones(1), np.ones(1),
+        np.zeros(2), 0.05, 0.05, 0.0, 0.05, 0.05, 0.1, 0.0, 0.0, 0.5, 0.05, 4, 0.05, 1.0, 1.5,
+        1, np.empty((n, 7)), np.full((2, 2, 4), np.inf, dtype=np.float32),
+        np.zeros((2, 2, 4), dtype=np.uint8), np.empty(n), np.empty(n, dtype=np.int64),
+        np.zeros(2, dtype=np.int64),
+    )  # fmt: skip
