@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil hil-daemon bookworm armhf clean kernels kernels-if-needed
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil hil-daemon hil-explore bookworm armhf clean kernels kernels-if-needed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -83,6 +83,11 @@ hil: $(STAMP)
 # the guest; docs/hil.md); `make test` runs it with the rest of tests/hil.
 hil-daemon: $(STAMP)
 	$(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
+
+# Only the explorer end to end on vcan0 (the daemon exploring, the fake STM32, an e-stop client
+# and candump as processes in the guest; docs/hil.md).
+hil-explore: $(STAMP)
+	$(PY) -m pytest tests/hil -q -s -k explore_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)

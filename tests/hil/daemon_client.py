@@ -12,7 +12,11 @@ within a metre of where it started.  Like :class:`carslam.transport.pilot.Script
 sends one enable = 0 command whenever a new ``diag`` says ``teleop.rearm_required`` (a daemon
 that has just started, an STM32 reset).  Signals: SIGUSR1 presses the e-stop (``estop = true``
 on every command from then on), SIGUSR2 goes back to driving; SIGTERM ends it.  ``--paused``:
-start (imports done) but connect only at the first SIGUSR2.
+start (imports done) but connect only at the first SIGUSR2.  ``--idle`` (a laptop watching
+the explorer drive, used by tests/hil/guest_explore.py): connect and send nothing -- no drive
+command, no re-arm, which would pause the explorer -- until SIGUSR1 presses the e-stop (every
+50 ms as above); SIGUSR2 then sends one release (``estop = false, enable = false``: the
+client that pressed it may release it) and it is idle again.
 
 Everything goes to ``--log`` as JSON lines, each flushed at once so that a SIGKILL leaves a
 complete log up to the kill: ``cmd`` (wall time *after* the send, so a last command is never
@@ -56,14 +60,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steering", type=int, default=40)
     p.add_argument("--shuttle-s", type=float, default=2.0)
     p.add_argument("--paused", action="store_true", help="connect only at the first SIGUSR2")
+    p.add_argument("--idle", action="store_true", help="send only the e-stop and its release")
     args = p.parse_args(argv)
 
-    state = {"estop": False, "stop": False, "paused": args.paused}
+    state = {"estop": False, "stop": False, "paused": args.paused, "release": False}
 
     def on_signal(signum: int, _frame: Any) -> None:
         if signum == signal.SIGUSR1:
             state["estop"] = True
         elif signum == signal.SIGUSR2:
+            state["release"] = args.idle and state["estop"]
             state["estop"] = state["paused"] = False
         else:
             state["stop"] = True
@@ -93,6 +99,12 @@ def main(argv: list[str] | None = None) -> int:
             if state["estop"]:
                 cmd = client.send_command(estop=True)
                 log("cmd", seq=cmd.seq, enable=False, estop=True, throttle=0)
+            elif state["release"]:
+                state["release"] = False
+                cmd = client.send_command(estop=False, enable=False)
+                log("cmd", seq=cmd.seq, enable=False, estop=False, throttle=0, release=True)
+            elif args.idle:
+                pass
             elif rearm:
                 cmd = client.send_command(enable=False)
                 log("cmd", seq=cmd.seq, enable=False, estop=False, throttle=0)

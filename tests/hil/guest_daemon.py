@@ -55,6 +55,8 @@ CHANNEL = os.environ.get("CARSLAM_TEST_CHANNEL", "vcan0")
 CAPTURE_RCVBUF_BYTES = 8 * 1024 * 1024
 #: judge a recorded session (the folder a run left, with its session.json) instead of running one
 RECORDED_ENV = "CARSLAM_HIL_DAEMON_SESSION"
+#: the same for guest_explore.py's session (it imports this module's helpers)
+EXPLORE_RECORDED_ENV = "CARSLAM_HIL_EXPLORE_SESSION"
 pytestmark = pytest.mark.hil
 
 sys.path.insert(0, str(REPO / "tests" / "stm32"))
@@ -64,6 +66,7 @@ if (
     not os.path.exists(f"/sys/class/net/{CHANNEL}")
     and os.environ.get("CARSLAM_UML_GUEST") != "1"
     and not os.environ.get(RECORDED_ENV)
+    and not os.environ.get(EXPLORE_RECORDED_ENV)
 ):
     pytest.skip(
         f"no {CHANNEL} here: run in a guest, python tools/uml/umlcan.py -- pytest {__file__}",
@@ -449,7 +452,7 @@ def run_session(out: Path) -> None:
         (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
 
 
-def load_session(out: Path) -> Session:
+def load_session(out: Path, clients: tuple[str, ...] = ("a", "b")) -> Session:
     record = json.loads((out / "session.json").read_text(encoding="utf-8"))
     logs = sorted(out.glob("candump-*.log"))
     assert len(logs) == 1, f"candump -l wrote {logs}"
@@ -477,7 +480,7 @@ def load_session(out: Path) -> Session:
         epoch=status[0][0],
         messages=messages,
         decoded=decoded,
-        clients={n: read_jsonl(out / f"client_{n}.jsonl") for n in ("a", "b")},
+        clients={n: read_jsonl(out / f"client_{n}.jsonl") for n in clients},
         daemons=[DaemonRun(**d) for d in record["daemons"]],
         status=status,  # type: ignore[arg-type]
         times=record["times"],

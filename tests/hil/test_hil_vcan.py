@@ -1,8 +1,9 @@
 """Hardware-in-the-loop tests on a real SocketCAN ``vcan0`` inside a User-Mode Linux guest.
 
-Two guests are booted for the whole module (tools/uml/umlcan.py), each running one pytest
-session: one for our guest-side modules ``tests/hil/guest_*.py`` (kernel default buffers), one
-for the fake STM32's bus-level tests ``tests/stm32/test_bus_*.py`` with
+Guests are booted for the whole module (tools/uml/umlcan.py), each running one pytest
+session: one for our guest-side modules ``tests/hil/guest_*.py`` (kernel default buffers; the
+daemon's and the explorer's timed sessions, guest_daemon.py and guest_explore.py, get a guest
+each), one for the fake STM32's bus-level tests ``tests/stm32/test_bus_*.py`` with
 ``CARSLAM_TEST_INTERFACE=socketcan CARSLAM_TEST_CHANNEL=vcan0`` -- the same test bodies that
 run on python-can's virtual bus otherwise (python-can's back2back pattern).  The host tests
 below read the sessions' JUnit XML and fail with the guest's own failure messages.  A few more
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -118,34 +120,58 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
 #: time (a lost e-stop, a car that drives without a re-arm) fails both.
 DAEMON_ATTEMPTS = 2
 DAEMON_MODULE = HERE / "guest_daemon.py"
+#: the explorer end to end (guest_explore.py): a guest of its own, the same once-more rule
+EXPLORE_MODULE = HERE / "guest_explore.py"
 
 
 @pytest.fixture(scope="module")
 def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
     """Our guest-side modules, with the kernel's default socket buffers."""
     require_guest()
-    modules = [m for m in sorted(HERE.glob("guest_*.py")) if m != DAEMON_MODULE]
+    timed = (DAEMON_MODULE, EXPLORE_MODULE)  # in guests of their own
+    modules = [m for m in sorted(HERE.glob("guest_*.py")) if m not in timed]
     return run_guest_session(
         tmp_path_factory.mktemp("hil"), modules, umlcan.GuestOptions(), "guest"
     )
+
+
+def run_timed_session(
+    tmp_path_factory: pytest.TempPathFactory, module: Path, label: str
+) -> GuestSession:
+    """``module`` in a guest of its own, run once more if it fails (DAEMON_ATTEMPTS)."""
+    for attempt in range(1, DAEMON_ATTEMPTS + 1):
+        session = run_guest_session(
+            tmp_path_factory.mktemp("hil"), [module], umlcan.GuestOptions(), label
+        )
+        bad = [c for c in session.of(module.stem) if c.outcome in ("failed", "error")]
+        if not bad or attempt == DAEMON_ATTEMPTS:
+            return session
+        print(
+            f"{label} session, attempt {attempt}: {len(bad)} failed, running it once more:\n"
+            + "\n".join(f"  {c.name}: {c.message.splitlines()[0]}" for c in bad)
+        )
+    raise AssertionError("unreachable")
 
 
 @pytest.fixture(scope="module")
 def daemon_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
     """guest_daemon.py in a guest of its own (``make hil-daemon`` runs only this)."""
     require_guest()
-    for attempt in range(1, DAEMON_ATTEMPTS + 1):
-        session = run_guest_session(
-            tmp_path_factory.mktemp("hil"), [DAEMON_MODULE], umlcan.GuestOptions(), "daemon"
-        )
-        bad = [c for c in session.of("guest_daemon") if c.outcome in ("failed", "error")]
-        if not bad or attempt == DAEMON_ATTEMPTS:
-            return session
-        print(
-            f"daemon session, attempt {attempt}: {len(bad)} failed, running it once more:\n"
-            + "\n".join(f"  {c.name}: {c.message.splitlines()[0]}" for c in bad)
-        )
-    raise AssertionError("unreachable")
+    return run_timed_session(tmp_path_factory, DAEMON_MODULE, "daemon")
+
+
+#: the explorer's kernels (numba JIT, cache=True) compiled -- or found in the cache -- on the
+#: host, in a process of its own: the cache is in the checkout, which the guest shares, so the
+#: daemon in the guest only loads them (compiling them on the guest's one CPU takes a minute)
+COMPILE_EXPLORE_KERNELS = "from carslam.explore import kernels; kernels.warm_up()"
+
+
+@pytest.fixture(scope="module")
+def explore_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
+    """guest_explore.py in a guest of its own (``make hil-explore`` runs only this)."""
+    require_guest()
+    subprocess.run([sys.executable, "-c", COMPILE_EXPLORE_KERNELS], check=True, timeout=600)
+    return run_timed_session(tmp_path_factory, EXPLORE_MODULE, "explore")
 
 
 def daemon_receive_buffer_bytes() -> int:
@@ -194,6 +220,10 @@ def test_fake_stm32_captured_with_candump_and_cantools(guest: GuestSession) -> N
 
 def test_daemon_end_to_end_on_vcan0(daemon_guest: GuestSession) -> None:
     assert_all_passed(daemon_guest, "guest_daemon", at_least=11)
+
+
+def test_explore_end_to_end_on_vcan0(explore_guest: GuestSession) -> None:
+    assert_all_passed(explore_guest, "guest_explore", at_least=7)
 
 
 @pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])

@@ -1,0 +1,465 @@
+"""The daemon's explorer on a real SocketCAN bus, as separate processes: runs in the UML guest.
+
+On ``vcan0``, each in its own process, as in tests/hil/guest_daemon.py (whose helpers this
+module uses): ``carslam run`` with ``[explore] enabled = true`` (the daemon and its explorer),
+``carslam fake-stm32 --source circle --n-bins 30 --record DIR`` (the built-in car obeying the
+bus's DRIVE_CMD in its 6 x 4 m room with a pillar, its truth recorded: a room the explorer
+explores like any other -- from the start the sparse 30-bin scans leave unknown wedges between
+their rays, frontiers all round), an idle teleop client (``tests/hil/daemon_client.py
+--idle``: a laptop watching, it only presses the e-stop and releases it) and ``candump -l
+vcan0``.  The explorer's kernels are loaded from numba's cache, which the host test fills
+first (tests/hil/test_hil_vcan.py): compiling them in the one-CPU guest would take a minute.
+
+One session, one daemon: the car stands ``STAND_S``; ``carslam explore --connect ... start``
+(the command line, as an outside script runs it); the explorer drives; the client presses the
+e-stop while it drives; ``carslam explore start`` again (refused: the latch holds); the
+client releases the e-stop; ``explore start`` once more, the explorer drives again; the daemon
+is SIGKILLed while it drives: the fake STM32's own 200 ms deadman must stop the car.  The tests
+judge the candump log (decoded), the client's log, the fake STM32's report and recording, and
+the replies of ``carslam explore``.  ``CARSLAM_HIL_EXPLORE_SESSION=<folder> pytest
+tests/hil/guest_explore.py`` judges a recorded session again, no guest needed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from guest_daemon import (  # (the module skips without vcan0)
+    CAPTURE_RCVBUF_BYTES,
+    CHANNEL,
+    DRIVE_CMD,
+    EXPLORE_RECORDED_ENV,
+    FIRMWARE_DEADMAN_S,
+    NICE_CAR,
+    NICE_LAPTOP,
+    ODOMETRY,
+    REPO,
+    STATUS_PERIOD_S,
+    Daemon,
+    Notifications,
+    Session,
+    StatusWatcher,
+    _max_gap,
+    bin_path,
+    cpu_s,
+    load_session,
+    wait_for_raw_receivers,
+    wait_until,
+)
+
+from carslam.transport.config import free_port_pair
+from firmware_protocol import codec
+from firmware_protocol.frames import FaultFlag, Stm32State
+
+pytestmark = pytest.mark.hil
+
+#: lidar bins a revolution: 30 (guest_daemon.py's 45 left the daemon's loop starved here -- its
+#: DRIVE_CMD up to 0.58 s apart, the firmware's deadman tripping -- in a guest whose daemon
+#: also has numba loaded and the explorer running: fewer frames, fewer system calls for every
+#: reader; 12 degrees between the rays is still a map the explorer plans in)
+N_BINS = 30
+#: stand this long after READY=1 before exploring (the gyro bias is learnt at standstill)
+STAND_S = 2.0
+#: moving DRIVE_CMD (enable 1, throttle != 0; 50 a second) before the e-stop and before the
+#: kill, both pressed on a moving one: the room is small and seen almost whole from the start,
+#: so the explorer finishes within seconds (measured: 3.8 s, 3 goals) and then stands
+MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 50, 30
+#: the client's e-stop -> estop = 1, throttle 0 in every DRIVE_CMD (the brief's bound)
+ESTOP_S = 0.1
+
+#: ``carslam explore ARGS`` -- the command line's own ``main`` -- in a process that has made
+#: its imports and waits for SIGUSR1 to run: a Python start-up takes seconds of the guest's
+#: one CPU at the laptop's priority (a plain ``carslam explore`` took over 60 s there)
+CLI_ON_SIGNAL = """\
+import signal, sys
+from carslam.cli import main
+import carslam.commands.explore, carslam.transport.client, carslam.transport.curve
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR1})
+print("waiting", flush=True)
+signal.sigwait({signal.SIGUSR1})
+sys.exit(main(sys.argv[1:]))
+"""
+
+CONFIG = """\
+[can]
+interface = "socketcan"
+channel = "{channel}"
+[slam]
+particles = 4
+particles_min = 2
+particles_max = 8
+[transport]
+pub_endpoint = "tcp://127.0.0.1:{port}"
+router_endpoint = "tcp://127.0.0.1:{router}"
+teleop_enabled = true
+[daemon]
+diag_period_s = 0.5
+save_period_s = 60.0
+[explore]
+enabled = true
+"""
+
+
+class DriveWatcher:
+    """DRIVE_CMD only (a kernel filter: 50 frames/s), to time the session live."""
+
+    def __init__(self) -> None:
+        from firmware_protocol.bus import open_bus
+
+        self.bus = open_bus(
+            "socketcan", CHANNEL, can_filters=[{"can_id": DRIVE_CMD, "can_mask": 0x7FF}]
+        )
+        self.items: list[tuple[float, bool]] = []  # (timestamp, enable and throttle != 0)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.is_set():
+            msg = self.bus.recv(0.2)
+            if msg is None or msg.arbitration_id != DRIVE_CMD:
+                continue
+            frame = codec.decode(msg)
+            self.items.append((msg.timestamp, bool(frame.enable and frame.throttle != 0)))
+
+    def moving_since(self, t: float) -> int:
+        return sum(1 for ts, moving in self.items if ts >= t and moving)
+
+    def moving_now(self) -> bool:
+        return bool(self.items) and self.items[-1][1] and time.time() - self.items[-1][0] < 0.05
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2)
+        self.bus.shutdown()
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
+    recorded = os.environ.get(EXPLORE_RECORDED_ENV)
+    if recorded:
+        return load_session(Path(recorded), clients=("e",))
+    out = tmp_path_factory.mktemp("explore")
+    run_session(out)
+    return load_session(out, clients=("e",))
+
+
+def run_session(out: Path) -> None:
+    """Run the session (module docstring) with everything it records in ``out``."""
+    port = free_port_pair()
+    cfg = out / "carslam.toml"
+    cfg.write_text(CONFIG.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
+    pub = f"tcp://127.0.0.1:{port}"
+    procs: list[subprocess.Popen[bytes]] = []
+    names: dict[int, str] = {}
+    cpu: dict[str, float | None] = {}
+    times: dict[str, float] = {}
+    replies: list[dict[str, Any]] = []
+    daemons: list[Daemon] = []
+
+    def start(argv: list[str], log: Path, nice: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
+        with log.open("wb") as fh:
+            proc = subprocess.Popen(
+                argv, stdout=fh, stderr=subprocess.STDOUT, cwd=out,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None, **kw,
+            )  # fmt: skip
+        procs.append(proc)
+        names[proc.pid] = log.stem
+        return proc
+
+    def sigkill(proc: subprocess.Popen[bytes]) -> float:
+        cpu[names[proc.pid]] = cpu_s(proc)
+        t = time.time()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        return t
+
+    clis: list[tuple[subprocess.Popen[bytes], Path]] = []
+
+    def prepare_cli(n: int) -> None:
+        """``carslam explore --connect PUB start --json``, imported, waiting (CLI_ON_SIGNAL)."""
+        log = out / f"explore_cli{n}.out"
+        argv = [sys.executable, "-c", CLI_ON_SIGNAL, "explore", "--connect", pub, "start",
+                "--json", "--timeout", "10"]  # fmt: skip
+        clis.append((start(argv, log, nice=NICE_LAPTOP), log))
+
+    def explore() -> dict[str, Any]:
+        """Run the next prepared ``carslam explore ... start``; its reply and exit status."""
+        proc, log = clis[len(replies)]
+        wait_until(lambda: b"waiting" in log.read_bytes(), 60, "carslam explore", alive=[proc])
+        t = time.time()
+        proc.send_signal(signal.SIGUSR1)
+        proc.wait(timeout=30)
+        text = log.read_text()
+        answer = {"output": text[-500:]}
+        for line in text.splitlines():
+            if line.startswith("{"):  # the --json reply (stderr says why it was refused)
+                answer.update(json.loads(line))
+        reply = {"wall": t, "s": time.time() - t, "rc": proc.returncode, **answer}
+        replies.append(reply)
+        return reply
+
+    status: StatusWatcher | None = None
+    drive: DriveWatcher | None = None
+    logger = None
+    try:
+        logger = start(
+            ["candump", "-r", str(CAPTURE_RCVBUF_BYTES), "-l", CHANNEL],
+            out / "candump-l.out",
+            nice=NICE_CAR,
+        )
+        wait_for_raw_receivers(CHANNEL, 1)
+        status, drive = StatusWatcher(), DriveWatcher()
+        notify = Notifications(out / "notify1.sock")
+        env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
+        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")
+        argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", str(out / "state")]
+        d = Daemon(start(argv, out / "daemon1.log", nice=NICE_CAR, env=env), notify,
+                   out / "daemon1.log", time.time())  # fmt: skip
+        daemons.append(d)
+        # the fake STM32 and the client start beside the daemon (start-ups take seconds here)
+        stm_argv = [bin_path("carslam"), "fake-stm32", "--interface", "socketcan", "--channel",
+                    CHANNEL, "--source", "circle", "--n-bins", str(N_BINS), "--seed", "1",
+                    "--record", str(out / "rec"), "--report", str(out / "stm32.json")]  # fmt: skip
+        stm = start(stm_argv, out / "stm32.out", nice=NICE_CAR)
+        log_e = out / "client_e.jsonl"
+        e = start(
+            [sys.executable, str(REPO / "tests" / "hil" / "daemon_client.py"), "--pub", pub,
+             "--log", str(log_e), "--idle"], out / "client_e.log", nice=NICE_LAPTOP,
+        )  # fmt: skip
+        for n in range(3):
+            prepare_cli(n + 1)
+        alive = [d.proc, stm, e]
+        wait_until(lambda: d.notify.first("READY=1"), 120, "daemon READY=1", alive=alive)
+        d.ready = d.notify.first("READY=1")
+        wait_until(lambda: status.epoch, 60, "the fake STM32's first STATUS", alive=alive)
+        wait_until(
+            lambda: log_e.is_file() and b'"k": "diag"' in log_e.read_bytes(),
+            60,
+            "the client connected",
+            alive=alive,
+        )
+        time.sleep(STAND_S)
+        # 1. the explorer drives
+        times["explore_start"] = t_start = time.time()
+        explore()
+        wait_until(lambda: drive.moving_since(t_start) > 0, 20, "the explorer driving", alive=alive)
+        times["driving"] = time.time()
+        wait_until(
+            lambda: drive.moving_since(t_start) >= MOVING_BEFORE_ESTOP and drive.moving_now(),
+            30,
+            "the explorer driving on",
+            alive=alive,
+        )
+        # 2. the client's e-stop; explore start does not release it
+        times["estop_pressed"] = time.time()
+        e.send_signal(signal.SIGUSR1)
+        wait_until(lambda: status.items[-1][1] == Stm32State.FAILSAFE, 5, "the e-stop on the bus")
+        time.sleep(0.5)
+        explore()
+        time.sleep(1.0)
+        # 3. released by the client that pressed it; explore start drives again
+        times["released"] = time.time()
+        e.send_signal(signal.SIGUSR2)
+        wait_until(lambda: b'"release": true' in log_e.read_bytes(), 10, "the release", alive=alive)
+        time.sleep(0.8)  # the client's teleop lease (0.5 s) runs out
+        times["explore_restart"] = t_restart = time.time()
+        explore()
+        wait_until(
+            lambda: drive.moving_since(t_restart) > 0, 20, "the explorer driving again", alive=alive
+        )
+        # 4. SIGKILL of the daemon while the explorer drives
+        wait_until(
+            lambda: drive.moving_since(t_restart) >= MOVING_BEFORE_KILL and drive.moving_now(),
+            30,
+            "the explorer driving on after the restart",
+            alive=alive,
+        )
+        d.killed = sigkill(d.proc)
+        time.sleep(3.0)
+        times["end"] = time.time()
+        for proc in procs:
+            if proc.poll() is None:
+                cpu[names[proc.pid]] = cpu_s(proc)
+        for proc in (e, stm):
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+        times["stm32_rc"] = float(stm.returncode)
+        time.sleep(0.3)
+    finally:
+        for watcher in (status, drive):
+            if watcher is not None:
+                watcher.close()
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
+        for proc in procs:
+            proc.wait(timeout=60)
+        for dm in daemons:
+            dm.notify.close()
+        record = {
+            "times": times,
+            "cpu_s": cpu,
+            "replies": replies,
+            "daemons": [
+                {"started": x.started, "ready": x.ready, "killed": x.killed, "log": x.log.name}
+                for x in daemons
+            ],
+            "status": status.items if status is not None else [],
+        }
+        (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
+
+
+def replies(session: Session) -> list[dict[str, Any]]:
+    return list(json.loads((session.out / "session.json").read_text())["replies"])
+
+
+def path_m(session: Session, t0: float, t1: float) -> float:
+    truth = session.truth
+    sel = (truth["t"] >= t0) & (truth["t"] <= t1)
+    xy = np.column_stack([truth["x"][sel], truth["y"][sel]])
+    return float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+
+
+def moving(frames: list[Any]) -> list[Any]:
+    return [(t, f) for t, f in frames if f.enable and f.throttle != 0]
+
+
+def test_the_session_ran(session: Session) -> None:
+    assert session.times["stm32_rc"] == 0, (session.out / "stm32.out").read_text()[-2000:]
+    d = session.daemons[0]
+    assert d.ready is not None and d.killed is not None
+    first, _, again = replies(session)
+    assert first["rc"] == 0 and first["accepted"], first
+    assert again["rc"] == 0 and again["accepted"], again
+    cpu = json.loads((session.out / "session.json").read_text())["cpu_s"]
+    wall = session.times["end"] - session.epoch
+    print(f"daemon READY after {d.ready - d.started:.1f} s (explore kernels from the cache)")
+    print(f"CPU seconds in {wall:.0f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items() if v))
+
+
+def test_the_explorer_drives_the_car(session: Session) -> None:
+    t0, t1 = session.times["explore_start"], session.times["estop_pressed"]
+    # the client sent nothing before its e-stop: what drove was the explorer
+    assert all(c["wall"] >= t1 for c in session.client("e", "cmd"))
+    drive = session.frames(DRIVE_CMD, t0, t1)
+    before = session.frames(DRIVE_CMD, session.epoch, t0)
+    assert before and not moving(before), "the car was driven before explore start"
+    go = moving(drive)
+    print(
+        f"explore start -> first moving DRIVE_CMD {1000 * (go[0][0] - t0):.0f} ms; "
+        f"{len(go)} of {len(drive)} DRIVE_CMD with enable 1, throttle != 0 "
+        f"(throttle {min(f.throttle for _, f in go)}..{max(f.throttle for _, f in go)} %, "
+        f"steering {min(f.steering for _, f in go)}..{max(f.steering for _, f in go)} %)"
+    )
+    assert len(go) >= MOVING_BEFORE_ESTOP
+    assert "enable: enabled" in session.decoded
+    assert session.decoded.count("DRIVE_CMD(") == len(session.frames(DRIVE_CMD))
+    travelled = path_m(session, t0, t1)
+    speeds = [f.wheel_speed for _, f in session.frames(ODOMETRY, t0, t1)]
+    print(f"the explorer drove the car {travelled:.2f} m in {t1 - t0:.1f} s ({max(speeds)} cm/s)")
+    assert travelled > 0.2
+    assert max(speeds) >= 10
+    diags = [r["data"]["explore"] for r in session.client("e", "diag") if t0 < r["wall"] < t1]
+    assert any(x["state"] == "exploring" for x in diags), diags[-1:]
+    last = diags[-1]
+    print(
+        f"diag.explore before the e-stop: {last['commands']} commands, {last['plans']} plans, "
+        f"{last['safety_stops']} safety stops, {last['ticks_held']} held / "
+        f"{last['ticks_repeated']} repeated ticks, scan age max {last['scan_age_max_s']} s"
+    )
+    assert last["update_errors"] == 0 and last["plans"] >= 1
+
+
+def test_a_client_estop_stops_the_explorer_within_100_ms(session: Session) -> None:
+    estops = [c["wall"] for c in session.client("e", "cmd") if c["estop"]]
+    assert estops, "the client sent no e-stop"
+    pressed = estops[0]
+    released = session.times["released"]
+    frames = session.frames(DRIVE_CMD, pressed - 0.5, released)
+    assert moving([x for x in frames if x[0] < pressed]), "the car was not driving at the e-stop"
+    first = next(t for t, f in frames if t >= pressed and f.estop)
+    late = [(round(t - pressed, 3), f) for t, f in frames if t >= first and not
+            (f.estop and f.throttle == 0 and not f.enable)]  # fmt: skip
+    failsafe = next(t for t, s, _ in session.status if t >= first and s == Stm32State.FAILSAFE)
+    print(
+        f"client e-stop: estop = 1 on the bus {1000 * (first - pressed):.0f} ms after it was "
+        f"sent, STM32 FAILSAFE after {1000 * (failsafe - pressed):.0f} ms"
+    )
+    assert first - pressed <= ESTOP_S
+    assert not late, f"DRIVE_CMD without the e-stop after it: {late[:3]}"
+    assert failsafe - first <= STATUS_PERIOD_S + 0.05
+    sel_t = (session.truth["t"] >= pressed + 1.0) & (session.truth["t"] <= released)
+    moved = float(np.ptp(session.truth["x"][sel_t]) + np.ptp(session.truth["y"][sel_t]))
+    assert sel_t.sum() > 50 and moved < 0.01, f"the car moved {moved:.3f} m under the e-stop"
+
+
+def test_explore_start_does_not_release_the_estop(session: Session) -> None:
+    refused = replies(session)[1]
+    assert refused["rc"] == 1 and not refused["accepted"], refused
+    assert refused["reason"] == "estop_latched", refused
+    t0, t1 = refused["wall"], session.times["released"]
+    frames = session.frames(DRIVE_CMD, t0, t1)
+    assert frames and all(f.estop and not f.enable and f.throttle == 0 for _, f in frames)
+    assert all(s == Stm32State.FAILSAFE for t, s, _ in session.status if t0 <= t <= t1)
+    diags = [r["data"] for r in session.client("e", "diag") if t0 + 0.1 < r["wall"] < t1]
+    assert diags and all(x["teleop"]["estop_latched"] for x in diags)
+    assert all(x["explore"]["state"] == "paused" for x in diags), diags[-1]["explore"]["state"]
+    assert diags[-1]["explore"]["refused_starts"] >= 1
+
+
+def test_explore_start_after_the_release_drives_again(session: Session) -> None:
+    t0, t1 = session.times["explore_restart"], session.daemons[0].killed
+    assert t1 is not None
+    go = moving(session.frames(DRIVE_CMD, t0, t1))
+    print(f"after the release: {len(go)} moving DRIVE_CMD, {path_m(session, t0, t1):.2f} m driven")
+    assert len(go) >= MOVING_BEFORE_KILL
+    assert Stm32State.DRIVING in {s for t, s, _ in session.status if t0 <= t <= t1}
+    assert path_m(session, t0, t1) > 0.1  # (a car that hit a wall never moves again)
+
+
+def test_sigkill_of_the_daemon_while_exploring_trips_the_stm32_deadman(session: Session) -> None:
+    d = session.daemons[0]
+    assert d.killed is not None
+    drive = session.frames(DRIVE_CMD, d.killed - 1.0, d.killed + 0.02)
+    t_last, last = drive[-1]
+    assert last.enable and last.throttle != 0, "the explorer was not driving when the daemon died"
+    failsafe = [
+        t
+        for t, state, flags in session.status
+        if t > t_last and state == Stm32State.FAILSAFE and flags & FaultFlag.CMD_TIMEOUT
+    ]
+    assert failsafe, "the fake STM32 never reported its deadman"
+    print(f"daemon SIGKILLed: STM32 FAILSAFE (cmd_timeout) {1000 * (failsafe[0] - t_last):.0f} ms")
+    assert failsafe[0] - t_last >= FIRMWARE_DEADMAN_S - 0.01
+    assert failsafe[0] - t_last <= FIRMWARE_DEADMAN_S + STATUS_PERIOD_S + 0.05
+    truth = session.truth
+    sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= session.times["end"])
+    moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
+    assert sel.sum() > 50 and moved_m < 0.01, f"the car still moved {moved_m:.3f} m"
+    assert session.stm32_report["emulator"]["deadman_trips"] >= 1
+
+
+def test_drive_cmd_cadence_while_exploring(session: Session) -> None:
+    d = session.daemons[0]
+    assert d.ready is not None and d.killed is not None
+    t0 = session.times["explore_start"]
+    gap = _max_gap([t for t, _ in session.frames(DRIVE_CMD, t0, d.killed)])
+    timeouts = [
+        t for t, _, flags in session.status if t0 <= t <= d.killed and flags & FaultFlag.CMD_TIMEOUT
+    ]
+    print(f"longest DRIVE_CMD gap from explore start to the kill: {1000 * gap:.0f} ms")
+    assert gap < FIRMWARE_DEADMAN_S
+    assert not timeouts, "the firmware's deadman tripped while the daemon ran"
