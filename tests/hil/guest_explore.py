@@ -76,7 +76,8 @@ STAND_S = 2.0
 #: kill, both pressed on a moving one: the room is small and seen almost whole from the start,
 #: so the explorer finishes within seconds (measured: 3.8 s, 3 goals) and then stands
 #: (after the restart it may have little left: once it finished after 9 commands)
-MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 50, 10
+#: (and before the e-stop: once it finished with fewer than 50 moving commands)
+MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 25, 10
 #: the client's e-stop -> estop = 1, throttle 0 in every DRIVE_CMD (the brief's bound)
 ESTOP_S = 0.1
 
@@ -248,7 +249,7 @@ def run_session(out: Path) -> None:
         wait_until(lambda: status.epoch, 60, "the fake STM32's first STATUS", alive=alive)
         wait_until(
             lambda: log_e.is_file() and b'"k": "diag"' in log_e.read_bytes(),
-            60,
+            120,  # (its start-up at the laptop's priority beside the daemon's: 60 s was short once)
             "the client connected",
             alive=alive,
         )
