@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil hil-daemon bookworm armhf clean kernels kernels-if-needed
+.PHONY: demo test test-fast bench lint format typecheck gen-c check-c sim bench-slam hil hil-daemon hil-explore bookworm armhf clean kernels kernels-if-needed
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -84,6 +84,11 @@ hil: $(STAMP)
 # runs on request, not in `make test`.
 hil-daemon: $(STAMP)
 	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
+
+# The explorer end to end on vcan0 (the daemon exploring, the fake STM32, an e-stop client and
+# candump as processes in the guest; docs/hil.md): on request, like hil-daemon.
+hil-explore: $(STAMP)
+	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -s -k explore_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)
