@@ -431,25 +431,41 @@ def run_session(out: Path) -> None:
         times["daemon3_rc"] = float(d3.proc.returncode)
         time.sleep(0.3)
     finally:
-        if watcher is not None:
-            watcher.close()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
-        for proc in procs:
-            proc.wait(timeout=60)
-        for d in daemons:
-            d.notify.close()
         record = {
             "times": times,
             "cpu_s": cpu,
-            "daemons": [
-                {"started": d.started, "ready": d.ready, "killed": d.killed, "log": d.log.name}
-                for d in daemons
-            ],
             "status": watcher.items if watcher is not None else [],
         }
-        (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
+        end_session(out, procs, logger, daemons, [watcher], record)
+
+
+def end_session(
+    out: Path,
+    procs: list[subprocess.Popen[bytes]],
+    logger: subprocess.Popen[bytes] | None,
+    daemons: list[Daemon],
+    watchers: list[Any],
+    record: dict[str, Any],
+) -> None:
+    """A session's end (this module's and guest_explore.py's): the watchers closed, every
+    process still running stopped (candump, ``logger``, by SIGINT: it then writes out its
+    log), the daemons' notify sockets closed, and ``record`` with the daemons' times written
+    to ``session.json``."""
+    for watcher in watchers:
+        if watcher is not None:
+            watcher.close()
+    for proc in reversed(procs):
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
+    for proc in procs:
+        proc.wait(timeout=60)
+    for d in daemons:
+        d.notify.close()
+    record["daemons"] = [
+        {"started": d.started, "ready": d.ready, "killed": d.killed, "log": d.log.name}
+        for d in daemons
+    ]
+    (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
 
 
 def load_session(out: Path, clients: tuple[str, ...] = ("a", "b")) -> Session:
@@ -596,12 +612,14 @@ def test_killing_the_client_stops_the_car_within_250_ms(session: Session) -> Non
     assert all(f.throttle == 0 for _, f in session.frames(DRIVE_CMD, stop, b_first))
 
 
-def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None:
-    d1 = session.daemons[0]
-    assert d1.killed is not None
-    drive = session.frames(DRIVE_CMD, d1.killed - 1.0, d1.killed + 0.02)
+def assert_stm32_deadman_after_kill(session: Session, killed: float | None, what: str) -> float:
+    """The daemon SIGKILLed at ``killed`` while ``what`` drove: its last DRIVE_CMD drove, and the
+    fake STM32 reported FAILSAFE + cmd_timeout 200 ms (its deadman) to 200 ms + a STATUS period
+    (+ 50 ms) after it.  Returns the last DRIVE_CMD's time."""
+    assert killed is not None
+    drive = session.frames(DRIVE_CMD, killed - 1.0, killed + 0.02)
     t_last, last = drive[-1]
-    assert last.enable and last.throttle != 0, "the car was not driving when the daemon died"
+    assert last.enable and last.throttle != 0, f"{what} was not driving when the daemon died"
     failsafe = [
         t
         for t, state, flags in session.status
@@ -611,6 +629,11 @@ def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None
     print(f"daemon SIGKILLed: STM32 FAILSAFE (cmd_timeout) {1000 * (failsafe[0] - t_last):.0f} ms")
     assert failsafe[0] - t_last >= FIRMWARE_DEADMAN_S - 0.01
     assert failsafe[0] - t_last <= FIRMWARE_DEADMAN_S + STATUS_PERIOD_S + 0.05
+    return t_last
+
+
+def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None:
+    t_last = assert_stm32_deadman_after_kill(session, session.daemons[0].killed, "the car")
     d2_ready = session.daemons[1].ready
     assert d2_ready is not None
     truth = session.truth

@@ -36,7 +36,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from guest_daemon import (  # (the module skips without vcan0)
+from guest_daemon import (
     CAPTURE_RCVBUF_BYTES,
     CHANNEL,
     DRIVE_CMD,
@@ -52,12 +52,15 @@ from guest_daemon import (  # (the module skips without vcan0)
     Session,
     StatusWatcher,
     _max_gap,
+    assert_stm32_deadman_after_kill,
     bin_path,
     cpu_s,
+    end_session,
     load_session,
     wait_for_raw_receivers,
     wait_until,
 )
+from guest_daemon import CONFIG as DAEMON_CONFIG  # (the module skips without vcan0)
 
 from carslam.transport.config import free_port_pair
 from firmware_protocol import codec
@@ -94,24 +97,8 @@ signal.sigwait({signal.SIGUSR1})
 sys.exit(main(sys.argv[1:]))
 """
 
-CONFIG = """\
-[can]
-interface = "socketcan"
-channel = "{channel}"
-[slam]
-particles = 4
-particles_min = 2
-particles_max = 8
-[transport]
-pub_endpoint = "tcp://127.0.0.1:{port}"
-router_endpoint = "tcp://127.0.0.1:{router}"
-teleop_enabled = true
-[daemon]
-diag_period_s = 0.5
-save_period_s = 60.0
-[explore]
-enabled = true
-"""
+#: the daemon session's config, exploring
+CONFIG = DAEMON_CONFIG + "[explore]\nenabled = true\n"
 
 
 class DriveWatcher:
@@ -301,27 +288,13 @@ def run_session(out: Path) -> None:
         times["stm32_rc"] = float(stm.returncode)
         time.sleep(0.3)
     finally:
-        for watcher in (status, drive):
-            if watcher is not None:
-                watcher.close()
-        for proc in reversed(procs):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
-        for proc in procs:
-            proc.wait(timeout=60)
-        for dm in daemons:
-            dm.notify.close()
         record = {
             "times": times,
             "cpu_s": cpu,
             "replies": replies,
-            "daemons": [
-                {"started": x.started, "ready": x.ready, "killed": x.killed, "log": x.log.name}
-                for x in daemons
-            ],
             "status": status.items if status is not None else [],
         }
-        (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
+        end_session(out, procs, logger, daemons, [status, drive], record)
 
 
 def replies(session: Session) -> list[dict[str, Any]]:
@@ -434,19 +407,7 @@ def test_explore_start_after_the_release_drives_again(session: Session) -> None:
 
 def test_sigkill_of_the_daemon_while_exploring_trips_the_stm32_deadman(session: Session) -> None:
     d = session.daemons[0]
-    assert d.killed is not None
-    drive = session.frames(DRIVE_CMD, d.killed - 1.0, d.killed + 0.02)
-    t_last, last = drive[-1]
-    assert last.enable and last.throttle != 0, "the explorer was not driving when the daemon died"
-    failsafe = [
-        t
-        for t, state, flags in session.status
-        if t > t_last and state == Stm32State.FAILSAFE and flags & FaultFlag.CMD_TIMEOUT
-    ]
-    assert failsafe, "the fake STM32 never reported its deadman"
-    print(f"daemon SIGKILLed: STM32 FAILSAFE (cmd_timeout) {1000 * (failsafe[0] - t_last):.0f} ms")
-    assert failsafe[0] - t_last >= FIRMWARE_DEADMAN_S - 0.01
-    assert failsafe[0] - t_last <= FIRMWARE_DEADMAN_S + STATUS_PERIOD_S + 0.05
+    t_last = assert_stm32_deadman_after_kill(session, d.killed, "the explorer")
     truth = session.truth
     sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= session.times["end"])
     moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
