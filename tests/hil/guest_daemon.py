@@ -168,27 +168,46 @@ class Notifications:
         self.sock.close()
 
 
-class StatusWatcher:
-    """STM32_STATUS only (a kernel filter: 10 frames/s), to time the session live."""
+class BusWatcher:
+    """One frame id (a kernel filter), decoded on a thread of its own, to time the session live:
+    ``items`` holds :meth:`row` of every such frame, in bus order."""
+
+    frame_id: int
 
     def __init__(self) -> None:
         from firmware_protocol.bus import open_bus
 
         self.bus = open_bus(
-            "socketcan", CHANNEL, can_filters=[{"can_id": STATUS, "can_mask": 0x7FF}]
+            "socketcan", CHANNEL, can_filters=[{"can_id": self.frame_id, "can_mask": 0x7FF}]
         )
-        self.items: list[tuple[float, int, int]] = []  # (timestamp, state, fault flags)
+        self.items: list[Any] = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
+    def row(self, timestamp: float, frame: Any) -> Any:
+        raise NotImplementedError
+
     def _run(self) -> None:
         while not self.stop.is_set():
             msg = self.bus.recv(0.2)
-            if msg is None or msg.arbitration_id != STATUS:
+            if msg is None or msg.arbitration_id != self.frame_id:
                 continue
-            frame = codec.decode(msg)
-            self.items.append((msg.timestamp, int(frame.state), int(frame.fault_flags)))
+            self.items.append(self.row(msg.timestamp, codec.decode(msg)))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=2)
+        self.bus.shutdown()
+
+
+class StatusWatcher(BusWatcher):
+    """STM32_STATUS only (10 frames/s): ``items`` are (timestamp, state, fault flags)."""
+
+    frame_id = STATUS
+
+    def row(self, timestamp: float, frame: Any) -> tuple[float, int, int]:
+        return (timestamp, int(frame.state), int(frame.fault_flags))
 
     @property
     def epoch(self) -> float | None:
@@ -199,11 +218,6 @@ class StatusWatcher:
 
     def state_since(self, t: float) -> list[int]:
         return [s for ts, s, _ in self.items if ts >= t]
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(timeout=2)
-        self.bus.shutdown()
 
 
 def wait_until(cond: Callable[[], object], timeout_s: float, what: str, alive: Any = ()) -> None:
@@ -272,6 +286,60 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+class Processes:
+    """A session's processes (both guest modules): each started in ``out`` with its output in a
+    log and a nice value, its CPU seconds noted (``cpu``, by log name) before it ends."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.cpu: dict[str, float | None] = {}
+        self._names: dict[int, str] = {}
+
+    def start(
+        self, argv: list[str], log: Path, nice: int = 0, **kw: Any
+    ) -> subprocess.Popen[bytes]:
+        with log.open("wb") as fh:
+            proc = subprocess.Popen(
+                argv,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+                cwd=self.out,
+                preexec_fn=(lambda: os.nice(nice)) if nice else None,
+                **kw,
+            )
+        self.procs.append(proc)
+        self._names[proc.pid] = log.stem
+        return proc
+
+    def start_daemon(self, cfg: Path, n: int) -> Daemon:
+        """``carslam run --config cfg`` (the n-th daemon of the session), its READY=1 seen on a
+        ``NOTIFY_SOCKET`` of ours, its loop's hold-ups traced in its log."""
+        notify = Notifications(self.out / f"notify{n}.sock")
+        env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
+        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")  # who held the loop up, in the log
+        state = str(self.out / "state")
+        argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", state]
+        log = self.out / f"daemon{n}.log"
+        return Daemon(self.start(argv, log, nice=NICE_CAR, env=env), notify, log, time.time())
+
+    def note_cpu(self, proc: subprocess.Popen[bytes]) -> None:
+        self.cpu[self._names[proc.pid]] = cpu_s(proc)
+
+    def note_cpu_of_running(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                self.note_cpu(proc)
+
+    def sigkill(self, proc: subprocess.Popen[bytes]) -> float:
+        """SIGKILL ``proc``; the time just before the signal was sent."""
+        self.note_cpu(proc)
+        t = time.time()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        return t
+
+
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
     recorded = os.environ.get(RECORDED_ENV)
@@ -288,49 +356,20 @@ def run_session(out: Path) -> None:
     cfg = out / "carslam.toml"
     cfg.write_text(CONFIG.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
     pub = f"tcp://127.0.0.1:{port}"
-    procs: list[subprocess.Popen[bytes]] = []
+    ps = Processes(out)
+    start, sigkill = ps.start, ps.sigkill
     times: dict[str, float] = {}
     daemons: list[Daemon] = []
     rcvbuf = ["-r", str(CAPTURE_RCVBUF_BYTES)]
 
-    def start(argv: list[str], log: Path, nice: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
-        with log.open("wb") as fh:
-            proc = subprocess.Popen(
-                argv,
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-                cwd=out,
-                preexec_fn=(lambda: os.nice(nice)) if nice else None,
-                **kw,
-            )
-        procs.append(proc)
-        names[proc.pid] = log.stem
-        return proc
-
     def start_daemon() -> Daemon:
-        n = len(daemons) + 1
-        notify = Notifications(out / f"notify{n}.sock")
-        env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
-        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")  # who held the loop up, in the log
-        argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", str(out / "state")]
-        log = out / f"daemon{n}.log"
-        d = Daemon(start(argv, log, nice=NICE_CAR, env=env), notify, log, time.time())
+        d = ps.start_daemon(cfg, len(daemons) + 1)
         daemons.append(d)
         return d
 
     def wait_ready(d: Daemon) -> None:
         wait_until(lambda: d.notify.first("READY=1"), 120, "daemon READY=1", alive=[d.proc])
         d.ready = d.notify.first("READY=1")
-
-    cpu: dict[str, float | None] = {}  # each process's CPU seconds, taken before it ends
-    names: dict[int, str] = {}
-
-    def sigkill(proc: subprocess.Popen[bytes]) -> float:
-        cpu[names[proc.pid]] = cpu_s(proc)
-        t = time.time()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        return t
 
     def client(name: str, *extra: str) -> subprocess.Popen[bytes]:
         argv = [sys.executable, str(REPO / "tests" / "hil" / "daemon_client.py"), "--pub", pub,
@@ -421,9 +460,7 @@ def run_session(out: Path) -> None:
         wait_ready(d3)
         time.sleep(4.0)
         times["end"] = time.time()
-        for proc in procs:
-            if proc.poll() is None:
-                cpu[names[proc.pid]] = cpu_s(proc)
+        ps.note_cpu_of_running()
         for proc in (b, d3.proc, stm):
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)
@@ -431,17 +468,12 @@ def run_session(out: Path) -> None:
         times["daemon3_rc"] = float(d3.proc.returncode)
         time.sleep(0.3)
     finally:
-        record = {
-            "times": times,
-            "cpu_s": cpu,
-            "status": watcher.items if watcher is not None else [],
-        }
-        end_session(out, procs, logger, daemons, [watcher], record)
+        record = {"times": times, "status": watcher.items if watcher is not None else []}
+        end_session(ps, logger, daemons, [watcher], record)
 
 
 def end_session(
-    out: Path,
-    procs: list[subprocess.Popen[bytes]],
+    ps: Processes,
     logger: subprocess.Popen[bytes] | None,
     daemons: list[Daemon],
     watchers: list[Any],
@@ -449,23 +481,32 @@ def end_session(
 ) -> None:
     """A session's end (this module's and guest_explore.py's): the watchers closed, every
     process still running stopped (candump, ``logger``, by SIGINT: it then writes out its
-    log), the daemons' notify sockets closed, and ``record`` with the daemons' times written
-    to ``session.json``."""
+    log), the daemons' notify sockets closed, and ``record`` with the processes' CPU seconds
+    and the daemons' times written to ``session.json``."""
     for watcher in watchers:
         if watcher is not None:
             watcher.close()
-    for proc in reversed(procs):
+    for proc in reversed(ps.procs):
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
-    for proc in procs:
+    for proc in ps.procs:
         proc.wait(timeout=60)
     for d in daemons:
         d.notify.close()
+    record["cpu_s"] = ps.cpu
     record["daemons"] = [
         {"started": d.started, "ready": d.ready, "killed": d.killed, "log": d.log.name}
         for d in daemons
     ]
-    (out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
+    (ps.out / "session.json").write_text(json.dumps(record, indent=1), encoding="utf-8")
+
+
+def print_cpu(session: Session) -> None:
+    """Each process's CPU seconds in the session (the first thing to look at when a bound
+    failed: a guest whose processes need more CPU than it has cannot keep real time)."""
+    cpu = json.loads((session.out / "session.json").read_text())["cpu_s"]
+    wall = session.times["end"] - session.epoch
+    print(f"CPU seconds in {wall:.0f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items() if v))
 
 
 def load_session(out: Path, clients: tuple[str, ...] = ("a", "b")) -> Session:
@@ -519,9 +560,7 @@ def test_the_session_ran(session: Session) -> None:
         "daemon READY after "
         + ", ".join(f"{d.ready - d.started:.1f} s" for d in session.daemons if d.ready)
     )
-    cpu = json.loads((session.out / "session.json").read_text())["cpu_s"]
-    wall = session.times["end"] - session.epoch
-    print(f"CPU seconds in {wall:.0f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items() if v))
+    print_cpu(session)
 
 
 def _steady(session: Session, n: int) -> tuple[float, float]:
@@ -612,11 +651,14 @@ def test_killing_the_client_stops_the_car_within_250_ms(session: Session) -> Non
     assert all(f.throttle == 0 for _, f in session.frames(DRIVE_CMD, stop, b_first))
 
 
-def assert_stm32_deadman_after_kill(session: Session, killed: float | None, what: str) -> float:
-    """The daemon SIGKILLed at ``killed`` while ``what`` drove: its last DRIVE_CMD drove, and the
+def assert_stm32_deadman_after_kill(
+    session: Session, killed: float | None, until: float | None, what: str
+) -> None:
+    """The daemon SIGKILLed at ``killed`` while ``what`` drove: its last DRIVE_CMD drove, the
     fake STM32 reported FAILSAFE + cmd_timeout 200 ms (its deadman) to 200 ms + a STATUS period
-    (+ 50 ms) after it.  Returns the last DRIVE_CMD's time."""
-    assert killed is not None
+    (+ 50 ms) after it and counted the trip, and the car stood still from 1 s after it to
+    ``until``."""
+    assert killed is not None and until is not None
     drive = session.frames(DRIVE_CMD, killed - 1.0, killed + 0.02)
     t_last, last = drive[-1]
     assert last.enable and last.throttle != 0, f"{what} was not driving when the daemon died"
@@ -629,18 +671,17 @@ def assert_stm32_deadman_after_kill(session: Session, killed: float | None, what
     print(f"daemon SIGKILLed: STM32 FAILSAFE (cmd_timeout) {1000 * (failsafe[0] - t_last):.0f} ms")
     assert failsafe[0] - t_last >= FIRMWARE_DEADMAN_S - 0.01
     assert failsafe[0] - t_last <= FIRMWARE_DEADMAN_S + STATUS_PERIOD_S + 0.05
-    return t_last
-
-
-def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None:
-    t_last = assert_stm32_deadman_after_kill(session, session.daemons[0].killed, "the car")
-    d2_ready = session.daemons[1].ready
-    assert d2_ready is not None
     truth = session.truth
-    sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= d2_ready)
+    sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= until)
     moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
     assert sel.sum() > 50 and moved_m < 0.01, f"the car still moved {moved_m:.3f} m"
     assert session.stm32_report["emulator"]["deadman_trips"] >= 1
+
+
+def test_sigkill_of_the_daemon_trips_the_stm32_deadman(session: Session) -> None:
+    # standing until the second daemon is ready
+    d1, d2 = session.daemons[0], session.daemons[1]
+    assert_stm32_deadman_after_kill(session, d1.killed, d2.ready, "the car")
 
 
 def test_a_restarted_daemon_needs_a_rearm(session: Session) -> None:

@@ -27,7 +27,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -47,23 +46,23 @@ from guest_daemon import (
     ODOMETRY,
     REPO,
     STATUS_PERIOD_S,
+    BusWatcher,
     Daemon,
-    Notifications,
+    Processes,
     Session,
     StatusWatcher,
     _max_gap,
     assert_stm32_deadman_after_kill,
     bin_path,
-    cpu_s,
     end_session,
     load_session,
+    print_cpu,
     wait_for_raw_receivers,
     wait_until,
 )
 from guest_daemon import CONFIG as DAEMON_CONFIG  # (the module skips without vcan0)
 
 from carslam.transport.config import free_port_pair
-from firmware_protocol import codec
 from firmware_protocol.frames import FaultFlag, Stm32State
 
 pytestmark = pytest.mark.hil
@@ -101,38 +100,19 @@ sys.exit(main(sys.argv[1:]))
 CONFIG = DAEMON_CONFIG + "[explore]\nenabled = true\n"
 
 
-class DriveWatcher:
-    """DRIVE_CMD only (a kernel filter: 50 frames/s), to time the session live."""
+class DriveWatcher(BusWatcher):
+    """DRIVE_CMD only (50 frames/s): ``items`` are (timestamp, enable and throttle != 0)."""
 
-    def __init__(self) -> None:
-        from firmware_protocol.bus import open_bus
+    frame_id = DRIVE_CMD
 
-        self.bus = open_bus(
-            "socketcan", CHANNEL, can_filters=[{"can_id": DRIVE_CMD, "can_mask": 0x7FF}]
-        )
-        self.items: list[tuple[float, bool]] = []  # (timestamp, enable and throttle != 0)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self.stop.is_set():
-            msg = self.bus.recv(0.2)
-            if msg is None or msg.arbitration_id != DRIVE_CMD:
-                continue
-            frame = codec.decode(msg)
-            self.items.append((msg.timestamp, bool(frame.enable and frame.throttle != 0)))
+    def row(self, timestamp: float, frame: Any) -> tuple[float, bool]:
+        return (timestamp, bool(frame.enable and frame.throttle != 0))
 
     def moving_since(self, t: float) -> int:
         return sum(1 for ts, moving in self.items if ts >= t and moving)
 
     def moving_now(self) -> bool:
         return bool(self.items) and self.items[-1][1] and time.time() - self.items[-1][0] < 0.05
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(timeout=2)
-        self.bus.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -151,29 +131,11 @@ def run_session(out: Path) -> None:
     cfg = out / "carslam.toml"
     cfg.write_text(CONFIG.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
     pub = f"tcp://127.0.0.1:{port}"
-    procs: list[subprocess.Popen[bytes]] = []
-    names: dict[int, str] = {}
-    cpu: dict[str, float | None] = {}
+    ps = Processes(out)
+    start = ps.start
     times: dict[str, float] = {}
     replies: list[dict[str, Any]] = []
     daemons: list[Daemon] = []
-
-    def start(argv: list[str], log: Path, nice: int = 0, **kw: Any) -> subprocess.Popen[bytes]:
-        with log.open("wb") as fh:
-            proc = subprocess.Popen(
-                argv, stdout=fh, stderr=subprocess.STDOUT, cwd=out,
-                preexec_fn=(lambda: os.nice(nice)) if nice else None, **kw,
-            )  # fmt: skip
-        procs.append(proc)
-        names[proc.pid] = log.stem
-        return proc
-
-    def sigkill(proc: subprocess.Popen[bytes]) -> float:
-        cpu[names[proc.pid]] = cpu_s(proc)
-        t = time.time()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-        return t
 
     clis: list[tuple[subprocess.Popen[bytes], Path]] = []
 
@@ -211,12 +173,7 @@ def run_session(out: Path) -> None:
         )
         wait_for_raw_receivers(CHANNEL, 1)
         status, drive = StatusWatcher(), DriveWatcher()
-        notify = Notifications(out / "notify1.sock")
-        env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
-        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")
-        argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", str(out / "state")]
-        d = Daemon(start(argv, out / "daemon1.log", nice=NICE_CAR, env=env), notify,
-                   out / "daemon1.log", time.time())  # fmt: skip
+        d = ps.start_daemon(cfg, 1)
         daemons.append(d)
         # the fake STM32 and the client start beside the daemon (start-ups take seconds here)
         stm_argv = [bin_path("carslam"), "fake-stm32", "--interface", "socketcan", "--channel",
@@ -276,12 +233,10 @@ def run_session(out: Path) -> None:
             "the explorer driving on after the restart",
             alive=alive,
         )
-        d.killed = sigkill(d.proc)
+        d.killed = ps.sigkill(d.proc)
         time.sleep(3.0)
         times["end"] = time.time()
-        for proc in procs:
-            if proc.poll() is None:
-                cpu[names[proc.pid]] = cpu_s(proc)
+        ps.note_cpu_of_running()
         for proc in (e, stm):
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=60)
@@ -290,11 +245,10 @@ def run_session(out: Path) -> None:
     finally:
         record = {
             "times": times,
-            "cpu_s": cpu,
             "replies": replies,
             "status": status.items if status is not None else [],
         }
-        end_session(out, procs, logger, daemons, [status, drive], record)
+        end_session(ps, logger, daemons, [status, drive], record)
 
 
 def replies(session: Session) -> list[dict[str, Any]]:
@@ -319,10 +273,8 @@ def test_the_session_ran(session: Session) -> None:
     first, _, again = replies(session)
     assert first["rc"] == 0 and first["accepted"], first
     assert again["rc"] == 0 and again["accepted"], again
-    cpu = json.loads((session.out / "session.json").read_text())["cpu_s"]
-    wall = session.times["end"] - session.epoch
     print(f"daemon READY after {d.ready - d.started:.1f} s (explore kernels from the cache)")
-    print(f"CPU seconds in {wall:.0f} s: " + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items() if v))
+    print_cpu(session)
 
 
 def test_the_explorer_drives_the_car(session: Session) -> None:
@@ -407,12 +359,7 @@ def test_explore_start_after_the_release_drives_again(session: Session) -> None:
 
 def test_sigkill_of_the_daemon_while_exploring_trips_the_stm32_deadman(session: Session) -> None:
     d = session.daemons[0]
-    t_last = assert_stm32_deadman_after_kill(session, d.killed, "the explorer")
-    truth = session.truth
-    sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= session.times["end"])
-    moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
-    assert sel.sum() > 50 and moved_m < 0.01, f"the car still moved {moved_m:.3f} m"
-    assert session.stm32_report["emulator"]["deadman_trips"] >= 1
+    assert_stm32_deadman_after_kill(session, d.killed, session.times["end"], "the explorer")
 
 
 def test_drive_cmd_cadence_while_exploring(session: Session) -> None:
