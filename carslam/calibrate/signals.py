@@ -322,16 +322,6 @@ def _command_times(drive: Drive) -> FloatArray:
     return np.ceil(drive.commands_t_s * 1000.0 - 1e-6) / 1000.0
 
 
-def predicted_speed(drive: Drive, model: CarModel) -> FloatArray:
-    """The model's signed speed at the odometry times under the recorded DRIVE_CMDs."""
-    car, terms = model.car, model.terms()
-    cmd = drive.commands
-    target = np.where(cmd[:, 3] > 0, _throttle_speed(car, cmd[:, 1]), 0.0)
-    return lag_response(
-        _command_times(drive), target, terms.speed_tau_s(car.speed_tau_s), drive.t_s
-    )
-
-
 def _speed_target(drive: Drive, model: CarModel) -> tuple[FloatArray, FloatArray, float]:
     """The command times, the model's target speed from each on, and its lag ``tau_s``."""
     car, terms = model.car, model.terms()
@@ -340,20 +330,30 @@ def _speed_target(drive: Drive, model: CarModel) -> tuple[FloatArray, FloatArray
     return _command_times(drive), target, terms.speed_tau_s(car.speed_tau_s)
 
 
-def predicted_acceleration(drive: Drive, model: CarModel) -> FloatArray:
-    """The model's acceleration at the odometry times, exact: ``(target - v) / tau`` of the
-    command in force (it jumps at a throttle step; a finite difference of the 100 Hz speed
-    would spread that jump over two samples at half its height)."""
+def predicted_speed(drive: Drive, model: CarModel) -> FloatArray:
+    """The model's signed speed at the odometry times under the recorded DRIVE_CMDs."""
+    tc, target, tau_s = _speed_target(drive, model)
+    return lag_response(tc, target, tau_s, drive.t_s)
+
+
+def predicted_motion(drive: Drive, model: CarModel) -> tuple[FloatArray, FloatArray]:
+    """The model's signed speed and its acceleration at the odometry times, exact: the
+    acceleration is ``(target - v) / tau`` of the command in force (it jumps at a throttle
+    step; a finite difference of the 100 Hz speed would spread that jump over two samples at
+    half its height)."""
     tc, target, tau_s = _speed_target(drive, model)
     v = lag_response(tc, target, tau_s, drive.t_s)
-    if tc.size == 0:
-        return np.zeros(drive.t_s.size)
+    if tc.size == 0 or tau_s <= 0:
+        return v, np.zeros(drive.t_s.size)
     j = np.searchsorted(tc, drive.t_s, side="right") - 1
     u = np.where(j >= 0, target[np.maximum(j, 0)], 0.0)
-    if tau_s <= 0:
-        return np.zeros(drive.t_s.size)
-    out: FloatArray = (u - v) / tau_s
-    return out
+    a: FloatArray = (u - v) / tau_s
+    return v, a
+
+
+def predicted_acceleration(drive: Drive, model: CarModel) -> FloatArray:
+    """The model's acceleration at the odometry times (:func:`predicted_motion`)."""
+    return predicted_motion(drive, model)[1]
 
 
 def acceleration_steps(drive: Drive, model: CarModel, min_step_m_s2: float) -> FloatArray:
@@ -562,8 +562,8 @@ class WheelSpeedStepsSignal:
             segs = self._segments(ctx, i, model)
             if not segs:
                 continue
-            v = np.abs(predicted_speed(d, model))
-            a = np.abs(predicted_acceleration(d, model))
+            v_signed, a_signed = predicted_motion(d, model)
+            v, a = np.abs(v_signed), np.abs(a_signed)
             mu = terms.wheel_speed_scale * 100.0 * (v + terms.slip_s * a)
             for lo, hi in segs:
                 m = mu[lo:hi]
