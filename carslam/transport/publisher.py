@@ -388,12 +388,16 @@ class StreamPublisher:
             self.stats[key] += n
             return self.stats[key]
 
-    def _transmit(self, topic: str, frame: bytes) -> bool:
-        """One frame onto the socket (the subscriptions applied first when due)."""
+    def _poll_subscriptions_if_due(self) -> None:
+        """:meth:`poll_subscriptions`, at most every ``SUBSCRIPTION_POLL_S``."""
         now = time.monotonic()
         if now - self._last_poll_s >= SUBSCRIPTION_POLL_S:
             self._last_poll_s = now
             self.poll_subscriptions()
+
+    def _transmit(self, topic: str, frame: bytes) -> bool:
+        """One frame onto the socket (the subscriptions applied first when due)."""
+        self._poll_subscriptions_if_due()
         try:
             self._sock.send(frame, zmq.NOBLOCK)
         except zmq.Again:
@@ -414,10 +418,7 @@ class StreamPublisher:
             if self._stopping:
                 break
             try:
-                now = time.monotonic()
-                if now - self._last_poll_s >= SUBSCRIPTION_POLL_S:
-                    self._last_poll_s = now
-                    self.poll_subscriptions()
+                self._poll_subscriptions_if_due()
                 while self._out and not self._stopping:
                     topic, frame = self._out.popleft()
                     self._transmit(topic, frame)
