@@ -1,8 +1,9 @@
 """Who held the event loop up: every thread's stack, logged while the loop is late.
 
 A diagnostic, off by default: ``CARSLAM_STALL_TRACE_MS=80 carslam run ...`` starts a watcher
-thread that the loop beats every 10 ms; when the last beat is older than the threshold, the
-watcher logs (``carslam.daemon.stalls``, WARNING) how late the loop is and the innermost frames
+thread that the loop beats every quarter of the threshold (at least :data:`MIN_BEAT_S`: each
+beat is a turn of the loop, which costs system calls); when the next beat is late by the
+threshold, the watcher logs (``carslam.daemon.stalls``, WARNING) how late the loop is and the innermost frames
 of every thread -- the loop's own (blocked in a callback) or another holding the GIL.  At most
 one report per hold-up and :data:`MAX_REPORTS` in all.  The watcher needs the GIL itself, so a
 thread that holds it without a break delays the report: the stacks are then those just after.
@@ -22,7 +23,8 @@ log = logging.getLogger(__name__)
 
 #: the environment variable that turns the tracer on (milliseconds of lateness)
 ENV = "CARSLAM_STALL_TRACE_MS"
-BEAT_S = 0.01
+#: the shortest beat period (the beat is a quarter of the threshold)
+MIN_BEAT_S = 0.01
 MAX_REPORTS = 50
 #: innermost frames shown per thread
 DEPTH = 6
@@ -32,6 +34,7 @@ class StallTracer:
     def __init__(self, loop: asyncio.AbstractEventLoop, threshold_s: float) -> None:
         self.loop = loop
         self.threshold_s = threshold_s
+        self.beat_s = max(threshold_s / 4, MIN_BEAT_S)
         self.reports = 0
         self._beat_s = time.monotonic()
         self._reported_beat = -1.0
@@ -63,12 +66,12 @@ class StallTracer:
     def _beat(self) -> None:
         self._beat_s = time.monotonic()
         if not self._stop.is_set():
-            self.loop.call_later(BEAT_S, self._beat)
+            self.loop.call_later(self.beat_s, self._beat)
 
     def _watch(self) -> None:
-        while not self._stop.wait(self.threshold_s / 4):
+        while not self._stop.wait(self.beat_s):
             beat = self._beat_s
-            late_s = time.monotonic() - beat
+            late_s = time.monotonic() - beat - self.beat_s  # how late the next beat is
             if late_s < self.threshold_s or beat == self._reported_beat:
                 continue
             self._reported_beat = beat

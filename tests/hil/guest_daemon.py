@@ -317,7 +317,8 @@ class Processes:
         ``NOTIFY_SOCKET`` of ours, its loop's hold-ups traced in its log."""
         notify = Notifications(self.out / f"notify{n}.sock")
         env = dict(os.environ, NOTIFY_SOCKET=str(notify.path), PYTHONUNBUFFERED="1")
-        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")  # who held the loop up, in the log
+        # who held the loop up, in the log (a beat every 30 ms: a turn of the loop each)
+        env.setdefault("CARSLAM_STALL_TRACE_MS", "120")
         state = str(self.out / "state")
         argv = [bin_path("carslam"), "run", "--config", str(cfg), "--state-dir", state]
         log = self.out / f"daemon{n}.log"
