@@ -15,14 +15,18 @@ Without linux.uml the module is skipped with the reason; under CI=true it fails 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import os
 import subprocess
 import sys
+import threading
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import psutil
 import pytest
@@ -277,3 +281,44 @@ def test_guest_setup_failure_is_reported_not_hidden(tmp_path: Path) -> None:
     assert not result.reported and result.returncode == umlcan.EXIT_NO_STATUS
     assert any("creating " + "x" * 20 + " failed" in line for line in result.boot_log)
     assert result.output == []  # the command never started
+
+
+def _guest_affinities(pin: bool, tmp_path: Path) -> tuple[Any, dict[int, set[int]]]:
+    """Run a guest (``sleep 3``) and collect the CPU affinity of each of its host processes
+    (linux.uml and the processes it forks for the guest's programs: their command line is
+    linux.uml's, with our ``umid``)."""
+    umid = f"umid=carslam-{os.getpid()}"
+    seen: dict[int, set[int]] = {}
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            for p in psutil.process_iter(["cmdline"]):
+                if umid in (p.info["cmdline"] or []):
+                    with contextlib.suppress(psutil.Error):
+                        seen[p.pid] = set(p.cpu_affinity())
+            time.sleep(0.1)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        result = umlcan.run(
+            ["sleep", "3"], options=umlcan.GuestOptions(pin=pin, timeout_s=60), cwd=tmp_path,
+            capture=True,
+        )  # fmt: skip
+    finally:
+        done.set()
+        watcher.join(timeout=5)
+    return result, seen
+
+
+def test_the_guest_runs_pinned_to_one_host_cpu(tmp_path: Path) -> None:
+    require_guest()
+    result, seen = _guest_affinities(True, tmp_path)
+    assert result.reported and result.returncode == 0, result.boot_log[-20:]
+    assert result.cpu == max(os.sched_getaffinity(0))
+    assert len(seen) >= 2, f"the guest's host processes: {seen}"  # the UML kernel + a guest process
+    assert all(cpus == {result.cpu} for cpus in seen.values()), seen
+    result, seen = _guest_affinities(False, tmp_path)
+    assert result.cpu is None and seen
+    assert all(cpus == os.sched_getaffinity(0) for cpus in seen.values()), seen

@@ -36,6 +36,9 @@ How a run works:
 Exit status of the CLI: the command's own; 124 on timeout; 125 when the guest reported none
 (boot failure; the boot log is printed); 2 for a usage error or a missing prerequisite.
 
+linux.uml and with it every process of the guest is pinned to one host CPU (``--cpu``;
+:func:`guest_cpu` says why: system calls in the guest cost a quarter as much).
+
 Inside the guest ``CARSLAM_UML_GUEST=1`` is set.  The guest has one CPU; its root is the host's
 ``/`` read-write, so files written there are on the host.
 
@@ -106,6 +109,10 @@ class GuestOptions:
     vcan: tuple[str, ...] = ("vcan0",)  # vcan links to create and bring up
     linux_uml: Path | None = None  # None: $CARSLAM_LINUX_UML or /usr/bin/linux.uml
     host_cpuinfo: bool = True  # the guest's /proc/cpuinfo is the host's (see _init_script)
+    #: pin linux.uml and every process of the guest to one host CPU (:func:`guest_cpu`); None
+    #: with ``pin=True``: the last CPU this process may run on
+    pin: bool = True
+    cpu: int | None = None
 
 
 @dataclass
@@ -119,6 +126,30 @@ class GuestResult:
     output: list[str] = field(default_factory=list)  # command console lines (when captured)
     boot_log: list[str] = field(default_factory=list)  # everything linux.uml printed
     work_dir: str = ""  # the run's (already removed) work directory
+    cpu: int | None = None  # the host CPU the guest was pinned to (None: not pinned)
+
+
+def guest_cpu(options: GuestOptions) -> int | None:
+    """The host CPU the guest is pinned to (None: not pinned).
+
+    UML runs each guest process as a host process that the UML kernel (another host process)
+    stops and resumes through ptrace at every system call, page fault and timer tick.  Left to
+    the host's scheduler, the two sides of that ping-pong land on different CPUs, and each
+    hand-over is a cross-CPU wake-up of an idle CPU -- in a virtual machine a wake-up of an idle
+    vCPU by the hypervisor.  Measured on a 2-core VM: a ``getppid()`` in the guest took 80-87 us
+    unpinned and 17-21 us pinned to one CPU, alternately in one minute.  The guest has one CPU
+    anyway, so pinning takes nothing from it; the timed end-to-end sessions (tests/hil) need it.
+    """
+    if not options.pin:
+        return None
+    allowed = os.sched_getaffinity(0)
+    if options.cpu is None:
+        return max(allowed)
+    if options.cpu not in allowed:
+        raise UmlError(
+            f"cannot pin the guest to CPU {options.cpu}: this process may use {sorted(allowed)}"
+        )
+    return options.cpu
 
 
 def find_linux_uml(explicit: Path | None = None) -> Path | None:
@@ -301,6 +332,13 @@ def _boot(
 ) -> GuestResult:
     t0 = time.monotonic()
     result = GuestResult(returncode=EXIT_NO_STATUS, elapsed_s=0.0, work_dir=str(work))
+    cpu = guest_cpu(options)
+    result.cpu = cpu
+
+    def pin() -> None:  # in the child, before exec: every process of the guest inherits it
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+
     proc = subprocess.Popen(
         cmd,
         stdin=subprocess.DEVNULL,
@@ -308,6 +346,7 @@ def _boot(
         stderr=subprocess.STDOUT,
         env=host_env,
         start_new_session=True,  # our own process group: the guest's helpers die with it
+        preexec_fn=pin,
     )
     reader = threading.Thread(
         target=_forward, args=(proc, result, output, capture), name="uml-console", daemon=True
@@ -412,13 +451,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="keep UML's own /proc/cpuinfo (default: the host's, bind-mounted over it)",
     )
+    parser.add_argument(
+        "--cpu",
+        default="auto",
+        metavar="N|auto|none",
+        help="host CPU to pin the guest to (default auto: the last CPU we may use; none: "
+        "not pinned -- system calls in the guest then cost ~4x as much)",
+    )
     parser.add_argument("--check", action="store_true", help="only say whether a guest can boot")
     parser.add_argument("command", nargs="*", help="the command, after --")
     args = parser.parse_args(argv)
     for value, name in ((args.rmem_max, "--rmem-max"), (args.rmem_default, "--rmem-default")):
         if value is not None and value < 4096:
             parser.error(f"{name} must be at least 4096 bytes, got {value}")
+    if args.cpu not in ("auto", "none") and not args.cpu.isdigit():
+        parser.error(f"--cpu must be a CPU number, auto or none, got {args.cpu!r}")
     options = GuestOptions(
+        pin=args.cpu != "none",
+        cpu=int(args.cpu) if args.cpu.isdigit() else None,
         mem=args.mem,
         timeout_s=args.timeout,
         rmem_max_bytes=args.rmem_max,
