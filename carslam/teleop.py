@@ -22,6 +22,20 @@ frames whose time has come (docs/protocol.md):
   stalled process), the same re-arm is required: the daemon sends enable = 0 (which also
   brings the STM32 from FAILSAFE back to IDLE), and a car does not drive off again on a
   command that was in force before until the client has sent enable = false, then true.
+  **A rise of enable waits for the STM32's word**: the daemon learns of an STM32 reset only
+  from a STATUS frame (10 Hz, plus its read lag), while a freshly booted STM32 drives as soon
+  as it sees enable 0 and then 1 -- so every rising edge of enable on the bus (first drive,
+  after a re-arm, an e-stop release, the daemon's deadman, ``bus_late``, the explorer's start)
+  is held (enable 0, counted in ``rise_holds``) until the caller has reported
+  (:meth:`TeleopController.status_seen`) an STM32_STATUS *stamped* after the moment the rise
+  was first due, with no restart seen meanwhile (a restart makes ``rearm_required`` as
+  above).  No wait is needed when the newest STATUS was stamped after the last DRIVE_CMD
+  (enable 0) went out (:data:`RISE_SEND_MARGIN_S`): an STM32 that reset after that STATUS has
+  seen no enable 0 since, and a fresh STM32 ignores enable 1 until it has.  If the STATUS
+  stream has a gap longer than ``rise_max_status_gap_s`` around the rise (a reset whose BOOT
+  status was lost could hide in it) the rise is refused: re-arm required, counted in
+  ``rise_refusals``.  A rise thus comes up to one STATUS period (100 ms) plus the read lag
+  after the command (:attr:`TeleopController.rise_wait_max_s`).
 - ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
@@ -89,6 +103,8 @@ class TeleopCounters:
     deadman_trips: int = 0  #: transitions from driving to deadman-stopped
     rearms: int = 0  #: STM32 restarts / firmware deadman trips that required enable 0 -> 1
     bus_lag_holds: int = 0  #: times the daemon held the car while it read the bus too late
+    rise_holds: int = 0  #: rises of enable held until a STATUS stamped after them was seen
+    rise_refusals: int = 0  #: rises refused: no STATUS within rise_max_status_gap_s (re-arm)
     drive_frames: int = 0
     aux_frames: int = 0
     heartbeat_frames: int = 0
@@ -109,6 +125,11 @@ class HeartbeatInfo:
 #: times (an epoch time in seconds has a resolution of 0.24 us), so a caller on an exact tick
 #: grid -- a simulated clock, or asyncio waking at the deadline -- never slips a whole tick
 GRID_TOLERANCE_S = 1e-4
+
+
+#: a STATUS stamped this long after the last DRIVE_CMD was made came after that frame was on
+#: the bus (the frame waits a little in the send queue): a rise of enable then needs no wait
+RISE_SEND_MARGIN_S = 0.005
 
 
 #: sessions whose last sequence number is remembered (least recently heard forgotten first)
@@ -151,6 +172,16 @@ class TeleopController:
         #: is held (enable 0) -- a reset of the STM32 would be seen that late
         self.bus_late = False
         self._was_bus_late = False
+        #: the rise of enable waiting for a STATUS: when it was first due (None: none waits)
+        self._rise_due_s: float | None = None
+        #: the newest STATUS stamp when the waiting rise became due (None: none seen yet)
+        self._rise_ref_s: float | None = None
+        self._rise_confirmed = False  #: a STATUS stamped after the due moment came in time
+        self._status_s: float | None = None  #: the stamp of the newest STATUS reported
+        self._status_prev_s: float | None = None  #: the stamp of the STATUS before it
+        self._last_frame_s: float | None = None  #: when the last DRIVE_CMD was made
+        self.rise_wait_last_s = 0.0  #: how long the last granted rise was held
+        self.rise_wait_max_s = 0.0  #: the longest hold of a granted rise so far
 
     # -- input ------------------------------------------------------------------------------
     def command(self, cmd: TeleopCommand, now_s: float) -> bool:
@@ -233,6 +264,41 @@ class TeleopController:
     def require_rearm(self) -> None:
         self.counters.rearms += 1
         self.rearm_required = True
+        self._rise_due_s = None  # a rise waiting meanwhile is off
+
+    def status_seen(self, stamp_s: float) -> None:
+        """An STM32_STATUS stamped ``stamp_s`` (on this controller's clock) was processed.
+
+        Call it for every valid STATUS, *after* reporting what it revealed (a restart:
+        :meth:`stm32_restarted`; a deadman FAILSAFE: :meth:`firmware_failsafe`).  A waiting
+        rise of enable is confirmed by the first STATUS stamped after it became due, if that
+        came within ``rise_max_status_gap_s`` of the STATUS before it (or of the due moment,
+        when none was seen before); a later one refuses it (:meth:`drive_frame`).
+        """
+        due_s = self._rise_due_s
+        if due_s is not None and stamp_s <= due_s:  # read late: the STATUS before the rise
+            if self._rise_ref_s is None or stamp_s > self._rise_ref_s:
+                self._rise_ref_s = stamp_s
+        elif due_s is not None and not self._rise_confirmed:
+            ref_s = due_s if self._rise_ref_s is None else self._rise_ref_s
+            if stamp_s - ref_s <= self.config.rise_max_status_gap_s:
+                self._rise_confirmed = not self.rearm_required
+            else:
+                self._refuse_rise()
+        if self._status_s is None or stamp_s > self._status_s:
+            self._status_prev_s = self._status_s
+            self._status_s = stamp_s
+
+    @property
+    def rise_waiting(self) -> bool:
+        """A rise of enable is held, waiting for a STATUS."""
+        return self._rise_due_s is not None
+
+    def _refuse_rise(self) -> None:
+        """No STATUS came within the bound: a reset cannot be ruled out -- re-arm required."""
+        self.counters.rise_refusals += 1
+        self.rearm_required = True
+        self._rise_due_s = None
 
     def forget_client(self, client: str) -> None:
         """A client disconnected: its sequence numbers may restart."""
@@ -256,7 +322,14 @@ class TeleopController:
         return now_s - self._last_cmd_s < cfg.deadman_s - base_s - extra_s
 
     def drive_frame(self, now_s: float) -> DriveCmd:
-        """The DRIVE_CMD the car should get right now."""
+        """The DRIVE_CMD the car should get right now (the caller sends it: a rise of enable
+        is tracked from the frames this returns)."""
+        drive = self._drive_frame(now_s)
+        self._enabled_sent = bool(drive.enable)
+        self._last_frame_s = now_s
+        return drive
+
+    def _drive_frame(self, now_s: float) -> DriveCmd:
         cfg = self.config
         live = self.live(now_s)
         if self._was_live and not live:
@@ -266,9 +339,13 @@ class TeleopController:
             self.counters.bus_lag_holds += 1
         self._was_bus_late = self.bus_late
         if self.estop_latched:
+            self._rise_due_s = None
             return DriveCmd(throttle=0, steering=0, enable=0, estop=1)
         cmd = self._last
         if not live or cmd is None or not cmd.enable or self.rearm_required or self.bus_late:
+            self._rise_due_s = None
+            return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+        if not self._enabled_sent and not self._rise_granted(now_s):
             return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
         return DriveCmd(
             throttle=_clamp(cmd.throttle_pct, cfg.max_throttle_pct),
@@ -276,6 +353,36 @@ class TeleopController:
             enable=1,
             estop=0,
         )
+
+    def _rise_granted(self, now_s: float) -> bool:
+        """The frame at ``now_s`` would raise enable 0 -> 1: has a STATUS confirmed it?"""
+        due_s = self._rise_due_s
+        if due_s is None:  # the rise is due now
+            if self._status_after_last_frame():
+                self.rise_wait_last_s = 0.0
+                return True
+            self._rise_due_s = due_s = now_s  # it waits for a STATUS stamped after now
+            self._rise_ref_s = self._status_s
+            self._rise_confirmed = False
+            self.counters.rise_holds += 1
+        if self._rise_confirmed:
+            self._rise_due_s = None
+            self.rise_wait_last_s = wait_s = max(now_s - due_s, 0.0)
+            self.rise_wait_max_s = max(self.rise_wait_max_s, wait_s)
+            return True
+        ref_s = due_s if self._rise_ref_s is None else self._rise_ref_s
+        if now_s - ref_s > self.config.rise_max_status_gap_s:  # none can come in time now
+            self._refuse_rise()
+        return False
+
+    def _status_after_last_frame(self) -> bool:
+        """The newest STATUS came after the last DRIVE_CMD (enable 0) had gone out
+        (:data:`RISE_SEND_MARGIN_S`): an STM32 that reset after it has seen no enable 0 since,
+        so it does not obey the enable 1 now -- the rise needs no wait."""
+        last_s, status_s, prev_s = self._last_frame_s, self._status_s, self._status_prev_s
+        if last_s is None or status_s is None or status_s < last_s + RISE_SEND_MARGIN_S:
+            return False
+        return prev_s is None or status_s - prev_s <= self.config.rise_max_status_gap_s
 
     def aux_frame(self) -> AuxCmd:
         """Lights/buzzer as last commanded (they keep their state without fresh commands)."""
@@ -311,9 +418,7 @@ class TeleopController:
         c = self.counters
         out: list[DriveCmd | AuxCmd | HostHeartbeat] = []
         if _is_due(self._next_drive_s, now_s):
-            drive = self.drive_frame(now_s)
-            self._enabled_sent = bool(drive.enable)
-            out.append(drive)
+            out.append(self.drive_frame(now_s))
             c.drive_frames += 1
             self._next_drive_s = _next(self._next_drive_s, now_s, cfg.drive_period_s)
         aux = self.aux_frame()

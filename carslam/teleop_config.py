@@ -33,6 +33,13 @@ class TeleopConfig:
         doc="while the daemon reads the bus (SocketCAN) this much later than frames arrive, it"
         " sends enable 0: it would see an STM32 reset that late (0 = off)",
     )
+    rise_max_status_gap_s: float = setting(
+        0.5,
+        min=0.15,
+        max=5.0,
+        doc="a rise of enable (0 -> 1) waits for an STM32_STATUS stamped after it; one that"
+        " does not come within this of the STATUS before it refuses the rise (re-arm required)",
+    )
     aux_period_s: float = setting(
         0.5, min=0.05, max=5.0, doc="AUX_CMD is repeated at least this often"
     )

@@ -237,6 +237,7 @@ class Daemon:
             if self._kernel_stamps:
                 limit_s = self.config.teleop.max_rx_lag_s
                 self.teleop.bus_late = limit_s > 0 and lag_s >= limit_s
+        status_frames = self.gateway.status_frames()
         poses, pairs = self.gateway.feed(msg, self.now())
         info = self.gateway.stm32_state()
         if info.resets != self._stm32_resets_seen:
@@ -255,9 +256,18 @@ class Daemon:
                 "the STM32's deadman tripped (no DRIVE_CMD for 200 ms: the daemon stalled?);"
                 " standing until the client re-arms (enable 0 -> 1)"
             )
+        if msg.timestamp and not self.data_clock and self.gateway.status_frames() != status_frames:
+            # a valid STATUS, after what it revealed: it may confirm a waiting rise of enable
+            self.teleop.status_seen(self._mono_stamp(float(msg.timestamp)))
         for pose in poses:
             self._publish_pose(pose)
         self.slam.put(pairs)
+
+    def _mono_stamp(self, stamp_s: float) -> float:
+        """A receive timestamp (wall clock) on the drive loop's monotonic clock, through the
+        offset between the two now (never later than now)."""
+        mono_s = self.tx.mono_clock()
+        return min(stamp_s - (time.time() - mono_s), mono_s)
 
     def _publish_pose(self, pose: OdometryPose) -> None:
         x, y, yaw = pose_map = self.poses.to_map(pose)
@@ -337,6 +347,9 @@ class Daemon:
                 "estop_by": self.teleop.estop_by,
                 "rearm_required": self.teleop.rearm_required,
                 "bus_late": self.teleop.bus_late,
+                "rise_waiting": self.teleop.rise_waiting,
+                "rise_wait_last_s": round(self.teleop.rise_wait_last_s, 4),
+                "rise_wait_max_s": round(self.teleop.rise_wait_max_s, 4),
                 "loop_longest_gap_s": round(self.tx.longest_gap_s, 4),
             },
             "queues": {

@@ -57,6 +57,8 @@ class HostSide:
     last_scan: ReassembledScan | None = None
     distance_m: float = 0.0
     _last_pulses: int | None = None
+    #: the monotonic time ``due``'s ``now_s`` counts from (None: frames are on that clock)
+    mono_start_s: float | None = None
 
     def due(self, cmd: DriveCommand, now_s: float) -> list[can.Message]:
         """The frames the host sends at ``now_s`` (call every 20 ms), stamped wall-clock."""
@@ -66,7 +68,10 @@ class HostSide:
 
     def take(self, msg: can.Message) -> None:
         self.frames += 1
-        self.sender.observe(msg)  # BOOT / FAILSAFE: the re-arm (enable = 0 once)
+        offset_s = 0.0  # from the frames' wall-clock stamps to the clock of ``due``
+        if self.mono_start_s is not None:
+            offset_s = time.time() - (time.monotonic() - self.mono_start_s)
+        self.sender.observe(msg, offset_s)  # BOOT / FAILSAFE: the re-arm (enable = 0 once)
         for ev in self.receiver.feed(msg):
             self._event(ev)
 
@@ -155,6 +160,7 @@ def run_demo(
     th = threading.Thread(target=stm32_thread, name="fake-stm32", daemon=True)
     th.start()
     t_start = time.monotonic()
+    host.mono_start_s = t_start
     next_tick = 0.0
     next_print, frames_at_print = 1.0, 0
     try:

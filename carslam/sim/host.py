@@ -9,6 +9,9 @@ DRIVE_CMD every 20 ms, AUX_CMD on change and every 500 ms, HOST_HEARTBEAT (RUNNI
 and the re-arm after the STM32's deadman tripped (STATUS FAILSAFE + cmd_timeout, e.g. this
 process stalled) or after an STM32 restart (STATUS BOOT while the host was driving): the host
 sends enable = 0 once (FAILSAFE -> IDLE, BOOT -> IDLE), then the drive's commands again.
+Every STATUS is reported to the controller with its timestamp (:meth:`SimHost.observe`), so a
+rise of enable waits for a STATUS stamped after it, as in the daemon: a drive starts up to one
+STATUS period (100 ms) after its first enable = 1.
 :class:`SimHost` numbers the frames (E2E alive counters, as the daemon's sender does) and
 encodes them.  Offline (:mod:`carslam.sim.runner`) and online (:mod:`carslam.sim.online`) use
 the same object; only the clock differs.
@@ -69,8 +72,12 @@ class SimHost:
         self.rearms = 0  #: deadman trips / STM32 restarts answered with enable = 0
         self.last_command = DriveCommand(0, 0, False)
 
-    def observe(self, msg: can.Message) -> None:
-        """A frame from the bus: STATUS FAILSAFE + cmd_timeout or BOOT -> re-arm."""
+    def observe(self, msg: can.Message, clock_offset_s: float = 0.0) -> None:
+        """A frame from the bus: STATUS FAILSAFE + cmd_timeout or BOOT -> re-arm.
+
+        Every STATUS is then reported to the controller, stamped ``msg.timestamp -
+        clock_offset_s`` on the clock of :meth:`frames`' ``now_s`` (offline both are the
+        simulation time: 0; on a bus, the wall clock minus the host loop's clock)."""
         if msg.arbitration_id != Stm32Status.FRAME_ID or len(msg.data) != 8:
             return
         try:
@@ -84,9 +91,14 @@ class SimHost:
         )
         if timed_out and self.teleop.firmware_failsafe():
             self.rearms += 1
-        elif status.state == Stm32State.BOOT and self._driving and not self.teleop.rearm_required:
+        elif (
+            status.state == Stm32State.BOOT
+            and (self._driving or self.teleop.rise_waiting)
+            and not self.teleop.rearm_required
+        ):
             self.teleop.stm32_restarted()
             self.rearms += 1
+        self.teleop.status_seen(msg.timestamp - clock_offset_s)
 
     def frames(self, cmd: DriveCommand, now_s: float) -> list[HostFrame]:
         """The numbered frames the host sends at ``now_s`` for the drive's command ``cmd``."""

@@ -14,6 +14,7 @@ from carslam.explore.config import ExploreConfig
 from carslam.explore.planner import Path
 from carslam.teleop import TeleopCommand, TeleopController
 from carslam.teleop_config import TeleopConfig
+from firmware_protocol.frames import DriveCmd
 
 
 @dataclass
@@ -46,6 +47,14 @@ class _Daemon:
         return self.tx.take_command(cmd)
 
 
+def _rise(ctl: TeleopController, t: float) -> DriveCmd:
+    """The frame at ``t`` raises enable 0 -> 1: held until an STM32_STATUS stamped after ``t``
+    comes in (reported 1 ms later, as the daemon does); then the frame 2 ms later."""
+    assert ctl.drive_frame(t).enable == 0
+    ctl.status_seen(t + 0.001)
+    return ctl.drive_frame(t + 0.002)
+
+
 def _driving(d: _Daemon) -> ExploreDriver:
     drv = ExploreDriver(d)
     ex = drv.explorer
@@ -65,7 +74,7 @@ def test_commands_go_through_the_controller_as_the_explore_client() -> None:
     cmd = drv.tick(0.02)
     assert cmd is not None and cmd.client == CLIENT and cmd.enable and cmd.throttle_pct > 0
     assert d.tx.taken[-1] is cmd
-    frame = d.teleop.drive_frame(0.03)
+    frame = _rise(d.teleop, 0.03)
     assert frame.enable and frame.throttle_pct == cmd.throttle_pct
     # the controller's deadman still applies: no tick for 0.3 s -> throttle 0
     assert d.teleop.drive_frame(0.35).throttle_pct == 0
@@ -79,7 +88,7 @@ def test_a_human_command_pauses_the_explorer_and_wins() -> None:
     d.tx.take_command(human)
     assert drv.explorer.state == "paused" and drv.human_overrides == 1
     assert drv.tick(0.04) is None  # the explorer sends nothing while paused
-    assert d.teleop.drive_frame(0.05).throttle_pct == -5
+    assert _rise(d.teleop, 0.05).throttle_pct == -5
     drv.control("start")
     assert drv.explorer.state == "exploring"
 

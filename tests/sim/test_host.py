@@ -53,7 +53,9 @@ def test_frames_carry_the_drive_and_lights() -> None:
     drive = next(f for f in frames if isinstance(f, DriveCmd))
     aux = next(f for f in frames if isinstance(f, AuxCmd))
     hb = next(f for f in frames if isinstance(f, HostHeartbeat))
-    assert (drive.throttle, drive.steering, drive.enable, drive.estop) == (0, 80, 1, 0)
+    # the rise of enable waits for a STATUS stamped after it (the daemon's rule)
+    assert (drive.throttle, drive.steering, drive.enable, drive.estop) == (0, 0, 0, 0)
+    host.observe(_status(Stm32State.IDLE, t=0.01))
     assert (aux.brake_light, aux.indicator_left, aux.indicator_right) == (1, 1, 0)
     assert hb.host_state == HostState.RUNNING
     # a change of the lights goes out at once, not at the 500 ms repeat
@@ -62,36 +64,59 @@ def test_frames_carry_the_drive_and_lights() -> None:
     assert (aux.brake_light, aux.indicator_left, aux.indicator_right) == (0, 0, 1)
     assert not any(isinstance(f, HostHeartbeat) for f in frames)
     drive = next(f for f in frames if isinstance(f, DriveCmd))
-    assert drive.throttle == 30 and drive.steering == -70  # full range: no teleop clamping
+    assert (drive.throttle, drive.steering, drive.enable) == (30, -70, 1)  # no teleop clamping
 
 
-def _status(state: Stm32State, flags: int = 0) -> can.Message:
-    return encode(Stm32Status(state=state, fault_flags=flags))
+def _status(state: Stm32State, flags: int = 0, t: float = 0.0) -> can.Message:
+    return encode(Stm32Status(state=state, fault_flags=flags), timestamp=t)
 
 
 def _drive(host: SimHost, t: float) -> DriveCmd:
     return next(f for f in host.frames(DriveCommand(20, 0, True), t) if isinstance(f, DriveCmd))
 
 
+def _start(host: SimHost) -> None:
+    """Drive from t = 0: the rise is confirmed by the STATUS stamped 0.01."""
+    assert _drive(host, 0.0).enable == 0
+    host.observe(_status(Stm32State.IDLE, t=0.01))
+    assert _drive(host, 0.02).enable == 1
+
+
 def test_deadman_failsafe_is_answered_with_one_enable_0() -> None:
     host = SimHost()
-    assert _drive(host, 0.0).enable == 1
-    host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT))
+    _start(host)
+    host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT, t=0.03))
     assert host.rearms == 1
-    assert _drive(host, 0.02).enable == 0  # FAILSAFE -> IDLE
-    host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT))  # not yet processed
+    assert _drive(host, 0.04).enable == 0  # FAILSAFE -> IDLE
+    host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT, t=0.045))  # not yet seen
     assert host.rearms == 1
-    assert _drive(host, 0.04).enable == 1  # the drive goes on
+    # the drive goes on: that STATUS came after the enable 0 (no reset since can obey enable 1)
+    assert _drive(host, 0.06).enable == 1
 
 
 def test_a_restart_while_driving_is_answered_with_enable_0() -> None:
     host = SimHost()
     host.observe(_status(Stm32State.BOOT))  # boot before driving: nothing to do
-    assert _drive(host, 0.0).enable == 1 and host.rearms == 0
-    host.observe(_status(Stm32State.BOOT))  # restarted while we drove
+    _start(host)
+    assert host.rearms == 0
+    host.observe(_status(Stm32State.BOOT, t=0.03))  # restarted while we drove
     assert host.rearms == 1
-    assert _drive(host, 0.02).enable == 0  # BOOT -> IDLE
-    assert _drive(host, 0.04).enable == 1
+    assert _drive(host, 0.04).enable == 0  # BOOT -> IDLE
+    assert _drive(host, 0.06).enable == 0  # the rise waits for a STATUS after it
+    host.observe(_status(Stm32State.IDLE, t=0.07))
+    assert _drive(host, 0.08).enable == 1
+
+
+def test_a_restart_while_a_rise_waits_is_answered_with_enable_0() -> None:
+    host = SimHost()
+    host.observe(_status(Stm32State.IDLE, t=0.0))
+    assert _drive(host, 0.02).enable == 0  # the rise waits ...
+    host.observe(_status(Stm32State.BOOT, t=0.015))  # ... and a restart (stamped before) shows
+    assert host.rearms == 1 and host.teleop.rearm_required
+    assert _drive(host, 0.04).enable == 0  # the re-arm: enable 0 once
+    assert _drive(host, 0.06).enable == 0  # the new rise waits for a STATUS after it
+    host.observe(_status(Stm32State.IDLE, t=0.1))
+    assert _drive(host, 0.12).enable == 1
 
 
 def test_pose_snapshot_is_whole_while_another_thread_steps_the_car() -> None:

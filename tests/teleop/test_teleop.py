@@ -14,14 +14,26 @@ def _ctl(**over: object) -> TeleopController:
     return TeleopController(build(TeleopConfig, dict(over)))
 
 
-def _run(ctl: TeleopController, t0: float, t1: float, step: float = 0.001):
-    """Call due() every ``step`` like the daemon loop; return (t, frame) sent."""
+def _run(ctl: TeleopController, t0: float, t1: float, step: float = 0.001, status_at: float = -1.0):
+    """Call due() every ``step`` like the daemon loop; return (t, frame) sent.  An STM32_STATUS
+    stamped ``status_at`` (if >= t0) is reported when the loop gets there."""
     out = []
     n = round((t1 - t0) / step)
     for i in range(n + 1):
         t = t0 + i * step
+        if t0 <= status_at <= t < status_at + step:
+            ctl.status_seen(status_at)
         out += [(t, f) for f in ctl.due(t)]
     return out
+
+
+def _rise(ctl: TeleopController, t: float) -> DriveCmd:
+    """The frame at ``t`` raises enable 0 -> 1: it is held (enable 0) until an STM32_STATUS
+    stamped after ``t`` comes in (reported 1 ms later); then the frame 2 ms later drives."""
+    held = ctl.drive_frame(t)
+    assert (held.enable, held.throttle, held.estop) == (0, 0, 0)
+    ctl.status_seen(t + 0.001)
+    return ctl.drive_frame(t + 0.002)
 
 
 def test_drive_every_20_ms_and_heartbeat_every_100_ms() -> None:
@@ -39,9 +51,10 @@ def test_deadman_zeroes_throttle_within_250_ms() -> None:
     ctl = _ctl()
     for i in range(10):  # a client at 20 Hz, then it vanishes at t = 0.45
         ctl.command(TeleopCommand(seq=i, throttle_pct=30, steering_pct=-20, enable=True), i * 0.05)
-    frames = _run(ctl, 0.45, 1.0)
+    frames = _run(ctl, 0.45, 1.0, status_at=0.46)  # the rise at 0.45 waits for a STATUS
     drives = [(t, f) for t, f in frames if isinstance(f, DriveCmd)]
-    assert drives[0][1] == DriveCmd(throttle=30, steering=-20, enable=1, estop=0)
+    assert drives[0][1] == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+    assert drives[1][1] == DriveCmd(throttle=30, steering=-20, enable=1, estop=0)
     last_cmd = 0.45
     for t, f in drives:
         if t - last_cmd >= 0.25 - 1e-9:
@@ -65,13 +78,13 @@ def test_a_daemon_that_reads_the_bus_late_holds_the_car() -> None:
     ctl = _ctl()
     ctl.command(TeleopCommand(seq=1, enable=False), 0.0)
     ctl.command(TeleopCommand(seq=2, throttle_pct=30, enable=True), 0.01)
-    assert ctl.drive_frame(0.02).enable == 1
+    assert _rise(ctl, 0.02).enable == 1
     ctl.bus_late = True  # a fresh command, but the STM32's state is seen late
     assert ctl.drive_frame(0.03) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
     assert ctl.drive_frame(0.04).enable == 0 and ctl.counters.bus_lag_holds == 1
     ctl.bus_late = False
     ctl.command(TeleopCommand(seq=3, throttle_pct=30, enable=True), 0.05)
-    assert ctl.drive_frame(0.06).throttle == 30
+    assert _rise(ctl, 0.06).throttle == 30
     ctl.command(TeleopCommand(seq=4, estop=True), 0.07)
     ctl.bus_late = True  # the e-stop frame is never replaced by a plain stop
     assert ctl.drive_frame(0.08).estop == 1 and ctl.counters.bus_lag_holds == 2
@@ -94,7 +107,7 @@ def test_lateness_window_keeps_the_largest_of_its_window() -> None:
 def test_estop_latches_until_enable_goes_zero() -> None:
     ctl = _ctl()
     ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
-    assert ctl.drive_frame(0.01).throttle == 20
+    assert _rise(ctl, 0.01).throttle == 20
     ctl.command(TeleopCommand(seq=2, estop=True, enable=True, throttle_pct=20), 0.02)
     f = ctl.drive_frame(0.03)
     assert (f.estop, f.enable, f.throttle) == (1, 0, 0)
@@ -103,7 +116,7 @@ def test_estop_latches_until_enable_goes_zero() -> None:
     ctl.command(TeleopCommand(seq=4, enable=False), 0.06)  # release
     assert ctl.drive_frame(0.07) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
     ctl.command(TeleopCommand(seq=5, enable=True, throttle_pct=20), 0.08)
-    assert ctl.drive_frame(0.09).throttle == 20
+    assert _rise(ctl, 0.09).throttle == 20
     assert ctl.counters.estops == 1
 
 
@@ -122,13 +135,15 @@ def test_disabled_teleop_never_drives() -> None:
     ctl = _ctl(enabled=False)
     assert not ctl.command(TeleopCommand(seq=1, throttle_pct=50, enable=True), 0.0)
     assert ctl.drive_frame(0.01).enable == 0
-    assert ctl.counters.refused_disabled == 1
+    ctl.status_seen(0.011)  # not a held rise: no STATUS makes it drive
+    assert ctl.drive_frame(0.012).enable == 0
+    assert ctl.counters.refused_disabled == 1 and ctl.counters.rise_holds == 0
 
 
 def test_clamping_to_configured_limits() -> None:
     ctl = _ctl(max_throttle_pct=40, max_steering_pct=80)
     ctl.command(TeleopCommand(seq=1, throttle_pct=-300, steering_pct=95.4, enable=True), 0.0)
-    f = ctl.drive_frame(0.0)
+    f = _rise(ctl, 0.0)
     assert (f.throttle, f.steering) == (-40, 80)
 
 
@@ -165,13 +180,13 @@ def test_config_ranges() -> None:
 def test_stm32_restart_requires_rearm() -> None:
     ctl = _ctl()
     ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
-    assert ctl.drive_frame(0.01).enable == 1
+    assert _rise(ctl, 0.01).enable == 1
     ctl.stm32_restarted()
     ctl.command(TeleopCommand(seq=2, throttle_pct=20, enable=True), 0.02)
     assert ctl.drive_frame(0.03) == DriveCmd(throttle=0, steering=0, enable=0, estop=0)
     ctl.command(TeleopCommand(seq=3, enable=False), 0.04)
     ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.05)
-    assert ctl.drive_frame(0.06).throttle == 20
+    assert _rise(ctl, 0.06).throttle == 20
     assert ctl.counters.rearms == 1
 
 
@@ -179,14 +194,16 @@ def test_firmware_deadman_while_driving_requires_rearm() -> None:
     ctl = _ctl()
     assert not ctl.firmware_failsafe()  # standing: FAILSAFE clears with our enable 0
     ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
-    assert any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.0))
+    assert not any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.0))  # the rise waits
+    ctl.status_seen(0.001)
+    assert any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.02))
     assert ctl.firmware_failsafe()  # the host was driving and went silent
     assert not ctl.firmware_failsafe()  # counted once
     ctl.command(TeleopCommand(seq=2, throttle_pct=20, enable=True), 0.05)
     assert ctl.drive_frame(0.06).enable == 0
     ctl.command(TeleopCommand(seq=3, enable=False), 0.07)
     ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.08)
-    assert ctl.drive_frame(0.09).enable == 1
+    assert _rise(ctl, 0.09).enable == 1
     assert ctl.counters.rearms == 1
 
 
@@ -253,3 +270,138 @@ def test_estop_accepted_with_stale_seq_and_teleop_disabled() -> None:
     off = _ctl(enabled=False)
     assert off.command(TeleopCommand(seq=1, estop=True, client="a"), 0.0)
     assert off.estop_latched and off.drive_frame(0.0).estop == 1
+
+
+# -- a rise of enable waits for a STATUS stamped after it ---------------------------------------
+
+
+def _armed(t: float = 0.0, **over: object) -> TeleopController:
+    """A controller that has seen the STM32's STATUS at 10 Hz up to ``t`` and a client's
+    enable = 0 (armed, standing)."""
+    ctl = _ctl(**over)
+    for k in range(round(t / 0.1) + 1):
+        ctl.status_seen(k * 0.1)
+    ctl.command(TeleopCommand(seq=1, enable=False), t)
+    assert ctl.drive_frame(t).enable == 0
+    return ctl
+
+
+def _go(ctl: TeleopController, seq: int, t: float) -> None:
+    ctl.command(TeleopCommand(seq=seq, throttle_pct=25, enable=True), t)
+
+
+def test_a_rise_waits_for_a_status_stamped_after_it_was_due() -> None:
+    ctl = _armed(1.0)
+    _go(ctl, 2, 1.01)
+    assert ctl.drive_frame(1.02).enable == 0  # the rise is due at 1.02: held
+    assert ctl.rise_waiting and ctl.counters.rise_holds == 1
+    ctl.status_seen(1.015)  # stamped before the rise was due, read after it: no proof
+    _go(ctl, 3, 1.03)
+    assert ctl.drive_frame(1.04).enable == 0
+    ctl.status_seen(1.1)  # stamped after it: the STM32 did not restart meanwhile
+    _go(ctl, 4, 1.11)
+    f = ctl.drive_frame(1.12)
+    assert (f.enable, f.throttle) == (1, 25) and not ctl.rise_waiting
+    assert ctl.rise_wait_last_s == pytest.approx(0.1)
+    _go(ctl, 5, 1.13)
+    ctl.drive_frame(1.14)  # driving on: no new hold
+    assert ctl.counters.rise_holds == 1 and ctl.counters.rise_refusals == 0
+
+
+def test_a_restart_seen_while_a_rise_waits_requires_a_rearm() -> None:
+    ctl = _armed(1.0)
+    _go(ctl, 2, 1.01)
+    assert ctl.drive_frame(1.02).enable == 0
+    ctl.stm32_restarted()  # the BOOT status (stamped 1.05, read late) reveals a restart ...
+    ctl.status_seen(1.05)  # ... and is reported after that: it confirms nothing
+    for i, t in enumerate((1.06, 1.08, 1.2, 1.5)):
+        _go(ctl, 3 + i, t - 0.005)
+        ctl.status_seen(t - 0.001)
+        assert ctl.drive_frame(t).enable == 0  # the client's enable 1 does not drive
+    assert ctl.rearm_required and ctl.counters.rearms == 1
+    ctl.command(TeleopCommand(seq=10, enable=False), 1.52)  # the re-arm
+    _go(ctl, 11, 1.53)
+    assert ctl.drive_frame(1.54).enable == 0  # and the rise after it waits too
+    ctl.status_seen(1.6)
+    _go(ctl, 12, 1.6)
+    assert ctl.drive_frame(1.62).enable == 1
+
+
+def test_every_rise_waits_after_the_deadman_bus_late_and_an_estop_release() -> None:
+    ctl = _armed(0.0)
+    t, seq = 0.0, 2
+    for holds, cause in enumerate(("first", "deadman", "bus_late", "estop"), start=1):
+        ctl.status_seen(t + 0.005)
+        if cause == "deadman":
+            t += 0.5  # the client paused: the daemon's deadman stopped the car
+            ctl.status_seen(t - 0.01)
+        elif cause == "bus_late":
+            ctl.bus_late = True
+        elif cause == "estop":
+            ctl.command(TeleopCommand(seq=seq, estop=True), t)
+            assert ctl.drive_frame(t + 0.005).estop == 1  # at once, rise or not
+            ctl.command(TeleopCommand(seq=seq + 1, enable=False), t + 0.01)  # release
+            seq += 2
+        assert ctl.drive_frame(t + 0.01).enable == 0  # the last enable 0 before the rise
+        ctl.bus_late = False
+        _go(ctl, seq, t + 0.015)
+        assert ctl.drive_frame(t + 0.02).enable == 0, cause  # no STATUS since: held
+        assert ctl.counters.rise_holds == holds
+        ctl.status_seen(t + 0.03)
+        _go(ctl, seq + 1, t + 0.035)
+        assert ctl.drive_frame(t + 0.04).enable == 1, cause
+        seq, t = seq + 2, t + 0.05
+    assert ctl.counters.rise_refusals == 0 and ctl.counters.estops == 1
+
+
+def test_a_status_after_the_last_enable_0_frame_lets_the_rise_go_at_once() -> None:
+    """An STM32 that reset after that STATUS has seen no enable 0 since: it ignores enable 1."""
+    ctl = _armed(1.0)
+    assert ctl.drive_frame(1.02).enable == 0
+    ctl.status_seen(1.03)  # 10 ms after the last (enable 0) frame went out
+    _go(ctl, 2, 1.035)
+    assert ctl.drive_frame(1.04).enable == 1
+    assert ctl.counters.rise_holds == 0 and ctl.rise_wait_last_s == 0.0
+    ctl = _armed(1.0)
+    assert ctl.drive_frame(1.02).enable == 0
+    ctl.status_seen(1.022)  # within the send margin: the frame may not have been out yet
+    _go(ctl, 2, 1.035)
+    assert ctl.drive_frame(1.04).enable == 0 and ctl.counters.rise_holds == 1
+
+
+def test_an_estop_while_a_rise_waits_is_sent_at_once() -> None:
+    ctl = _armed(0.0)
+    _go(ctl, 2, 0.01)
+    assert [f.enable for f in ctl.due(0.02) if isinstance(f, DriveCmd)] == [0]
+    ctl.command(TeleopCommand(seq=3, estop=True), 0.025)
+    ctl.status_seen(0.03)  # the STATUS that would have confirmed the rise
+    _go(ctl, 4, 0.035)
+    drive = [f for f in ctl.due(0.04) if isinstance(f, DriveCmd)]
+    assert drive == [DriveCmd(throttle=0, steering=0, enable=0, estop=1)]
+    assert not ctl.rise_waiting
+
+
+def test_no_status_within_the_bound_refuses_the_rise() -> None:
+    ctl = _armed(1.0, rise_max_status_gap_s=0.3)
+    _go(ctl, 2, 1.05)
+    assert ctl.drive_frame(1.06).enable == 0
+    for i, t in enumerate((1.1, 1.2, 1.29)):  # no STATUS since the one at 1.0
+        _go(ctl, 3 + i, t)
+        assert ctl.drive_frame(t).enable == 0 and not ctl.rearm_required
+    _go(ctl, 9, 1.31)
+    assert ctl.drive_frame(1.31).enable == 0
+    assert ctl.rearm_required and ctl.counters.rise_refusals == 1  # a reset may hide there
+    ctl.status_seen(1.4)  # the stream is back: the client must re-arm all the same
+    _go(ctl, 10, 1.41)
+    assert ctl.drive_frame(1.42).enable == 0
+    # a STATUS after the rise that came too long after the one before: refused as well
+    ctl = _armed(1.0, rise_max_status_gap_s=0.3)
+    _go(ctl, 2, 1.05)
+    assert ctl.drive_frame(1.06).enable == 0
+    ctl.status_seen(1.35)  # 350 ms after the one before (a reset's BOOT may have been lost)
+    _go(ctl, 3, 1.36)
+    assert ctl.drive_frame(1.36).enable == 0 and ctl.counters.rise_refusals == 1
+    # a stream already silent when the rise is due: refused at once
+    ctl = _armed(1.0, rise_max_status_gap_s=0.3)
+    _go(ctl, 2, 1.4)
+    assert ctl.drive_frame(1.4).enable == 0 and ctl.counters.rise_refusals == 1
