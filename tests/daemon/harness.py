@@ -3,7 +3,9 @@
 Imported by name from the daemon tests (no conftest imports).  ``Harness`` opens two buses on
 a fresh ``virtual`` channel, runs :class:`carslam.daemon.Daemon` on one (no signal handlers,
 sd_notify recorded) and :func:`firmware_protocol.stm32.run_on_bus` on the other in a thread,
-and records every host frame the fake STM32 received with its arrival time.
+and records every host frame the fake STM32 received with its arrival time.  ``stm32_actions``
+run in the fake STM32's thread at its next loop turn (e.g. ``lambda emu: emu.reset()``);
+``driving_seen`` holds the loop turns (monotonic times) at which it was in state DRIVING.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from carslam.config import CarslamConfig, config_from_mapping
 from carslam.daemon import Daemon
 from firmware_protocol import codec
 from firmware_protocol.faults import FaultInjector
-from firmware_protocol.frames import DriveCmd
+from firmware_protocol.frames import DriveCmd, Stm32State
 from firmware_protocol.source import CircleSource
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
@@ -63,6 +65,8 @@ class Harness:
     daemon_kwargs: dict[str, Any] = field(default_factory=dict)
     notes: list[dict[str, Any]] = field(default_factory=list)
     host_frames: list[Received] = field(default_factory=list)
+    stm32_actions: list[Any] = field(default_factory=list)
+    driving_seen: list[float] = field(default_factory=list)
 
     async def __aenter__(self) -> Harness:
         self.channel = unique_channel()
@@ -99,8 +103,18 @@ class Harness:
                 return
             self.host_frames.append(Received(time.monotonic(), frame))
 
+        def on_tick() -> None:
+            while self.stm32_actions:
+                self.stm32_actions.pop(0)(self.emulator)
+            if self.emulator.state == Stm32State.DRIVING:
+                self.driving_seen.append(time.monotonic())
+
         self.summary = run_on_bus(
-            self.stm_bus, self.emulator, self.stop_emulator, on_received=on_received
+            self.stm_bus,
+            self.emulator,
+            self.stop_emulator,
+            on_received=on_received,
+            on_tick=on_tick,
         )
 
     def drive_frames(self) -> list[Received]:
