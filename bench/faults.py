@@ -10,8 +10,10 @@ received during the scenario; for "sigterm during save" it includes the stop its
 take, after the bus settled -- injected faults are not losses, they are counted exactly; or
 the scenario's own check, e.g. a save that must stay whole), and RSS before/after.
 
-Then ``command_loss``: >= 100 trials of a client that drives and vanishes; the time from its
-last command to the first DRIVE_CMD with throttle 0 on the bus (target: max <= 250 ms).
+Then ``command_loss``: >= 100 trials of a client that arms, drives and vanishes; the time from
+its last command to the first DRIVE_CMD with throttle 0 on the bus (target: max <= 250 ms),
+and the time from its first enable = 1 to the first DRIVE_CMD with enable 1 on the bus
+(``rise_*``: a rise of enable waits for an STM32_STATUS stamped after it, docs/daemon.md).
 
 Options: ``--trials N`` (default 100), ``--quick`` (fewer scenarios, 20 trials), ``--out DIR``.
 Writes ``bench/results/faults.json``.  Timings depend on the machine's load: run it with
@@ -419,8 +421,10 @@ async def run_case(case: Case, tmp: Path) -> dict[str, Any]:
 
 
 async def command_loss(trials: int, tmp: Path) -> dict[str, Any]:
-    """Trials of: drive 0.3 s, vanish; latency last command -> first throttle-0 DRIVE_CMD."""
+    """Trials of: arm, drive 0.3 s, vanish; latency last command -> first throttle-0 DRIVE_CMD,
+    and first enable 1 command -> first enable 1 DRIVE_CMD (the rise)."""
     lat: list[float] = []
+    rise: list[float] = []
     async with Rig(tmp, _config()) as rig:
         d = rig.daemon
         seq = itertools.count(1)
@@ -428,6 +432,7 @@ async def command_loss(trials: int, tmp: Path) -> dict[str, Any]:
         for _ in range(trials):
             d.take_command(TeleopCommand(seq=next(seq), enable=False, client="c"))
             await asyncio.sleep(0.05)
+            first = time.monotonic()
             for _ in range(6):
                 d.take_command(
                     TeleopCommand(seq=next(seq), throttle_pct=25, enable=True, client="c")
@@ -438,7 +443,11 @@ async def command_loss(trials: int, tmp: Path) -> dict[str, Any]:
             zero = [t for t, f in rig.drive_frames if t > last and f.throttle == 0]
             if zero:
                 lat.append(zero[0] - last)
+            up = [t for t, f in rig.drive_frames if first < t <= last and f.enable]
+            if up:
+                rise.append(up[0] - first)
     lat_ms = sorted(1000 * x for x in lat)
+    rise_ms = sorted(1000 * x for x in rise)
     return {
         "trials": trials,
         "measured": len(lat_ms),
@@ -446,6 +455,9 @@ async def command_loss(trials: int, tmp: Path) -> dict[str, Any]:
         "p50_ms": round(lat_ms[len(lat_ms) // 2], 1) if lat_ms else float("nan"),
         "min_ms": round(lat_ms[0], 1) if lat_ms else float("nan"),
         "target_max_ms": 250.0,
+        "rise_measured": len(rise_ms),
+        "rise_max_ms": round(rise_ms[-1], 1) if rise_ms else float("nan"),
+        "rise_p50_ms": round(rise_ms[len(rise_ms) // 2], 1) if rise_ms else float("nan"),
         "ok": bool(lat_ms) and lat_ms[-1] <= 250.0 and len(lat_ms) == trials,
     }
 
