@@ -352,6 +352,7 @@ def test_every_rise_waits_after_the_deadman_bus_late_and_an_estop_release() -> N
         assert ctl.drive_frame(t + 0.04).enable == 1, cause
         seq, t = seq + 2, t + 0.05
     assert ctl.counters.rise_refusals == 0 and ctl.counters.estops == 1
+    assert ctl.counters.deadman_trips == 1 and ctl.counters.bus_lag_holds == 1
 
 
 def test_a_status_after_the_last_enable_0_frame_lets_the_rise_go_at_once() -> None:
