@@ -79,16 +79,15 @@ sim: kernels-if-needed
 hil: $(STAMP)
 	$(PY) -m pytest tests/hil -q
 
-# The daemon end to end on vcan0 (daemon, fake STM32, clients and candump as processes in the
-# guest; docs/hil.md): its timing bounds hold only when the guest's one CPU has room, so it
-# runs on request, not in `make test`.
+# The daemon end to end on vcan0 alone (daemon, fake STM32, clients and candump as processes in
+# the guest; docs/hil.md); `make test` runs it with the rest of tests/hil.
 hil-daemon: $(STAMP)
-	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
+	$(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
 
 # The explorer end to end on vcan0 (the daemon exploring, the fake STM32, an e-stop client and
-# candump as processes in the guest; docs/hil.md): on request, like hil-daemon.
+# candump as processes in the guest; docs/hil.md): on request, not in `make test`.
 hil-explore: $(STAMP)
-	CARSLAM_HIL_DAEMON=1 $(PY) -m pytest tests/hil -q -s -k explore_end_to_end
+	CARSLAM_HIL_EXPLORE=1 $(PY) -m pytest tests/hil -q -s -k explore_end_to_end
 
 # The car's library versions (Debian bookworm: numba 0.56, numpy 1.24) on this machine.
 bookworm: $(STAMP)

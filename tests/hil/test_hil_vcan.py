@@ -117,14 +117,12 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
     return GuestSession(result, _parse_junit(junit), text)
 
 
-#: the daemon's and the explorer's end-to-end sessions (guest_daemon.py, guest_explore.py) run
-#: only on request: their timing bounds (the car stopped 250 ms after a client dies, DRIVE_CMD
-#: every 20 ms) hold only when the guest's one CPU has room for the daemon, the fake STM32, the
-#: clients and candump -- on this machine in some hours and not in others (docs/hil.md)
-HIL_DAEMON = os.environ.get("CARSLAM_HIL_DAEMON", "") == "1"
+#: the daemon end to end (guest_daemon.py) and the explorer end to end (guest_explore.py): a
+#: guest each, their bounds timed on real clocks.  The explorer's runs only on request
+#: (``make hil-explore``): the circle source's small room leaves it little to drive (docs/hil.md)
 DAEMON_MODULE = HERE / "guest_daemon.py"
-#: the explorer end to end (guest_explore.py): a guest of its own, on request like the daemon's
 EXPLORE_MODULE = HERE / "guest_explore.py"
+HIL_EXPLORE = os.environ.get("CARSLAM_HIL_EXPLORE", "") == "1"
 
 
 @pytest.fixture(scope="module")
@@ -139,22 +137,19 @@ def guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
 
 
 def run_timed_session(
-    tmp_path_factory: pytest.TempPathFactory, module: Path, label: str, target: str
+    tmp_path_factory: pytest.TempPathFactory, module: Path, label: str
 ) -> GuestSession:
-    """``module`` in a guest of its own, on request only (:data:`HIL_DAEMON`)."""
-    if not HIL_DAEMON:
-        pytest.skip(
-            f"{module.name} on vcan0 runs with CARSLAM_HIL_DAEMON=1 (`make {target}`): its "
-            "timing bounds hold only when the one-CPU guest has room (docs/hil.md)"
-        )
+    """``module`` in a guest of its own, pinned to one host CPU like every guest
+    (:func:`umlcan.guest_cpu`: unpinned, its system calls cost ~4x as much and the session's
+    processes no longer fit in the guest's CPU)."""
     require_guest()
     return run_guest_session(tmp_path_factory.mktemp("hil"), [module], umlcan.GuestOptions(), label)
 
 
 @pytest.fixture(scope="module")
 def daemon_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
-    """guest_daemon.py in a guest of its own (``make hil-daemon``)."""
-    return run_timed_session(tmp_path_factory, DAEMON_MODULE, "daemon", "hil-daemon")
+    """guest_daemon.py in a guest of its own (also ``make hil-daemon``, alone)."""
+    return run_timed_session(tmp_path_factory, DAEMON_MODULE, "daemon")
 
 
 #: the explorer's kernels (numba JIT, cache=True) compiled -- or found in the cache -- on the
@@ -165,10 +160,14 @@ COMPILE_EXPLORE_KERNELS = "from carslam.explore import kernels; kernels.warm_up(
 
 @pytest.fixture(scope="module")
 def explore_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
-    """guest_explore.py in a guest of its own (``make hil-explore``)."""
-    if HIL_DAEMON:
-        subprocess.run([sys.executable, "-c", COMPILE_EXPLORE_KERNELS], check=True, timeout=600)
-    return run_timed_session(tmp_path_factory, EXPLORE_MODULE, "explore", "hil-explore")
+    """guest_explore.py in a guest of its own, on request (``make hil-explore``)."""
+    if not HIL_EXPLORE:
+        pytest.skip(
+            "guest_explore.py on vcan0 runs with CARSLAM_HIL_EXPLORE=1 (`make hil-explore`): "
+            "in the circle source's small room the explorer has little to drive (docs/hil.md)"
+        )
+    subprocess.run([sys.executable, "-c", COMPILE_EXPLORE_KERNELS], check=True, timeout=600)
+    return run_timed_session(tmp_path_factory, EXPLORE_MODULE, "explore")
 
 
 def daemon_receive_buffer_bytes() -> int:
@@ -284,7 +283,7 @@ def test_guest_setup_failure_is_reported_not_hidden(tmp_path: Path) -> None:
 
 
 def _guest_affinities(pin: bool, tmp_path: Path) -> tuple[Any, dict[int, set[int]]]:
-    """Run a guest (``sleep 3``) and collect the CPU affinity of each of its host processes
+    """Run a guest (``sleep 2``) and collect the CPU affinity of each of its host processes
     (linux.uml and the processes it forks for the guest's programs: their command line is
     linux.uml's, with our ``umid``)."""
     umid = f"umid=carslam-{os.getpid()}"
@@ -303,7 +302,7 @@ def _guest_affinities(pin: bool, tmp_path: Path) -> tuple[Any, dict[int, set[int
     watcher.start()
     try:
         result = umlcan.run(
-            ["sleep", "3"], options=umlcan.GuestOptions(pin=pin, timeout_s=60), cwd=tmp_path,
+            ["sleep", "2"], options=umlcan.GuestOptions(pin=pin, timeout_s=60), cwd=tmp_path,
             capture=True,
         )  # fmt: skip
     finally:
