@@ -3,10 +3,11 @@
 A diagnostic, off by default: ``CARSLAM_STALL_TRACE_MS=80 carslam run ...`` starts a watcher
 thread that the loop beats every quarter of the threshold (at least :data:`MIN_BEAT_S`: each
 beat is a turn of the loop, which costs system calls); when the next beat is late by the
-threshold, the watcher logs (``carslam.daemon.stalls``, WARNING) how late the loop is and the innermost frames
-of every thread -- the loop's own (blocked in a callback) or another holding the GIL.  At most
-one report per hold-up and :data:`MAX_REPORTS` in all.  The watcher needs the GIL itself, so a
-thread that holds it without a break delays the report: the stacks are then those just after.
+threshold, the watcher logs (``carslam.daemon.stalls``, WARNING) how late the loop is and the
+innermost frames of every thread -- the loop's own (blocked in a callback) or another holding
+the GIL.  At most one report per hold-up and :data:`MAX_REPORTS` in all.  The watcher needs
+the GIL itself, so a thread that holds it without a break delays the report: the stacks are
+then those just after.
 """
 
 from __future__ import annotations
