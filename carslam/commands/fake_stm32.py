@@ -77,7 +77,13 @@ def add_subparser(subparsers: Any) -> None:
         "--source",
         choices=("circle", "stand"),
         default="circle",
-        help="built-in car: obeys DRIVE_CMD in a 6 x 4 m room (circle) or stands still",
+        help="built-in car: obeys DRIVE_CMD in its room (circle) or stands still",
+    )
+    p.add_argument(
+        "--room",
+        default="6x4",
+        metavar="WxH",
+        help="the built-in car's room, width x height in metres, with its pillar (default 6x4)",
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
     p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
@@ -109,8 +115,24 @@ def _signals(stop: threading.Event, resets: list[bool]) -> Iterator[None]:
             signal.signal(sig, h)
 
 
-def make_source(kind: str, seed: int, noise: bool) -> CircleSource:
-    return CircleSource(mode=kind, seed=seed, noise=noise)
+def parse_room(text: str) -> tuple[float, float]:
+    """``--room WxH`` (metres, e.g. ``12x8``) -> (width_m, height_m)."""
+    parts = text.lower().split("x")
+    try:
+        width_m, height_m = (float(v) for v in parts)
+    except ValueError:
+        raise ConfigError(
+            f"--room must be WIDTHxHEIGHT in metres (e.g. 12x8), got {text!r}"
+        ) from None
+    if not (3.0 <= width_m <= 50.0 and 3.0 <= height_m <= 50.0):
+        raise ConfigError(f"--room {text}: each side must be 3..50 m")
+    return width_m, height_m
+
+
+def make_source(
+    kind: str, seed: int, noise: bool, room_m: tuple[float, float] = (6.0, 4.0)
+) -> CircleSource:
+    return CircleSource(mode=kind, seed=seed, noise=noise, room_m=room_m)
 
 
 def recording_meta(
@@ -133,7 +155,7 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     if not 3 <= args.n_bins <= 765:
         raise ConfigError(f"--n-bins must be 3..765, got {args.n_bins}")
     spec = parse_faults(args.faults)
-    source = make_source(args.source, args.seed, not args.no_noise)
+    source = make_source(args.source, args.seed, not args.no_noise, parse_room(args.room))
     faults = FaultInjector(spec, seed=args.seed) if spec else None
     emulator = Stm32Emulator(source, faults=faults, n_bins=args.n_bins)
     stop = threading.Event()

@@ -2,13 +2,15 @@
 
 On ``vcan0``, each in its own process, as in tests/hil/guest_daemon.py (whose helpers this
 module uses): ``carslam run`` with ``[explore] enabled = true`` (the daemon and its explorer),
-``carslam fake-stm32 --source circle --n-bins 30 --record DIR`` (the built-in car obeying the
-bus's DRIVE_CMD in its 6 x 4 m room with a pillar, its truth recorded: a room the explorer
-explores like any other -- from the start the sparse 30-bin scans leave unknown wedges between
-their rays, frontiers all round), an idle teleop client (``tests/hil/daemon_client.py
---idle``: a laptop watching, it only presses the e-stop and releases it) and ``candump -l
-vcan0``.  The explorer's kernels are loaded from numba's cache, which the host test fills
-first (tests/hil/test_hil_vcan.py): compiling them in the one-CPU guest would take a minute.
+``carslam fake-stm32 --source circle --room 12x8 --n-bins 30 --record DIR`` (the built-in car
+obeying the bus's DRIVE_CMD in a 12 x 8 m room with a pillar, its truth recorded: a room the
+explorer explores like any other -- from the start the sparse 30-bin scans leave unknown
+wedges between their rays, frontiers all round, wider the farther the walls; in the default
+6 x 4 m room the explorer finished within seconds and drove the car only a few centimetres),
+an idle teleop client (``tests/hil/daemon_client.py --idle``: a laptop watching, it only
+presses the e-stop and releases it) and ``candump -l vcan0``.  The explorer's kernels are
+loaded from numba's cache, which the host test fills first (tests/hil/test_hil_vcan.py):
+compiling them in the one-CPU guest would take a minute.
 
 One session, one daemon: the car stands ``STAND_S``; ``carslam explore --connect ... start``
 (the command line, as an outside script runs it); the explorer drives; the client presses the
@@ -72,14 +74,16 @@ pytestmark = pytest.mark.hil
 #: also has numba loaded and the explorer running: fewer frames, fewer system calls for every
 #: reader; 12 degrees between the rays is still a map the explorer plans in)
 N_BINS = 30
+#: the fake STM32's room (``--room``): 12 x 8 m, not its default 6 x 4 m, which the explorer
+#: saw almost whole from the start -- it drove 0.04-0.08 m before the e-stop and after the release
+ROOM = "12x8"
 #: stand this long after READY=1 before exploring (the gyro bias is learnt at standstill)
 STAND_S = 2.0
 #: moving DRIVE_CMD (enable 1, throttle != 0; 50 a second) before the e-stop and before the
-#: kill, both pressed on a moving one: the room is small and seen almost whole from the start,
-#: so the explorer finishes within seconds (measured: 3.8 s, 3 goals) and then stands
-#: (after the restart it may have little left: once it finished after 9 commands)
-#: (and before the e-stop: once it finished with fewer than 50 moving commands)
-MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 25, 10
+#: kill, both pressed on a moving one (in the 6 x 4 m room, 25 and 10: the explorer finished
+#: within seconds there -- 3.8 s, 3 goals -- and 10 moving commands from a standstill moved
+#: the car 0.046 m even in the 12 x 8 m room, under the test's 0.05 m)
+MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 40, 30
 #: the client's e-stop -> estop = 1, throttle 0 in every DRIVE_CMD (the brief's bound)
 ESTOP_S = 0.1
 
@@ -177,8 +181,9 @@ def run_session(out: Path) -> None:
         daemons.append(d)
         # the fake STM32 and the client start beside the daemon (start-ups take seconds here)
         stm_argv = [bin_path("carslam"), "fake-stm32", "--interface", "socketcan", "--channel",
-                    CHANNEL, "--source", "circle", "--n-bins", str(N_BINS), "--seed", "1",
-                    "--record", str(out / "rec"), "--report", str(out / "stm32.json")]  # fmt: skip
+                    CHANNEL, "--source", "circle", "--room", ROOM, "--n-bins", str(N_BINS),
+                    "--seed", "1", "--record", str(out / "rec"),
+                    "--report", str(out / "stm32.json")]  # fmt: skip
         stm = start(stm_argv, out / "stm32.out", nice=NICE_CAR)
         log_e = out / "client_e.jsonl"
         e = start(

@@ -70,6 +70,9 @@ def test_runs_for_its_duration_and_reports(
         (["--faults", "drop=7"], "--faults: fault item 'drop=7': probability must be <= 1"),
         (["--duration", "-1"], "--duration must be positive"),
         (["--n-bins", "2"], "--n-bins must be 3..765"),
+        (["--room", "12"], "--room must be WIDTHxHEIGHT in metres (e.g. 12x8), got '12'"),
+        (["--room", "12xwide"], "--room must be WIDTHxHEIGHT"),
+        (["--room", "2x8"], "--room 2x8: each side must be 3..50 m"),
     ],
 )
 def test_bad_options_are_clear_errors(
@@ -77,6 +80,22 @@ def test_bad_options_are_clear_errors(
 ) -> None:
     rc = main(["fake-stm32", "--interface", "virtual", "--channel", unique_channel(), *argv])
     assert rc == 2 and message in capsys.readouterr().err
+
+
+def test_room_sets_the_built_in_cars_room(tmp_path: Path) -> None:
+    rec = tmp_path / "drive"
+    argv = ["--interface", "virtual", "--channel", unique_channel(), "--duration", "0.3"]
+    assert main(["fake-stm32", *argv, "--room", "12x8", "--quiet", "--record", str(rec)]) == 0
+    recording = Recording.open(rec)
+    assert recording.world is not None
+    walls = [tuple(w) for w in recording.world["walls"]]
+    xs = [v for w in walls for v in (w[0], w[2])]
+    ys = [v for w in walls for v in (w[1], w[3])]
+    assert (min(xs), max(xs), min(ys), max(ys)) == (0.0, 12.0, 0.0, 8.0)
+    # the car starts on its circle round the room's centre (6, 4), not the 6 x 4 m room's
+    assert recording.truth is not None and len(recording.truth)
+    x0, y0 = float(recording.truth["x"][0]), float(recording.truth["y"][0])
+    assert abs(((x0 - 6.0) ** 2 + (y0 - 4.0) ** 2) ** 0.5 - 1.0) < 0.05
 
 
 def test_unwritable_record_folder_is_a_clear_error(
