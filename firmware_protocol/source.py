@@ -120,6 +120,8 @@ MISS_PROBABILITY = 0.01
 RANGE_MIN_M = 0.15
 RANGE_MAX_M = 12.0
 MAX_WHEEL_ANGLE_RAD = math.radians(45.0)
+PILLAR_HALF_SIDE_M = 0.2  #: the room's square pillar is 0.4 m a side
+WALL_CLEARANCE_M = 0.15  #: the car stops (collides) this close to a wall or the pillar
 #: throttle instruction (percent) -> speed (m/s), thesis Table 6.3 extended linearly to 100
 THROTTLE_PCT = (0.0, 5.0, 10.0, 15.0, 20.0, 100.0)
 SPEED_M_S = (0.0, 0.0982, 0.233, 0.36, 0.49, 2.45)
@@ -141,7 +143,7 @@ def room_walls(width_m: float, height_m: float) -> npt.NDArray[np.float64]:
     """The four walls of a ``width_m`` x ``height_m`` room with a corner at the origin,
     plus a 0.4 m square pillar (it breaks the room's symmetry for scan matching)."""
     w, h = width_m, height_m
-    px, py, s = 0.75 * w, 0.72 * h, 0.2
+    (px, py), s = pillar_centre(w, h), PILLAR_HALF_SIDE_M
     return np.array(
         [
             [0.0, 0.0, w, 0.0],
@@ -155,6 +157,28 @@ def room_walls(width_m: float, height_m: float) -> npt.NDArray[np.float64]:
         ],
         dtype=np.float64,
     )
+
+
+def pillar_centre(width_m: float, height_m: float) -> tuple[float, float]:
+    """Centre of the pillar of :func:`room_walls`: it scales with the room."""
+    return 0.75 * width_m, 0.72 * height_m
+
+
+def circle_pillar_clearance_m(
+    width_m: float, height_m: float, centre_m: tuple[float, float], radius_m: float
+) -> float:
+    """How close (m) a circle round ``centre_m`` comes to the pillar of :func:`room_walls`.
+
+    Measured the way :class:`CircleSource` tests a collision: the larger of the x and y gaps
+    between the car's position and the pillar's sides, at its closest (0 if the circle
+    crosses the pillar).  A car on the circle clears the pillar iff this is at least
+    ``WALL_CLEARANCE_M``.
+    """
+    px, py = pillar_centre(width_m, height_m)
+    theta = np.linspace(0.0, 2.0 * math.pi, 36_000, endpoint=False)
+    dx = np.abs(centre_m[0] + radius_m * np.cos(theta) - px)
+    dy = np.abs(centre_m[1] + radius_m * np.sin(theta) - py)
+    return max(0.0, float(np.min(np.maximum(dx, dy))) - PILLAR_HALF_SIDE_M)
 
 
 def ray_cast(
@@ -249,6 +273,18 @@ class CircleSource:
         steering = round(100.0 * delta / MAX_WHEEL_ANGLE_RAD)
         return round(speed_to_throttle_pct(self.speed_m_s)), int(steering)
 
+    def pillar_clearance_m(self) -> float:
+        """How close (m) the circle that :meth:`circle_command` drives comes to the pillar.
+
+        That circle is the starting one up to the steering command's rounding (1.013 m for
+        the 1 m default); below ``WALL_CLEARANCE_M`` the car collides with the pillar."""
+        _, steering = self.circle_command()
+        radius_m = WHEELBASE_M / math.tan(MAX_WHEEL_ANGLE_RAD * steering / 100.0)
+        w, h = self.room_m
+        # it starts at the bottom of the starting circle heading +x and turns left
+        centre_m = (w / 2, h / 2 - self.radius_m + radius_m)
+        return circle_pillar_clearance_m(w, h, centre_m, radius_m)
+
     # -- SensorSource -------------------------------------------------------------------------
     def step(self, t_s: float) -> None:
         dt = t_s - self.t_s
@@ -281,11 +317,12 @@ class CircleSource:
 
     def _clear_of_walls(self, x_m: float, y_m: float) -> bool:
         w, h = self.room_m
-        if not (0.15 <= x_m <= w - 0.15 and 0.15 <= y_m <= h - 0.15):
+        c = WALL_CLEARANCE_M
+        if not (c <= x_m <= w - c and c <= y_m <= h - c):
             return False
-        pillar = self.walls[4]
-        px, py = (pillar[0] + pillar[2]) / 2, pillar[1] + 0.2
-        return not (abs(x_m - px) < 0.35 and abs(y_m - py) < 0.35)
+        px, py = pillar_centre(w, h)
+        reach_m = PILLAR_HALF_SIDE_M + c
+        return not (abs(x_m - px) < reach_m and abs(y_m - py) < reach_m)
 
     def apply_command(self, throttle_pct: float, steering_pct: float, enabled: bool) -> None:
         if self.mode == "stand" or not enabled or self.collided:

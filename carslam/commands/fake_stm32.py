@@ -3,7 +3,8 @@
 ::
 
     carslam fake-stm32 --interface socketcan --channel vcan0 \\
-        [--faults SPEC] [--source circle|stand] [--duration S] [--seed N] [--record DIR]
+        [--faults SPEC] [--source circle|stand] [--room WxH] [--duration S] [--seed N] \\
+        [--record DIR]
 
 Runs :class:`firmware_protocol.stm32.Stm32Emulator` with a built-in
 :class:`~firmware_protocol.source.CircleSource` until Ctrl-C / SIGTERM or ``--duration``; it
@@ -36,12 +37,13 @@ from carslam.errors import ConfigError
 from carslam.io.meta import emulator_meta, open_recording
 from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
-from firmware_protocol.source import CircleSource
+from firmware_protocol.source import WALL_CLEARANCE_M, CircleSource
 from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
 
 log = logging.getLogger(__name__)
 
 INTERFACES = ("virtual", "socketcan")
+CIRCLE_RADIUS_M = 1.0  #: the built-in car's circle round the room's centre
 
 
 def parse_faults(text: str | None) -> FaultSpec | None:
@@ -115,8 +117,12 @@ def _signals(stop: threading.Event, resets: list[bool]) -> Iterator[None]:
             signal.signal(sig, h)
 
 
-def parse_room(text: str) -> tuple[float, float]:
-    """``--room WxH`` (metres, e.g. ``12x8``) -> (width_m, height_m)."""
+def parse_room(text: str, kind: str = "circle") -> tuple[float, float]:
+    """``--room WxH`` (metres, e.g. ``12x8``) -> (width_m, height_m).
+
+    The pillar scales with the room but the circle does not: for ``kind="circle"`` a room
+    whose circle comes closer than ``WALL_CLEARANCE_M`` to the pillar is refused (the car
+    would collide with it within a lap)."""
     parts = text.lower().split("x")
     try:
         width_m, height_m = (float(v) for v in parts)
@@ -125,14 +131,22 @@ def parse_room(text: str) -> tuple[float, float]:
             f"--room must be WIDTHxHEIGHT in metres (e.g. 12x8), got {text!r}"
         ) from None
     if not (3.0 <= width_m <= 50.0 and 3.0 <= height_m <= 50.0):
-        raise ConfigError(f"--room {text}: each side must be 3..50 m")
+        raise ConfigError(f"--room sides must be 3..50 m, got {text!r}")
+    if kind == "circle":
+        clearance_m = make_source(kind, 0, False, (width_m, height_m)).pillar_clearance_m()
+        if clearance_m < WALL_CLEARANCE_M:
+            raise ConfigError(
+                f"--room must keep the car's {CIRCLE_RADIUS_M:g} m circle "
+                f"{WALL_CLEARANCE_M:g} m from the pillar, got {text!r} "
+                f"(it comes within {clearance_m:.2f} m)"
+            )
     return width_m, height_m
 
 
 def make_source(
     kind: str, seed: int, noise: bool, room_m: tuple[float, float] = (6.0, 4.0)
 ) -> CircleSource:
-    return CircleSource(mode=kind, seed=seed, noise=noise, room_m=room_m)
+    return CircleSource(mode=kind, seed=seed, noise=noise, room_m=room_m, radius_m=CIRCLE_RADIUS_M)
 
 
 def recording_meta(
@@ -155,7 +169,9 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     if not 3 <= args.n_bins <= 765:
         raise ConfigError(f"--n-bins must be 3..765, got {args.n_bins}")
     spec = parse_faults(args.faults)
-    source = make_source(args.source, args.seed, not args.no_noise, parse_room(args.room))
+    source = make_source(
+        args.source, args.seed, not args.no_noise, parse_room(args.room, args.source)
+    )
     faults = FaultInjector(spec, seed=args.seed) if spec else None
     emulator = Stm32Emulator(source, faults=faults, n_bins=args.n_bins)
     stop = threading.Event()

@@ -72,7 +72,15 @@ def test_runs_for_its_duration_and_reports(
         (["--n-bins", "2"], "--n-bins must be 3..765"),
         (["--room", "12"], "--room must be WIDTHxHEIGHT in metres (e.g. 12x8), got '12'"),
         (["--room", "12xwide"], "--room must be WIDTHxHEIGHT"),
-        (["--room", "2x8"], "--room 2x8: each side must be 3..50 m"),
+        (["--room", "2x8"], "--room sides must be 3..50 m, got '2x8'"),
+        (["--room", "8x51"], "--room sides must be 3..50 m, got '8x51'"),
+        (
+            ["--room", "4x4"],
+            "--room must keep the car's 1 m circle 0.15 m from the pillar, got '4x4' "
+            "(it comes within 0.02 m)",
+        ),
+        (["--room", "3x3"], "got '3x3' (it comes within 0.00 m)"),
+        (["--room", "5x3"], "got '5x3' (it comes within 0.10 m)"),
     ],
 )
 def test_bad_options_are_clear_errors(
@@ -96,6 +104,15 @@ def test_room_sets_the_built_in_cars_room(tmp_path: Path) -> None:
     assert recording.truth is not None and len(recording.truth)
     x0, y0 = float(recording.truth["x"][0]), float(recording.truth["y"][0])
     assert abs(((x0 - 6.0) ** 2 + (y0 - 4.0) ** 2) ** 0.5 - 1.0) < 0.05
+
+
+def test_a_standing_car_may_have_a_room_too_small_for_the_circle(tmp_path: Path) -> None:
+    rec = tmp_path / "drive"
+    argv = ["--interface", "virtual", "--channel", unique_channel(), "--duration", "0.2"]
+    argv += ["--source", "stand", "--room", "3x3", "--quiet", "--record", str(rec)]
+    assert main(["fake-stm32", *argv]) == 0
+    world = Recording.open(rec).world
+    assert world is not None and max(v for w in world["walls"] for v in w) == 3.0
 
 
 def test_unwritable_record_folder_is_a_clear_error(

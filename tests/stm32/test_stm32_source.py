@@ -10,9 +10,11 @@ import pytest
 from firmware_protocol.source import (
     GYRO_LSB_PER_DPS,
     PULSE_M,
+    WALL_CLEARANCE_M,
     WHEELBASE_M,
     CircleSource,
     SensorSource,
+    circle_pillar_clearance_m,
     ray_cast,
     room_walls,
     speed_to_throttle_pct,
@@ -90,6 +92,27 @@ def test_reverse_flag_and_wall_stop() -> None:
     assert src.odometry().reverse
     drive(src, 100, 0, 5.0)  # straight at 2.45 m/s into the right wall
     assert src.collided and src.x_m <= 6.0 - 0.15 and src.v_m_s == 0.0
+
+
+def test_circle_pillar_clearance_geometry() -> None:
+    # 6 x 4 m: pillar centre (4.5, 2.88); the circle's closest point is on its upper right
+    assert circle_pillar_clearance_m(6.0, 4.0, (3.0, 2.0), 1.0) == pytest.approx(0.354, abs=2e-3)
+    # a circle through the pillar's centre crosses it
+    assert circle_pillar_clearance_m(4.0, 4.0, (2.0, 2.88), 1.0) == 0.0
+    # far from the pillar: the x gap alone (circle's right end at 3.5, pillar side at 7.3)
+    assert circle_pillar_clearance_m(10.0, 4.0, (2.5, 2.88), 1.0) == pytest.approx(3.8, abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    "room_m", [(3, 3), (4, 3), (3, 4), (4, 4), (5, 3), (3, 5), (4, 5), (5, 4), (6, 4), (5, 5)]
+)
+def test_pillar_clearance_predicts_whether_the_circle_car_collides(room_m: tuple) -> None:
+    src = CircleSource(room_m=room_m, noise=False)
+    drive(src, *src.circle_command(), seconds=20.0)  # about one and a half laps
+    assert src.collided == (src.pillar_clearance_m() < WALL_CLEARANCE_M)
+    if not src.collided:
+        w, h = room_m
+        assert math.hypot(src.x_m - w / 2, src.y_m - h / 2) == pytest.approx(1.0, abs=0.03)
 
 
 def test_ray_cast_in_a_box_matches_geometry() -> None:
