@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -77,6 +78,49 @@ def test_missing_linux_uml_is_explained(tmp_path, capsys):
     assert str(missing) in err and "user-mode-linux" in err
     with pytest.raises(umlcan.UmlError, match="user-mode-linux"):
         umlcan.run(["true"], options=umlcan.GuestOptions(linux_uml=missing))
+
+
+def test_check_refuses_a_cpu_we_may_not_use(capsys):
+    cpu = max(os.sched_getaffinity(0)) + 1
+    assert umlcan.main(["--check", "--cpu", str(cpu)]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot pin the guest to CPU {cpu}" in err and "ready" not in err
+    reason = umlcan.unavailable_reason(umlcan.GuestOptions(cpu=cpu))
+    assert reason is not None and reason.startswith(f"cannot pin the guest to CPU {cpu}")
+    with pytest.raises(umlcan.UmlError, match=f"cannot pin the guest to CPU {cpu}"):
+        umlcan.run(["true"], options=umlcan.GuestOptions(cpu=cpu))
+
+
+@pytest.mark.parametrize("value", ["\u00b2", "-1", "1.5", "two", ""])
+def test_cli_rejects_a_cpu_that_is_not_a_number(value, capsys):
+    with pytest.raises(SystemExit) as exc:
+        umlcan.main(["--cpu", value, "--check"])
+    assert exc.value.code == 2
+    assert f"--cpu must be a CPU number, auto or none, got {value!r}" in capsys.readouterr().err
+
+
+def test_a_cpu_without_pinning_is_refused():
+    with pytest.raises(umlcan.UmlError, match=r"pin=False, cpu=3"):
+        umlcan.GuestOptions(pin=False, cpu=3)
+    assert umlcan.guest_cpu(umlcan.GuestOptions(pin=False)) is None
+
+
+def test_pinning_failure_in_the_child_is_a_clear_error(tmp_path, monkeypatch):
+    def refuse(_pid, _cpus):
+        raise OSError(22, "Invalid argument")
+
+    # preexec_fn runs in the forked child, which inherits the patched function
+    monkeypatch.setattr(umlcan.os, "sched_setaffinity", refuse)
+    cpu = max(os.sched_getaffinity(0))
+    with pytest.raises(umlcan.UmlError, match=f"cannot start true pinned to CPU {cpu}"):
+        umlcan._boot(["true"], dict(os.environ), tmp_path, umlcan.GuestOptions(), None, True)
+
+
+def test_unpinned_start_failure_is_a_clear_error(tmp_path):
+    missing = str(tmp_path / "no-such-linux.uml")
+    options = umlcan.GuestOptions(pin=False)
+    with pytest.raises(umlcan.UmlError, match=re.escape(f"cannot start {missing}: ")):
+        umlcan._boot([missing], dict(os.environ), tmp_path, options, None, True)
 
 
 # --- tools/install-system-deps.sh ---------------------------------------------------------

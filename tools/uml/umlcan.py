@@ -114,6 +114,10 @@ class GuestOptions:
     pin: bool = True
     cpu: int | None = None
 
+    def __post_init__(self) -> None:
+        if not self.pin and self.cpu is not None:
+            raise UmlError(f"GuestOptions(pin=False, cpu={self.cpu}): a CPU needs pin=True")
+
 
 @dataclass
 class GuestResult:
@@ -161,6 +165,10 @@ def find_linux_uml(explicit: Path | None = None) -> Path | None:
 def unavailable_reason(options: GuestOptions | None = None) -> str | None:
     """Why a guest cannot be booted here (one line, with the fix), or None when it can."""
     options = options or GuestOptions()
+    try:
+        guest_cpu(options)
+    except UmlError as exc:
+        return str(exc)
     uml = find_linux_uml(options.linux_uml)
     if uml is None:
         where = options.linux_uml or os.environ.get("CARSLAM_LINUX_UML", str(DEFAULT_LINUX_UML))
@@ -336,18 +344,23 @@ def _boot(
     result.cpu = cpu
 
     def pin() -> None:  # in the child, before exec: every process of the guest inherits it
-        if cpu is not None:
-            os.sched_setaffinity(0, {cpu})
+        assert cpu is not None
+        os.sched_setaffinity(0, {cpu})
 
-    proc = subprocess.Popen(
-        cmd,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        env=host_env,
-        start_new_session=True,  # our own process group: the guest's helpers die with it
-        preexec_fn=pin,
-    )
+    try:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=host_env,
+            start_new_session=True,  # our own process group: the guest's helpers die with it
+            preexec_fn=pin if cpu is not None else None,
+        )
+    except (OSError, subprocess.SubprocessError) as exc:
+        # a failing preexec_fn surfaces as SubprocessError("Exception occurred in preexec_fn.")
+        pinned = f" pinned to CPU {cpu}" if cpu is not None else ""
+        raise UmlError(f"cannot start {cmd[0]}{pinned}: {exc}") from exc
     reader = threading.Thread(
         target=_forward, args=(proc, result, output, capture), name="uml-console", daemon=True
     )
@@ -464,11 +477,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for value, name in ((args.rmem_max, "--rmem-max"), (args.rmem_default, "--rmem-default")):
         if value is not None and value < 4096:
             parser.error(f"{name} must be at least 4096 bytes, got {value}")
-    if args.cpu not in ("auto", "none") and not args.cpu.isdigit():
+    # isdecimal, not isdigit: "²" is a digit that int() refuses
+    if args.cpu not in ("auto", "none") and not args.cpu.isdecimal():
         parser.error(f"--cpu must be a CPU number, auto or none, got {args.cpu!r}")
     options = GuestOptions(
         pin=args.cpu != "none",
-        cpu=int(args.cpu) if args.cpu.isdigit() else None,
+        cpu=int(args.cpu) if args.cpu.isdecimal() else None,
         mem=args.mem,
         timeout_s=args.timeout,
         rmem_max_bytes=args.rmem_max,
