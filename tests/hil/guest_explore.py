@@ -84,7 +84,7 @@ STAND_S = 2.0
 #: within seconds there -- 3.8 s, 3 goals -- and 10 moving commands from a standstill moved
 #: the car 0.046 m even in the 12 x 8 m room, under the test's 0.05 m)
 MOVING_BEFORE_ESTOP, MOVING_BEFORE_KILL = 40, 30
-#: the client's e-stop -> estop = 1, throttle 0 in every DRIVE_CMD (the brief's bound)
+#: the client's e-stop -> estop = 1, throttle 0 in every DRIVE_CMD (the e-stop bound)
 ESTOP_S = 0.1
 
 #: ``carslam explore ARGS`` -- the command line's own ``main`` -- in a process that has made

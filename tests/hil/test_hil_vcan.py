@@ -119,7 +119,9 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
 
 #: the daemon end to end (guest_daemon.py) and the explorer end to end (guest_explore.py): a
 #: guest each, their bounds timed on real clocks.  The explorer's runs only on request
-#: (``make hil-explore``): the circle source's small room leaves it little to drive (docs/hil.md)
+#: (``make hil-explore``): the explorer sometimes finishes (no reachable frontier left) before
+#: its 40th moving command, and then the session cannot press the e-stop and the kill on a
+#: moving one (docs/hil.md)
 DAEMON_MODULE = HERE / "guest_daemon.py"
 EXPLORE_MODULE = HERE / "guest_explore.py"
 HIL_EXPLORE = os.environ.get("CARSLAM_HIL_EXPLORE", "") == "1"
@@ -164,7 +166,8 @@ def explore_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
     if not HIL_EXPLORE:
         pytest.skip(
             "guest_explore.py on vcan0 runs with CARSLAM_HIL_EXPLORE=1 (`make hil-explore`): "
-            "in the circle source's small room the explorer has little to drive (docs/hil.md)"
+            "the explorer sometimes finishes (no reachable frontier left) before its 40th "
+            "moving command, so the session cannot press the e-stop/kill on one (docs/hil.md)"
         )
     subprocess.run([sys.executable, "-c", COMPILE_EXPLORE_KERNELS], check=True, timeout=600)
     return run_timed_session(tmp_path_factory, EXPLORE_MODULE, "explore")
