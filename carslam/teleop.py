@@ -24,18 +24,21 @@ frames whose time has come (docs/protocol.md):
   command that was in force before until the client has sent enable = false, then true.
   **A rise of enable waits for the STM32's word**: the daemon learns of an STM32 reset only
   from a STATUS frame (10 Hz, plus its read lag), while a freshly booted STM32 drives as soon
-  as it sees enable 0 and then 1 -- so every rising edge of enable on the bus (first drive,
+  as it sees enable 0 and then 1.  So every rising edge of enable on the bus (first drive,
   after a re-arm, an e-stop release, the daemon's deadman, ``bus_late``, the explorer's start)
-  is held (enable 0, counted in ``rise_holds``) until the caller has reported
-  (:meth:`TeleopController.status_seen`) an STM32_STATUS *stamped* after the moment the rise
-  was first due, with no restart seen meanwhile (a restart makes ``rearm_required`` as
-  above).  No wait is needed when the newest STATUS was stamped after the last DRIVE_CMD
-  (enable 0) went out (:data:`RISE_SEND_MARGIN_S`): an STM32 that reset after that STATUS has
-  seen no enable 0 since, and a fresh STM32 ignores enable 1 until it has.  If the STATUS
-  stream has a gap longer than ``rise_max_status_gap_s`` around the rise (a reset whose BOOT
-  status was lost could hide in it) the rise is refused: re-arm required, counted in
-  ``rise_refusals``.  A rise thus comes up to one STATUS period (100 ms) plus the read lag
-  after the command (:attr:`TeleopController.rise_wait_max_s`).
+  goes out only once the caller has reported (:meth:`TeleopController.status_seen`) an
+  STM32_STATUS that was *stamped after the last DRIVE_CMD we sent* (:data:`RISE_SEND_MARGIN_S`)
+  and is not a BOOT status: an STM32 that reset after that STATUS has seen no enable 0 since,
+  so it ignores the enable 1; one that reset before it said BOOT there (a restart:
+  ``rearm_required`` as above).  While a rise waits (``rise_holds``) the DRIVE_CMD are
+  withheld -- the STATUS must come after the last one, whatever the read lag -- but never
+  longer than :data:`RISE_PAUSE_MAX_S` since the last one went out (the firmware's deadman is
+  200 ms): then an enable-0 frame goes out and the wait goes on.  A rise that waited
+  ``rise_max_status_gap_s``, or a gap that long in the STATUS stream before the confirming
+  one (a reset whose BOOT status was lost could hide in it), is refused: re-arm required,
+  counted in ``rise_refusals``.  A rise thus comes up to one STATUS period (100 ms) plus the
+  read lag after the command (:attr:`TeleopController.rise_wait_max_s`); the e-stop frame is
+  never withheld.
 - ``AUX_CMD`` when lights/buzzer change, and at least every ``aux_period_s`` (500 ms).
 - ``HOST_HEARTBEAT`` every ``heartbeat_period_s`` (100 ms) with the host state, the daemon's
   CPU use and the particle count, from a provider the daemon sets.
@@ -105,6 +108,7 @@ class TeleopCounters:
     bus_lag_holds: int = 0  #: times the daemon held the car while it read the bus too late
     rise_holds: int = 0  #: rises of enable held until a STATUS stamped after them was seen
     rise_refusals: int = 0  #: rises refused: no STATUS within rise_max_status_gap_s (re-arm)
+    rise_withheld_frames: int = 0  #: DRIVE_CMD not sent while a rise waited for a STATUS
     drive_frames: int = 0
     aux_frames: int = 0
     heartbeat_frames: int = 0
@@ -128,8 +132,13 @@ GRID_TOLERANCE_S = 1e-4
 
 
 #: a STATUS stamped this long after the last DRIVE_CMD was made came after that frame was on
-#: the bus (the frame waits a little in the send queue): a rise of enable then needs no wait
+#: the bus (the frame waits a little in the send queue): it confirms a rise of enable
 RISE_SEND_MARGIN_S = 0.005
+#: while a rise waits, DRIVE_CMD are withheld at most this long after the last one went out
+#: (the firmware's deadman trips at 200 ms; the drive loop's own lateness comes on top): a
+#: STATUS stamped after it confirms the rise if read within this of that frame, so a read lag
+#: up to ~40 ms never delays a rise by more than one STATUS period
+RISE_PAUSE_MAX_S = 0.14
 
 
 #: sessions whose last sequence number is remembered (least recently heard forgotten first)
@@ -174,11 +183,9 @@ class TeleopController:
         self._was_bus_late = False
         #: the rise of enable waiting for a STATUS: when it was first due (None: none waits)
         self._rise_due_s: float | None = None
-        #: the newest STATUS stamp when the waiting rise became due (None: none seen yet)
-        self._rise_ref_s: float | None = None
-        self._rise_confirmed = False  #: a STATUS stamped after the due moment came in time
         self._status_s: float | None = None  #: the stamp of the newest STATUS reported
         self._status_prev_s: float | None = None  #: the stamp of the STATUS before it
+        self._status_ready = False  #: the newest STATUS was not a BOOT status
         self._last_frame_s: float | None = None  #: when the last DRIVE_CMD was made
         self.rise_wait_last_s = 0.0  #: how long the last granted rise was held
         self.rise_wait_max_s = 0.0  #: the longest hold of a granted rise so far
@@ -266,28 +273,24 @@ class TeleopController:
         self.rearm_required = True
         self._rise_due_s = None  # a rise waiting meanwhile is off
 
-    def status_seen(self, stamp_s: float) -> None:
-        """An STM32_STATUS stamped ``stamp_s`` (on this controller's clock) was processed.
+    def status_seen(self, stamp_s: float, ready: bool = True) -> None:
+        """An STM32_STATUS stamped ``stamp_s`` (on this controller's clock) was processed;
+        ``ready``: it was not a BOOT status (a FAILSAFE one is: after an e-stop the STM32
+        leaves FAILSAFE only on enable 0 then 1, so the rise must be able to go out).
 
         Call it for every valid STATUS, *after* reporting what it revealed (a restart:
-        :meth:`stm32_restarted`; a deadman FAILSAFE: :meth:`firmware_failsafe`).  A waiting
-        rise of enable is confirmed by the first STATUS stamped after it became due, if that
-        came within ``rise_max_status_gap_s`` of the STATUS before it (or of the due moment,
-        when none was seen before); a later one refuses it (:meth:`drive_frame`).
+        :meth:`stm32_restarted`; a deadman FAILSAFE: :meth:`firmware_failsafe`).  The newest
+        one confirms a waiting rise of enable at the next :meth:`drive_frame` if it was
+        stamped after the last DRIVE_CMD and says ``ready``; a gap longer than
+        ``rise_max_status_gap_s`` before it, while a rise waits, refuses the rise.
         """
-        due_s = self._rise_due_s
-        if due_s is not None and stamp_s <= due_s:  # read late: the STATUS before the rise
-            if self._rise_ref_s is None or stamp_s > self._rise_ref_s:
-                self._rise_ref_s = stamp_s
-        elif due_s is not None and not self._rise_confirmed:
-            ref_s = due_s if self._rise_ref_s is None else self._rise_ref_s
-            if stamp_s - ref_s <= self.config.rise_max_status_gap_s:
-                self._rise_confirmed = not self.rearm_required
-            else:
-                self._refuse_rise()
-        if self._status_s is None or stamp_s > self._status_s:
-            self._status_prev_s = self._status_s
-            self._status_s = stamp_s
+        prev_s = self._status_s
+        if prev_s is not None and stamp_s <= prev_s:
+            return  # not newer than the newest: it proves nothing more
+        gap_s = self.config.rise_max_status_gap_s
+        if self._rise_due_s is not None and prev_s is not None and stamp_s - prev_s > gap_s:
+            self._refuse_rise()
+        self._status_prev_s, self._status_s, self._status_ready = prev_s, stamp_s, ready
 
     @property
     def rise_waiting(self) -> bool:
@@ -321,15 +324,19 @@ class TeleopController:
         extra_s = min(max(self.tick_lateness_s, 0.0), max(cfg.deadman_s / 2 - base_s, 0.0))
         return now_s - self._last_cmd_s < cfg.deadman_s - base_s - extra_s
 
-    def drive_frame(self, now_s: float) -> DriveCmd:
-        """The DRIVE_CMD the car should get right now (the caller sends it: a rise of enable
-        is tracked from the frames this returns)."""
+    def drive_frame(self, now_s: float) -> DriveCmd | None:
+        """The DRIVE_CMD the car should get right now; None: withheld while a rise of enable
+        waits for a STATUS (the module docstring).  The caller sends what this returns at
+        once: a rise is judged against the frames it returned."""
         drive = self._drive_frame(now_s)
+        if drive is None:
+            self.counters.rise_withheld_frames += 1
+            return None
         self._enabled_sent = bool(drive.enable)
         self._last_frame_s = now_s
         return drive
 
-    def _drive_frame(self, now_s: float) -> DriveCmd:
+    def _drive_frame(self, now_s: float) -> DriveCmd | None:
         cfg = self.config
         live = self.live(now_s)
         if self._was_live and not live:
@@ -338,15 +345,21 @@ class TeleopController:
         if self.bus_late and not self._was_bus_late:
             self.counters.bus_lag_holds += 1
         self._was_bus_late = self.bus_late
+        stand = DriveCmd(throttle=0, steering=0, enable=0, estop=0)
         if self.estop_latched:
             self._rise_due_s = None
             return DriveCmd(throttle=0, steering=0, enable=0, estop=1)
         cmd = self._last
         if not live or cmd is None or not cmd.enable or self.rearm_required or self.bus_late:
             self._rise_due_s = None
-            return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
-        if not self._enabled_sent and not self._rise_granted(now_s):
-            return DriveCmd(throttle=0, steering=0, enable=0, estop=0)
+            return stand
+        if not self._enabled_sent and not self._rise_confirmed(now_s):
+            if self.rearm_required:  # refused just now: stand until the client re-arms
+                return stand
+            last_s = self._last_frame_s
+            if last_s is not None and now_s - last_s < RISE_PAUSE_MAX_S:
+                return None
+            return stand  # feed the firmware's deadman; the rise keeps waiting
         return DriveCmd(
             throttle=_clamp(cmd.throttle_pct, cfg.max_throttle_pct),
             steering=_clamp(cmd.steering_pct, cfg.max_steering_pct),
@@ -354,35 +367,31 @@ class TeleopController:
             estop=0,
         )
 
-    def _rise_granted(self, now_s: float) -> bool:
-        """The frame at ``now_s`` would raise enable 0 -> 1: has a STATUS confirmed it?"""
+    def _rise_confirmed(self, now_s: float) -> bool:
+        """The frame at ``now_s`` would raise enable 0 -> 1: has a STATUS stamped after the
+        last DRIVE_CMD (and no longer than ``rise_max_status_gap_s`` after the one before it),
+        not a BOOT one?  Starts, times and refuses the wait (module docstring)."""
+        cfg = self.config
+        last_s, status_s, prev_s = self._last_frame_s, self._status_s, self._status_prev_s
+        confirmed = (
+            last_s is not None
+            and status_s is not None
+            and self._status_ready
+            and status_s >= last_s + RISE_SEND_MARGIN_S
+            and (prev_s is None or status_s - prev_s <= cfg.rise_max_status_gap_s)
+        )
         due_s = self._rise_due_s
-        if due_s is None:  # the rise is due now
-            if self._status_after_last_frame():
-                self.rise_wait_last_s = 0.0
-                return True
-            self._rise_due_s = due_s = now_s  # it waits for a STATUS stamped after now
-            self._rise_ref_s = self._status_s
-            self._rise_confirmed = False
-            self.counters.rise_holds += 1
-        if self._rise_confirmed:
+        if confirmed:
             self._rise_due_s = None
-            self.rise_wait_last_s = wait_s = max(now_s - due_s, 0.0)
+            self.rise_wait_last_s = wait_s = 0.0 if due_s is None else max(now_s - due_s, 0.0)
             self.rise_wait_max_s = max(self.rise_wait_max_s, wait_s)
             return True
-        ref_s = due_s if self._rise_ref_s is None else self._rise_ref_s
-        if now_s - ref_s > self.config.rise_max_status_gap_s:  # none can come in time now
+        if due_s is None:  # the rise is due now: it waits
+            self._rise_due_s = due_s = now_s
+            self.counters.rise_holds += 1
+        if now_s - due_s > cfg.rise_max_status_gap_s:  # no STATUS came to confirm it
             self._refuse_rise()
         return False
-
-    def _status_after_last_frame(self) -> bool:
-        """The newest STATUS came after the last DRIVE_CMD (enable 0) had gone out
-        (:data:`RISE_SEND_MARGIN_S`): an STM32 that reset after it has seen no enable 0 since,
-        so it does not obey the enable 1 now -- the rise needs no wait."""
-        last_s, status_s, prev_s = self._last_frame_s, self._status_s, self._status_prev_s
-        if last_s is None or status_s is None or status_s < last_s + RISE_SEND_MARGIN_S:
-            return False
-        return prev_s is None or status_s - prev_s <= self.config.rise_max_status_gap_s
 
     def aux_frame(self) -> AuxCmd:
         """Lights/buzzer as last commanded (they keep their state without fresh commands)."""
@@ -418,8 +427,10 @@ class TeleopController:
         c = self.counters
         out: list[DriveCmd | AuxCmd | HostHeartbeat] = []
         if _is_due(self._next_drive_s, now_s):
-            out.append(self.drive_frame(now_s))
-            c.drive_frames += 1
+            drive = self.drive_frame(now_s)
+            if drive is not None:
+                out.append(drive)
+                c.drive_frames += 1
             self._next_drive_s = _next(self._next_drive_s, now_s, cfg.drive_period_s)
         aux = self.aux_frame()
         if aux != self._aux_sent or _is_due(self._next_aux_s, now_s):

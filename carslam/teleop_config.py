@@ -37,8 +37,9 @@ class TeleopConfig:
         0.5,
         min=0.15,
         max=5.0,
-        doc="a rise of enable (0 -> 1) waits for an STM32_STATUS stamped after it; one that"
-        " does not come within this of the STATUS before it refuses the rise (re-arm required)",
+        doc="a rise of enable (0 -> 1) waits for an STM32_STATUS stamped after the last"
+        " DRIVE_CMD; none within this long, or a gap this long in the STATUS stream before"
+        " it, refuses the rise (re-arm required)",
     )
     aux_period_s: float = setting(
         0.5, min=0.05, max=5.0, doc="AUX_CMD is repeated at least this often"

@@ -62,6 +62,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+#: a receive stamp this far ahead of the wall clock means the clock was stepped back since
+#: (kernel stamps and ``time.time()`` are the same clock: a frame is never stamped later)
+STAMP_AHEAD_S = 0.002
+
 Cleanup = list[tuple[str, Callable[[], Any]]]
 
 
@@ -258,16 +262,23 @@ class Daemon:
             )
         if msg.timestamp and not self.data_clock and self.gateway.status_frames() != status_frames:
             # a valid STATUS, after what it revealed: it may confirm a waiting rise of enable
-            self.teleop.status_seen(self._mono_stamp(float(msg.timestamp)))
+            stamp_s = self._mono_stamp(float(msg.timestamp))
+            if stamp_s is not None:
+                self.teleop.status_seen(stamp_s, ready=info.state_name != "BOOT")
         for pose in poses:
             self._publish_pose(pose)
         self.slam.put(pairs)
 
-    def _mono_stamp(self, stamp_s: float) -> float:
+    def _mono_stamp(self, stamp_s: float) -> float | None:
         """A receive timestamp (wall clock) on the drive loop's monotonic clock, through the
-        offset between the two now (never later than now)."""
-        mono_s = self.tx.mono_clock()
-        return min(stamp_s - (time.time() - mono_s), mono_s)
+        offset between the two now; None for a stamp later than the wall clock now (it was
+        stepped back since: the frame would look newer than it is -- the unsafe direction for
+        a rise of enable, which it must not confirm; stepped forward, it looks older)."""
+        mono_s, wall_s = self.tx.mono_clock(), time.time()
+        if stamp_s > wall_s + STAMP_AHEAD_S:
+            self.counters.status_stamps_ahead += 1
+            return None
+        return min(stamp_s - (wall_s - mono_s), mono_s)
 
     def _publish_pose(self, pose: OdometryPose) -> None:
         x, y, yaw = pose_map = self.poses.to_map(pose)

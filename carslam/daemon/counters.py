@@ -28,6 +28,9 @@ class DaemonCounters:
     teleop_commands: int = 0
     firmware_deadman_trips: int = 0  #: the STM32 reported cmd_timeout while we drove
     estop_persist_errors: int = 0  #: the e-stop latch could not be written or removed
+    #: STATUS frames stamped after the wall clock's now (it was stepped back): not used to
+    #: confirm a rise of enable
+    status_stamps_ahead: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)

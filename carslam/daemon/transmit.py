@@ -106,6 +106,7 @@ class Transmitter:
         self.bus: can.BusABC | None = None
         self.recorder: RotatingCandumpRecorder | None = None
         self.ticks = 0  #: teleop loop iterations (the watchdog's "the loop runs")
+        self._rise_refusals_logged = 0
         self.lateness = LatenessWindow(LATENESS_WINDOW_S)
         self._tx_counter: Counter[int] = Counter()
 
@@ -145,8 +146,23 @@ class Transmitter:
             self._tick_s = now
             for frame in self.teleop.due(now):
                 self.send(frame)
+            self._log_rise_refusals()
             delay = self.teleop.next_due_s() - self.mono_clock()
             await asyncio.sleep(min(max(delay, 0.001), self.config.teleop.drive_period_s))
+
+    def _log_rise_refusals(self) -> None:
+        """A refused rise of enable (no STM32_STATUS came to confirm it) is logged: 1st, 2nd,
+        4th, 8th ... (a bus without STATUS would refuse every rise)."""
+        n = self.teleop.counters.rise_refusals
+        if n != self._rise_refusals_logged:
+            self._rise_refusals_logged = n
+            if n & (n - 1) == 0:
+                log.warning(
+                    "a rise of enable was refused (%d so far): no STM32_STATUS stamped after the"
+                    " last DRIVE_CMD within teleop.rise_max_status_gap_s -- an STM32 reset"
+                    " cannot be ruled out; standing until the client re-arms (enable 0 -> 1)",
+                    n,
+                )
 
     def arrival_s(self, now_s: float) -> float:
         """The earliest a command taken at ``now_s`` may have arrived (see the module doc)."""

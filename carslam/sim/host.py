@@ -98,7 +98,8 @@ class SimHost:
         ):
             self.teleop.stm32_restarted()
             self.rearms += 1
-        self.teleop.status_seen(msg.timestamp - clock_offset_s)
+        ready = status.state != Stm32State.BOOT
+        self.teleop.status_seen(msg.timestamp - clock_offset_s, ready=ready)
 
     def frames(self, cmd: DriveCommand, now_s: float) -> list[HostFrame]:
         """The numbered frames the host sends at ``now_s`` for the drive's command ``cmd``."""

@@ -48,11 +48,14 @@ class _Daemon:
 
 
 def _rise(ctl: TeleopController, t: float) -> DriveCmd:
-    """The frame at ``t`` raises enable 0 -> 1: held until an STM32_STATUS stamped after ``t``
-    comes in (reported 1 ms later, as the daemon does); then the frame 2 ms later."""
-    assert ctl.drive_frame(t).enable == 0
-    ctl.status_seen(t + 0.001)
-    return ctl.drive_frame(t + 0.002)
+    """The frame at ``t`` raises enable 0 -> 1: withheld (or enable 0) until an STM32_STATUS
+    stamped after the last DRIVE_CMD comes in (6 ms after ``t``); then the frame 1 ms later."""
+    held = ctl.drive_frame(t)
+    assert held is None or held.enable == 0
+    ctl.status_seen(t + 0.006)
+    f = ctl.drive_frame(t + 0.007)
+    assert f is not None
+    return f
 
 
 def _driving(d: _Daemon) -> ExploreDriver:

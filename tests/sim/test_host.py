@@ -36,7 +36,9 @@ def test_schedule_on_the_simulated_clock_never_slips_a_tick() -> None:
     host = SimHost()
     seen: dict[type, list[float]] = {DriveCmd: [], AuxCmd: [], HostHeartbeat: []}
     counters: dict[type, list[int]] = {DriveCmd: [], AuxCmd: [], HostHeartbeat: []}
-    for t in _ticks(3000).tolist():  # 60 s: float rounding of the deadlines must not matter
+    for i, t in enumerate(_ticks(3000).tolist()):  # 60 s: float rounding must not matter
+        if i % 5 == 1:  # the STM32's STATUS at 10 Hz (a rise of enable waits for one)
+            host.observe(_status(Stm32State.IDLE, t=t - 0.001))
         for f in host.frames(DriveCommand(20, 10, True), t):
             seen[type(f)].append(t)
             counters[type(f)].append(f.counter)
@@ -71,15 +73,23 @@ def _status(state: Stm32State, flags: int = 0, t: float = 0.0) -> can.Message:
     return encode(Stm32Status(state=state, fault_flags=flags), timestamp=t)
 
 
-def _drive(host: SimHost, t: float) -> DriveCmd:
-    return next(f for f in host.frames(DriveCommand(20, 0, True), t) if isinstance(f, DriveCmd))
+def _drive(host: SimHost, t: float) -> DriveCmd | None:
+    """The DRIVE_CMD the host sends at ``t`` (None: withheld while a rise of enable waits)."""
+    frames = host.frames(DriveCommand(20, 0, True), t)
+    return next((f for f in frames if isinstance(f, DriveCmd)), None)
+
+
+def _enable(host: SimHost, t: float) -> int:
+    f = _drive(host, t)
+    assert f is not None, f"the DRIVE_CMD at {t} was withheld"
+    return f.enable
 
 
 def _start(host: SimHost) -> None:
     """Drive from t = 0: the rise is confirmed by the STATUS stamped 0.01."""
-    assert _drive(host, 0.0).enable == 0
+    assert _enable(host, 0.0) == 0
     host.observe(_status(Stm32State.IDLE, t=0.01))
-    assert _drive(host, 0.02).enable == 1
+    assert _enable(host, 0.02) == 1
 
 
 def test_deadman_failsafe_is_answered_with_one_enable_0() -> None:
@@ -87,11 +97,11 @@ def test_deadman_failsafe_is_answered_with_one_enable_0() -> None:
     _start(host)
     host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT, t=0.03))
     assert host.rearms == 1
-    assert _drive(host, 0.04).enable == 0  # FAILSAFE -> IDLE
+    assert _enable(host, 0.04) == 0  # FAILSAFE -> IDLE
     host.observe(_status(Stm32State.FAILSAFE, FaultFlag.CMD_TIMEOUT, t=0.045))  # not yet seen
     assert host.rearms == 1
     # the drive goes on: that STATUS came after the enable 0 (no reset since can obey enable 1)
-    assert _drive(host, 0.06).enable == 1
+    assert _enable(host, 0.06) == 1
 
 
 def test_a_restart_while_driving_is_answered_with_enable_0() -> None:
@@ -101,22 +111,22 @@ def test_a_restart_while_driving_is_answered_with_enable_0() -> None:
     assert host.rearms == 0
     host.observe(_status(Stm32State.BOOT, t=0.03))  # restarted while we drove
     assert host.rearms == 1
-    assert _drive(host, 0.04).enable == 0  # BOOT -> IDLE
-    assert _drive(host, 0.06).enable == 0  # the rise waits for a STATUS after it
+    assert _enable(host, 0.04) == 0  # BOOT -> IDLE
+    assert _drive(host, 0.06) is None  # the rise waits for a STATUS after the last frame
     host.observe(_status(Stm32State.IDLE, t=0.07))
-    assert _drive(host, 0.08).enable == 1
+    assert _enable(host, 0.08) == 1
 
 
 def test_a_restart_while_a_rise_waits_is_answered_with_enable_0() -> None:
     host = SimHost()
     host.observe(_status(Stm32State.IDLE, t=0.0))
-    assert _drive(host, 0.02).enable == 0  # the rise waits ...
+    assert _enable(host, 0.02) == 0  # the rise waits ...
     host.observe(_status(Stm32State.BOOT, t=0.015))  # ... and a restart (stamped before) shows
     assert host.rearms == 1 and host.teleop.rearm_required
-    assert _drive(host, 0.04).enable == 0  # the re-arm: enable 0 once
-    assert _drive(host, 0.06).enable == 0  # the new rise waits for a STATUS after it
+    assert _enable(host, 0.04) == 0  # the re-arm: enable 0 once
+    assert _drive(host, 0.06) is None  # the new rise waits for a STATUS after it
     host.observe(_status(Stm32State.IDLE, t=0.1))
-    assert _drive(host, 0.12).enable == 1
+    assert _enable(host, 0.12) == 1
 
 
 def test_pose_snapshot_is_whole_while_another_thread_steps_the_car() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from carslam.config import build
@@ -28,12 +30,22 @@ def _run(ctl: TeleopController, t0: float, t1: float, step: float = 0.001, statu
 
 
 def _rise(ctl: TeleopController, t: float) -> DriveCmd:
-    """The frame at ``t`` raises enable 0 -> 1: it is held (enable 0) until an STM32_STATUS
-    stamped after ``t`` comes in (reported 1 ms later); then the frame 2 ms later drives."""
+    """The frame at ``t`` raises enable 0 -> 1: it is withheld (None; enable 0 when no DRIVE_CMD
+    went out yet) until an STM32_STATUS stamped after the last DRIVE_CMD comes in (stamped
+    6 ms after ``t``, past :data:`RISE_SEND_MARGIN_S`); then the frame 1 ms later drives."""
     held = ctl.drive_frame(t)
-    assert (held.enable, held.throttle, held.estop) == (0, 0, 0)
-    ctl.status_seen(t + 0.001)
-    return ctl.drive_frame(t + 0.002)
+    assert held is None or (held.enable, held.throttle, held.estop) == (0, 0, 0)
+    ctl.status_seen(t + 0.006)
+    f = ctl.drive_frame(t + 0.007)
+    assert f is not None
+    return f
+
+
+def _frame(ctl: TeleopController, t: float) -> DriveCmd:
+    """The DRIVE_CMD at ``t``, which must not be withheld."""
+    f = ctl.drive_frame(t)
+    assert f is not None, f"the DRIVE_CMD at {t} was withheld"
+    return f
 
 
 def test_drive_every_20_ms_and_heartbeat_every_100_ms() -> None:
@@ -195,12 +207,12 @@ def test_firmware_deadman_while_driving_requires_rearm() -> None:
     assert not ctl.firmware_failsafe()  # standing: FAILSAFE clears with our enable 0
     ctl.command(TeleopCommand(seq=1, throttle_pct=20, enable=True), 0.0)
     assert not any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.0))  # the rise waits
-    ctl.status_seen(0.001)
+    ctl.status_seen(0.006)  # stamped after that enable-0 frame (and the send margin)
     assert any(isinstance(f, DriveCmd) and f.enable for f in ctl.due(0.02))
     assert ctl.firmware_failsafe()  # the host was driving and went silent
     assert not ctl.firmware_failsafe()  # counted once
     ctl.command(TeleopCommand(seq=2, throttle_pct=20, enable=True), 0.05)
-    assert ctl.drive_frame(0.06).enable == 0
+    assert _frame(ctl, 0.06).enable == 0
     ctl.command(TeleopCommand(seq=3, enable=False), 0.07)
     ctl.command(TeleopCommand(seq=4, throttle_pct=20, enable=True), 0.08)
     assert _rise(ctl, 0.09).enable == 1
@@ -272,17 +284,17 @@ def test_estop_accepted_with_stale_seq_and_teleop_disabled() -> None:
     assert off.estop_latched and off.drive_frame(0.0).estop == 1
 
 
-# -- a rise of enable waits for a STATUS stamped after it ---------------------------------------
+# -- a rise of enable waits for a STATUS stamped after the last DRIVE_CMD ----------------------
 
 
 def _armed(t: float = 0.0, **over: object) -> TeleopController:
     """A controller that has seen the STM32's STATUS at 10 Hz up to ``t`` and a client's
-    enable = 0 (armed, standing)."""
+    enable = 0 (armed, standing), its last DRIVE_CMD (enable 0) sent at ``t``."""
     ctl = _ctl(**over)
     for k in range(round(t / 0.1) + 1):
         ctl.status_seen(k * 0.1)
     ctl.command(TeleopCommand(seq=1, enable=False), t)
-    assert ctl.drive_frame(t).enable == 0
+    assert _frame(ctl, t).enable == 0
     return ctl
 
 
@@ -290,41 +302,71 @@ def _go(ctl: TeleopController, seq: int, t: float) -> None:
     ctl.command(TeleopCommand(seq=seq, throttle_pct=25, enable=True), t)
 
 
-def test_a_rise_waits_for_a_status_stamped_after_it_was_due() -> None:
+def test_a_rise_waits_for_a_status_stamped_after_the_last_drive_cmd() -> None:
     ctl = _armed(1.0)
     _go(ctl, 2, 1.01)
-    assert ctl.drive_frame(1.02).enable == 0  # the rise is due at 1.02: held
+    assert ctl.drive_frame(1.02) is None  # the rise is due: withheld, waiting for a STATUS
     assert ctl.rise_waiting and ctl.counters.rise_holds == 1
-    ctl.status_seen(1.015)  # stamped before the rise was due, read after it: no proof
+    ctl.status_seen(1.003)  # stamped within the send margin of the last frame: no proof
     _go(ctl, 3, 1.03)
-    assert ctl.drive_frame(1.04).enable == 0
-    ctl.status_seen(1.1)  # stamped after it: the STM32 did not restart meanwhile
+    assert ctl.drive_frame(1.04) is None
+    ctl.status_seen(1.1)  # stamped after it, read late: no frame went out meanwhile
     _go(ctl, 4, 1.11)
-    f = ctl.drive_frame(1.12)
+    f = _frame(ctl, 1.12)
     assert (f.enable, f.throttle) == (1, 25) and not ctl.rise_waiting
     assert ctl.rise_wait_last_s == pytest.approx(0.1)
     _go(ctl, 5, 1.13)
-    ctl.drive_frame(1.14)  # driving on: no new hold
+    assert _frame(ctl, 1.14).enable == 1  # driving on: no new hold
     assert ctl.counters.rise_holds == 1 and ctl.counters.rise_refusals == 0
+    assert ctl.counters.rise_withheld_frames == 2
+
+
+def test_a_boot_status_confirms_nothing() -> None:
+    ctl = _armed(1.0)
+    _go(ctl, 2, 1.01)
+    assert ctl.drive_frame(1.02) is None
+    ctl.status_seen(1.05, ready=False)  # BOOT (the caller reports a restart it reveals first)
+    assert ctl.drive_frame(1.06) is None
+    ctl.status_seen(1.09)
+    assert _frame(ctl, 1.1).enable == 1
+
+
+def test_withheld_frames_never_starve_the_firmware_deadman() -> None:
+    """While a rise waits, a DRIVE_CMD (enable 0) still goes out RISE_PAUSE_MAX_S after the
+    last: the firmware's 200 ms deadman never trips on the wait."""
+    from carslam.teleop import RISE_PAUSE_MAX_S
+
+    ctl = _armed(1.0)
+    _go(ctl, 2, 1.005)
+    sent = [1.0]
+    for k in range(1, 20):  # 20 ms ticks, no STATUS
+        t = 1.0 + 0.02 * k
+        for f in ctl.due(t):
+            if isinstance(f, DriveCmd):
+                assert f.enable == 0
+                sent.append(t)
+    gaps = [b - a for a, b in itertools.pairwise(sent)]
+    assert gaps and max(gaps) <= RISE_PAUSE_MAX_S + 0.02 + 1e-9
+    assert ctl.counters.rise_withheld_frames > 0 and not ctl.rearm_required
 
 
 def test_a_restart_seen_while_a_rise_waits_requires_a_rearm() -> None:
     ctl = _armed(1.0)
     _go(ctl, 2, 1.01)
-    assert ctl.drive_frame(1.02).enable == 0
+    assert ctl.drive_frame(1.02) is None
     ctl.stm32_restarted()  # the BOOT status (stamped 1.05, read late) reveals a restart ...
-    ctl.status_seen(1.05)  # ... and is reported after that: it confirms nothing
+    ctl.status_seen(1.05, ready=False)  # ... and is reported after that: it confirms nothing
     for i, t in enumerate((1.06, 1.08, 1.2, 1.5)):
         _go(ctl, 3 + i, t - 0.005)
         ctl.status_seen(t - 0.001)
-        assert ctl.drive_frame(t).enable == 0  # the client's enable 1 does not drive
+        assert _frame(ctl, t).enable == 0  # the client's enable 1 does not drive
     assert ctl.rearm_required and ctl.counters.rearms == 1
     ctl.command(TeleopCommand(seq=10, enable=False), 1.52)  # the re-arm
     _go(ctl, 11, 1.53)
-    assert ctl.drive_frame(1.54).enable == 0  # and the rise after it waits too
+    assert ctl.drive_frame(1.54) is None  # and the rise after it waits too
     ctl.status_seen(1.6)
     _go(ctl, 12, 1.6)
-    assert ctl.drive_frame(1.62).enable == 1
+    assert _frame(ctl, 1.62).enable == 1
 
 
 def test_every_rise_waits_after_the_deadman_bus_late_and_an_estop_release() -> None:
@@ -339,17 +381,17 @@ def test_every_rise_waits_after_the_deadman_bus_late_and_an_estop_release() -> N
             ctl.bus_late = True
         elif cause == "estop":
             ctl.command(TeleopCommand(seq=seq, estop=True), t)
-            assert ctl.drive_frame(t + 0.005).estop == 1  # at once, rise or not
+            assert _frame(ctl, t + 0.005).estop == 1  # at once, rise or not
             ctl.command(TeleopCommand(seq=seq + 1, enable=False), t + 0.01)  # release
             seq += 2
-        assert ctl.drive_frame(t + 0.01).enable == 0  # the last enable 0 before the rise
+        assert _frame(ctl, t + 0.01).enable == 0  # the last enable 0 before the rise
         ctl.bus_late = False
         _go(ctl, seq, t + 0.015)
-        assert ctl.drive_frame(t + 0.02).enable == 0, cause  # no STATUS since: held
+        assert ctl.drive_frame(t + 0.02) is None, cause  # no STATUS since: withheld
         assert ctl.counters.rise_holds == holds
         ctl.status_seen(t + 0.03)
         _go(ctl, seq + 1, t + 0.035)
-        assert ctl.drive_frame(t + 0.04).enable == 1, cause
+        assert _frame(ctl, t + 0.04).enable == 1, cause
         seq, t = seq + 2, t + 0.05
     assert ctl.counters.rise_refusals == 0 and ctl.counters.estops == 1
     assert ctl.counters.deadman_trips == 1 and ctl.counters.bus_lag_holds == 1
@@ -358,22 +400,22 @@ def test_every_rise_waits_after_the_deadman_bus_late_and_an_estop_release() -> N
 def test_a_status_after_the_last_enable_0_frame_lets_the_rise_go_at_once() -> None:
     """An STM32 that reset after that STATUS has seen no enable 0 since: it ignores enable 1."""
     ctl = _armed(1.0)
-    assert ctl.drive_frame(1.02).enable == 0
+    assert _frame(ctl, 1.02).enable == 0
     ctl.status_seen(1.03)  # 10 ms after the last (enable 0) frame went out
     _go(ctl, 2, 1.035)
-    assert ctl.drive_frame(1.04).enable == 1
+    assert _frame(ctl, 1.04).enable == 1
     assert ctl.counters.rise_holds == 0 and ctl.rise_wait_last_s == 0.0
     ctl = _armed(1.0)
-    assert ctl.drive_frame(1.02).enable == 0
+    assert _frame(ctl, 1.02).enable == 0
     ctl.status_seen(1.022)  # within the send margin: the frame may not have been out yet
     _go(ctl, 2, 1.035)
-    assert ctl.drive_frame(1.04).enable == 0 and ctl.counters.rise_holds == 1
+    assert ctl.drive_frame(1.04) is None and ctl.counters.rise_holds == 1
 
 
 def test_an_estop_while_a_rise_waits_is_sent_at_once() -> None:
     ctl = _armed(0.0)
     _go(ctl, 2, 0.01)
-    assert [f.enable for f in ctl.due(0.02) if isinstance(f, DriveCmd)] == [0]
+    assert not [f for f in ctl.due(0.02) if isinstance(f, DriveCmd)]  # withheld: the rise waits
     ctl.command(TeleopCommand(seq=3, estop=True), 0.025)
     ctl.status_seen(0.03)  # the STATUS that would have confirmed the rise
     _go(ctl, 4, 0.035)
@@ -385,24 +427,27 @@ def test_an_estop_while_a_rise_waits_is_sent_at_once() -> None:
 def test_no_status_within_the_bound_refuses_the_rise() -> None:
     ctl = _armed(1.0, rise_max_status_gap_s=0.3)
     _go(ctl, 2, 1.05)
-    assert ctl.drive_frame(1.06).enable == 0
-    for i, t in enumerate((1.1, 1.2, 1.29)):  # no STATUS since the one at 1.0
+    assert ctl.drive_frame(1.06) is None  # the rise is due at 1.06
+    for i, t in enumerate((1.1, 1.2, 1.29, 1.35)):  # no STATUS since the one at 1.0
         _go(ctl, 3 + i, t)
-        assert ctl.drive_frame(t).enable == 0 and not ctl.rearm_required
-    _go(ctl, 9, 1.31)
-    assert ctl.drive_frame(1.31).enable == 0
+        f = ctl.drive_frame(t)
+        assert (f is None or f.enable == 0) and not ctl.rearm_required
+    _go(ctl, 9, 1.37)
+    assert _frame(ctl, 1.37).enable == 0
     assert ctl.rearm_required and ctl.counters.rise_refusals == 1  # a reset may hide there
     ctl.status_seen(1.4)  # the stream is back: the client must re-arm all the same
     _go(ctl, 10, 1.41)
-    assert ctl.drive_frame(1.42).enable == 0
+    assert _frame(ctl, 1.42).enable == 0
     # a STATUS after the rise that came too long after the one before: refused as well
     ctl = _armed(1.0, rise_max_status_gap_s=0.3)
     _go(ctl, 2, 1.05)
-    assert ctl.drive_frame(1.06).enable == 0
+    assert ctl.drive_frame(1.06) is None
     ctl.status_seen(1.35)  # 350 ms after the one before (a reset's BOOT may have been lost)
     _go(ctl, 3, 1.36)
-    assert ctl.drive_frame(1.36).enable == 0 and ctl.counters.rise_refusals == 1
-    # a stream already silent when the rise is due: refused at once
+    assert _frame(ctl, 1.36).enable == 0 and ctl.counters.rise_refusals == 1
+    # a stream silent before the rise was due: its first STATUS after the gap refuses it
     ctl = _armed(1.0, rise_max_status_gap_s=0.3)
     _go(ctl, 2, 1.4)
-    assert ctl.drive_frame(1.4).enable == 0 and ctl.counters.rise_refusals == 1
+    assert _frame(ctl, 1.4).enable == 0  # 0.4 s since the last frame: not withheld
+    ctl.status_seen(1.45)
+    assert _frame(ctl, 1.46).enable == 0 and ctl.counters.rise_refusals == 1
