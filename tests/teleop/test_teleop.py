@@ -451,3 +451,38 @@ def test_no_status_within_the_bound_refuses_the_rise() -> None:
     assert _frame(ctl, 1.4).enable == 0  # 0.4 s since the last frame: not withheld
     ctl.status_seen(1.45)
     assert _frame(ctl, 1.46).enable == 0 and ctl.counters.rise_refusals == 1
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.015, 0.035, 0.06, 0.09])
+def test_no_drive_cmd_between_the_confirming_status_and_the_rise(lag_s: float) -> None:
+    """The invariant the rule is for, on a 20 ms tick grid with STATUS every 100 ms read
+    ``lag_s`` late: before every rising edge of enable, a STATUS (not BOOT) stamped after the
+    last DRIVE_CMD came in -- so an STM32 reset after that STATUS has had no enable 0 since and
+    ignores the enable 1.  The rise still comes, and the DRIVE_CMD never pause 200 ms."""
+    ctl = _ctl()
+    statuses = [0.0305 + 0.1 * k for k in range(40)]  # stamps; read at stamp + lag_s
+    read = 0
+    sent: list[tuple[float, DriveCmd]] = []
+    rises = []
+    for k in range(150):  # 3 s
+        t = 0.02 * k
+        while read < len(statuses) and statuses[read] + lag_s <= t:
+            ctl.status_seen(statuses[read])
+            read += 1
+        if k % 50 == 0:  # every second: the client re-arms (enable 0), then drives
+            ctl.command(TeleopCommand(seq=2 * k + 1, enable=False), t)
+        else:
+            ctl.command(TeleopCommand(seq=2 * k + 2, throttle_pct=20, enable=True), t)
+        f = ctl.drive_frame(t)
+        if f is None:
+            continue
+        if f.enable and sent and not sent[-1][1].enable:
+            last_s = sent[-1][0]
+            seen = statuses[:read]
+            assert any(last_s < s <= t for s in seen), (lag_s, t, last_s)
+            rises.append(t)
+        sent.append((t, f))
+    assert len(rises) == 3, rises  # one after each re-arm
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(sent)]
+    assert max(gaps) < 0.2 - 0.02
+    assert ctl.counters.rise_refusals == 0
