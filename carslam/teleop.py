@@ -31,9 +31,9 @@ frames whose time has come (docs/protocol.md):
   and is not a BOOT status: an STM32 that reset after that STATUS has seen no enable 0 since,
   so it ignores the enable 1; one that reset before it said BOOT there (a restart:
   ``rearm_required`` as above).  While a rise waits (``rise_holds``) the DRIVE_CMD are
-  withheld -- the STATUS must come after the last one, whatever the read lag -- but never
-  longer than :data:`RISE_PAUSE_MAX_S` since the last one went out (the firmware's deadman is
-  200 ms): then an enable-0 frame goes out and the wait goes on.  A rise that waited
+  withheld -- the STATUS must come after the last one, whatever the read lag -- but they are
+  never more than :data:`RISE_MAX_GAP_S` apart (the firmware's deadman is 200 ms): an enable-0
+  frame goes out then, and the wait goes on.  A rise that waited
   ``rise_max_status_gap_s``, or a gap that long in the STATUS stream before the confirming
   one (a reset whose BOOT status was lost could hide in it), is refused: re-arm required,
   counted in ``rise_refusals``.  A rise thus comes up to one STATUS period (100 ms) plus the
@@ -134,11 +134,12 @@ GRID_TOLERANCE_S = 1e-4
 #: a STATUS stamped this long after the last DRIVE_CMD was made came after that frame was on
 #: the bus (the frame waits a little in the send queue): it confirms a rise of enable
 RISE_SEND_MARGIN_S = 0.005
-#: while a rise waits, DRIVE_CMD are withheld at most this long after the last one went out
-#: (the firmware's deadman trips at 200 ms; the drive loop's own lateness comes on top): a
-#: STATUS stamped after it confirms the rise if read within this of that frame, so a read lag
-#: up to ~40 ms never delays a rise by more than one STATUS period
-RISE_PAUSE_MAX_S = 0.14
+#: while a rise waits, DRIVE_CMD are withheld, but never so long that two of them come more
+#: than this apart (the next tick's period and the loop's recent lateness counted in): the
+#: firmware's deadman trips at 200 ms.  A STATUS stamped after the last frame confirms the
+#: rise if it is read before the next one goes out, so a read lag up to ~30 ms never delays a
+#: rise by more than one STATUS period (100 ms)
+RISE_MAX_GAP_S = 0.15
 
 
 #: sessions whose last sequence number is remembered (least recently heard forgotten first)
@@ -357,7 +358,8 @@ class TeleopController:
             if self.rearm_required:  # refused just now: stand until the client re-arms
                 return stand
             last_s = self._last_frame_s
-            if last_s is not None and now_s - last_s < RISE_PAUSE_MAX_S:
+            next_gap_s = None if last_s is None else now_s - last_s + cfg.drive_period_s
+            if next_gap_s is not None and next_gap_s + self.tick_lateness_s <= RISE_MAX_GAP_S:
                 return None
             return stand  # feed the firmware's deadman; the rise keeps waiting
         return DriveCmd(

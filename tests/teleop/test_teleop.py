@@ -332,9 +332,9 @@ def test_a_boot_status_confirms_nothing() -> None:
 
 
 def test_withheld_frames_never_starve_the_firmware_deadman() -> None:
-    """While a rise waits, a DRIVE_CMD (enable 0) still goes out RISE_PAUSE_MAX_S after the
-    last: the firmware's 200 ms deadman never trips on the wait."""
-    from carslam.teleop import RISE_PAUSE_MAX_S
+    """While a rise waits, DRIVE_CMD (enable 0) still go out at most RISE_MAX_GAP_S apart:
+    the firmware's 200 ms deadman never trips on the wait."""
+    from carslam.teleop import RISE_MAX_GAP_S
 
     ctl = _armed(1.0)
     _go(ctl, 2, 1.005)
@@ -346,7 +346,7 @@ def test_withheld_frames_never_starve_the_firmware_deadman() -> None:
                 assert f.enable == 0
                 sent.append(t)
     gaps = [b - a for a, b in itertools.pairwise(sent)]
-    assert gaps and max(gaps) <= RISE_PAUSE_MAX_S + 0.02 + 1e-9
+    assert gaps and max(gaps) <= RISE_MAX_GAP_S + 1e-9 and max(gaps) > 0.1
     assert ctl.counters.rise_withheld_frames > 0 and not ctl.rearm_required
 
 
