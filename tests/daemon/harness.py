@@ -23,6 +23,7 @@ import can
 
 from carslam.config import CarslamConfig, config_from_mapping
 from carslam.daemon import Daemon
+from carslam.teleop import TeleopCommand
 from firmware_protocol import codec
 from firmware_protocol.faults import FaultInjector
 from firmware_protocol.frames import DriveCmd, Stm32State
@@ -67,6 +68,7 @@ class Harness:
     host_frames: list[Received] = field(default_factory=list)
     stm32_actions: list[Any] = field(default_factory=list)
     driving_seen: list[float] = field(default_factory=list)
+    _seq: int = 0  #: the last sequence number :meth:`client` sent
 
     async def __aenter__(self) -> Harness:
         self.channel = unique_channel()
@@ -122,6 +124,30 @@ class Harness:
 
     async def run_for(self, seconds: float) -> None:
         await asyncio.sleep(seconds)
+
+    async def client(
+        self,
+        seconds: float,
+        throttle_pct: int,
+        steering_pct: int,
+        *,
+        enable: bool = True,
+        period_s: float = 0.02,
+    ) -> None:
+        """A teleop client for ``seconds``: one command every ``period_s`` (the daemon's
+        ``take_command``, as the command server hands them over), sequence numbers counting on
+        across calls."""
+        for _ in range(round(seconds / period_s)):
+            self._seq += 1
+            self.daemon.take_command(
+                TeleopCommand(
+                    seq=self._seq,
+                    throttle_pct=throttle_pct,
+                    steering_pct=steering_pct,
+                    enable=enable,
+                )
+            )
+            await asyncio.sleep(period_s)
 
     async def stop_stm32(self) -> None:
         self.stop_emulator.set()

@@ -105,37 +105,24 @@ def test_firmware_deadman_after_a_stall_needs_a_rearm(tmp_path: Path) -> None:
         throttle, steering = src.circle_command()
         async with Harness(tmp_path, source=src) as h:
             d = h.daemon
-            seq = iter(range(1, 10_000))
-
-            async def client(seconds: float, enable: bool = True) -> None:
-                for _ in range(round(seconds / 0.05)):
-                    d.take_command(
-                        TeleopCommand(
-                            seq=next(seq),
-                            throttle_pct=throttle,
-                            steering_pct=steering,
-                            enable=enable,
-                        )
-                    )
-                    await asyncio.sleep(0.05)
-
             car = h.emulator.source
             assert isinstance(car, CircleSource)
             await h.run_for(0.3)
-            await client(0.1, enable=False)
-            await client(0.8)
+            await h.client(0.1, throttle, steering, enable=False, period_s=0.05)
+            await h.client(0.8, throttle, steering, period_s=0.05)
             assert car.v_m_s > 0  # driving
             real_send = d.tx.send
             # the daemon "stalls": nothing reaches the bus
             d.tx.send = lambda frame: False  # type: ignore[method-assign]
-            await client(0.4)
+            await h.client(0.4, throttle, steering, period_s=0.05)
             d.tx.send = real_send  # type: ignore[method-assign]
-            await client(0.6)  # the client keeps asking to drive ...
+            # the client keeps asking to drive ...
+            await h.client(0.6, throttle, steering, period_s=0.05)
             assert d.counters.firmware_deadman_trips == 1
             assert d.teleop.rearm_required
             assert car.v_m_s == 0  # ... but the car stands
-            await client(0.1, enable=False)  # re-arm
-            await client(0.6)
+            await h.client(0.1, throttle, steering, enable=False, period_s=0.05)  # re-arm
+            await h.client(0.6, throttle, steering, period_s=0.05)
             assert car.v_m_s > 0
             assert d.gateway.stm32_state().state_name == "DRIVING"
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import asyncio
 import sys
 import time
-from itertools import count
 from pathlib import Path
 from typing import Any
 
@@ -65,25 +64,14 @@ def test_a_reset_read_late_never_drives_on_the_clients_enable_1(tmp_path: Path) 
         src = CircleSource(mode="circle", seed=4)
         throttle, steering = src.circle_command()
         async with Harness(tmp_path, source=src) as h:
-            d, car, seq = h.daemon, h.emulator.source, count(1)
+            d, car = h.daemon, h.emulator.source
             assert isinstance(car, CircleSource)
 
-            async def client(seconds: float, enable: bool = True) -> None:
-                for _ in range(round(seconds / 0.02)):
-                    d.take_command(
-                        TeleopCommand(
-                            seq=next(seq),
-                            throttle_pct=throttle,
-                            steering_pct=steering,
-                            enable=enable,
-                        )
-                    )
-                    await asyncio.sleep(0.02)
-
             await h.run_for(0.3)
-            await client(0.1, enable=False)  # the daemon starts with re-arm required
+            # the daemon starts with re-arm required
+            await h.client(0.1, throttle, steering, enable=False)
             t_go = time.monotonic()
-            await client(0.5)
+            await h.client(0.5, throttle, steering)
             first = _first_enable(h, t_go)
             assert first is not None and first - t_go < 0.15 + 0.03  # 30 ms slack: busy CI
             assert car.v_m_s > 0
@@ -100,7 +88,7 @@ def test_a_reset_read_late_never_drives_on_the_clients_enable_1(tmp_path: Path) 
             # takes the fresh STM32 from BOOT to IDLE) and before the BOOT status is read
             await asyncio.sleep(0.025)
             assert d.gateway.stm32_state().resets == resets  # not read yet
-            await client(0.6)
+            await h.client(0.6, throttle, steering)
             assert d.gateway.stm32_state().resets == resets + 1 and d.teleop.rearm_required
             assert _first_enable(h, t_reset) is None  # no enable 1 on the bus ...
             assert not [t for t in h.driving_seen if t > t_reset]  # ... the STM32 never drove
@@ -108,9 +96,9 @@ def test_a_reset_read_late_never_drives_on_the_clients_enable_1(tmp_path: Path) 
 
             d.gateway.feed = late.real_feed  # type: ignore[method-assign]
             await asyncio.sleep(STATUS_LATE_S + 0.02)  # the delayed STATUS frames are read
-            await client(0.1, enable=False)  # the re-arm
+            await h.client(0.1, throttle, steering, enable=False)  # the re-arm
             t_rearm = time.monotonic()
-            await client(0.6)
+            await h.client(0.6, throttle, steering)
             first = _first_enable(h, t_rearm)
             assert first is not None and first - t_rearm < 0.15 + 0.03
             assert car.v_m_s > 0 and [t for t in h.driving_seen if t > t_rearm]
