@@ -341,22 +341,40 @@ class Processes:
         return t
 
 
+def recorded_or_run(
+    tmp_path_factory: pytest.TempPathFactory,
+    recorded_env: str,
+    name: str,
+    run: Callable[[Path], None],
+    clients: tuple[str, ...] = ("a", "b"),
+) -> Session:
+    """A session of this module or guest_explore.py: the recorded folder ``$recorded_env``
+    judged again (e.g. on a laptop), else ``run`` in a new folder ``name<N>``."""
+    recorded = os.environ.get(recorded_env)
+    if recorded:
+        return load_session(Path(recorded), clients=clients)
+    out = tmp_path_factory.mktemp(name)
+    run(out)
+    return load_session(out, clients=clients)
+
+
+def write_config(out: Path, template: str) -> tuple[Path, str]:
+    """``template`` (a daemon config with ``{channel}``, ``{port}``, ``{router}``) on free
+    ports as ``out/carslam.toml``; that path and the daemon's PUB endpoint."""
+    port = free_port_pair()
+    cfg = out / "carslam.toml"
+    cfg.write_text(template.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
+    return cfg, f"tcp://127.0.0.1:{port}"
+
+
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
-    recorded = os.environ.get(RECORDED_ENV)
-    if recorded:  # judge a recorded session again (its folder), e.g. on a laptop
-        return load_session(Path(recorded))
-    out = tmp_path_factory.mktemp("daemon")
-    run_session(out)
-    return load_session(out)
+    return recorded_or_run(tmp_path_factory, RECORDED_ENV, "daemon", run_session)
 
 
 def run_session(out: Path) -> None:
     """Run the session (module docstring) with everything it records in ``out``."""
-    port = free_port_pair()
-    cfg = out / "carslam.toml"
-    cfg.write_text(CONFIG.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
-    pub = f"tcp://127.0.0.1:{port}"
+    cfg, pub = write_config(out, CONFIG)
     ps = Processes(out)
     start, sigkill = ps.start, ps.sigkill
     times: dict[str, float] = {}

@@ -25,7 +25,6 @@ tests/hil/guest_explore.py`` judges a recorded session again, no guest needed.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -57,14 +56,14 @@ from guest_daemon import (
     assert_stm32_deadman_after_kill,
     bin_path,
     end_session,
-    load_session,
     print_cpu,
+    recorded_or_run,
     wait_for_raw_receivers,
     wait_until,
+    write_config,
 )
 from guest_daemon import CONFIG as DAEMON_CONFIG  # (the module skips without vcan0)
 
-from carslam.transport.config import free_port_pair
 from firmware_protocol.frames import FaultFlag, Stm32State
 
 pytestmark = pytest.mark.hil
@@ -121,20 +120,14 @@ class DriveWatcher(BusWatcher):
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory: pytest.TempPathFactory) -> Session:
-    recorded = os.environ.get(EXPLORE_RECORDED_ENV)
-    if recorded:
-        return load_session(Path(recorded), clients=("e",))
-    out = tmp_path_factory.mktemp("explore")
-    run_session(out)
-    return load_session(out, clients=("e",))
+    return recorded_or_run(
+        tmp_path_factory, EXPLORE_RECORDED_ENV, "explore", run_session, clients=("e",)
+    )
 
 
 def run_session(out: Path) -> None:
     """Run the session (module docstring) with everything it records in ``out``."""
-    port = free_port_pair()
-    cfg = out / "carslam.toml"
-    cfg.write_text(CONFIG.format(channel=CHANNEL, port=port, router=port + 1), encoding="utf-8")
-    pub = f"tcp://127.0.0.1:{port}"
+    cfg, pub = write_config(out, CONFIG)
     ps = Processes(out)
     start = ps.start
     times: dict[str, float] = {}
