@@ -357,9 +357,9 @@ class TeleopController:
         if not self._enabled_sent and not self._rise_confirmed(now_s):
             if self.rearm_required:  # refused just now: stand until the client re-arms
                 return stand
-            last_s = self._last_frame_s
-            next_gap_s = None if last_s is None else now_s - last_s + cfg.drive_period_s
-            if next_gap_s is not None and next_gap_s + self.tick_lateness_s <= RISE_MAX_GAP_S:
+            # withheld while the next frame, as late as recent ticks, still keeps the gap
+            last_s, next_in_s = self._last_frame_s, cfg.drive_period_s + self.tick_lateness_s
+            if last_s is not None and now_s - last_s + next_in_s <= RISE_MAX_GAP_S:
                 return None
             return stand  # feed the firmware's deadman; the rise keeps waiting
         return DriveCmd(

@@ -68,9 +68,8 @@ class HostSide:
 
     def take(self, msg: can.Message) -> None:
         self.frames += 1
-        offset_s = 0.0  # from the frames' wall-clock stamps to the clock of ``due``
-        if self.mono_start_s is not None:
-            offset_s = time.time() - (time.monotonic() - self.mono_start_s)
+        start_s = self.mono_start_s  # from the frames' wall-clock stamps to the clock of ``due``
+        offset_s = 0.0 if start_s is None else self.sender.clock_offset_s(start_s)
         self.sender.observe(msg, offset_s)  # BOOT / FAILSAFE: the re-arm (enable = 0 once)
         for ev in self.receiver.feed(msg):
             self._event(ev)

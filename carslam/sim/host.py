@@ -26,6 +26,7 @@ DRIVE_CMD, every 5th its heartbeat and every 25th the AUX repeat.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any
 
 import can
@@ -71,6 +72,12 @@ class SimHost:
         self._driving = False  #: the last DRIVE_CMD had enable = 1
         self.rearms = 0  #: deadman trips / STM32 restarts answered with enable = 0
         self.last_command = DriveCommand(0, 0, False)
+
+    @staticmethod
+    def clock_offset_s(mono_start_s: float) -> float:
+        """The ``clock_offset_s`` of :meth:`observe` for a host whose ``now_s`` counts from
+        ``mono_start_s`` on the monotonic clock while frames are stamped on the wall clock."""
+        return time.time() - (time.monotonic() - mono_start_s)
 
     def observe(self, msg: can.Message, clock_offset_s: float = 0.0) -> None:
         """A frame from the bus: STATUS FAILSAFE + cmd_timeout or BOOT -> re-arm.

@@ -62,7 +62,7 @@ def _host_loop(
             break
         msg = bus.recv(timeout=0.0)
         while msg is not None:
-            host.observe(msg, time.time() - (time.monotonic() - start))
+            host.observe(msg, host.clock_offset_s(start))
             msg = bus.recv(timeout=0.0)
         t_sim, _ = source.snapshot()
         cmd = source.host_command(t_sim)
