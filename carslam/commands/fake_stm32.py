@@ -117,12 +117,8 @@ def _signals(stop: threading.Event, resets: list[bool]) -> Iterator[None]:
             signal.signal(sig, h)
 
 
-def parse_room(text: str, kind: str = "circle") -> tuple[float, float]:
-    """``--room WxH`` (metres, e.g. ``12x8``) -> (width_m, height_m).
-
-    The pillar scales with the room but the circle does not: for ``kind="circle"`` a room
-    whose circle comes closer than ``WALL_CLEARANCE_M`` to the pillar is refused (the car
-    would collide with it within a lap)."""
+def parse_room(text: str) -> tuple[float, float]:
+    """``--room WxH`` (metres, e.g. ``12x8``) -> (width_m, height_m)."""
     parts = text.lower().split("x")
     try:
         width_m, height_m = (float(v) for v in parts)
@@ -132,15 +128,22 @@ def parse_room(text: str, kind: str = "circle") -> tuple[float, float]:
         ) from None
     if not (3.0 <= width_m <= 50.0 and 3.0 <= height_m <= 50.0):
         raise ConfigError(f"--room sides must be 3..50 m, got {text!r}")
-    if kind == "circle":
-        clearance_m = make_source(kind, 0, False, (width_m, height_m)).pillar_clearance_m()
-        if clearance_m < WALL_CLEARANCE_M:
-            raise ConfigError(
-                f"--room must keep the car's {CIRCLE_RADIUS_M:g} m circle "
-                f"{WALL_CLEARANCE_M:g} m from the pillar, got {text!r} "
-                f"(it comes within {clearance_m:.2f} m)"
-            )
     return width_m, height_m
+
+
+def check_room(source: CircleSource, text: str) -> None:
+    """The pillar scales with the room but the circle does not: a circling car whose circle
+    comes closer than ``WALL_CLEARANCE_M`` to the pillar is refused (it would collide with it
+    within a lap); a standing car needs no clearance."""
+    if source.mode != "circle":
+        return
+    clearance_m = source.pillar_clearance_m()
+    if clearance_m < WALL_CLEARANCE_M:
+        raise ConfigError(
+            f"--room must keep the car's {CIRCLE_RADIUS_M:g} m circle "
+            f"{WALL_CLEARANCE_M:g} m from the pillar, got {text!r} "
+            f"(it comes within {clearance_m:.2f} m)"
+        )
 
 
 def make_source(
@@ -169,9 +172,8 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     if not 3 <= args.n_bins <= 765:
         raise ConfigError(f"--n-bins must be 3..765, got {args.n_bins}")
     spec = parse_faults(args.faults)
-    source = make_source(
-        args.source, args.seed, not args.no_noise, parse_room(args.room, args.source)
-    )
+    source = make_source(args.source, args.seed, not args.no_noise, parse_room(args.room))
+    check_room(source, args.room)
     faults = FaultInjector(spec, seed=args.seed) if spec else None
     emulator = Stm32Emulator(source, faults=faults, n_bins=args.n_bins)
     stop = threading.Event()
