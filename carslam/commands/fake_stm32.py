@@ -3,25 +3,30 @@
 ::
 
     carslam fake-stm32 --interface socketcan --channel vcan0 \\
-        [--faults SPEC] [--source circle|stand] [--room WxH] [--duration S] [--seed N] \\
-        [--record DIR]
+        [--faults SPEC] [--source circle|stand] [--room WxH | --world NAME|FILE.json] \\
+        [--duration S] [--seed N] [--record DIR]
 
 Runs :class:`firmware_protocol.stm32.Stm32Emulator` with a built-in
-:class:`~firmware_protocol.source.CircleSource` until Ctrl-C / SIGTERM or ``--duration``; it
-obeys DRIVE_CMD from the bus exactly like the firmware (BOOT until the first enable=0
-command, 200 ms deadman, estop latch).  SIGUSR1 resets the STM32, SIGUSR2 makes it a watchdog
-reset.  ``--faults`` takes the SPEC of :mod:`firmware_protocol.faults` (docs/fake-stm32.md).
-At the end it prints what it sent, received and injected; ``--report FILE`` also writes that
-as JSON (keys ``emulator``, ``bus``, ``faults``, ``recording``), the ground truth for
-reliability tests (``recording``: frames written to can.log and how many out-of-order
-timestamps the writer had to adjust; null without ``--record``).
+:class:`~firmware_protocol.source.CircleSource` (``--source``, ``--room``) or, with ``--world``,
+the simulator's car (:class:`carslam.sim.SimSource`) in a world ``carslam demo --world`` takes
+(a built-in name such as ``office``, or a world.json) until Ctrl-C / SIGTERM or
+``--duration``; it obeys DRIVE_CMD from the bus exactly like the firmware (BOOT until the
+first enable=0 command, 200 ms deadman, estop latch).  SIGUSR1 resets the STM32, SIGUSR2 makes
+it a watchdog reset.  ``--faults`` takes the SPEC of :mod:`firmware_protocol.faults`
+(docs/fake-stm32.md).  At the end it prints what it sent, received and injected; ``--report
+FILE`` also writes that as JSON (keys ``emulator``, ``bus``, ``faults``, ``recording``), the
+ground truth for reliability tests (``recording``: frames written to can.log and how many
+out-of-order timestamps the writer had to adjust; null without ``--record``).
 ``--record DIR`` writes a recorded drive of everything it sent and received (can.log,
-world.json, truth.csv at 100 Hz, meta.json).
+world.json, truth.csv at 100 Hz, meta.json; with ``--world`` also obstacles.csv when the world
+has moving obstacles).  With ``--world`` the report and meta.json also hold ``world`` and the
+car's ``collisions`` with the world's walls (the simulator's truth).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -30,20 +35,26 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from carslam.errors import ConfigError
-from carslam.io.meta import emulator_meta, open_recording
+from carslam.io.meta import WALL_CLOCK, emulator_meta, open_recording
 from firmware_protocol.bus import open_bus
 from firmware_protocol.faults import FaultInjector, FaultSpec, FaultSpecError
-from firmware_protocol.source import WALL_CLEARANCE_M, CircleSource
-from firmware_protocol.stm32 import Stm32Emulator, run_on_bus
+from firmware_protocol.source import WALL_CLEARANCE_M, CircleSource, SensorSource
+from firmware_protocol.stm32 import PERIOD_10US_5_5HZ, Stm32Emulator, run_on_bus
+
+if TYPE_CHECKING:
+    from carslam.sim.source import SimSource
+    from firmware_protocol.recording import RecordingWriter
 
 log = logging.getLogger(__name__)
 
 INTERFACES = ("virtual", "socketcan")
 CIRCLE_RADIUS_M = 1.0  #: the built-in car's circle round the room's centre
+DEFAULT_SOURCE, DEFAULT_ROOM = "circle", "6x4"  #: the built-in car when neither is given
 
 
 def parse_faults(text: str | None) -> FaultSpec | None:
@@ -78,14 +89,21 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument(
         "--source",
         choices=("circle", "stand"),
-        default="circle",
-        help="built-in car: obeys DRIVE_CMD in its room (circle) or stands still",
+        default=None,
+        help="built-in car: obeys DRIVE_CMD in its room (circle, the default) or stands still",
     )
     p.add_argument(
         "--room",
-        default="6x4",
+        default=None,
         metavar="WxH",
         help="the built-in car's room, width x height in metres, with its pillar (default 6x4)",
+    )
+    p.add_argument(
+        "--world",
+        default=None,
+        metavar="NAME|FILE.json",
+        help="instead of the built-in car: the simulator's car in this world (a built-in, e.g. "
+        "office, or a world.json), obeying DRIVE_CMD; not with --source/--room",
     )
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
     p.add_argument("--seed", type=int, default=0, help="seed of sensor noise and faults")
@@ -166,35 +184,92 @@ def recording_meta(
     )
 
 
+@dataclass
+class Car:
+    """The car behind the fake STM32: its sensor source and what a recording says of it.
+
+    ``sim`` is the simulator's source with ``--world`` (None: the built-in car)."""
+
+    source: SensorSource
+    world: dict[str, Any]  #: the recording's world.json
+    meta: dict[str, Any]  #: the recording's meta.json (completed at the end)
+    period_10us: int
+    sim: SimSource | None = None
+
+    def install_truth(self, emulator: Stm32Emulator, writer: RecordingWriter) -> None:
+        """The truth at 100 Hz into ``writer``, on the bus's wall clock."""
+        if self.sim is not None:
+            self.sim.truth_listener = lambda t_s, x, y, yaw: writer.write_truth(
+                emulator.t0 + t_s, x, y, yaw
+            )
+            return
+        pose = self.source.pose  # type: ignore[attr-defined]  # (CircleSource)
+
+        def on_odometry(t_s: float) -> None:
+            writer.write_truth(emulator.t0 + t_s, *pose())
+
+        emulator.on_odometry = on_odometry
+
+    def outcome(self) -> dict[str, Any]:
+        """With ``--world``: ``world`` (name) and the car's ``collisions`` with its walls."""
+        if self.sim is None:
+            return {}
+        return {
+            "world": self.sim.world.name,
+            "collisions": [dataclasses.asdict(c) for c in self.sim.collisions],
+        }
+
+
+def built_in_car(args: argparse.Namespace, spec: FaultSpec | None) -> Car:
+    kind, room = args.source or DEFAULT_SOURCE, args.room or DEFAULT_ROOM
+    source = make_source(kind, args.seed, not args.no_noise, parse_room(room))
+    check_room(source, room)
+    period_10us = PERIOD_10US_5_5HZ
+    meta = recording_meta(kind, args.seed, args.n_bins, period_10us, spec)
+    return Car(source, source.world(), meta, period_10us)
+
+
+def world_car(args: argparse.Namespace, spec: FaultSpec | None) -> Car:
+    """``--world``: the simulator's car (:class:`carslam.sim.SimSource`, no drive of its own:
+    it obeys the bus), profile ``noisy`` (``ideal`` with ``--no-noise``), the model's lidar
+    rate.  Imported here: the simulator loads numba, the built-in car does not need it."""
+    if args.source is not None or args.room is not None:
+        given = " and ".join(f"--{k}" for k in ("source", "room") if getattr(args, k) is not None)
+        raise ConfigError(
+            f"--world and {given} are mutually exclusive: --world runs the simulator's car in "
+            "that world, --source/--room the built-in car in its room; give one"
+        )
+    from carslam.sim.model import CarModel
+    from carslam.sim.runner import sim_meta
+    from carslam.sim.source import SimSource
+    from carslam.sim.world import load_world
+
+    world = load_world(args.world)
+    model = CarModel.from_profile("ideal" if args.no_noise else "noisy")
+    sim = SimSource(world, model, None, args.seed)
+    period_10us = sim.lidar.period_10us
+    meta = sim_meta(sim, "live", args.n_bins, period_10us, command="fake-stm32", clock=WALL_CLOCK)
+    if spec:
+        meta["faults"] = {"spec": str(spec)}
+    return Car(sim, world.to_json_dict(), meta, period_10us, sim=sim)
+
+
 def _do_fake_stm32(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be positive, got {args.duration}")
     if not 3 <= args.n_bins <= 765:
         raise ConfigError(f"--n-bins must be 3..765, got {args.n_bins}")
     spec = parse_faults(args.faults)
-    source = make_source(args.source, args.seed, not args.no_noise, parse_room(args.room))
-    check_room(source, args.room)
+    car = world_car(args, spec) if args.world is not None else built_in_car(args, spec)
     faults = FaultInjector(spec, seed=args.seed) if spec else None
-    emulator = Stm32Emulator(source, faults=faults, n_bins=args.n_bins)
+    emulator = Stm32Emulator(
+        car.source, faults=faults, n_bins=args.n_bins, period_10us=car.period_10us
+    )
     stop = threading.Event()
     resets: list[bool] = []
-    writer = (
-        open_recording(
-            args.record,
-            source.world(),
-            recording_meta(args.source, args.seed, args.n_bins, emulator.period_10us, spec),
-        )
-        if args.record
-        else None
-    )
-
+    writer = open_recording(args.record, car.world, car.meta) if args.record else None
     if writer is not None:
-        truth = writer
-
-        def on_odometry(t_s: float) -> None:
-            truth.write_truth(emulator.t0 + t_s, *source.pose())
-
-        emulator.on_odometry = on_odometry
+        car.install_truth(emulator, writer)
 
     def on_tick() -> None:
         while resets:
@@ -222,6 +297,11 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
         if writer is not None:
+            if car.sim is not None:
+                writer.meta["duration_s"] = round(emulator.t_s, 3)
+                writer.meta["collisions"] = car.outcome()["collisions"]
+                if car.sim.obstacles is not None:
+                    (args.record / "obstacles.csv").write_text(car.sim.obstacles.csv_text())
             writer.meta["emulator"] = emulator.stats()
             if faults is not None:
                 writer.meta["faults"] = {"spec": str(spec), "report": faults.report()}
@@ -233,6 +313,7 @@ def _do_fake_stm32(args: argparse.Namespace) -> int:
         "emulator": emulator.stats(),
         "faults": faults.report() if faults else None,
         "recording": writer.log_report() if writer is not None else None,
+        **car.outcome(),
     }
     if args.report:
         args.report.parent.mkdir(parents=True, exist_ok=True)
@@ -260,6 +341,8 @@ def print_summary(report: dict[str, Any], out: Any) -> None:
         f"  deadman trips {emu['deadman_trips']}, estops {emu['estops']}, resets {emu['resets']} "
         f"(watchdog {emu['watchdog_resets']}), clamped commands {emu['commands_clamped']}\n"
     )
+    if "world" in report:
+        w(f"  world {report['world']}: {len(report['collisions'])} collisions with its walls\n")
     rec = report.get("recording")
     if rec:
         w(
