@@ -84,8 +84,9 @@ hil: $(STAMP)
 hil-daemon: $(STAMP)
 	$(PY) -m pytest tests/hil -q -s -k daemon_end_to_end
 
-# The explorer end to end on vcan0 (the daemon exploring, the fake STM32, an e-stop client and
-# candump as processes in the guest; docs/hil.md): on request, not in `make test`.
+# The explorer end to end on vcan0 (the daemon exploring, the fake STM32 with the simulator's
+# car in the office world, an e-stop client and candump as processes in the guest;
+# docs/hil.md): on request, not in `make test` (it needs a guest with its CPU).
 hil-explore: $(STAMP)
 	CARSLAM_HIL_EXPLORE=1 $(PY) -m pytest tests/hil -q -s -k explore_end_to_end
 

@@ -505,6 +505,9 @@ def end_session(
     for watcher in watchers:
         if watcher is not None:
             watcher.close()
+    for proc in ps.procs:  # (a session that failed early: what its processes used until then)
+        if proc.poll() is None and ps._names[proc.pid] not in ps.cpu:
+            ps.note_cpu(proc)
     for proc in reversed(ps.procs):
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
@@ -671,12 +674,12 @@ def test_killing_the_client_stops_the_car_within_250_ms(session: Session) -> Non
 
 
 def assert_stm32_deadman_after_kill(
-    session: Session, killed: float | None, until: float | None, what: str
+    session: Session, killed: float | None, until: float | None, what: str, settle_s: float = 1.0
 ) -> None:
     """The daemon SIGKILLed at ``killed`` while ``what`` drove: its last DRIVE_CMD drove, the
     fake STM32 reported FAILSAFE + cmd_timeout 200 ms (its deadman) to 200 ms + a STATUS period
-    (+ 50 ms) after it and counted the trip, and the car stood still from 1 s after it to
-    ``until``."""
+    (+ 50 ms) after it and counted the trip, and the car stood still from ``settle_s`` after it
+    to ``until``."""
     assert killed is not None and until is not None
     drive = session.frames(DRIVE_CMD, killed - 1.0, killed + 0.02)
     t_last, last = drive[-1]
@@ -691,7 +694,7 @@ def assert_stm32_deadman_after_kill(
     assert failsafe[0] - t_last >= FIRMWARE_DEADMAN_S - 0.01
     assert failsafe[0] - t_last <= FIRMWARE_DEADMAN_S + STATUS_PERIOD_S + 0.05
     truth = session.truth
-    sel = (truth["t"] >= t_last + 1.0) & (truth["t"] <= until)
+    sel = (truth["t"] >= t_last + settle_s) & (truth["t"] <= until)
     moved_m = float(np.ptp(truth["x"][sel]) + np.ptp(truth["y"][sel]))
     assert sel.sum() > 50 and moved_m < 0.01, f"the car still moved {moved_m:.3f} m"
     assert session.stm32_report["emulator"]["deadman_trips"] >= 1

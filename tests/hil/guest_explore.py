@@ -2,15 +2,16 @@
 
 On ``vcan0``, each in its own process, as in tests/hil/guest_daemon.py (whose helpers this
 module uses): ``carslam run`` with ``[explore] enabled = true`` (the daemon and its explorer),
-``carslam fake-stm32 --source circle --room 12x8 --n-bins 30 --record DIR`` (the built-in car
-obeying the bus's DRIVE_CMD in a 12 x 8 m room with a pillar, its truth recorded: a room the
-explorer explores like any other -- from the start the sparse 30-bin scans leave unknown
-wedges between their rays, frontiers all round, wider the farther the walls; in the default
-6 x 4 m room the explorer finished within seconds and drove the car only a few centimetres),
+``carslam fake-stm32 --world office --n-bins 30 --record DIR`` (the simulator's car obeying the
+bus's DRIVE_CMD in the office world, its truth recorded: the cupboards that divide the room
+hide parts of it, so the explorer has goals for long enough -- in the built-in circle car's
+convex room with one pillar it saw almost everything from anywhere and often finished after
+one goal, before the session could press the e-stop on a moving car),
 an idle teleop client (``tests/hil/daemon_client.py --idle``: a laptop watching, it only
 presses the e-stop and releases it) and ``candump -l vcan0``.  The explorer's kernels are
 loaded from numba's cache, which the host test fills first (tests/hil/test_hil_vcan.py):
-compiling them in the one-CPU guest would take a minute.
+compiling them in the one-CPU guest would take a minute (the simulator's kernels too, which
+the fake STM32 loads).
 
 One session, one daemon: the car stands ``STAND_S``; ``carslam explore --connect ... start``
 (the command line, as an outside script runs it); the explorer drives; the client presses the
@@ -73,9 +74,15 @@ pytestmark = pytest.mark.hil
 #: also has numba loaded and the explorer running: fewer frames, fewer system calls for every
 #: reader; 12 degrees between the rays is still a map the explorer plans in)
 N_BINS = 30
-#: the fake STM32's room (``--room``): 12 x 8 m, not its default 6 x 4 m, which the explorer
-#: saw almost whole from the start -- it drove 0.04-0.08 m before the e-stop and after the release
-ROOM = "12x8"
+#: the fake STM32's world (``--world``): the office, whose two cupboards divide it (in the
+#: built-in circle car's convex rooms, 6 x 4 m and 12 x 8 m with a pillar, the explorer saw
+#: almost everything from anywhere: it drove 0.04-0.08 m before the e-stop in the smaller, and
+#: in the larger finished after one goal in three of five sessions, before its 40th command)
+WORLD = "office"
+#: the simulator's car coasts to a stop once the motor is stopped (its first-order speed lag,
+#: 0.35 s): it stands still from this long after the e-stop or the kill (from 0.4 m/s, 1.5 s
+#: leave ~2 mm to roll; 1 s, the circle car's bound, left up to 7 mm)
+SETTLE_S = 1.5
 #: stand this long after READY=1 before exploring (the gyro bias is learnt at standstill)
 STAND_S = 2.0
 #: moving DRIVE_CMD (enable 1, throttle != 0; 50 a second) before the e-stop and before the
@@ -174,7 +181,7 @@ def run_session(out: Path) -> None:
         daemons.append(d)
         # the fake STM32 and the client start beside the daemon (start-ups take seconds here)
         stm_argv = [bin_path("carslam"), "fake-stm32", "--interface", "socketcan", "--channel",
-                    CHANNEL, "--source", "circle", "--room", ROOM, "--n-bins", str(N_BINS),
+                    CHANNEL, "--world", WORLD, "--n-bins", str(N_BINS),
                     "--seed", "1", "--record", str(out / "rec"),
                     "--report", str(out / "stm32.json")]  # fmt: skip
         stm = start(stm_argv, out / "stm32.out", nice=NICE_CAR)
@@ -213,7 +220,7 @@ def run_session(out: Path) -> None:
         wait_until(lambda: status.items[-1][1] == Stm32State.FAILSAFE, 5, "the e-stop on the bus")
         time.sleep(0.5)
         explore()
-        time.sleep(1.0)
+        time.sleep(SETTLE_S)  # (the truth must stand still from SETTLE_S after the e-stop)
         # 3. released by the client that pressed it; explore start drives again
         times["released"] = time.time()
         e.send_signal(signal.SIGUSR2)
@@ -326,7 +333,7 @@ def test_a_client_estop_stops_the_explorer_within_100_ms(session: Session) -> No
     assert first - pressed <= ESTOP_S
     assert not late, f"DRIVE_CMD without the e-stop after it: {late[:3]}"
     assert failsafe - first <= STATUS_PERIOD_S + 0.05
-    sel_t = (session.truth["t"] >= pressed + 1.0) & (session.truth["t"] <= released)
+    sel_t = (session.truth["t"] >= pressed + SETTLE_S) & (session.truth["t"] <= released)
     moved = float(np.ptp(session.truth["x"][sel_t]) + np.ptp(session.truth["y"][sel_t]))
     assert sel_t.sum() > 50 and moved < 0.01, f"the car moved {moved:.3f} m under the e-stop"
 
@@ -357,7 +364,9 @@ def test_explore_start_after_the_release_drives_again(session: Session) -> None:
 
 def test_sigkill_of_the_daemon_while_exploring_trips_the_stm32_deadman(session: Session) -> None:
     d = session.daemons[0]
-    assert_stm32_deadman_after_kill(session, d.killed, session.times["end"], "the explorer")
+    assert_stm32_deadman_after_kill(
+        session, d.killed, session.times["end"], "the explorer", settle_s=SETTLE_S
+    )
 
 
 def test_drive_cmd_cadence_while_exploring(session: Session) -> None:
@@ -371,3 +380,17 @@ def test_drive_cmd_cadence_while_exploring(session: Session) -> None:
     print(f"longest DRIVE_CMD gap from explore start to the kill: {1000 * gap:.0f} ms")
     assert gap < FIRMWARE_DEADMAN_S
     assert not timeouts, "the firmware's deadman tripped while the daemon ran"
+
+
+def test_no_collision_with_the_worlds_walls(session: Session) -> None:
+    """The simulator's truth: the car never touched a wall of the office in the whole session
+    (the explorer, the e-stop, the kill), and the truth is the office's."""
+    report = session.stm32_report
+    assert report.get("world") == WORLD, report.get("world")
+    assert report["collisions"] == [], report["collisions"]
+    truth = session.truth
+    x, y = truth["x"], truth["y"]
+    print(
+        f"collisions 0; the car's path in the {WORLD}: {path_m(session, 0, float('inf')):.2f} m, "
+        f"x {x.min():.2f}..{x.max():.2f}, y {y.min():.2f}..{y.max():.2f}"
+    )

@@ -119,9 +119,10 @@ def run_guest_session(out: Path, modules: list[Path], options: object, label: st
 
 #: the daemon end to end (guest_daemon.py) and the explorer end to end (guest_explore.py): a
 #: guest each, their bounds timed on real clocks.  The explorer's runs only on request
-#: (``make hil-explore``): the explorer sometimes finishes (no reachable frontier left) before
-#: its 40th moving command, and then the session cannot press the e-stop and the kill on a
-#: moving one (docs/hil.md)
+#: (``make hil-explore``): in the office world (``fake-stm32 --world office``) it has not yet
+#: passed -- every session so far ran on a loaded machine whose other jobs left the guest a
+#: third of a core, and stopped when the firmware's deadman tripped and the explorer paused for
+#: the re-arm (docs/hil.md)
 DAEMON_MODULE = HERE / "guest_daemon.py"
 EXPLORE_MODULE = HERE / "guest_explore.py"
 HIL_EXPLORE = os.environ.get("CARSLAM_HIL_EXPLORE", "") == "1"
@@ -154,10 +155,14 @@ def daemon_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
     return run_timed_session(tmp_path_factory, DAEMON_MODULE, "daemon")
 
 
-#: the explorer's kernels (numba JIT, cache=True) compiled -- or found in the cache -- on the
-#: host, in a process of its own: the cache is in the checkout, which the guest shares, so the
-#: daemon in the guest only loads them (compiling them on the guest's one CPU takes a minute)
-COMPILE_EXPLORE_KERNELS = "from carslam.explore import kernels; kernels.warm_up()"
+#: the explorer's kernels and the simulator's (numba JIT, cache=True) compiled -- or found in
+#: the cache -- on the host, in a process of its own: the cache is in the checkout, which the
+#: guest shares, so the daemon and the fake STM32 (``--world``) in the guest only load them
+#: (compiling them on the guest's one CPU takes a minute)
+COMPILE_EXPLORE_KERNELS = (
+    "from carslam.explore import kernels; kernels.warm_up(); "
+    "from carslam.sim import kernels as sim_kernels; sim_kernels.warm_up()"
+)
 
 
 @pytest.fixture(scope="module")
@@ -166,8 +171,8 @@ def explore_guest(tmp_path_factory: pytest.TempPathFactory) -> GuestSession:
     if not HIL_EXPLORE:
         pytest.skip(
             "guest_explore.py on vcan0 runs with CARSLAM_HIL_EXPLORE=1 (`make hil-explore`): "
-            "the explorer sometimes finishes (no reachable frontier left) before its 40th "
-            "moving command, so the session cannot press the e-stop/kill on one (docs/hil.md)"
+            "it has not passed reliably yet: on a loaded machine the guest gets too little CPU, "
+            "the firmware's deadman trips and the explorer pauses for a re-arm (docs/hil.md)"
         )
     subprocess.run([sys.executable, "-c", COMPILE_EXPLORE_KERNELS], check=True, timeout=600)
     return run_timed_session(tmp_path_factory, EXPLORE_MODULE, "explore")
@@ -222,7 +227,7 @@ def test_daemon_end_to_end_on_vcan0(daemon_guest: GuestSession) -> None:
 
 
 def test_explore_end_to_end_on_vcan0(explore_guest: GuestSession) -> None:
-    assert_all_passed(explore_guest, "guest_explore", at_least=7)
+    assert_all_passed(explore_guest, "guest_explore", at_least=8)
 
 
 @pytest.mark.parametrize("module", [p.stem for p in stm32_bus_modules()] or ["(none)"])
