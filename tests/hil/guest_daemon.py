@@ -500,8 +500,9 @@ def end_session(
 ) -> None:
     """A session's end (this module's and guest_explore.py's): the watchers closed, every
     process still running stopped (candump, ``logger``, by SIGINT: it then writes out its
-    log), the daemons' notify sockets closed, and ``record`` with the processes' CPU seconds
-    and the daemons' times written to ``session.json``."""
+    log; the fake STM32 by SIGTERM: its report and recording's meta.json; the rest by
+    SIGKILL), the daemons' notify sockets closed, and ``record`` with the processes' CPU
+    seconds and the daemons' times written to ``session.json``."""
     for watcher in watchers:
         if watcher is not None:
             watcher.close()
@@ -509,8 +510,11 @@ def end_session(
         if proc.poll() is None and ps._names[proc.pid] not in ps.cpu:
             ps.note_cpu(proc)
     for proc in reversed(ps.procs):
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT if proc is logger else signal.SIGKILL)
+        if proc.poll() is None:  # (the fake STM32 by SIGTERM: it writes its report and meta)
+            stm32 = ps._names[proc.pid] == "stm32"
+            proc.send_signal(
+                signal.SIGINT if proc is logger else signal.SIGTERM if stm32 else signal.SIGKILL
+            )
     for proc in ps.procs:
         proc.wait(timeout=60)
     for d in daemons:
