@@ -89,6 +89,15 @@ class SlamConfig:
     match_tolerance: float = setting(
         1e-4, min=1e-7, max=0.1, doc="the fine search stops at a step below this (m, rad)"
     )
+    match_degenerate_ratio: float = setting(
+        0.0,
+        min=0.0,
+        max=1.0,
+        doc="a scan whose walls constrain one horizontal direction less than this fraction of"
+        " the other (the point-to-line information's eigenvalues, at the most probable"
+        " particle's match) is degenerate there - a featureless corridor: every particle keeps"
+        " the motion prediction along that direction instead of the match (0 = never)",
+    )
     motion_outlier_sigma: float = setting(
         0.0,
         min=0.0,

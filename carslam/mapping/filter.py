@@ -71,6 +71,7 @@ LOOP_FEWER_MATCHED = 3  #: rejected: the search's match explains fewer endpoints
 LOOP_MARGIN = 4  #: rejected: the search's match is not better by ``loop_search_margin``
 LOOP_CANDIDATE = 5  #: a candidate, waiting for confirmation
 LOOP_ACCEPTED = 6  #: confirmed: a loop closure was taken
+LOOP_DEGENERATE = 7  #: not searched: the scan is degenerate (a featureless corridor)
 LOOP_EVENTS = (
     "none",
     "searched",
@@ -79,6 +80,7 @@ LOOP_EVENTS = (
     "margin",
     "candidate",
     "accepted",
+    "degenerate",
 )
 #: how many loop-closure candidates ``SlamFilter.loop_log`` keeps (all are counted)
 LOOP_LOG_MAX = 500
@@ -133,6 +135,9 @@ class SlamFilter:
         #: what the last loop-closure search did (LOOP_EVENTS), for the per-scan diagnostics
         self._loop_event = LOOP_NONE
         self._scan_index = 0
+        #: the last processed scan's weakest / strongest constraint of the position
+        #: (:meth:`_weak_direction`; nan when not matched)
+        self._constraint_ratio = math.nan
         #: the last processed scan's diagnostics (see :meth:`diagnostics`)
         self._diag: dict[str, float] = {}
         #: the loop-closure candidates and closures so far (scan, event, correction, gain)
@@ -154,6 +159,7 @@ class SlamFilter:
             "match_failures_far": 0,
             "match_retries": 0,
             "motion_outliers": 0,
+            "match_degenerate": 0,
             "loop_searches": 0,
             "loop_candidates": 0,
             "loop_closures": 0,
@@ -161,6 +167,7 @@ class SlamFilter:
             "loop_rejected_no_move": 0,
             "loop_rejected_fewer_matched": 0,
             "loop_rejected_margin": 0,
+            "loop_rejected_degenerate": 0,
             "loop_chains_broken": 0,
             "memory_cuts": 0,
             "memory_resamplings": 0,
@@ -401,7 +408,9 @@ class SlamFilter:
                 on_pose = None
             extra_cpu = self._match_all(starts, prepared, result)
             self._retry_lost(starts, prepared, result)
-            shift = self._loop_closure(starts, prepared, result)
+            lead = self.best_index()
+            weak = self._weak_direction(prepared, lead, result.poses[lead])
+            shift = self._loop_closure(starts, prepared, result, degenerate=weak is not None)
             if shift is not None:
                 self._closures.append((scan.source_index, shift))
                 # every particle moves by the same rigid correction (weights unchanged), and
@@ -411,11 +420,14 @@ class SlamFilter:
                 starts = compose(shift, starts)
                 extra_cpu += self._match_all(starts, prepared, result)
                 self._retry_lost(starts, prepared, result)
+            self._counters["match_degenerate"] += int(weak is not None)
             new_poses, log_eta = self._proposal(
-                starts, prior_mean, delta, result, proposal_noise, prepared
+                starts, prior_mean, delta, result, proposal_noise, prepared, weak
             )
         else:
             self._counters["scans_without_hits"] += 1
+            self._constraint_ratio = math.nan
+            weak = None
             new_poses, log_eta = starts, np.zeros(n)
         self.poses = new_poses
         self.log_weights = self.log_weights + log_eta
@@ -429,6 +441,8 @@ class SlamFilter:
         self._diag = self._step_diagnostics(
             weights, best, result, prepared, self._counters["match_retries"] - retries0
         )
+        self._diag["constraint_ratio"] = self._constraint_ratio
+        self._diag["degenerate"] = float(weak is not None)
 
         parents = np.arange(n, dtype=np.int64)
         resampled = False
@@ -558,13 +572,19 @@ class SlamFilter:
             self.maps, lead, lead + 1, np.ascontiguousarray(starts), prepared, scratch
         )
         self._retry_lost(starts, prepared, scratch, rows=[lead], count=False)
+        weak = self._weak_direction(prepared, lead, scratch.poses[lead])
         poses, _ = self._proposal(
-            starts, prior_mean, delta, scratch, noise, prepared, rows=np.array([lead])
+            starts, prior_mean, delta, scratch, noise, prepared, weak, rows=np.array([lead])
         )
         return poses[0].copy()
 
     def _loop_closure(
-        self, starts: FloatArray, prepared: PreparedScan, result: MatchResult
+        self,
+        starts: FloatArray,
+        prepared: PreparedScan,
+        result: MatchResult,
+        *,
+        degenerate: bool = False,
     ) -> FloatArray | None:
         """Every ``loop_search_every`` processed scans: look for a loop closure beyond the
         matcher's capture range; the map-frame correction ``T`` (``x -> T (+) x``) or None.
@@ -578,7 +598,9 @@ class SlamFilter:
         clearly better (log-likelihood / gain by ``loop_search_margin``, no fewer matched
         endpoints) it is a candidate, taken as the loop closure once ``loop_search_confirm``
         consecutive searches found the same correction (within two grid steps): a real loop
-        closure persists while the robot moves, a chance alignment rarely does.
+        closure persists while the robot moves, a chance alignment rarely does.  A
+        ``degenerate`` scan (a featureless corridor, :meth:`_weak_direction`) is not searched
+        (``loop_rejected_degenerate``): along the corridor every pose explains it alike.
         Deterministic: no random numbers.
         """
         cfg = self.config
@@ -591,6 +613,9 @@ class SlamFilter:
         self._counters["loop_searches"] += 1
         # consecutive: a search that finds no closure ends the chain of candidates
         pending, self._lc_candidates = self._lc_candidates, []
+        if degenerate:
+            self._loop_reject(LOOP_DEGENERATE, "loop_rejected_degenerate", pending)
+            return None
         b = self.best_index()
         if result.matched[b] < cfg.match_min_beams:
             self._loop_reject(LOOP_FEW_BEAMS, "loop_rejected_few_beams", pending)
@@ -656,6 +681,46 @@ class SlamFilter:
         self._counters[counter] += 1
         if pending:
             self._counters["loop_chains_broken"] += 1
+
+    def _weak_direction(
+        self, prepared: PreparedScan, row: int, pose: FloatArray
+    ) -> FloatArray | None:
+        """The unit map-frame direction in which the scan's walls do not constrain the
+        position at ``pose`` in grid ``row`` (a featureless corridor's axis), or None.
+
+        The information of a point-to-line fit at the match (:func:`kernels.match_information`:
+        a straight wall constrains only its normal) with the heading marginalised out (the
+        Schur complement of its x/y block); when its smaller eigenvalue is below
+        ``match_degenerate_ratio`` times the larger, its eigenvector is returned.  The
+        ratio is kept for the diagnostics (``constraint_ratio``).  The matcher's own
+        point-to-point information is no guide here: it gives every endpoint the same weight
+        in both directions, along a wall as across it.
+        """
+        info, used = self.matcher.information(self.maps, row, pose, prepared)
+        self._constraint_ratio = math.nan
+        if used < self.config.match_min_beams or not np.all(np.isfinite(info)):
+            return None
+        a, b, c = float(info[0, 0]), float(info[0, 1]), float(info[1, 1])
+        if info[2, 2] > 0.0:
+            a -= float(info[0, 2] ** 2 / info[2, 2])
+            b -= float(info[0, 2] * info[1, 2] / info[2, 2])
+            c -= float(info[1, 2] ** 2 / info[2, 2])
+        root = math.hypot(0.5 * (a - c), b)
+        high, low = 0.5 * (a + c) + root, 0.5 * (a + c) - root
+        if not high > 0.0:
+            return None
+        self._constraint_ratio = max(low, 0.0) / high
+        if not self._constraint_ratio < self.config.match_degenerate_ratio:
+            return None
+        # the eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is longer
+        v1, v2 = np.array([b, low - a]), np.array([low - c, b])
+        v = v1 if float(v1 @ v1) >= float(v2 @ v2) else v2
+        norm = float(np.hypot(v[0], v[1]))
+        if norm <= 0.0:
+            # isotropic xy block with a zero eigenvalue cannot happen (high > 0); a diagonal
+            # block: the axis of the smaller entry
+            return np.array([1.0, 0.0]) if a <= c else np.array([0.0, 1.0])
+        return v / norm
 
     def _match_all(self, starts: FloatArray, prepared: PreparedScan, out: MatchResult) -> float:
         """Scan-match every particle; returns the CPU time spent on pool threads."""
@@ -735,11 +800,17 @@ class SlamFilter:
         result: MatchResult,
         noise: FloatArray,
         prepared: PreparedScan,
+        weak: FloatArray | None = None,
         rows: npt.NDArray[np.int64] | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """New poses and log weight increments from the match results (all particles at once).
 
-        ``rows``: only these particles (results in that order) and no counters touched.
+        ``weak``: the unit map-frame direction in which this scan does not constrain the
+        pose (:meth:`_weak_direction`), or None: along it every successful match's correction
+        of the motion prediction is dropped before the Gaussian product, so the pose keeps
+        the prediction there and its weight is not charged for the match's arbitrary
+        position along it.  ``rows``: only these particles (results in that order) and no
+        counters touched.
         """
         cfg = self.config
         gain = cfg.likelihood_gain
@@ -768,6 +839,12 @@ class SlamFilter:
             & np.all(np.isfinite(modes), axis=1)
             & np.all(np.isfinite(result.info), axis=(1, 2))
         )
+        if weak is not None:
+            # a corridor: the match's position along it is arbitrary, keep the prediction's
+            along = np.where(ok, d[:, :2] @ weak, 0.0)
+            d[:, :2] -= along[:, None] * weak[None, :]
+            modes = modes.copy()
+            modes[:, :2] -= along[:, None] * weak[None, :]
         if cfg.motion_outlier_sigma > 0.0:
             # odometry that disagrees with a good match by more than motion_outlier_sigma: the
             # prior is inflated until the match is that far (a slip, a missed fast turn)

@@ -63,6 +63,10 @@ NO_RETURN_VISIT = 0.25
 #: fullness threshold): it never clears through or beyond a wall of the particle's map
 NO_RETURN_STOP = 0.1
 
+#: the window (cells each side) in which :func:`match_information` takes an endpoint's local
+#: wall: wider than the matcher's 3x3, so a wall seen at a grazing angle is a line, not a point
+STRUCTURE_RADIUS = 2
+
 #: indices into the matcher's parameter vector (a float64 array keeps the signature stable)
 P_RES = 0
 P_COARSE_RADIUS = 1
@@ -535,6 +539,132 @@ def match_particles(
 
 
 @kernel
+def match_information(
+    tiles: npt.NDArray[np.float32],
+    table: npt.NDArray[np.int32],
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: FloatArray,
+    points: FloatArray,
+    dirs: FloatArray,
+    params: FloatArray,
+    out: FloatArray,
+) -> int:
+    """How well the walls around the endpoints constrain ``pose``: ``out`` (3x3, map frame,
+    per m^2 of residual) is the Gauss-Newton information of a point-to-line fit at ``pose``.
+
+    Each endpoint's wall points (the mean endpoints of the occupied cells of its 5x5 window,
+    ``STRUCTURE_RADIUS``) have a mean and
+    a scatter with eigenvalues ``l1 >= l2``; the endpoint adds ``J^T M J`` (``J`` the
+    Jacobian of the endpoint in the pose) with ``M = n n^T + (l2 / l1) t t^T``, ``n`` the
+    wall's normal and ``t`` its direction: a straight wall constrains only its normal, a
+    corner or a lone wall point (``l1 <= (res / 4)^2``) both directions.  Unlike the point-to-
+    point fit's own information, this one is (near) singular along a featureless corridor.
+    Returns the number of endpoints with a wall point.  ``dirs`` is not used (the matcher's
+    arguments, so that the filter calls both alike).
+    """
+    res = params[P_RES]
+    fullness = params[P_FULLNESS]
+    line_spread2 = (0.25 * res) ** 2
+    walls = np.empty(((2 * STRUCTURE_RADIUS + 1) ** 2, 2))
+    mask = (1 << shift) - 1
+    nty = table.shape[0]
+    ntx = table.shape[1]
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 0.0
+    used = 0
+    for k in range(points.shape[0]):
+        rx = c * points[k, 0] - s * points[k, 1]
+        ry = s * points[k, 0] + c * points[k, 1]
+        ex = pose[0] + rx
+        ey = pose[1] + ry
+        cx = math.floor(ex / res)
+        cy = math.floor(ey / res)
+        # the occupied cells of the window (no free-cell test: the wall's shape, not its side)
+        n_walls = 0
+        for dy in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
+            for dx in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
+                x = cx + dx
+                y = cy + dy
+                ti = (y >> shift) - ty0
+                tj = (x >> shift) - tx0
+                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
+                    continue
+                tile = table[ti, tj]
+                if tile < 0:
+                    continue
+                hits = tiles[tile, HITS, y & mask, x & mask]
+                visits = tiles[tile, VISITS, y & mask, x & mask]
+                if hits <= 0.0 or visits <= 0.0 or hits <= fullness * visits:
+                    continue
+                walls[n_walls, 0] = x * res + tiles[tile, SUM_DX, y & mask, x & mask] / hits
+                walls[n_walls, 1] = y * res + tiles[tile, SUM_DY, y & mask, x & mask] / hits
+                n_walls += 1
+        if n_walls == 0:
+            continue
+        used += 1
+        sx = 0.0
+        sy = 0.0
+        for iw in range(n_walls):
+            sx += walls[iw, 0]
+            sy += walls[iw, 1]
+        mx = sx / n_walls
+        my = sy / n_walls
+        cxx = 0.0
+        cxy = 0.0
+        cyy = 0.0
+        for iw in range(n_walls):
+            qx = walls[iw, 0] - mx
+            qy = walls[iw, 1] - my
+            cxx += qx * qx
+            cxy += qx * qy
+            cyy += qy * qy
+        cxx /= n_walls
+        cxy /= n_walls
+        cyy /= n_walls
+        half = 0.5 * (cxx + cyy)
+        root = math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
+        l1 = half + root
+        l2 = half - root
+        if l1 <= line_spread2:
+            m00 = 1.0
+            m01 = 0.0
+            m11 = 1.0
+        else:
+            # the projector on the normal (minor axis), (l1 I - C) / (l1 - l2), plus the
+            # wall's direction weighted by how round the scatter is
+            ratio = max(l2, 0.0) / l1
+            if root > 0.0:
+                p00 = (l1 - cxx) / (2.0 * root)
+                p01 = -cxy / (2.0 * root)
+                p11 = (l1 - cyy) / (2.0 * root)
+            else:
+                p00 = 0.5
+                p01 = 0.0
+                p11 = 0.5
+            m00 = p00 + ratio * (1.0 - p00)
+            m01 = p01 - ratio * p01
+            m11 = p11 + ratio * (1.0 - p11)
+        # J = [[1, 0, -ry], [0, 1, rx]]; J^T M J
+        a2 = -ry * m00 + rx * m01
+        b2 = -ry * m01 + rx * m11
+        out[0, 0] += m00
+        out[0, 1] += m01
+        out[1, 1] += m11
+        out[0, 2] += a2
+        out[1, 2] += b2
+        out[2, 2] += -ry * a2 + rx * b2
+    out[1, 0] = out[0, 1]
+    out[2, 0] = out[0, 2]
+    out[2, 1] = out[1, 2]
+    return used
+
+
+@kernel
 def capture_search(
     tiles: npt.NDArray[np.float32],
     table: npt.NDArray[np.int32],
@@ -999,6 +1129,55 @@ def match_particles_py(
             tiles, tables[p], tx0, ty0, shift, pose, points, dirs, params
         )
     return poses, infos, lik, matched
+
+
+def match_information_py(
+    tiles: np.ndarray,
+    table: np.ndarray,
+    tx0: int,
+    ty0: int,
+    shift: int,
+    pose: np.ndarray,
+    points: np.ndarray,
+    dirs: np.ndarray,
+    params: np.ndarray,
+) -> tuple[np.ndarray, int]:
+    """Twin of :func:`match_information`: (information 3x3, endpoints with a wall point)."""
+    res, fullness = params[P_RES], params[P_FULLNESS]
+    info = np.zeros((3, 3))
+    used = 0
+    for p in points:
+        r = _turn(pose[2], p)
+        e = np.array([pose[0] + r[0], pose[1] + r[1]])
+        cx, cy = math.floor(e[0] / res), math.floor(e[1] / res)
+        walls_list = []
+        for dy in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
+            for dx in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
+                cell = _cell_py(tiles, table, tx0, ty0, 1 << shift, cx + dx, cy + dy)
+                if cell is None or cell[VISITS] <= 0 or cell[HITS] <= fullness * cell[VISITS]:
+                    continue
+                if cell[HITS] <= 0:
+                    continue
+                walls_list.append(
+                    (
+                        (cx + dx) * res + float(cell[SUM_DX] / cell[HITS]),
+                        (cy + dy) * res + float(cell[SUM_DY] / cell[HITS]),
+                    )
+                )
+        walls = np.array(walls_list).reshape(-1, 2)
+        if walls.shape[0] == 0:
+            continue
+        used += 1
+        q = walls - walls.mean(axis=0)
+        evals, evecs = np.linalg.eigh(q.T @ q / walls.shape[0])
+        if evals[1] <= (0.25 * res) ** 2:
+            m = np.eye(2)
+        else:
+            normal, along = evecs[:, 0], evecs[:, 1]
+            m = np.outer(normal, normal) + max(evals[0], 0.0) / evals[1] * np.outer(along, along)
+        jac = np.array([[1.0, 0.0, -r[1]], [0.0, 1.0, r[0]]])
+        info += jac.T @ m @ jac
+    return info, used
 
 
 def capture_search_py(

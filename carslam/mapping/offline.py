@@ -98,10 +98,12 @@ DIAG_KEYS = (
     "xy_spread_m",
     "retries",
     "loop_event",
+    "constraint_ratio",
+    "degenerate",
 )
 SCANS_CSV_HEADER = (
     "index,t,processed,resampled,cpu_ms,particles,neff,loglik_per_beam,matched_fraction,"
-    "yaw_spread_deg,xy_spread_m,retries,loop"
+    "yaw_spread_deg,xy_spread_m,retries,loop,constraint_ratio,degenerate"
 )
 
 
@@ -132,6 +134,8 @@ def write_scan_diagnostics(path: Path, t_s: FloatArray, diag: FloatArray) -> Non
                 num(row[9], ".4f"),
                 num(row[10], ".0f"),
                 LOOP_EVENTS[int(loop)] if math.isfinite(loop) else "",
+                num(row[12], ".4f"),
+                num(row[13], ".0f"),
             ]
             fh.write(",".join(fields) + "\n")
 
@@ -166,6 +170,8 @@ def summarize_diagnostics(diag: FloatArray) -> dict[str, Any]:
     out["xy_spread_m"] = dist(proc[:, 9])
     out["scans_with_retries"] = int(np.sum(proc[:, 10] > 0))
     out["scans_matched_below_half"] = int(np.sum(proc[:, 7] < 0.5))
+    out["constraint_ratio"] = dist(proc[:, 12])
+    out["scans_degenerate"] = int(np.sum(proc[:, 13] > 0))
     events = proc[:, 11]
     out["loop_events"] = {
         name: int(np.sum(events == k)) for k, name in enumerate(LOOP_EVENTS) if k > 0

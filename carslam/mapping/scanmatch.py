@@ -202,6 +202,26 @@ class ScanMatcher:
         )
         return float(lik)
 
+    def information(
+        self, maps: TileMaps, row: int, pose: FloatArray, scan: PreparedScan
+    ) -> tuple[FloatArray, int]:
+        """The point-to-line information (3x3, map frame) of the scan at ``pose`` in grid
+        ``row`` and the endpoints with a wall nearby (:func:`kernels.match_information`)."""
+        out = np.zeros((3, 3))
+        used = kernels.match_information(
+            maps.tiles,
+            maps.tables[row],
+            maps.tx0,
+            maps.ty0,
+            maps.shift,
+            np.asarray(pose, dtype=np.float64),
+            scan.points,
+            scan.dirs,
+            self.params,
+            out,
+        )
+        return out, int(used)
+
     def capture(
         self, maps: TileMaps, row: int, pose: FloatArray, scan: PreparedScan
     ) -> tuple[FloatArray, float]:

@@ -76,6 +76,9 @@ EXPORTS: dict[str, AotModule] = {
                     *(F64, F64, F64, F64, F64_1D),
                 ),
             ),
+            "match_information": KernelExport(
+                I64, (TILES, TABLE, I64, I64, I64, F64_1D, F64_2D, F64_2D, F64_1D, F64_2D)
+            ),
         },
     ),
 }

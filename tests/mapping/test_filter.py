@@ -320,3 +320,53 @@ def test_map_memory_limit_cuts_particles_and_lets_them_grow_back() -> None:
     # the default limit is far above what this room needs: the count is untouched
     d, _, _ = _run(dataclasses.replace(CFG, particles=12))
     assert d.stats()["memory_cuts"] == 0 and d.n_particles == 12
+
+
+def _corridor_run(ratio: float, segments: np.ndarray, n: int = 40):
+    """Drive along x in ``segments`` with odometry that over-reads the travel by 10 % and
+    drifts 5 mm per step sideways; returns (filter, truth)."""
+    cfg = SlamConfig(particles=4, match_degenerate_ratio=ratio, srr=0.05, srt=0.05)
+    truth = np.zeros((n, 3))
+    truth[:, 0] = -1.0 + 0.05 * np.arange(n)
+    truth[:, 1] = 0.15
+    f = SlamFilter(cfg, seed=1)
+    odom = truth[0].copy()
+    for k in range(n):
+        if k:
+            odom = compose(odom, between(truth[k - 1], truth[k]) * 1.1 + [0.0, 0.005, 0.0])
+        scan = synth.make_scan(segments, truth[k], max_range=6.0, source_index=k, t_s=0.1 * k)
+        f.process(scan, synth.odom(odom, 0.1 * k))
+    return f, truth
+
+
+CORRIDOR = np.array([(-30.0, -1.0, 30.0, -1.0), (30.0, 1.0, -30.0, 1.0)])
+
+
+def test_corridor_keeps_the_odometry_along_its_axis_and_the_match_across() -> None:
+    f, truth = _corridor_run(0.05, CORRIDOR)
+    est = np.array([p for _, p in f.best_trajectory()])
+    st = f.stats()
+    # degenerate once the walls are filled in (the first scans' walls have gaps)
+    assert st["match_degenerate"] >= len(truth) - 10
+    assert f.diagnostics()["degenerate"] == 1.0
+    assert f.diagnostics()["constraint_ratio"] < 0.05
+    # along the axis each step is the odometry's (10 % long), across it the match holds
+    np.testing.assert_allclose(np.diff(est[-20:, 0]), 1.1 * 0.05, atol=2e-3)
+    assert np.abs(est[:, 1] - truth[:, 1]).max() < 0.03  # odometry alone: 0.2 m sideways
+    assert np.abs(est[:, 2]).max() < 0.02
+    # without it the match holds the pose back: the walls look the same wherever it is
+    off, _ = _corridor_run(0.0, CORRIDOR)
+    path = np.array([p for _, p in off.best_trajectory()])
+    assert off.stats()["match_degenerate"] == 0
+    assert path[-1, 0] - path[0, 0] < 0.2 * (truth[-1, 0] - truth[0, 0])
+    assert est[-1, 0] - est[0, 0] > 0.8 * (truth[-1, 0] - truth[0, 0])
+
+
+def test_degeneracy_does_not_fire_in_a_room_and_changes_nothing() -> None:
+    on, _, _ = _run(dataclasses.replace(CFG, match_degenerate_ratio=0.05))
+    off, _, _ = _run(CFG)
+    assert on.stats()["match_degenerate"] == 0
+    assert 0.05 < on.diagnostics()["constraint_ratio"] <= 1.0
+    a = np.array([p for _, p in on.best_trajectory()])
+    b = np.array([p for _, p in off.best_trajectory()])
+    np.testing.assert_array_equal(a, b)

@@ -101,6 +101,67 @@ def test_bresenham_twin_is_a_connected_line() -> None:
 
 
 @pytest.mark.parametrize("tile_cells", [8, 32])
+def test_match_information_matches_twin(tile_cells: int) -> None:
+    cfg, maps, segs, truth = _built_maps(tile_cells=tile_cells)
+    params = matcher_params(cfg)
+    rng = np.random.default_rng(11)
+    prep = prepare_scan(synth.make_scan(segs, truth[3], n_bins=120), cfg)
+    for trial in range(9):
+        p = trial % maps.n_particles
+        pose = truth[3] + rng.normal(0.0, [0.03, 0.03, 0.02])
+        if trial == 8:
+            pose = np.array([50.0, 50.0, 0.0])  # outside the map: nothing constrains it
+        got = np.zeros((3, 3))
+        used = kernels.match_information(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params, got,
+        )  # fmt: skip
+        want, want_used = kernels.match_information_py(
+            maps.tiles, maps.tables[p], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params,
+        )  # fmt: skip
+        assert used == want_used
+        np.testing.assert_allclose(got, want, rtol=1e-7, atol=1e-7)
+        np.testing.assert_array_equal(got, got.T)
+    assert used == 0 and not np.any(got)
+    assert want_used > 0.8 * prep.points.shape[0] or trial == 8
+
+
+def test_match_information_is_weak_along_a_corridor_only() -> None:
+    """Two long parallel walls constrain the position across them, not along them; the room
+    constrains both."""
+    cfg = SlamConfig()
+    params = matcher_params(cfg)
+    corridor = np.array([(-30.0, -1.0, 30.0, -1.0), (30.0, 1.0, -30.0, 1.0)])
+    ratios = {}
+    for name, segs, pose in (
+        ("corridor", corridor, np.array([0.0, 0.2, 0.3])),
+        ("room", synth.room_segments(), np.array([0.5, -0.6, 0.3])),
+    ):
+        maps = TileMaps(1, cfg.resolution_m, cfg.tile_cells)
+        maps.ensure_covers(-12, -12, 12, 12, 1.0)
+        for k in range(-10, 11):  # the map of a short drive along x, filled in
+            at = pose + np.array([0.1 * k, 0.0, 0.0])
+            prep = prepare_scan(synth.make_scan(segs, at, max_range=8.0), cfg)
+            maps.integrate(np.ascontiguousarray(at[None, :]), prep.origin, prep.ends, prep.is_hit)
+        prep = prepare_scan(synth.make_scan(segs, pose, max_range=8.0), cfg)
+        info = np.zeros((3, 3))
+        used = kernels.match_information(
+            maps.tiles, maps.tables[0], maps.tx0, maps.ty0, maps.shift, pose,
+            prep.points, prep.dirs, params, info,
+        )  # fmt: skip
+        assert used > 0.3 * prep.points.shape[0]  # grazing beams fail the free-cell test
+        evals, evecs = np.linalg.eigh(info[:2, :2])
+        ratios[name] = evals[0] / evals[1]
+        if name == "corridor":
+            # the weak direction is the corridor's axis (x)
+            assert abs(evecs[0, 0]) > 0.99
+    print(ratios)
+    assert ratios["corridor"] < 0.05
+    assert ratios["room"] > 0.2
+
+
+@pytest.mark.parametrize("tile_cells", [8, 32])
 def test_pose_loglik_matches_twin(tile_cells: int) -> None:
     cfg, maps, segs, truth = _built_maps(tile_cells=tile_cells)
     params = matcher_params(cfg)
