@@ -138,6 +138,8 @@ class SlamFilter:
         #: the last processed scan's weakest / strongest constraint of the position
         #: (:meth:`_weak_direction`; nan when not matched)
         self._constraint_ratio = math.nan
+        #: its position information (x/y, heading marginalised) over its largest eigenvalue
+        self._position_info: FloatArray | None = None
         #: the last processed scan's diagnostics (see :meth:`diagnostics`)
         self._diag: dict[str, float] = {}
         #: the loop-closure candidates and closures so far (scan, event, correction, gain)
@@ -599,8 +601,11 @@ class SlamFilter:
         endpoints) it is a candidate, taken as the loop closure once ``loop_search_confirm``
         consecutive searches found the same correction (within two grid steps): a real loop
         closure persists while the robot moves, a chance alignment rarely does.  A
-        ``degenerate`` scan (a featureless corridor, :meth:`_weak_direction`) is not searched
-        (``loop_rejected_degenerate``): along the corridor every pose explains it alike.
+        ``degenerate`` scan (a featureless corridor, :meth:`_weak_direction`) is not searched,
+        and a correction whose direction the scan constrains less than
+        ``match_degenerate_ratio`` times its best-constrained one is not taken
+        (both ``loop_rejected_degenerate``): along a corridor a shifted pose can explain the
+        scan better only by chance (a door, a wall's end written at a drifted place).
         Deterministic: no random numbers.
         """
         cfg = self.config
@@ -641,6 +646,14 @@ class SlamFilter:
         if not margin > cfg.loop_search_margin:
             self._loop_reject(LOOP_MARGIN, "loop_rejected_margin", pending)
             return None
+        step = trial.poses[b, :2] - result.poses[b, :2]
+        info = self._position_info
+        if info is not None and float(step @ step) > 0.0:
+            # the scan constrains the correction's direction too little: a corridor aliasing
+            along = float(step @ info @ step) / float(step @ step)
+            if along < cfg.match_degenerate_ratio:
+                self._loop_reject(LOOP_DEGENERATE, "loop_rejected_degenerate", pending)
+                return None
         # T with T (+) mode_old = mode_new
         shift = compose(trial.poses[b], between(result.poses[b], np.zeros(3)))
         # the same correction: both move the robot's pose to within two grid steps
@@ -698,6 +711,7 @@ class SlamFilter:
         """
         info, used = self.matcher.information(self.maps, row, pose, prepared)
         self._constraint_ratio = math.nan
+        self._position_info = None
         if used < self.config.match_min_beams or not np.all(np.isfinite(info)):
             return None
         a, b, c = float(info[0, 0]), float(info[0, 1]), float(info[1, 1])
@@ -709,6 +723,7 @@ class SlamFilter:
         high, low = 0.5 * (a + c) + root, 0.5 * (a + c) - root
         if not high > 0.0:
             return None
+        self._position_info = np.array([[a, b], [b, c]]) / high
         self._constraint_ratio = max(low, 0.0) / high
         if not self._constraint_ratio < self.config.match_degenerate_ratio:
             return None

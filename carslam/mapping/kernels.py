@@ -555,12 +555,14 @@ def match_information(
     per m^2 of residual) is the Gauss-Newton information of a point-to-line fit at ``pose``.
 
     Each endpoint's wall points (the mean endpoints of the occupied cells of its 5x5 window,
-    ``STRUCTURE_RADIUS``) have a mean and
-    a scatter with eigenvalues ``l1 >= l2``; the endpoint adds ``J^T M J`` (``J`` the
-    Jacobian of the endpoint in the pose) with ``M = n n^T + (l2 / l1) t t^T``, ``n`` the
-    wall's normal and ``t`` its direction: a straight wall constrains only its normal, a
-    corner or a lone wall point (``l1 <= (res / 4)^2``) both directions.  Unlike the point-to-
-    point fit's own information, this one is (near) singular along a featureless corridor.
+    ``STRUCTURE_RADIUS``) have a mean and a scatter with eigenvalues ``l1 >= l2``; the
+    endpoint adds ``J^T M J`` (``J`` the Jacobian of the endpoint in the pose) with ``M = n
+    n^T``, ``n`` the wall's normal (the scatter's minor axis): a wall constrains only its
+    normal, as in a point-to-plane degeneracy analysis (J. Zhang, M. Kaess, S. Singh, "On
+    degeneracy of optimization-based state estimation problems", ICRA 2016); a lone wall
+    point (``l1 <= (res / 4)^2``) or a round scatter constrains both directions (``M = I``).
+    Unlike the point-to-point fit's own information, this one is (near) singular along a
+    featureless corridor.
     Returns the number of endpoints with a wall point.  ``dirs`` is not used (the matcher's
     arguments, so that the filter calls both alike).
     """
@@ -629,26 +631,20 @@ def match_information(
         half = 0.5 * (cxx + cyy)
         root = math.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
         l1 = half + root
-        l2 = half - root
         if l1 <= line_spread2:
             m00 = 1.0
             m01 = 0.0
             m11 = 1.0
+        elif root > 0.0:
+            # the projector on the normal (minor axis), (l1 I - C) / (l1 - l2)
+            m00 = (l1 - cxx) / (2.0 * root)
+            m01 = -cxy / (2.0 * root)
+            m11 = (l1 - cyy) / (2.0 * root)
         else:
-            # the projector on the normal (minor axis), (l1 I - C) / (l1 - l2), plus the
-            # wall's direction weighted by how round the scatter is
-            ratio = max(l2, 0.0) / l1
-            if root > 0.0:
-                p00 = (l1 - cxx) / (2.0 * root)
-                p01 = -cxy / (2.0 * root)
-                p11 = (l1 - cyy) / (2.0 * root)
-            else:
-                p00 = 0.5
-                p01 = 0.0
-                p11 = 0.5
-            m00 = p00 + ratio * (1.0 - p00)
-            m01 = p01 - ratio * p01
-            m11 = p11 + ratio * (1.0 - p11)
+            # a round scatter (a corner, a post): both directions
+            m00 = 1.0
+            m01 = 0.0
+            m11 = 1.0
         # J = [[1, 0, -ry], [0, 1, rx]]; J^T M J
         a2 = -ry * m00 + rx * m01
         b2 = -ry * m01 + rx * m11
@@ -1170,11 +1166,10 @@ def match_information_py(
         used += 1
         q = walls - walls.mean(axis=0)
         evals, evecs = np.linalg.eigh(q.T @ q / walls.shape[0])
-        if evals[1] <= (0.25 * res) ** 2:
+        if evals[1] <= (0.25 * res) ** 2 or evals[1] - evals[0] <= 0.0:
             m = np.eye(2)
         else:
-            normal, along = evecs[:, 0], evecs[:, 1]
-            m = np.outer(normal, normal) + max(evals[0], 0.0) / evals[1] * np.outer(along, along)
+            m = np.outer(evecs[:, 0], evecs[:, 0])
         jac = np.array([[1.0, 0.0, -r[1]], [0.0, 1.0, r[0]]])
         info += jac.T @ m @ jac
     return info, used

@@ -348,6 +348,8 @@ def test_corridor_keeps_the_odometry_along_its_axis_and_the_match_across() -> No
     st = f.stats()
     # degenerate once the walls are filled in (the first scans' walls have gaps)
     assert st["match_degenerate"] >= len(truth) - 10
+    # and a degenerate scan is not searched for loop closures (every second scan is)
+    assert st["loop_rejected_degenerate"] >= (len(truth) - 10) // 2 - 1
     assert f.diagnostics()["degenerate"] == 1.0
     assert f.diagnostics()["constraint_ratio"] < 0.05
     # along the axis each step is the odometry's (10 % long), across it the match holds
