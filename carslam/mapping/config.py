@@ -96,7 +96,9 @@ class SlamConfig:
         doc="a scan whose walls constrain one horizontal direction less than this fraction of"
         " the other (the point-to-line information's eigenvalues, at the most probable"
         " particle's match) is degenerate there - a featureless corridor: every particle keeps"
-        " the motion prediction along that direction instead of the match (0 = never)",
+        " the motion prediction along that direction instead of the match, and no loop closure"
+        " is searched; a loop closure whose correction points in a direction constrained less"
+        " than this is not taken (0 = never)",
     )
     motion_outlier_sigma: float = setting(
         0.0,
@@ -258,7 +260,10 @@ class SlamConfig:
 #: odometry and their small errors add up (the simulator's ``large`` world, noisy profile:
 #: 0.19 m average position error with the defaults, 0.075 m with these).  The car's example
 #: configuration (systemd/carslam.toml) and the benchmarks of recorded drives use these;
-#: re-tune them when calibration shows the real car's odometry is worse.
+#: re-tune them when calibration shows the real car's odometry is worse.  With odometry this
+#: good a featureless corridor keeps the odometry along its axis (``match_degenerate_ratio``,
+#: docs/slam.md "Featureless corridors": the large world's corridor error 0.8 -> 0.16 m); the
+#: Intel / ACES defaults leave it off.
 CAR_MOTION_NOISE: dict[str, float] = {
     "srr": 0.01,
     "srt": 0.01,
@@ -267,4 +272,5 @@ CAR_MOTION_NOISE: dict[str, float] = {
     "motion_floor_xy_m": 0.001,
     "motion_floor_yaw_rad": 0.0005,
     "motion_outlier_sigma": 0.0,
+    "match_degenerate_ratio": 0.1,
 }
