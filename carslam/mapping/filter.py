@@ -648,7 +648,7 @@ class SlamFilter:
             return None
         step = trial.poses[b, :2] - result.poses[b, :2]
         info = self._position_info
-        if info is not None and float(step @ step) > 0.0:
+        if cfg.match_degenerate_ratio > 0.0 and info is not None and float(step @ step) > 0.0:
             # the scan constrains the correction's direction too little: a corridor aliasing
             along = float(step @ info @ step) / float(step @ step)
             if along < cfg.match_degenerate_ratio:
