@@ -26,7 +26,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +49,8 @@ FREE_THRESH = 0.196
 
 #: uncompressed PNG bytes deflated at a time
 PNG_BAND_BYTES = 1 << 18
+#: map rows converted at a time when a map is written (bounds the temporaries)
+EXPORT_BAND_ROWS = 256
 PATH_RGB = (220, 30, 30)
 START_RGB = (0, 170, 0)
 END_RGB = (30, 60, 230)
@@ -70,6 +72,14 @@ def occupancy_to_pgm(occ: npt.ArrayLike) -> U8:
     return np.ascontiguousarray(img[::-1])
 
 
+def _pgm_bands(grid: I8, rows: int) -> Iterator[U8]:
+    """:func:`occupancy_to_pgm` of ``grid`` in bands of ``rows`` image rows, top first."""
+    h = grid.shape[0]
+    for top in range(0, h, rows):
+        # image rows top .. top + rows are grid rows h - 1 - top down to h - top - rows
+        yield occupancy_to_pgm(grid[max(h - top - rows, 0) : h - top])
+
+
 def pgm_to_occupancy(
     img: U8,
     *,
@@ -88,12 +98,21 @@ def pgm_to_occupancy(
 
 def write_pgm(path: str | Path, img: U8) -> Path:
     """Binary PGM (P5, maxval 255)."""
-    a = np.ascontiguousarray(np.asarray(img, dtype=np.uint8))
+    a = np.asarray(img, dtype=np.uint8)
     if a.ndim != 2:
         raise ValueError(f"PGM image must be 2-D, got shape {a.shape}")
-    p = Path(path)
     h, w = a.shape
-    p.write_bytes(f"P5\n# carslam\n{w} {h}\n255\n".encode("ascii") + a.tobytes())
+    return _write_pgm_rows(
+        path, w, h, (a[r : r + EXPORT_BAND_ROWS] for r in range(0, h, EXPORT_BAND_ROWS))
+    )
+
+
+def _write_pgm_rows(path: str | Path, w: int, h: int, bands: Iterable[U8]) -> Path:
+    p = Path(path)
+    with p.open("wb") as fh:
+        fh.write(f"P5\n# carslam\n{w} {h}\n255\n".encode("ascii"))
+        for band in bands:
+            fh.write(np.ascontiguousarray(band, dtype=np.uint8).tobytes())
     return p
 
 
@@ -231,7 +250,10 @@ def write_map(
     if not (resolution_m > 0 and math.isfinite(resolution_m)):
         raise ValueError(f"resolution_m must be positive, got {resolution_m}")
     d = Path(out_dir)
-    pgm = write_pgm(d / f"{name}.pgm", occupancy_to_pgm(occ))
+    grid = _check_grid(occ)
+    h, w = grid.shape
+    # in bands of rows: the temporaries stay small on a large map (the same bytes)
+    pgm = _write_pgm_rows(d / f"{name}.pgm", w, h, _pgm_bands(grid, EXPORT_BAND_ROWS))
     meta = MapMetadata(
         image=pgm.name,
         resolution_m=float(resolution_m),
@@ -273,17 +295,22 @@ def encode_png(img: npt.ArrayLike) -> bytes:
     h, w = a.shape[:2]
     if h == 0 or w == 0:
         raise ValueError("PNG image must not be empty")
-    rows = a.reshape(h, w * channels)
+    band = max(1, PNG_BAND_BYTES // (w * channels + 1))
+    return _encode_png_bands(w, h, color_type, (a[lo : lo + band] for lo in range(0, h, band)))
+
+
+def _encode_png_bands(w: int, h: int, color_type: int, bands: Iterable[U8]) -> bytes:
+    """PNG bytes of an image given as consecutive bands of rows (any band heights)."""
+    channels = 3 if color_type == 2 else 1
     # the scanlines (filter byte 0 = None + pixels) are deflated in bands of rows, so no copy
     # of the whole image is made; deflate's output does not depend on how its input is split
     deflate = zlib.compressobj(6)
     parts = []
-    band = max(1, PNG_BAND_BYTES // (w * channels + 1))
-    for lo in range(0, h, band):
-        block = rows[lo : lo + band]
-        raw = np.empty((block.shape[0], w * channels + 1), dtype=np.uint8)
+    for block in bands:
+        rows = block.reshape(block.shape[0], w * channels)
+        raw = np.empty((rows.shape[0], w * channels + 1), dtype=np.uint8)
         raw[:, 0] = 0  # filter type None
-        raw[:, 1:] = block
+        raw[:, 1:] = rows
         parts.append(deflate.compress(raw.tobytes()))
     parts.append(deflate.flush())
     ihdr = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
@@ -361,22 +388,32 @@ def render_map(
     """(h, w, 3) RGB picture: occupancy in grey (white free, black occupied, unknown grey),
     ``path_xy_m`` (n, 2) drawn as a red line with a green start and a blue end mark.  Each
     cell becomes ``scale`` x ``scale`` pixels."""
+    grid = _check_grid(occ)
+    marks = _path_marks(grid.shape, resolution_m, origin_xy_m, path_xy_m, scale)
+    return _render_rows(grid, 0, grid.shape[0] * scale, scale, marks)
+
+
+#: ``(col, row, rgb)`` pixels of the path, in painting order (later ones paint over)
+_Marks = list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], tuple[int, int, int]]]
+
+
+def _path_marks(
+    shape: tuple[int, ...],
+    resolution_m: float,
+    origin_xy_m: Sequence[float],
+    path_xy_m: npt.ArrayLike | None,
+    scale: int,
+) -> _Marks:
+    """The pixels :func:`render_map` paints for the path (image of ``shape`` x ``scale``)."""
     if scale < 1:
         raise ValueError(f"scale must be >= 1, got {scale}")
-    grid = _check_grid(occ)[::-1]
-    if scale > 1:
-        grid = np.repeat(np.repeat(grid, scale, axis=0), scale, axis=1)
-        resolution_m = resolution_m / scale
-    known = grid >= 0
-    grey = np.full(grid.shape, PGM_UNKNOWN, dtype=np.uint8)
-    grey[known] = np.round(255.0 - 2.55 * np.clip(grid[known], 0, 100)).astype(np.uint8)
-    img = np.repeat(grey[:, :, None], 3, axis=2)
     if path_xy_m is None:
-        return img
-    px = world_to_pixel(path_xy_m, grid.shape, resolution_m, origin_xy_m)
+        return []
+    size = (int(shape[0]) * scale, int(shape[1]) * scale)
+    px = world_to_pixel(path_xy_m, size, resolution_m / scale, origin_xy_m)
     px = px[np.all(np.isfinite(px), axis=1)]
     if px.shape[0] == 0:
-        return img
+        return []
     if px.shape[0] > 1:
         seg = np.diff(px, axis=0)
         steps = np.maximum(np.ceil(np.max(np.abs(seg), axis=1) * 2.0).astype(np.int64), 1)
@@ -387,12 +424,31 @@ def render_map(
         pts = px[idx] + seg[idx] * frac[:, None]
     else:
         pts = px
-    _paint(
-        img, np.floor(pts[:, 0]).astype(np.int64), np.floor(pts[:, 1]).astype(np.int64), PATH_RGB
-    )
+    marks: _Marks = [
+        (np.floor(pts[:, 0]).astype(np.int64), np.floor(pts[:, 1]).astype(np.int64), PATH_RGB)
+    ]
     for (c, r), rgb in ((px[0], START_RGB), (px[-1], END_RGB)):
         dc, dr = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
-        _paint(img, (math.floor(c) + dc).ravel(), (math.floor(r) + dr).ravel(), rgb)
+        marks.append(((math.floor(c) + dc).ravel(), (math.floor(r) + dr).ravel(), rgb))
+    return marks
+
+
+def _render_rows(grid: I8, top: int, bottom: int, scale: int, marks: _Marks) -> U8:
+    """Image rows ``top .. bottom`` of :func:`render_map` (row 0 = top = the highest y);
+    ``top`` and ``bottom`` are multiples of ``scale`` or the image height."""
+    h = grid.shape[0]
+    g0, g1 = top // scale, -(-bottom // scale)  # the image's grid rows, counted from the top
+    band = grid[h - g1 : h - g0][::-1]
+    if scale > 1:
+        band = np.repeat(np.repeat(band, scale, axis=0), scale, axis=1)
+        band = band[top - g0 * scale : bottom - g0 * scale]
+    known = band >= 0
+    grey = np.full(band.shape, PGM_UNKNOWN, dtype=np.uint8)
+    grey[known] = np.round(255.0 - 2.55 * np.clip(band[known], 0, 100)).astype(np.uint8)
+    img = np.repeat(grey[:, :, None], 3, axis=2)
+    for col, row, rgb in marks:
+        sel = (row >= top) & (row < bottom)
+        _paint(img, col[sel], row[sel] - top, rgb)
     return img
 
 
@@ -411,7 +467,16 @@ def write_map_png(
     *,
     scale: int | None = None,
 ) -> Path:
-    """:func:`render_map` as PNG; ``scale`` None upscales small maps (:func:`auto_scale`)."""
-    grid = np.asarray(occ)
+    """:func:`render_map` as PNG; ``scale`` None upscales small maps (:func:`auto_scale`).
+
+    Rendered and deflated in bands of rows, so a large map costs a band, not three bytes a
+    cell (the file is the same as ``write_png(path, render_map(...))``)."""
+    grid = _check_grid(occ)
     s = auto_scale(grid.shape) if scale is None else scale
-    return write_png(path, render_map(grid, resolution_m, origin_xy_m, path_xy_m, scale=s))
+    marks = _path_marks(grid.shape, resolution_m, origin_xy_m, path_xy_m, s)
+    h, w = grid.shape[0] * s, grid.shape[1] * s
+    rows = max(s, EXPORT_BAND_ROWS // s * s)
+    bands = (_render_rows(grid, top, min(top + rows, h), s, marks) for top in range(0, h, rows))
+    p = Path(path)
+    p.write_bytes(_encode_png_bands(w, h, 2, bands))
+    return p

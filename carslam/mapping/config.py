@@ -226,12 +226,13 @@ class SlamConfig:
     )
     # -- memory ------------------------------------------------------------------------------
     map_memory_mb: float = setting(
-        200.0,
+        160.0,
         min=0.0,
         max=1.0e6,
-        doc="the particles' maps may use this many MB of tiles: above 90 % the filter"
-        " resamples to fewer particles (counted in stats: memory_cuts), and lets the count"
-        " grow back below 60 % (0 = no limit)",
+        doc="the particles' maps (tiles and tables of tile numbers) may use this many MB:"
+        " above 90 % the filter resamples to fewer particles (counted in stats: memory_cuts),"
+        " and lets the count grow back below 60 % (0 = no limit); 160 leaves the rest of a"
+        " 300 MB process for the program, the map export and the consistency check",
     )
 
     def __post_init__(self) -> None:

@@ -84,6 +84,11 @@ LOOP_EVENTS = (
 LOOP_LOG_MAX = 500
 
 
+#: a particle's table of tile numbers exists this many times at once at a resampling (the old
+#: and the new tables, and the rows being integrated): counted in the map memory limit
+TABLE_COPIES = 3.0
+
+
 @dataclass(frozen=True, eq=False)
 class SlamUpdate:
     """What one :meth:`SlamFilter.process` call did."""
@@ -248,6 +253,13 @@ class SlamFilter:
     def best_map(self) -> OccupancyGrid:
         """The best particle's grid, cropped to the observed cells."""
         return self.maps.occupancy_grid(self.best_index(), self.config.occupied_threshold)
+
+    def best_occupancy_int8(self) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
+        """``(best_map().to_occupancy_int8(), origin_xy_m, resolution_m)`` built tile by
+        tile, without the float32 grid (:meth:`TileMaps.occupancy_int8`): what ``carslam
+        map`` writes, at a quarter of the memory on a large map."""
+        occ, origin = self.maps.occupancy_int8(self.best_index(), self.config.occupied_threshold)
+        return occ, origin, self.maps.res
 
     def stats(self) -> dict[str, Any]:
         """Counters and cost figures (JSON-friendly)."""
@@ -472,9 +484,12 @@ class SlamFilter:
         limit = self._memory_limit_tiles
         if limit <= 0:
             return 0
-        # the copies vary from step to step (a turn, an open door): half again as a margin
-        est = 1.5 * max(self._copy_tiles, 1.0)
-        used = self.maps.tiles_in_use
+        # the copies vary from step to step (a turn, an open door): half again as a margin;
+        # each particle also has its table of tile numbers, held up to TABLE_COPIES times at
+        # once while the tables are re-indexed (a large map's tables are megabytes)
+        table = TABLE_COPIES * self.maps.table_tiles()
+        est = 1.5 * max(self._copy_tiles, 1.0) + table
+        used = self.maps.tiles_in_use + n * table
         cap = self._memory_cap
         if used + n * est <= 0.9 * limit:
             if cap and used + 1.25 * cap * est < 0.6 * limit:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import mmap
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +38,20 @@ FloatArray = npt.NDArray[np.float64]
 
 #: rows per band when a grid is converted for export (bounds the temporaries)
 EXPORT_ROWS = 256
+
+
+def occupancy_percent(
+    probability: npt.NDArray[np.float32], occupied_threshold: float, out: npt.NDArray[np.int8]
+) -> None:
+    """Write the ROS occupancy (0..100) of the known (finite) cells of ``probability`` into
+    ``out`` (same shape; unknown cells are left as they are): the piecewise linear remap of
+    :meth:`OccupancyGrid.to_occupancy_int8`, element by element, so any block of cells gives
+    the same values as the whole grid."""
+    thr = min(max(occupied_threshold, 1e-6), 1.0 - 1e-6)
+    known = np.isfinite(probability)
+    v = probability[known].astype(np.float64)
+    scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
+    out[known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(np.int8)
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,14 +87,9 @@ class OccupancyGrid:
         """
         p = self.probability
         out = np.full(p.shape, -1, dtype=np.int8)
-        thr = min(max(self.occupied_threshold, 1e-6), 1.0 - 1e-6)
         for r in range(0, p.shape[0], EXPORT_ROWS):
-            band = p[r : r + EXPORT_ROWS]
-            known = np.isfinite(band)
-            v = band[known].astype(np.float64)
-            scaled = np.where(v <= thr, 0.65 * v / thr, 0.65 + 0.35 * (v - thr) / (1.0 - thr))
-            out[r : r + EXPORT_ROWS][known] = np.clip(np.rint(scaled * 100.0), 0, 100).astype(
-                np.int8
+            occupancy_percent(
+                p[r : r + EXPORT_ROWS], self.occupied_threshold, out[r : r + EXPORT_ROWS]
             )
         return out
 
@@ -231,6 +241,11 @@ class TileMaps:
     def bytes_in_use(self) -> int:
         return self.tiles_in_use * self.tile_bytes + int(self.tables.nbytes)
 
+    def table_tiles(self) -> float:
+        """One particle's table (int32 tile numbers) in tiles' worth of memory."""
+        _, nty, ntx = self.tables.shape
+        return 4.0 * nty * ntx / self.tile_bytes
+
     def tile_size_m(self) -> float:
         return self.tile_cells * self.res
 
@@ -354,8 +369,12 @@ class TileMaps:
 
     def recount(self) -> None:
         """Recompute reference counts from the tables and rebuild the free stack."""
-        # bincount of tile + 1 (bin 0 = the -1 entries): no boolean gather of the tables
-        binned = np.bincount(self.tables.reshape(-1) + 1, minlength=self.capacity + 1)
+        # bincount of tile + 1 (bin 0 = the -1 entries): no boolean gather of the tables; one
+        # particle at a time, so the temporaries (bincount's int64 copy of its input) are one
+        # table, not four times all of them
+        binned = np.zeros(self.capacity + 1, dtype=np.int64)
+        for table in self.tables:
+            binned += np.bincount(table.reshape(-1) + 1, minlength=self.capacity + 1)
         counts = binned[1:].astype(np.int32)
         self.refcount = counts
         free = np.flatnonzero(counts == 0)[::-1].astype(np.int32)
@@ -379,13 +398,10 @@ class TileMaps:
             )
         return out, self.tx0 * t, self.ty0 * t
 
-    def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
-        """The particle's map cropped to the observed cells.
-
-        Built tile by tile: a first pass finds the bounding box of the cells with visits, a
-        second divides hits by visits straight into the cropped float32 array, so the export
-        of a large map costs that array and nothing of the size of the whole table.
-        """
+    def _export_tiles(self, particle: int) -> tuple[list[tuple[int, int, int]], tuple[int, ...]]:
+        """The particle's tiles ``(i, j, tile)`` and the crop ``(r0, r1, c0, c1)`` (table
+        cells) of its cells with visits; an empty crop is ``()``.  Gives the pages of free
+        tiles back first (:meth:`TilePool.release`)."""
         self.pool.release(self.free_stack[: int(self.free_top[0])])
         table = self.tables[particle]
         t = self.tile_cells
@@ -403,27 +419,72 @@ class TileMaps:
             r0, r1 = min(r0, i * t + int(rows[0])), max(r1, i * t + int(rows[-1]) + 1)
             c0, c1 = min(c0, j * t + int(cols[0])), max(c1, j * t + int(cols[-1]) + 1)
         if r0 == math.inf:
+            return tiles, ()
+        return tiles, (int(r0), int(r1), int(c0), int(c1))
+
+    def _crop_parts(
+        self, tiles: list[tuple[int, int, int]], crop: tuple[int, ...]
+    ) -> Iterator[tuple[int, int, int, int, int, int, int]]:
+        """``(tile, a, b, c, d, ra, ca)``: rows ``a:b`` and columns ``c:d`` of ``tile`` are
+        the crop's cells from row ``ra``, column ``ca``."""
+        r0, r1, c0, c1 = crop
+        t = self.tile_cells
+        for i, j, tile in tiles:
+            a, b = max(r0 - i * t, 0), min(r1 - i * t, t)
+            c, d = max(c0 - j * t, 0), min(c1 - j * t, t)
+            if a < b and c < d:
+                yield tile, a, b, c, d, i * t + a - r0, j * t + c - c0
+
+    def _crop_origin(self, crop: tuple[int, ...]) -> tuple[float, float]:
+        t = self.tile_cells
+        return ((self.tx0 * t + crop[2]) * self.res, (self.ty0 * t + crop[0]) * self.res)
+
+    def occupancy_grid(self, particle: int, occupied_threshold: float = 0.25) -> OccupancyGrid:
+        """The particle's map cropped to the observed cells.
+
+        Built tile by tile: a first pass finds the bounding box of the cells with visits, a
+        second divides hits by visits straight into the cropped float32 array, so the export
+        of a large map costs that array and nothing of the size of the whole table.
+        """
+        tiles, crop = self._export_tiles(particle)
+        if not crop:
             return OccupancyGrid(
                 origin_xy_m=(0.0, 0.0),
                 resolution_m=self.res,
                 probability=np.full((0, 0), np.nan, dtype=np.float32),
                 occupied_threshold=occupied_threshold,
             )
-        r0, r1, c0, c1 = int(r0), int(r1), int(c0), int(c1)
+        r0, r1, c0, c1 = crop
         prob = np.full((r1 - r0, c1 - c0), np.nan, dtype=np.float32)
-        for i, j, tile in tiles:
-            # the part of tile (i, j) inside the crop, in tile and in crop coordinates
-            a, b = max(r0 - i * t, 0), min(r1 - i * t, t)
-            c, d = max(c0 - j * t, 0), min(c1 - j * t, t)
-            if a >= b or c >= d:
-                continue
+        for tile, a, b, c, d, ra, ca in self._crop_parts(tiles, crop):
             v = self.tiles[tile, kernels.VISITS, a:b, c:d]
             h = self.tiles[tile, kernels.HITS, a:b, c:d]
-            ra, ca = i * t + a - r0, j * t + c - c0
             np.divide(h, v, out=prob[ra : ra + b - a, ca : ca + d - c], where=v > 0)
         return OccupancyGrid(
-            origin_xy_m=((self.tx0 * t + c0) * self.res, (self.ty0 * t + r0) * self.res),
+            origin_xy_m=self._crop_origin(crop),
             resolution_m=self.res,
             probability=prob,
             occupied_threshold=occupied_threshold,
         )
+
+    def occupancy_int8(
+        self, particle: int, occupied_threshold: float = 0.25
+    ) -> tuple[npt.NDArray[np.int8], tuple[float, float]]:
+        """``(occupancy_grid(particle).to_occupancy_int8(), its origin_xy_m)`` without the
+        float32 grid: each tile's part of the crop is divided and converted on its own, so
+        the export costs the int8 array (a quarter of the float32 one) and one tile."""
+        tiles, crop = self._export_tiles(particle)
+        if not crop:
+            return np.full((0, 0), -1, dtype=np.int8), (0.0, 0.0)
+        r0, r1, c0, c1 = crop
+        out = np.full((r1 - r0, c1 - c0), -1, dtype=np.int8)
+        t = self.tile_cells
+        prob = np.empty((t, t), dtype=np.float32)
+        for tile, a, b, c, d, ra, ca in self._crop_parts(tiles, crop):
+            v = self.tiles[tile, kernels.VISITS, a:b, c:d]
+            h = self.tiles[tile, kernels.HITS, a:b, c:d]
+            part = prob[: b - a, : d - c]
+            part.fill(np.nan)
+            np.divide(h, v, out=part, where=v > 0)
+            occupancy_percent(part, occupied_threshold, out[ra : ra + b - a, ca : ca + d - c])
+        return out, self._crop_origin(crop)

@@ -244,12 +244,19 @@ def run_map(
         if n == 0:
             raise InputError(f"{source.path}: no laser scans found")
         best = slam.best_trajectory()
-        grid = slam.best_map()
-        occ = grid.to_occupancy_int8()
-        # only the int8 map is written: the float32 grid goes before the files are made
-        resolution_m = float(grid.resolution_m)
-        origin = tuple(float(v) for v in grid.origin_xy_m)
-        del grid
+        # only the int8 map is written: a filter that can export it without the float32
+        # grid does so; else the float32 grid goes before the files are made
+        export_int8 = getattr(slam, "best_occupancy_int8", None)
+        if callable(export_int8):
+            occ, origin_xy, resolution = export_int8()
+            del export_int8
+        else:
+            grid = slam.best_map()
+            occ = grid.to_occupancy_int8()
+            origin_xy, resolution = grid.origin_xy_m, grid.resolution_m
+            del grid
+        resolution_m = float(resolution)
+        origin = tuple(float(v) for v in origin_xy)
         filter_stats = jsonable(slam.stats())
         # before the consistency check reads the input a second time
         input_stats = jsonable(source.stats())
@@ -258,7 +265,9 @@ def run_map(
         close = getattr(slam, "close", None)
         if callable(close):
             close()
-    del slam  # the filter's grids go before the files are written (peak memory)
+    # the filter's grids go before the files are written (peak memory): nothing may keep the
+    # filter alive, not even its bound ``diagnostics`` method
+    del slam, diagnostics
     table = rows.array()
     t_s = table[:, 0].copy()
     odom_arr = table[:, 1:4].copy()

@@ -152,3 +152,62 @@ def test_render_scale() -> None:
     assert auto_scale((200, 250)) == 2
     with pytest.raises(ValueError, match="scale"):
         render_map(occ, 0.1, (0.0, 0.0), scale=0)
+
+
+def _reference_render(occ: np.ndarray, res: float, origin: tuple, path: np.ndarray, scale: int):
+    """The whole-image definition of the picture (before it was rendered in bands)."""
+    grid = occ[::-1]
+    if scale > 1:
+        grid = np.repeat(np.repeat(grid, scale, axis=0), scale, axis=1)
+        res = res / scale
+    known = grid >= 0
+    grey = np.full(grid.shape, 205, dtype=np.uint8)
+    grey[known] = np.round(255.0 - 2.55 * np.clip(grid[known], 0, 100)).astype(np.uint8)
+    img = np.repeat(grey[:, :, None], 3, axis=2)
+    px = world_to_pixel(path, grid.shape, res, origin)
+    seg = np.diff(px, axis=0)
+    steps = np.maximum(np.ceil(np.max(np.abs(seg), axis=1) * 2.0).astype(np.int64), 1)
+    idx = np.repeat(np.arange(seg.shape[0]), steps)
+    frac = (np.arange(idx.size) - np.repeat(np.cumsum(steps) - steps, steps)) / np.repeat(
+        steps, steps
+    )
+    pts = px[idx] + seg[idx] * frac[:, None]
+
+    def paint(col: np.ndarray, row: np.ndarray, rgb: tuple) -> None:
+        ok = (col >= 0) & (col < img.shape[1]) & (row >= 0) & (row < img.shape[0])
+        img[row[ok], col[ok]] = rgb
+
+    paint(np.floor(pts[:, 0]).astype(np.int64), np.floor(pts[:, 1]).astype(np.int64), PATH_RGB)
+    for (c, r), rgb in ((px[0], START_RGB), (px[-1], END_RGB)):
+        dc, dr = np.meshgrid(np.arange(-2, 3), np.arange(-2, 3))
+        paint(
+            (np.floor(c) + dc).astype(np.int64).ravel(),
+            (np.floor(r) + dr).astype(np.int64).ravel(),
+            rgb,
+        )
+    return img
+
+
+@pytest.mark.parametrize("band_rows", [1, 4, 7, 256])
+@pytest.mark.parametrize("scale", [1, 3])
+def test_map_files_written_in_bands_are_the_whole_image(
+    tmp_path: Path, band_rows: int, scale: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """map.png and map.pgm are rendered a band of rows at a time (bounded memory on a large
+    map); the files are byte for byte those of the whole image, path marks across bands."""
+    from carslam.io import mapfiles
+
+    monkeypatch.setattr(mapfiles, "EXPORT_BAND_ROWS", band_rows)
+    rng = np.random.default_rng(band_rows + scale)
+    occ = rng.integers(-1, 101, size=(23, 31)).astype(np.int8)
+    res, origin = 0.1, (-1.0, -0.5)
+    # a path crossing many bands, leaving the image, with its end mark on a band border
+    path = np.array([[-0.9, -0.4], [1.9, 1.6], [0.5, 2.5], [2.5, -3.0], [0.3, 1.0]])
+    want = _reference_render(occ, res, origin, path, scale)
+    mapfiles.write_map_png(tmp_path / "map.png", occ, res, origin, path, scale=scale)
+    assert (tmp_path / "map.png").read_bytes() == encode_png(want)
+    assert np.array_equal(render_map(occ, res, origin, path, scale=scale), want)
+    write_map(tmp_path, occ, res, origin)
+    h, w = occ.shape
+    header = f"P5\n# carslam\n{w} {h}\n255\n".encode("ascii")
+    assert (tmp_path / "map.pgm").read_bytes() == header + occupancy_to_pgm(occ).tobytes()

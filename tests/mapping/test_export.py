@@ -111,3 +111,20 @@ def test_export_gives_free_tiles_back_and_they_work_again() -> None:
     a, b = maps.occupancy_grid(0), maps.occupancy_grid(1)
     np.testing.assert_array_equal(a.probability, b.probability)  # same history, same map
     assert a.probability.shape >= before.shape
+
+
+@pytest.mark.parametrize("tile_cells", [8, 16, 32])
+def test_int8_export_equals_the_float_grid_converted(tile_cells: int) -> None:
+    """``occupancy_int8`` (what ``carslam map`` writes, without the float32 grid) is the
+    float32 export converted, cell for cell, with the same origin."""
+    maps = _maps(tile_cells, 3 * tile_cells)
+    for p in range(2):
+        g = maps.occupancy_grid(p, 0.3)
+        occ, origin = maps.occupancy_int8(p, 0.3)
+        assert origin == g.origin_xy_m
+        assert occ.dtype == np.int8
+        np.testing.assert_array_equal(occ, _reference_int8(g))
+        assert (occ == -1).any() and (occ >= 0).any()
+    empty = TileMaps(1, 0.05, tile_cells)
+    occ, origin = empty.occupancy_int8(0)
+    assert occ.shape == (0, 0) and origin == (0.0, 0.0)

@@ -320,3 +320,36 @@ def test_map_memory_limit_cuts_particles_and_lets_them_grow_back() -> None:
     # the default limit is far above what this room needs: the count is untouched
     d, _, _ = _run(dataclasses.replace(CFG, particles=12))
     assert d.stats()["memory_cuts"] == 0 and d.n_particles == 12
+
+
+def test_map_memory_limit_counts_the_tables_of_a_large_map() -> None:
+    """On a large map the particles' tables of tile numbers are megabytes each (fr-clinic:
+    ~0.8 MB a particle, three times that while resampling): the limit counts them, so the
+    count goes down (counted) and tiles plus tables stay under the limit by design."""
+    from carslam.mapping.filter import TABLE_COPIES
+
+    limit_mb = 20.0
+    cfg = dataclasses.replace(CFG, particles=12, map_memory_mb=limit_mb)
+    rng = np.random.default_rng(9)
+    truth = synth.drive(40, turn_rad=0.03)
+    f = SlamFilter(cfg, seed=3)
+    counts = []
+    for k in range(40):
+        scan = synth.make_scan(
+            synth.room_segments(), truth[k], n_bins=180, noise_m=0.01, rng=rng,
+            source_index=k, t_s=0.2 * k,
+        )  # fmt: skip
+        f.process(scan, synth.odom(truth[k], 0.2 * k))
+        if k == 0:
+            # the tables of a 600 m x 400 m map: 1.5 MB a particle at 0.8 m tiles
+            f.maps.ensure_covers(-300.0, -200.0, 300.0, 200.0, 0.0)
+            assert f.maps.table_tiles() * f.maps.tile_bytes > 1.4 * 2**20
+        counts.append(f.n_particles)
+        used = f.maps.tiles_in_use * f.maps.tile_bytes + TABLE_COPIES * f.maps.tables.nbytes
+        if k > 0:  # from the first step that sees the large tables on
+            assert used <= limit_mb * 2**20, (k, used / 2**20)
+    st = f.stats()
+    assert st["memory_cuts"] >= 1 and st["memory_resamplings"] >= 1
+    assert counts[0] == 12 and min(counts) < 12
+    # the tiles alone are far below the limit: without the tables nothing would be cut
+    assert st["map_tiles_peak"] * f.maps.tile_bytes < 0.2 * limit_mb * 2**20
