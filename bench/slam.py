@@ -66,6 +66,7 @@ COLUMNS = [
     "pos_err_m/ATE_m",
     "cpu_ms/scan",
     "peak_rss_mb",
+    "rss_filter/files/check",
     "wall_s",
     "targets",
     "met",
@@ -146,6 +147,10 @@ def _row(name: str, r: dict[str, Any]) -> dict[str, Any]:
         "pos_err_m/ATE_m": "-" if pos is None else f"{pos:.4f}/{ate:.4f}",
         "cpu_ms/scan": "-" if cpu is None else f"{cpu:.2f}",
         "peak_rss_mb": "-" if rss is None else f"{rss:.1f}",
+        "rss_filter/files/check": "/".join(
+            f"{float(v):.0f}" for v in (r.get("peak_rss_mb_by_phase") or {}).values()
+        )
+        or "-",
         "wall_s": f"{r.get('wall_s_parent', 0.0):.1f}",
         "targets": ", ".join(label for label, _ in checks),
         "met": "met" if not failed else "NOT met: " + ", ".join(failed),

@@ -51,7 +51,13 @@ from carslam.config import setting
 from carslam.mapping import kernels
 from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import TileMaps
-from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
+from carslam.mapping.scanmatch import (
+    MatchResult,
+    PreparedScan,
+    ScanMatcher,
+    limit_update_range,
+    prepare_scan,
+)
 from carslam.sensor.types import LaserScan
 from carslam.transform import between
 
@@ -122,8 +128,12 @@ class ConsistencyChecker:
         options: ConsistencyOptions | None = None,
         *,
         total_scans: int | None = None,
+        update_range_m: float | None = None,
     ) -> None:
         self.config = config
+        #: the old map is built with rays cut at this range (the filter's final map update
+        #: range when its memory limit shortened it; None = the configuration's)
+        self.update_range_m = update_range_m
         self.options = opt = options or ConsistencyOptions()
         self.matcher = ScanMatcher(config)
         self.maps = TileMaps(1, config.resolution_m, config.tile_cells)
@@ -163,6 +173,8 @@ class ConsistencyChecker:
     def _integrate(self, prepared: PreparedScan, pose: FloatArray) -> None:
         if prepared.ends.shape[0] == 0:
             return
+        if self.update_range_m is not None and self.update_range_m < self.config.max_range_m:
+            prepared = limit_update_range(prepared, self.update_range_m)
         reach = prepared.max_reach_m + 1.0
         self.maps.ensure_covers(
             pose[0] - reach, pose[1] - reach, pose[0] + reach, pose[1] + reach, 4.0
@@ -345,9 +357,12 @@ def check_consistency(
     options: ConsistencyOptions | None = None,
     *,
     total_scans: int | None = None,
+    update_range_m: float | None = None,
 ) -> dict[str, Any]:
     """Check ``(scan, trajectory pose)`` pairs, in trajectory order; see the module docstring."""
-    checker = ConsistencyChecker(config, options, total_scans=total_scans)
+    checker = ConsistencyChecker(
+        config, options, total_scans=total_scans, update_range_m=update_range_m
+    )
     for scan, pose in scans:
         checker.add(scan, pose)
     return checker.summary()

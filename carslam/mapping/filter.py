@@ -55,7 +55,13 @@ from carslam.mapping.config import SlamConfig
 from carslam.mapping.grid import OccupancyGrid, TileMaps
 from carslam.mapping.motion import MotionModel, fraction
 from carslam.mapping.resample import low_variance, neff, normalized
-from carslam.mapping.scanmatch import MatchResult, PreparedScan, ScanMatcher, prepare_scan
+from carslam.mapping.scanmatch import (
+    MatchResult,
+    PreparedScan,
+    ScanMatcher,
+    limit_update_range,
+    prepare_scan,
+)
 from carslam.mapping.tree import TrajectoryTree
 from carslam.sensor.types import LaserScan, OdometryPose
 from carslam.transform import between, compose, wrap
@@ -87,6 +93,8 @@ LOOP_LOG_MAX = 500
 #: a particle's table of tile numbers exists this many times at once at a resampling (the old
 #: and the new tables, and the rows being integrated): counted in the map memory limit
 TABLE_COPIES = 3.0
+#: the shortest map update range the memory limit may impose (a shared map above the limit)
+MIN_UPDATE_RANGE_M = 8.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +155,9 @@ class SlamFilter:
         self._memory_cap = 0  # 0 = no cap
         self._memory_peak_tiles = 0
         self._copy_tiles = 0.0  # tiles one particle's map update copies (decaying maximum)
+        #: how far a scan updates the map: max_range_m until the shared map alone passes the
+        #: memory limit (see _memory_plan)
+        self._update_range_m = float(config.max_range_m)
         threads = config.threads or max(1, math.ceil(config.cpu_budget_cores))
         self.threads = int(max(1, min(threads, os.cpu_count() or 1)))
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
@@ -170,6 +181,7 @@ class SlamFilter:
             "memory_cuts": 0,
             "memory_resamplings": 0,
             "memory_over_limit": 0,
+            "memory_range_cuts": 0,
             "cpu_s_total": 0.0,
             "cpu_s_processed": 0.0,
             "beams_rejected": 0,
@@ -281,6 +293,7 @@ class SlamFilter:
             map_tiles_peak=self._memory_peak_tiles,
             map_memory_limit_tiles=self._memory_limit_tiles,
             particles_memory_cap=self._memory_cap,
+            map_update_range_m=self._update_range_m,
         )
         out.update(self.budget.stats())
         return out
@@ -344,6 +357,8 @@ class SlamFilter:
 
     def _prepare(self, scan: LaserScan) -> PreparedScan:
         prepared = prepare_scan(scan, self.config)
+        if self._update_range_m < self.config.max_range_m:
+            prepared = limit_update_range(prepared, self._update_range_m)
         self._counters["beams_rejected"] += prepared.rejected
         self._counters["beams_missing"] += prepared.missing
         return prepared
@@ -498,7 +513,13 @@ class SlamFilter:
             return self._memory_cap
         shared = int(np.count_nonzero(self.maps.tables[self.best_index()] >= 0))
         if shared + est > limit:
+            # fewer particles cannot help: what each scan adds is bounded instead, the map
+            # update range shrinking by a fifth per such step down to MIN_UPDATE_RANGE_M
             self._counters["memory_over_limit"] += 1
+            shorter = max(0.8 * self._update_range_m, MIN_UPDATE_RANGE_M)
+            if shorter < self._update_range_m:
+                self._update_range_m = shorter
+                self._counters["memory_range_cuts"] += 1
         fit = int(min(max(math.floor((0.9 * limit - shared) / est), 1), n))
         if fit < n:
             self._counters["memory_cuts"] += 1

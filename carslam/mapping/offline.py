@@ -174,7 +174,10 @@ def summarize_diagnostics(diag: FloatArray) -> dict[str, Any]:
 
 
 def map_consistency(
-    pairs: Iterable[tuple[LaserScan, FloatArray]], slam_config: Any, total: int
+    pairs: Iterable[tuple[LaserScan, FloatArray]],
+    slam_config: Any,
+    total: int,
+    update_range_m: float | None = None,
 ) -> dict[str, Any] | None:
     """stats.json's ``"consistency"``: the scans at their final poses checked against the map
     of the earlier passes (:mod:`carslam.mapping.consistency`), with the check's CPU time.
@@ -185,7 +188,7 @@ def map_consistency(
 
     config = slam_config if isinstance(slam_config, SlamConfig) else SlamConfig()
     cpu0 = time.process_time()
-    out = check_consistency(pairs, config, total_scans=total)
+    out = check_consistency(pairs, config, total_scans=total, update_range_m=update_range_m)
     out["cpu_s"] = time.process_time() - cpu0
     return out
 
@@ -258,6 +261,9 @@ def run_map(
         resolution_m = float(resolution)
         origin = tuple(float(v) for v in origin_xy)
         filter_stats = jsonable(slam.stats())
+        # the peak so far at the end of each phase (ru_maxrss only grows: a phase that raised
+        # the peak is one whose figure is above the previous one's)
+        peak_by_phase = {"filter": peak_rss_mb()}
         # before the consistency check reads the input a second time
         input_stats = jsonable(source.stats())
         loop_log = jsonable(list(getattr(slam, "loop_log", [])))
@@ -289,10 +295,13 @@ def run_map(
     write_map_png(out / "map.png", occ, resolution_m, origin, trajectory[:, :2])
     map_cells = [int(occ.shape[1]), int(occ.shape[0])]
     del occ
+    peak_by_phase["files"] = peak_rss_mb()
     consistency = map_consistency(
         ((scan, trajectory[i]) for i, (scan, _odom) in enumerate(itertools.islice(source, n))),
         slam_config,
         n,
+        # the map update range the filter ended with (shorter only if its memory limit cut it)
+        filter_stats.get("map_update_range_m") if isinstance(filter_stats, dict) else None,
     )
     wall_s = time.perf_counter() - wall0
     stats: dict[str, Any] = {
@@ -302,6 +311,7 @@ def run_map(
         "cpu_s_total": cpu_s_total,
         "cpu_ms_per_processed_scan": 1000.0 * cpu_s_total / processed if processed else None,
         "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb_by_phase": {**peak_by_phase, "consistency": peak_rss_mb()},
         "resamplings": resamplings,
         "wall_s": wall_s,
         "seed": seed,

@@ -21,6 +21,7 @@ stack) and a prepared scan, never particles; the algorithm is described in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -51,6 +52,26 @@ class PreparedScan:
     missing: int  #: MISSING bins (ignored)
     rejected: int  #: HIT bins with a non-finite or too small range (ignored, counted)
     max_reach_m: float  #: furthest beam end from the base origin
+
+
+def limit_update_range(prepared: PreparedScan, range_m: float) -> PreparedScan:
+    """``prepared`` with every map-update ray cut at ``range_m`` from the laser: a longer beam
+    becomes free space up to there (a hit beyond it is not marked; a no-return keeps its weak
+    clearing); the endpoints used for matching are unchanged.  The same object if no ray is
+    that long.  This bounds what one scan can add to the map (GMapping's ``maxUrange``)."""
+    d = prepared.ends - prepared.origin
+    length = np.hypot(d[:, 0], d[:, 1])
+    long = length > range_m
+    if not long.any():
+        return prepared
+    ends = prepared.ends.copy()
+    ends[long] = prepared.origin + d[long] * (range_m / length[long])[:, None]
+    is_hit = prepared.is_hit.copy()
+    is_hit[long & (is_hit == kernels.BEAM_HIT)] = kernels.BEAM_FREE
+    reach = float(np.max(np.hypot(ends[:, 0], ends[:, 1])))
+    return dataclasses.replace(
+        prepared, ends=np.ascontiguousarray(ends), is_hit=is_hit, max_reach_m=reach
+    )
 
 
 def prepare_scan(scan: LaserScan, config: SlamConfig) -> PreparedScan:

@@ -353,3 +353,59 @@ def test_map_memory_limit_counts_the_tables_of_a_large_map() -> None:
     assert counts[0] == 12 and min(counts) < 12
     # the tiles alone are far below the limit: without the tables nothing would be cut
     assert st["map_tiles_peak"] * f.maps.tile_bytes < 0.2 * limit_mb * 2**20
+
+
+def test_limit_update_range_cuts_rays_not_matching() -> None:
+    """A ray longer than the range becomes free space up to it; matching is untouched."""
+    from carslam.mapping import kernels
+    from carslam.mapping.scanmatch import limit_update_range, prepare_scan
+
+    hall = synth.room_segments() * 6.0  # 48 m x 36 m: most beams end beyond 10 m
+    cfg = dataclasses.replace(CFG, max_range_m=30.0)
+    prep = prepare_scan(synth.make_scan(hall, np.zeros(3), n_bins=180, max_range=40.0), cfg)
+    cut = limit_update_range(prep, 10.0)
+    length = np.hypot(*(cut.ends - cut.origin).T)
+    assert length.max() <= 10.0 + 1e-9 and cut.max_reach_m < prep.max_reach_m
+    was = np.hypot(*(prep.ends - prep.origin).T)
+    long = was > 10.0
+    assert long.any() and (~long).any()
+    np.testing.assert_array_equal(cut.ends[~long], prep.ends[~long])
+    assert (cut.is_hit[long] != kernels.BEAM_HIT).all()
+    np.testing.assert_array_equal(cut.is_hit[~long], prep.is_hit[~long])
+    assert cut.points is prep.points and cut.dirs is prep.dirs
+    assert limit_update_range(prep, 100.0) is prep
+
+
+def test_a_shared_map_above_the_limit_bounds_what_each_scan_adds() -> None:
+    """Long free-space beams in a large hall: the shared map alone passes the limit, so the
+    count goes down to one and the map update range is cut (counted) - the map stops
+    growing at the old rate, and below the limit nothing of this happens."""
+    hall = synth.room_segments() * 6.0
+    cfg = dataclasses.replace(CFG, particles=6, max_range_m=30.0)
+    truth = synth.drive(30, turn_rad=0.03) * np.array([5.0, 5.0, 1.0])  # drives across the hall
+
+    def run(map_memory_mb: float) -> tuple[SlamFilter, list[int]]:
+        rng = np.random.default_rng(4)
+        f = SlamFilter(dataclasses.replace(cfg, map_memory_mb=map_memory_mb), seed=3)
+        tiles = []
+        for k in range(truth.shape[0]):
+            scan = synth.make_scan(
+                hall, truth[k], n_bins=180, max_range=40.0, noise_m=0.01, rng=rng,
+                source_index=k, t_s=0.2 * k,
+            )  # fmt: skip
+            f.process(scan, synth.odom(truth[k], 0.2 * k))
+            tiles.append(f.maps.tiles_in_use)
+        return f, tiles
+
+    free, free_tiles = run(0.0)
+    assert free.stats()["memory_range_cuts"] == 0 and free.stats()["map_update_range_m"] == 30.0
+    # a limit the first scan's map (shared by all particles) alone passes
+    limit_mb = 0.5 * free_tiles[0] * free.maps.tile_bytes / 2**20
+    f, tiles = run(limit_mb)
+    st = f.stats()
+    assert st["memory_over_limit"] >= 1 and st["memory_cuts"] >= 1 and f.n_particles == 1
+    # cut by a fifth per step, down to the floor, each cut counted
+    from carslam.mapping.filter import MIN_UPDATE_RANGE_M
+
+    assert st["map_update_range_m"] == MIN_UPDATE_RANGE_M and st["memory_range_cuts"] >= 5
+    assert max(tiles[1:]) <= 1.1 * tiles[0]  # the map grows no more
