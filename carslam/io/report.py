@@ -26,6 +26,34 @@ def peak_rss_mb() -> float:
     return float(kib) / 1024.0
 
 
+#: glibc's mallopt parameter number of M_MMAP_THRESHOLD (malloc.h)
+_M_MMAP_THRESHOLD = -3
+#: blocks from this size up are mapped on their own and given back when freed
+MMAP_THRESHOLD_BYTES = 128 * 1024
+
+
+def return_freed_blocks() -> bool:
+    """Make glibc's malloc give large freed blocks back to the system at once.
+
+    glibc maps a block of 128 kB or more on its own, but after such a block is freed it raises
+    that threshold to the block's size (up to 32 MB), so the next ones come from the heap and
+    stay there after they are freed: a mapping run's per-step numpy temporaries (tables of
+    tile numbers, bincounts) then leave a heap that only grows (ACES: +4.5 MB of heap and
+    +4.5 MB of other anonymous memory over the log).  Fixing the threshold (``mallopt``)
+    turns that off.  Returns whether it was set (glibc only; a no-op elsewhere).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES))
+
+
 def jsonable(value: Any, *, nonfinite_as_none: bool = False) -> Any:
     """``value`` as JSON-ready data (stats.json of ``carslam map`` and ``carslam replay``).
 

@@ -25,7 +25,7 @@ from carslam.config import with_values
 from carslam.errors import InputError
 from carslam.io.inputs import MapInput
 from carslam.io.mapfiles import write_map, write_map_png
-from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb
+from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb, return_freed_blocks
 from carslam.io.trajectory import write_trajectory_csv
 from carslam.mapping.api import (
     FilterFactory,
@@ -206,6 +206,7 @@ def run_map(
     """Map ``source`` into ``out_dir`` (see the module docstring for the files)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    return_freed_blocks()  # the per-step temporaries must not grow the heap (peak memory)
     factory = filter_factory or default_filter_factory
     wall0 = time.perf_counter()
     slam = factory(slam_config, seed)
