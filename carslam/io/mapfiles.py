@@ -23,12 +23,14 @@ reads back the files :func:`write_png` writes (8-bit, non-interlaced, filter 0).
 
 from __future__ import annotations
 
+import io
 import math
 import struct
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import numpy.typing as npt
@@ -301,25 +303,44 @@ def encode_png(img: npt.ArrayLike) -> bytes:
 
 def _encode_png_bands(w: int, h: int, color_type: int, bands: Iterable[U8]) -> bytes:
     """PNG bytes of an image given as consecutive bands of rows (any band heights)."""
+    buf = io.BytesIO()
+    _write_png_bands(buf, w, h, color_type, bands)
+    return buf.getvalue()
+
+
+def _write_png_bands(fh: BinaryIO, w: int, h: int, color_type: int, bands: Iterable[U8]) -> None:
+    """Write a PNG to the seekable ``fh``: one IDAT chunk streamed as it is deflated (its
+    length is written once known), so not even the compressed image is held in memory."""
     channels = 3 if color_type == 2 else 1
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
+    fh.write(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr))
+    start = fh.tell()
+    fh.write(b"\0\0\0\0IDAT")
+    crc = zlib.crc32(b"IDAT")
+    length = 0
     # the scanlines (filter byte 0 = None + pixels) are deflated in bands of rows, so no copy
     # of the whole image is made; deflate's output does not depend on how its input is split
     deflate = zlib.compressobj(6)
-    parts = []
+
+    def put(data: bytes) -> None:
+        nonlocal crc, length
+        fh.write(data)
+        crc = zlib.crc32(data, crc)
+        length += len(data)
+
     for block in bands:
         rows = block.reshape(block.shape[0], w * channels)
         raw = np.empty((rows.shape[0], w * channels + 1), dtype=np.uint8)
         raw[:, 0] = 0  # filter type None
         raw[:, 1:] = rows
-        parts.append(deflate.compress(raw.tobytes()))
-    parts.append(deflate.flush())
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0)
-    return (
-        b"\x89PNG\r\n\x1a\n"
-        + _chunk(b"IHDR", ihdr)
-        + _chunk(b"IDAT", b"".join(parts))
-        + _chunk(b"IEND", b"")
-    )
+        put(deflate.compress(raw.tobytes()))
+    put(deflate.flush())
+    fh.write(struct.pack(">I", crc & 0xFFFFFFFF))
+    end = fh.tell()
+    fh.seek(start)
+    fh.write(struct.pack(">I", length))
+    fh.seek(end)
+    fh.write(_chunk(b"IEND", b""))
 
 
 def write_png(path: str | Path, img: npt.ArrayLike) -> Path:
@@ -478,5 +499,6 @@ def write_map_png(
     rows = max(s, EXPORT_BAND_ROWS // s * s)
     bands = (_render_rows(grid, top, min(top + rows, h), s, marks) for top in range(0, h, rows))
     p = Path(path)
-    p.write_bytes(_encode_png_bands(w, h, 2, bands))
+    with p.open("wb") as fh:
+        _write_png_bands(fh, w, h, 2, bands)
     return p

@@ -266,11 +266,17 @@ class SlamFilter:
         """The best particle's grid, cropped to the observed cells."""
         return self.maps.occupancy_grid(self.best_index(), self.config.occupied_threshold)
 
-    def best_occupancy_int8(self) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
+    def best_occupancy_int8(
+        self, *, release_tiles: bool = False
+    ) -> tuple[npt.NDArray[np.int8], tuple[float, float], float]:
         """``(best_map().to_occupancy_int8(), origin_xy_m, resolution_m)`` built tile by
         tile, without the float32 grid (:meth:`TileMaps.occupancy_int8`): what ``carslam
-        map`` writes, at a quarter of the memory on a large map."""
-        occ, origin = self.maps.occupancy_int8(self.best_index(), self.config.occupied_threshold)
+        map`` writes, at a quarter of the memory on a large map.  ``release_tiles`` gives
+        each tile's memory back once it is converted: the maps are gone afterwards, so only
+        for the end of a run (the export then never holds the pool and the int8 map at once)."""
+        occ, origin = self.maps.occupancy_int8(
+            self.best_index(), self.config.occupied_threshold, release_tiles=release_tiles
+        )
         return occ, origin, self.maps.res
 
     def stats(self) -> dict[str, Any]:

@@ -468,11 +468,15 @@ class TileMaps:
         )
 
     def occupancy_int8(
-        self, particle: int, occupied_threshold: float = 0.25
+        self, particle: int, occupied_threshold: float = 0.25, *, release_tiles: bool = False
     ) -> tuple[npt.NDArray[np.int8], tuple[float, float]]:
         """``(occupancy_grid(particle).to_occupancy_int8(), its origin_xy_m)`` without the
         float32 grid: each tile's part of the crop is divided and converted on its own, so
-        the export costs the int8 array (a quarter of the float32 one) and one tile."""
+        the export costs the int8 array (a quarter of the float32 one) and one tile.
+
+        ``release_tiles`` destroys the maps: every tile's memory is given back
+        (:meth:`TilePool.release`) as soon as it is converted, and all tables are emptied,
+        so the int8 map grows while the pool shrinks (the end of a run)."""
         tiles, crop = self._export_tiles(particle)
         if not crop:
             return np.full((0, 0), -1, dtype=np.int8), (0.0, 0.0)
@@ -487,4 +491,11 @@ class TileMaps:
             part.fill(np.nan)
             np.divide(h, v, out=part, where=v > 0)
             occupancy_percent(part, occupied_threshold, out[ra : ra + b - a, ca : ca + d - c])
-        return out, self._crop_origin(crop)
+            if release_tiles:
+                self.pool.release(np.array([tile]))
+        origin = self._crop_origin(crop)
+        if release_tiles:
+            self.tables = np.full((self.n_particles, 0, 0), -1, dtype=np.int32)
+            self.recount()
+            self.pool.release(self.free_stack[: int(self.free_top[0])])
+        return out, origin

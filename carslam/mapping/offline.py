@@ -248,11 +248,13 @@ def run_map(
         if n == 0:
             raise InputError(f"{source.path}: no laser scans found")
         best = slam.best_trajectory()
+        filter_stats = jsonable(slam.stats())  # before the export, which may empty the maps
         # only the int8 map is written: a filter that can export it without the float32
         # grid does so; else the float32 grid goes before the files are made
         export_int8 = getattr(slam, "best_occupancy_int8", None)
         if callable(export_int8):
-            occ, origin_xy, resolution = export_int8()
+            # the run is over: each tile's pages go back as soon as it is converted
+            occ, origin_xy, resolution = export_int8(release_tiles=True)
             del export_int8
         else:
             grid = slam.best_map()
@@ -261,7 +263,6 @@ def run_map(
             del grid
         resolution_m = float(resolution)
         origin = tuple(float(v) for v in origin_xy)
-        filter_stats = jsonable(slam.stats())
         # the peak so far at the end of each phase (ru_maxrss only grows: a phase that raised
         # the peak is one whose figure is above the previous one's)
         peak_by_phase = {"filter": peak_rss_mb()}
@@ -273,8 +274,8 @@ def run_map(
         if callable(close):
             close()
     # the filter's grids go before the files are written (peak memory): nothing may keep the
-    # filter alive, not even its bound ``diagnostics`` method
-    del slam, diagnostics
+    # filter alive, not even its bound ``diagnostics`` or ``close`` method
+    del slam, diagnostics, close
     table = rows.array()
     t_s = table[:, 0].copy()
     odom_arr = table[:, 1:4].copy()

@@ -128,3 +128,13 @@ def test_int8_export_equals_the_float_grid_converted(tile_cells: int) -> None:
     empty = TileMaps(1, 0.05, tile_cells)
     occ, origin = empty.occupancy_int8(0)
     assert occ.shape == (0, 0) and origin == (0.0, 0.0)
+
+
+def test_int8_export_releasing_the_tiles_gives_the_same_map_and_empties_the_maps() -> None:
+    """At the end of a run the export may give each tile back as it goes: the same map, and
+    nothing is left in use afterwards."""
+    want, origin = _maps(16, 4).occupancy_int8(1, 0.3)
+    maps = _maps(16, 4)
+    got, got_origin = maps.occupancy_int8(1, 0.3, release_tiles=True)
+    np.testing.assert_array_equal(got, want)
+    assert got_origin == origin and maps.tiles_in_use == 0
