@@ -25,7 +25,7 @@ from carslam.config import with_values
 from carslam.errors import InputError
 from carslam.io.inputs import MapInput
 from carslam.io.mapfiles import write_map, write_map_png
-from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb
+from carslam.io.report import KERNELS_MODULE, jsonable, peak_rss_mb, return_freed_blocks
 from carslam.io.trajectory import write_trajectory_csv
 from carslam.mapping.api import (
     FilterFactory,
@@ -180,7 +180,10 @@ def summarize_diagnostics(diag: FloatArray) -> dict[str, Any]:
 
 
 def map_consistency(
-    pairs: Iterable[tuple[LaserScan, FloatArray]], slam_config: Any, total: int
+    pairs: Iterable[tuple[LaserScan, FloatArray]],
+    slam_config: Any,
+    total: int,
+    update_range_m: float | None = None,
 ) -> dict[str, Any] | None:
     """stats.json's ``"consistency"``: the scans at their final poses checked against the map
     of the earlier passes (:mod:`carslam.mapping.consistency`), with the check's CPU time.
@@ -191,7 +194,7 @@ def map_consistency(
 
     config = slam_config if isinstance(slam_config, SlamConfig) else SlamConfig()
     cpu0 = time.process_time()
-    out = check_consistency(pairs, config, total_scans=total)
+    out = check_consistency(pairs, config, total_scans=total, update_range_m=update_range_m)
     out["cpu_s"] = time.process_time() - cpu0
     return out
 
@@ -209,6 +212,7 @@ def run_map(
     """Map ``source`` into ``out_dir`` (see the module docstring for the files)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    return_freed_blocks()  # the per-step temporaries must not grow the heap (peak memory)
     factory = filter_factory or default_filter_factory
     wall0 = time.perf_counter()
     slam = factory(slam_config, seed)
@@ -250,13 +254,24 @@ def run_map(
         if n == 0:
             raise InputError(f"{source.path}: no laser scans found")
         best = slam.best_trajectory()
-        grid = slam.best_map()
-        occ = grid.to_occupancy_int8()
-        # only the int8 map is written: the float32 grid goes before the files are made
-        resolution_m = float(grid.resolution_m)
-        origin = tuple(float(v) for v in grid.origin_xy_m)
-        del grid
-        filter_stats = jsonable(slam.stats())
+        filter_stats = jsonable(slam.stats())  # before the export, which may empty the maps
+        # only the int8 map is written: a filter that can export it without the float32
+        # grid does so; else the float32 grid goes before the files are made
+        export_int8 = getattr(slam, "best_occupancy_int8", None)
+        if callable(export_int8):
+            # the run is over: each tile's pages go back as soon as it is converted
+            occ, origin_xy, resolution = export_int8(release_tiles=True)
+            del export_int8
+        else:
+            grid = slam.best_map()
+            occ = grid.to_occupancy_int8()
+            origin_xy, resolution = grid.origin_xy_m, grid.resolution_m
+            del grid
+        resolution_m = float(resolution)
+        origin = tuple(float(v) for v in origin_xy)
+        # the peak so far at the end of each phase (ru_maxrss only grows: a phase that raised
+        # the peak is one whose figure is above the previous one's)
+        peak_by_phase = {"filter": peak_rss_mb()}
         # before the consistency check reads the input a second time
         input_stats = jsonable(source.stats())
         loop_log = jsonable(list(getattr(slam, "loop_log", [])))
@@ -264,7 +279,9 @@ def run_map(
         close = getattr(slam, "close", None)
         if callable(close):
             close()
-    del slam  # the filter's grids go before the files are written (peak memory)
+    # the filter's grids go before the files are written (peak memory): nothing may keep the
+    # filter alive, not even its bound ``diagnostics`` or ``close`` method
+    del slam, diagnostics, close
     table = rows.array()
     t_s = table[:, 0].copy()
     odom_arr = table[:, 1:4].copy()
@@ -286,10 +303,13 @@ def run_map(
     write_map_png(out / "map.png", occ, resolution_m, origin, trajectory[:, :2])
     map_cells = [int(occ.shape[1]), int(occ.shape[0])]
     del occ
+    peak_by_phase["files"] = peak_rss_mb()
     consistency = map_consistency(
         ((scan, trajectory[i]) for i, (scan, _odom) in enumerate(itertools.islice(source, n))),
         slam_config,
         n,
+        # the map update range the filter ended with (shorter only if its memory limit cut it)
+        filter_stats.get("map_update_range_m") if isinstance(filter_stats, dict) else None,
     )
     wall_s = time.perf_counter() - wall0
     stats: dict[str, Any] = {
@@ -299,6 +319,7 @@ def run_map(
         "cpu_s_total": cpu_s_total,
         "cpu_ms_per_processed_scan": 1000.0 * cpu_s_total / processed if processed else None,
         "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb_by_phase": {**peak_by_phase, "consistency": peak_rss_mb()},
         "resamplings": resamplings,
         "wall_s": wall_s,
         "seed": seed,
