@@ -200,6 +200,11 @@ class SlamConfig:
         " this many processed scans before it, instead of as one jump (0 = a jump; the"
         " particles' maps are not changed)",
     )
+    pose_graph: bool = setting(
+        False,
+        doc="carslam map relaxes the best trajectory with a pose graph"
+        " and branch-and-bound loop closures, and rebuild the map from it (docs/slam.md)",
+    )
     # -- update thresholds ---------------------------------------------------------------
     linear_update_m: float = setting(
         0.0, min=0.0, max=100.0, doc="process a scan after this much travel (0 = every scan)"

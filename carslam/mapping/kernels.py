@@ -776,6 +776,139 @@ def low_variance_indices(weights: FloatArray, n_out: int, u0: float) -> IntArray
     return out
 
 
+# -- loop closure: branch and bound -------------------------------------------------------------
+
+
+@kernel
+def bnb_search(
+    levels: npt.NDArray[np.float32],
+    px: npt.NDArray[np.int32],
+    py: npt.NDArray[np.int32],
+    width: int,
+    min_score: float,
+    exclude: FloatArray,
+    out: FloatArray,
+) -> float:
+    """Branch-and-bound correlative search over precomputed max-grids (Hess et al., "Real-Time
+    Loop Closure in 2D LIDAR SLAM", ICRA 2016).
+
+    ``levels[h, r, c]`` is the maximum of ``levels[0]`` over rows ``r .. r + 2^h - 1`` and
+    columns ``c .. c + 2^h - 1``.  ``px[k, p]``, ``py[k, p]`` are the cells of point ``p``
+    rotated by the ``k``-th heading at offset (0, 0); a candidate ``(k, dx, dy)`` with
+    ``0 <= dx, dy < width`` scores ``sum_p levels[0, py + dy, px + dx] / n_points``.  The
+    grid must hold every ``py + dy + 2^h - 1``, ``px + dx + 2^h - 1`` (the caller pads it).
+    ``exclude`` = ``(k, dx, dy, k_radius, xy_radius)``: candidates with ``|k - k0| <=
+    k_radius`` and ``|dx - dx0|, |dy - dy0| <= xy_radius`` are not taken (``xy_radius < 0``:
+    none) - the second best distinct peak.  Writes ``(score, k, dx, dy)`` to ``out`` and
+    returns the score; ``-1`` when no candidate scores above ``min_score``.
+    """
+    n_yaw = px.shape[0]
+    n_pts = px.shape[1]
+    top = levels.shape[0] - 1
+    step_top = 1 << top
+    n_side = (width + step_top - 1) // step_top
+    n_top = n_yaw * n_side * n_side
+    cap = n_top + 4 * (top + 1) + 4
+    st_h = np.empty(cap, dtype=np.int64)
+    st_k = np.empty(cap, dtype=np.int64)
+    st_x = np.empty(cap, dtype=np.int64)
+    st_y = np.empty(cap, dtype=np.int64)
+    st_s = np.empty(cap, dtype=np.float64)
+    scores = np.empty(n_top, dtype=np.float64)
+    ks = np.empty(n_top, dtype=np.int64)
+    xs = np.empty(n_top, dtype=np.int64)
+    ys = np.empty(n_top, dtype=np.int64)
+    inv = 1.0 / max(n_pts, 1)
+    m = 0
+    for k in range(n_yaw):
+        for ix in range(n_side):
+            for iy in range(n_side):
+                dx = ix * step_top
+                dy = iy * step_top
+                acc = 0.0
+                for p in range(n_pts):
+                    acc += levels[top, py[k, p] + dy, px[k, p] + dx]
+                scores[m] = acc * inv
+                ks[m] = k
+                xs[m] = dx
+                ys[m] = dy
+                m += 1
+    order = np.argsort(scores, kind="mergesort")
+    n = 0
+    for q in range(n_top):  # ascending: the best is on top of the stack
+        i = order[q]
+        st_h[n] = top
+        st_k[n] = ks[i]
+        st_x[n] = xs[i]
+        st_y[n] = ys[i]
+        st_s[n] = scores[i]
+        n += 1
+    best = min_score
+    out[0] = -1.0
+    out[1] = 0.0
+    out[2] = 0.0
+    out[3] = 0.0
+    ek = exclude[0]
+    ex = exclude[1]
+    ey = exclude[2]
+    ekr = exclude[3]
+    exr = exclude[4]
+    child_s = np.empty(4, dtype=np.float64)
+    child_x = np.empty(4, dtype=np.int64)
+    child_y = np.empty(4, dtype=np.int64)
+    while n > 0:
+        n -= 1
+        h = st_h[n]
+        k = st_k[n]
+        x = st_x[n]
+        y = st_y[n]
+        s = st_s[n]
+        if s <= best:
+            continue
+        if h == 0:
+            if exr >= 0.0 and abs(k - ek) <= ekr and abs(x - ex) <= exr and abs(y - ey) <= exr:
+                continue
+            best = s
+            out[0] = s
+            out[1] = k
+            out[2] = x
+            out[3] = y
+            continue
+        half = 1 << (h - 1)
+        c = 0
+        for a in range(2):
+            for b in range(2):
+                cx = x + a * half
+                cy = y + b * half
+                if cx >= width or cy >= width:
+                    continue
+                acc = 0.0
+                for p in range(n_pts):
+                    acc += levels[h - 1, py[k, p] + cy, px[k, p] + cx]
+                acc *= inv
+                if acc > best:
+                    child_s[c] = acc
+                    child_x[c] = cx
+                    child_y[c] = cy
+                    c += 1
+        # push in ascending order of score (insertion sort of at most four)
+        for i in range(1, c):
+            j = i
+            while j > 0 and child_s[j - 1] > child_s[j]:
+                child_s[j - 1], child_s[j] = child_s[j], child_s[j - 1]
+                child_x[j - 1], child_x[j] = child_x[j], child_x[j - 1]
+                child_y[j - 1], child_y[j] = child_y[j], child_y[j - 1]
+                j -= 1
+        for i in range(c):
+            st_h[n] = h - 1
+            st_k[n] = k
+            st_x[n] = child_x[i]
+            st_y[n] = child_y[i]
+            st_s[n] = child_s[i]
+            n += 1
+    return out[0]
+
+
 # -- pure-Python twins --------------------------------------------------------------------------
 
 
@@ -1107,3 +1240,35 @@ def low_variance_indices_py(weights: np.ndarray, n_out: int, u0: float) -> np.nd
     targets = (u0 + np.arange(n_out)) / n_out
     idx = np.searchsorted(cum, targets, side="right")
     return np.minimum(idx, len(weights) - 1).astype(np.int64)
+
+
+def bnb_search_py(
+    levels: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
+    width: int,
+    min_score: float,
+    exclude: np.ndarray,
+) -> tuple[float, int, int, int]:
+    """Twin of :func:`bnb_search`: every candidate scored on ``levels[0]`` (brute force).
+    Returns ``(score, k, dx, dy)``; ties keep the first in ``(k, dx, dy)`` order."""
+    best = (-1.0, 0, 0, 0)
+    top_score = float(min_score)
+    n_pts = px.shape[1]
+    for k in range(px.shape[0]):
+        for dx in range(width):
+            for dy in range(width):
+                if exclude[4] >= 0 and (
+                    abs(k - exclude[0]) <= exclude[3]
+                    and abs(dx - exclude[1]) <= exclude[4]
+                    and abs(dy - exclude[2]) <= exclude[4]
+                ):
+                    continue
+                acc = 0.0
+                for p in range(n_pts):
+                    acc += float(levels[0, py[k, p] + dy, px[k, p] + dx])
+                score = acc * (1.0 / max(n_pts, 1))
+                if score > top_score:
+                    top_score = score
+                    best = (score, k, dx, dy)
+    return best

@@ -190,6 +190,37 @@ def map_consistency(
     return out
 
 
+def _slam_config_type() -> type:
+    from carslam.mapping.config import SlamConfig
+
+    return SlamConfig
+
+
+def relax_and_rebuild(
+    source: MapInput, n: int, trajectory: FloatArray, slam_config: SlamConfig
+) -> tuple[FloatArray, npt.NDArray[np.int8], float, tuple[float, ...], dict[str, Any]]:
+    """The pose-graph back end (:mod:`carslam.mapping.posegraph`): the relaxed trajectory, the
+    map rebuilt from it (int8, resolution, origin) and stats.json's ``"pose_graph"``, with
+    its CPU time and the process's peak RSS before and after it."""
+    from carslam.mapping.posegraph import rebuild_map, relax_trajectory
+
+    rss0 = peak_rss_mb()
+    cpu0 = time.process_time()
+    relaxed, stats = relax_trajectory(
+        (scan for scan, _odom in itertools.islice(source, n)), trajectory, slam_config
+    )
+    grid = rebuild_map((scan for scan, _odom in itertools.islice(source, n)), relaxed, slam_config)
+    occ = grid.to_occupancy_int8()
+    resolution_m = float(grid.resolution_m)
+    origin = tuple(float(v) for v in grid.origin_xy_m)
+    del grid
+    stats["rebuild_cpu_s"] = time.process_time() - cpu0 - stats["cpu_s"]
+    stats["cpu_s_total"] = time.process_time() - cpu0
+    stats["peak_rss_mb_before"] = rss0
+    stats["peak_rss_mb_after"] = peak_rss_mb()
+    return relaxed, occ, resolution_m, origin, stats
+
+
 def run_map(
     source: MapInput,
     out_dir: str | Path,
@@ -267,6 +298,12 @@ def run_map(
     neff_arr = neffs.array()[:, 0]
     trajectory, is_processed = fill_trajectory(odom_arr, best, n)
     del best
+    pose_graph = None
+    if isinstance(slam_config, _slam_config_type()) and slam_config.pose_graph:
+        write_trajectory_csv(out / "filter.csv", t_s, trajectory)
+        trajectory, occ, resolution_m, origin, pose_graph = relax_and_rebuild(
+            source, n, trajectory, slam_config
+        )
     write_trajectory_csv(out / "trajectory.csv", t_s, trajectory)
     write_trajectory_csv(out / "online.csv", t_s, online)
     diag = diag_rows.array()
@@ -307,6 +344,7 @@ def run_map(
         "filter_stats": filter_stats,
         "diagnostics": diag_summary,
         "consistency": consistency,
+        "pose_graph": pose_graph,
         "slam_config": jsonable(slam_config),
         "kernel_backend": jit.backend(KERNELS_MODULE),
     }

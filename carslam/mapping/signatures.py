@@ -22,6 +22,8 @@ U8_1D = "uint8[::1]"
 F64_1D = "float64[::1]"
 F64_2D = "float64[:, ::1]"
 F64_3D = "float64[:, :, ::1]"
+F32_3D = "float32[:, :, ::1]"
+I32_2D = "int32[:, ::1]"
 I64 = "int64"
 F64 = "float64"
 
@@ -69,6 +71,7 @@ EXPORTS: dict[str, AotModule] = {
                 ),
             ),
             "low_variance_indices": KernelExport(I64_1D, (F64_1D, I64, F64)),
+            "bnb_search": KernelExport(F64, (F32_3D, I32_2D, I32_2D, I64, F64, F64_1D, F64_1D)),
             "capture_search": KernelExport(
                 F64,
                 (
