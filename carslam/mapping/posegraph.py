@@ -105,6 +105,9 @@ class PoseGraphOptions:
     max_closures: int = setting(400, min=1, doc="at most this many closures (best scores)")
     dcs_phi: float = setting(10.0, min=1e-6, doc="dynamic covariance scaling's Phi")
     iterations: int = setting(20, min=1, doc="Gauss-Newton iterations at most")
+    rounds: int = setting(
+        2, min=1, doc="search again from the relaxed poses (other keyframes) this many times"
+    )
 
 
 @dataclass
@@ -362,25 +365,78 @@ def _edge_terms(
     return e, a, b
 
 
-def _block_tridiag_solve(diag: FloatArray, upper: FloatArray, rhs: FloatArray) -> FloatArray:
-    """Solve ``T x = rhs`` for a symmetric positive-definite block-tridiagonal ``T`` (3x3 blocks
-    ``diag[i]``, ``upper[i] = T[i, i+1]``), ``rhs`` of shape ``(n, 3, k)``: block LDL^T."""
-    n = diag.shape[0]
-    dinv = np.empty_like(diag)
-    y = np.empty_like(rhs)
-    d = diag[0]
-    dinv[0] = np.linalg.inv(d)
-    y[0] = rhs[0]
-    for i in range(1, n):
-        li = upper[i - 1].T @ dinv[i - 1]
-        d = diag[i] - li @ upper[i - 1]
-        dinv[i] = np.linalg.inv(d)
-        y[i] = rhs[i] - li @ y[i - 1]
-    x = np.empty_like(rhs)
-    x[n - 1] = dinv[n - 1] @ y[n - 1]
-    for i in range(n - 2, -1, -1):
-        x[i] = dinv[i] @ (y[i] - upper[i] @ x[i + 1])
-    return x
+class _BlockChain:
+    """A symmetric positive-definite block-tridiagonal matrix (3x3 blocks ``diag[i]``,
+    ``upper[i] = T[i, i+1]``), factored once (block LDL^T) and solved for many right-hand
+    sides."""
+
+    def __init__(self, diag: FloatArray, upper: FloatArray) -> None:
+        n = diag.shape[0]
+        self.upper = upper
+        self.dinv = np.empty_like(diag)
+        self.low = np.empty_like(diag)  # low[i] = L[i, i-1]
+        self.dinv[0] = np.linalg.inv(diag[0])
+        for i in range(1, n):
+            self.low[i] = upper[i - 1].T @ self.dinv[i - 1]
+            self.dinv[i] = np.linalg.inv(diag[i] - self.low[i] @ upper[i - 1])
+
+    def solve(self, rhs: FloatArray) -> FloatArray:
+        """``T^-1 rhs`` for ``rhs`` of shape ``(n, 3, k)``."""
+        n = rhs.shape[0]
+        y = np.empty_like(rhs)
+        y[0] = rhs[0]
+        for i in range(1, n):
+            y[i] = rhs[i] - self.low[i] @ y[i - 1]
+        x = y  # in place: y[i] is not needed once x[i] is written
+        x[n - 1] = self.dinv[n - 1] @ y[n - 1]
+        for i in range(n - 2, -1, -1):
+            x[i] = self.dinv[i] @ (y[i] - self.upper[i] @ x[i + 1])
+        return x
+
+
+#: closures per block of right-hand sides in the Woodbury solve (bounds its memory)
+_CHUNK = 64
+
+
+def _solve_chain_plus_closures(
+    chain: _BlockChain,
+    grad: FloatArray,
+    ua: FloatArray,
+    ub: FloatArray,
+    ia: npt.NDArray[np.int64],
+    ib: npt.NDArray[np.int64],
+) -> FloatArray:
+    """``(T + U U^T)^-1 (-grad)`` by the Woodbury identity: ``U`` has one 3-column block per
+    closure ``q``, nonzero only in the rows of its nodes (``ua[q]`` at node ``ia[q]``, ``ub[q]``
+    at ``ib[q]``).  ``T^-1 U`` is formed a chunk of closures at a time and only ``U^T T^-1 U``
+    (3m x 3m) is kept."""
+    n = grad.shape[0]
+    m = ia.shape[0]
+    t_b = chain.solve(-grad[:, :, None].copy())[:, :, 0]
+    if m == 0:
+        return t_b
+
+    def ut_times(x: FloatArray) -> FloatArray:  # U^T x, x (n, 3, k) -> (3m, k)
+        out = np.einsum("qji,qjk->qik", ua, x[ia]) + np.einsum("qji,qjk->qik", ub, x[ib])
+        return out.reshape(3 * m, -1)
+
+    small = np.eye(3 * m)
+    for q0 in range(0, m, _CHUNK):
+        q1 = min(q0 + _CHUNK, m)
+        block = np.zeros((n, 3, 3 * (q1 - q0)))
+        for q in range(q0, q1):
+            c = 3 * (q - q0)
+            block[ia[q], :, c : c + 3] += ua[q]
+            block[ib[q], :, c : c + 3] += ub[q]
+        small[:, 3 * q0 : 3 * q1] += ut_times(chain.solve(block))
+        del block
+    y = np.linalg.solve(small, ut_times(t_b[:, :, None])[:, 0])
+    # (T + U U^T)^-1 r = T^-1 (r - U y)
+    r = -grad.copy()
+    y3 = y.reshape(m, 3)
+    np.add.at(r, ia, -np.einsum("qij,qj->qi", ua, y3))
+    np.add.at(r, ib, -np.einsum("qij,qj->qi", ub, y3))
+    return chain.solve(r[:, :, None])[:, :, 0]
 
 
 @dataclass
@@ -426,7 +482,10 @@ def optimize(
             grad[e.a] += a.T @ om @ err
             grad[e.b] += b.T @ om @ err
         m = len(loops)
-        u = np.zeros((n, 3, 3 * m))
+        ua = np.zeros((m, 3, 3))
+        ub = np.zeros((m, 3, 3))
+        ia = np.array([e.a for e in loops], dtype=np.int64)
+        ib = np.array([e.b for e in loops], dtype=np.int64)
         for q, e in enumerate(loops):
             err, a, b = _edge_terms(x[e.a], x[e.b], e.z)
             om = e.info
@@ -438,23 +497,12 @@ def optimize(
             chi2 += c2 * e.weight
             grad[e.a] += a.T @ om @ err
             grad[e.b] += b.T @ om @ err
-            lt = np.linalg.cholesky(om)  # om = L L^T; the term is (J^T L)(J^T L)^T
-            u[e.a, :, 3 * q : 3 * q + 3] = a.T @ lt
-            u[e.b, :, 3 * q : 3 * q + 3] = b.T @ lt
+            lt = np.linalg.cholesky(om + np.eye(3) * 1e-12)  # om = L L^T: J^T om J = (J^T L)(..)^T
+            ua[q] = a.T @ lt
+            ub[q] = b.T @ lt
         if it == 0:
             info["chi2_start"] = chi2
-        rhs = np.concatenate([-grad[:, :, None], u], axis=2)
-        sol = _block_tridiag_solve(diag, upper, rhs)
-        t_b, t_u = sol[:, :, 0], sol[:, :, 1:]
-        if m:
-            flat_u = u.reshape(3 * n, 3 * m)
-            flat_tu = t_u.reshape(3 * n, 3 * m)
-            small = np.eye(3 * m) + flat_u.T @ flat_tu
-            corr = flat_tu @ np.linalg.solve(small, flat_u.T @ t_b.reshape(3 * n))
-            dx = t_b.reshape(3 * n) - corr
-        else:
-            dx = t_b.reshape(3 * n)
-        dx = dx.reshape(n, 3)
+        dx = _solve_chain_plus_closures(_BlockChain(diag, upper), grad, ua, ub, ia, ib)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         info["iterations"] = it + 1
@@ -556,53 +604,59 @@ def relax_trajectory(
         ]
     )
     searches = 0
-    rejected = {"low_score": 0, "ambiguous": 0, "few_points": 0}
+    rejected = {"low_score": 0, "ambiguous": 0, "few_points": 0, "unconfirmed": 0}
     closures: list[Closure] = []
-    for b in range(0, nk, opt.search_every):
-        old = np.flatnonzero(kpath <= kpath[b] - opt.min_loop_path_m)
-        if old.size == 0:
-            continue
-        d = np.hypot(kf[old, 0] - kf[b, 0], kf[old, 1] - kf[b, 1])
-        near = old[d <= opt.candidate_radius_m]
-        if near.size == 0:
-            continue
-        dn = np.hypot(kf[near, 0] - kf[b, 0], kf[near, 1] - kf[b, 1])
-        targets = [int(near[np.argmin(dn)])]
-        other = near[np.abs(kpath[near] - kpath[targets[0]]) > opt.min_loop_path_m]
-        if other.size:
-            do = np.hypot(kf[other, 0] - kf[b, 0], kf[other, 1] - kf[b, 1])
-            targets.append(int(other[np.argmin(do)]))
-        qsel = np.flatnonzero(np.abs(path - kpath[b]) <= opt.query_half_path_m)
-        query = store.cloud(qsel, between(kf[b], traj[qsel]))
-        query = voxel_filter(query, config.resolution_m, opt.max_query_points)
-        if query.shape[0] < config.match_min_beams:
-            rejected["few_points"] += 1
-            continue
-        for a in targets:
-            ssel = np.flatnonzero(np.abs(path - kpath[a]) <= opt.submap_half_path_m)
-            ssel = ssel[path[ssel] <= kpath[b] - opt.min_loop_path_m / 2.0]
-            submap = store.cloud(ssel, between(kf[a], traj[ssel]))
-            searches += 1
-            res = matcher.match(query, submap, between(kf[a], kf[b]))
-            if res.score < opt.min_score:
-                rejected["low_score"] += 1
+    est = kf
+    opt_info: dict[str, Any] = {}
+    for rnd in range(opt.rounds):
+        found: list[Closure] = []
+        for b in range(rnd % opt.search_every, nk, opt.search_every):
+            old = np.flatnonzero(kpath <= kpath[b] - opt.min_loop_path_m)
+            if old.size == 0:
                 continue
-            if res.score - res.second < opt.min_margin:
-                rejected["ambiguous"] += 1
+            d = np.hypot(est[old, 0] - est[b, 0], est[old, 1] - est[b, 1])
+            near = old[d <= opt.candidate_radius_m]
+            if near.size == 0:
                 continue
-            closures.append(Closure(a, b, res.pose, res.score, res.second))
+            dn = np.hypot(est[near, 0] - est[b, 0], est[near, 1] - est[b, 1])
+            targets = [int(near[np.argmin(dn)])]
+            other = near[np.abs(kpath[near] - kpath[targets[0]]) > opt.min_loop_path_m]
+            if other.size:
+                do = np.hypot(est[other, 0] - est[b, 0], est[other, 1] - est[b, 1])
+                targets.append(int(other[np.argmin(do)]))
+            qsel = np.flatnonzero(np.abs(path - kpath[b]) <= opt.query_half_path_m)
+            query = store.cloud(qsel, between(kf[b], traj[qsel]))
+            query = voxel_filter(query, config.resolution_m, opt.max_query_points)
+            if query.shape[0] < config.match_min_beams:
+                rejected["few_points"] += 1
+                continue
+            for a in targets:
+                ssel = np.flatnonzero(np.abs(path - kpath[a]) <= opt.submap_half_path_m)
+                ssel = ssel[path[ssel] <= kpath[b] - opt.min_loop_path_m / 2.0]
+                submap = store.cloud(ssel, between(kf[a], traj[ssel]))
+                searches += 1
+                res = matcher.match(query, submap, between(est[a], est[b]))
+                if res.score < opt.min_score:
+                    rejected["low_score"] += 1
+                    continue
+                if res.score - res.second < opt.min_margin:
+                    rejected["ambiguous"] += 1
+                    continue
+                found.append(Closure(a, b, res.pose, res.score, res.second))
+        found, unconfirmed = confirm_closures(found, est, kpath, opt)
+        rejected["unconfirmed"] += unconfirmed
+        closures.extend(found)
+        if len(closures) > opt.max_closures:
+            closures = sorted(closures, key=lambda c: -c.score)[: opt.max_closures]
+        closures.sort(key=lambda c: (c.b, c.a))
+        graph = edges + [Edge(c.a, c.b, c.z, loop_info.copy(), robust=True) for c in closures]
+        est, opt_info = optimize(est, graph, iterations=opt.iterations, dcs_phi=opt.dcs_phi)
+        for c, e in zip(closures, graph[len(edges) :]):
+            c.weight = e.weight
+        if not found:
+            break
     del store
-    closures, unconfirmed = confirm_closures(closures, kf, kpath, opt)
-    rejected["unconfirmed"] = unconfirmed
-    if len(closures) > opt.max_closures:
-        closures = sorted(closures, key=lambda c: -c.score)[: opt.max_closures]
-        closures.sort(key=lambda c: c.b)
-    for c in closures:
-        edges.append(Edge(c.a, c.b, c.z, loop_info.copy(), robust=True))
-    relaxed_kf, opt_info = optimize(kf, edges, iterations=opt.iterations, dcs_phi=opt.dcs_phi)
-    loop_edges = [e for e in edges if e.robust]
-    for c, e in zip(closures, loop_edges):
-        c.weight = e.weight
+    relaxed_kf = est
     down = sum(1 for c in closures if c.weight < 0.5)
     # every scan: its keyframe's relaxed pose composed with the scan's pose relative to it
     owner = np.searchsorted(keys, np.arange(n), side="right") - 1

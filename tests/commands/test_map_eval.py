@@ -287,3 +287,57 @@ def test_intel_stretch_end_to_end(tmp_path: Path, intel_dataset: tuple[Path, Pat
     assert result["rot_error_deg_mean"] < 2.0
     occ, _ = load_map(out / "map.yaml")
     assert (occ == 100).sum() > 100 and (occ == 0).sum() > 1000
+
+
+def test_map_with_pose_graph_writes_both_trajectories(
+    tmp_path: Path, log_setup: dict[str, Any]
+) -> None:
+    from carslam.mapping.config import SlamConfig
+
+    out = tmp_path / "pg"
+    run_map(
+        open_input(log_setup["log"]),
+        out,
+        SlamConfig(pose_graph=True),
+        filter_factory=lambda config, seed: StandInFilter(config, seed),
+    )
+    stats = json.loads((out / "stats.json").read_text())
+    pg = stats["pose_graph"]
+    for key in (
+        "keyframes",
+        "searches",
+        "closures_accepted",
+        "closures_rejected",
+        "closures_down_weighted",
+        "optimizer",
+        "correction_m",
+        "correction_deg",
+        "closures",
+        "cpu_s",
+        "rebuild_cpu_s",
+        "cpu_s_total",
+        "peak_rss_mb_before",
+        "peak_rss_mb_after",
+    ):
+        assert key in pg, key
+    assert pg["keyframes"] >= 5 and pg["closures_accepted"] == 0  # 4 m of path: no loop
+    _, filt = read_trajectory_csv(out / "filter.csv")
+    _, relaxed = read_trajectory_csv(out / "trajectory.csv")
+    assert relaxed == pytest.approx(filt, abs=1e-6)  # nothing to close: the chain unchanged
+    # the map is rebuilt from the scans (the SLAM grid's 0.05 m), not the filter's (0.1 m)
+    _, meta = load_map(out / "map.yaml")
+    assert meta.resolution_m == pytest.approx(0.05)
+
+
+def test_map_without_pose_graph_has_none(tmp_path: Path, log_setup: dict[str, Any]) -> None:
+    from carslam.mapping.config import SlamConfig
+
+    out = tmp_path / "plain"
+    run_map(
+        open_input(log_setup["log"]),
+        out,
+        SlamConfig(),
+        filter_factory=lambda config, seed: StandInFilter(config, seed),
+    )
+    assert json.loads((out / "stats.json").read_text())["pose_graph"] is None
+    assert not (out / "filter.csv").exists()
