@@ -1,7 +1,8 @@
 """``python -m bench``: run every benchmark module in bench/ (or the one named).
 
-``sweep`` (logs x seeds x settings on Dask, :mod:`bench.sweep`) is a tool, not a fixed
-benchmark: it runs only when named."""
+``sweep`` (logs x seeds x settings on Dask, :mod:`bench.sweep`) and ``posegraph`` (the
+pose-graph back end on finished runs, :mod:`bench.posegraph`) are tools, not fixed
+benchmarks: they run only when named."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import sys
 from pathlib import Path
 
 #: tools among the modules that only run when named (``python -m bench sweep ...``)
-NAMED_ONLY = frozenset({"sweep"})
+NAMED_ONLY = frozenset({"sweep", "posegraph"})
 
 
 def main(argv: list[str]) -> int:
