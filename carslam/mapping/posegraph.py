@@ -138,28 +138,39 @@ class ScanPoints:
     """Every scan's matching endpoints (base frame, float32, within ``match_range_m``) in one
     flat array with offsets: a few MB for a whole log."""
 
-    def __init__(self, config: SlamConfig, match_range_m: float) -> None:
+    def __init__(self, config: SlamConfig, match_range_m: float, expected_scans: int = 0) -> None:
         self.config = config
         self.match_range_m = float(match_range_m)
-        self._chunks: list[npt.NDArray[np.float32]] = []
-        self._counts: list[int] = []
+        self._expected = max(int(expected_scans), 1)
         self.points = np.zeros((0, 2), dtype=np.float32)
+        self._n_points = 0
+        self._ends: list[int] = [0]
         self.offsets = np.zeros(1, dtype=np.int64)
 
     def add(self, scan: LaserScan) -> None:
         pts = prepare_scan(scan, self.config).points
         if pts.shape[0]:
-            keep = np.hypot(pts[:, 0], pts[:, 1]) <= self.match_range_m
-            pts = pts[keep]
-        self._chunks.append(pts.astype(np.float32))
-        self._counts.append(int(pts.shape[0]))
+            pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= self.match_range_m]
+        k = int(pts.shape[0])
+        end = self._n_points + k
+        if end > self.points.shape[0]:
+            # one flat buffer, sized from the scans so far for the whole run, grown by half
+            # when short: no list of per-scan arrays and no concatenated second copy
+            per_scan = end / len(self._ends)
+            want = max(int(per_scan * self._expected * 1.05), end, 1024)
+            if self.points.shape[0]:
+                want = max(want, self.points.shape[0] * 3 // 2)
+            grown = np.empty((want, 2), dtype=np.float32)
+            grown[: self._n_points] = self.points[: self._n_points]
+            self.points = grown
+        self.points[self._n_points : end] = pts
+        self._n_points = end
+        self._ends.append(end)
 
     def finish(self) -> None:
-        if self._chunks:
-            self.points = np.ascontiguousarray(np.concatenate(self._chunks, axis=0))
-        self.offsets = np.concatenate([[0], np.cumsum(self._counts, dtype=np.int64)])
-        self._chunks = []
-        self._counts = []
+        self.points = self.points[: self._n_points]
+        self.offsets = np.asarray(self._ends, dtype=np.int64)
+        self._ends = []
 
     def __len__(self) -> int:
         return int(self.offsets.shape[0] - 1)
@@ -577,7 +588,7 @@ def relax_trajectory(
     cpu0 = time.process_time()
     traj = np.asarray(trajectory, dtype=np.float64)
     n = traj.shape[0]
-    store = ScanPoints(config, opt.match_range_m)
+    store = ScanPoints(config, opt.match_range_m, n)
     for k, scan in enumerate(scans):
         if k >= n:
             break
