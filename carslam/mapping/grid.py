@@ -300,8 +300,10 @@ class TileMaps:
         ends: FloatArray,
         is_hit: npt.NDArray[np.uint8],
         rows: npt.NDArray[np.int64] | None = None,
+        weight: float = 1.0,
     ) -> None:
-        """Ray-trace one scan into the grids ``rows`` (default: all) at ``poses``, copy-on-write."""
+        """Ray-trace one scan into the grids ``rows`` (default: all) at ``poses``, copy-on-write;
+        its counts are added with ``weight``."""
         tables = self.tables if rows is None else np.ascontiguousarray(self.tables[rows])
         if tables.shape[0] != poses.shape[0]:
             raise ValueError(f"{poses.shape[0]} poses for {tables.shape[0]} grids")
@@ -323,6 +325,7 @@ class TileMaps:
                 ends,
                 is_hit,
                 p,
+                float(weight),
             )
             if p < n:
                 self.grow_pool(self._bbox_tiles(poses[p], origin, ends) + n)
