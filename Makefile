@@ -14,9 +14,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# The SLAM kernels compiled ahead of time (python -m carslam.aot; docs/slam.md "Kernel
-# backends"): carslam/mapping/_kernels_aot.*.so, so that mapping needs no numba/LLVM at run time
-# (docs/slam.md, Memory).  `kernels-if-needed` rebuilds only when the module is missing or stale
+# The SLAM and explorer kernels compiled ahead of time (python -m carslam.aot; docs/slam.md
+# "Kernel backends"): carslam/mapping/_kernels_aot.*.so and
+# carslam/explore/_explore_kernels_aot.*.so, so that mapping and exploring need no numba/LLVM
+# at run time (docs/slam.md, Memory).  `kernels-if-needed` rebuilds only when the module is missing or stale
 # (kernels.py or numba/numpy changed); a failed build (no C compiler...) only warns: the
 # kernels are then JIT-compiled as before.
 AOT_WARNING := echo "make: WARNING: the AOT kernels were not built; numba JIT-compiles them instead"
@@ -102,3 +103,4 @@ armhf: $(STAMP)
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
 	rm -f carslam/mapping/_kernels_aot*.so carslam/mapping/_kernels_aot*.pyd
+	rm -f carslam/explore/_explore_kernels_aot*.so carslam/explore/_explore_kernels_aot*.pyd

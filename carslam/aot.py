@@ -1,12 +1,14 @@
-"""Ahead-of-time build of the SLAM kernels: an extension module that needs no numba at run time.
+"""Ahead-of-time build of the kernels: extension modules that need no numba at run time.
 
-``python -m carslam.aot build [--out DIR]`` compiles the exported kernels of
-``carslam.mapping.kernels`` (:data:`EXPORTS`: the kernels Python code calls, with the exact
-signatures the filter calls them with) with numba's ``pycc`` into
-``_kernels_aot.<python-abi>.so``, by default next to ``kernels.py`` (a build artifact, not in
-git) or in ``$CARSLAM_AOT_DIR``.  :func:`carslam.jit.kernel` then takes the kernels from that
-module when its stamp matches (kernels source hash, signatures, numba/numpy versions, CPU
-model), so that neither numba nor LLVM is loaded (what that saves: docs/slam.md, **Memory**).
+``python -m carslam.aot build [--out DIR] [--module NAME]`` compiles the exported kernels of
+each kernel module in :data:`EXPORTS` (``carslam.mapping.kernels`` into
+``_kernels_aot.<python-abi>.so``, ``carslam.explore.kernels`` into
+``_explore_kernels_aot.<python-abi>.so``: the kernels Python code calls, with the exact
+signatures the filter and the explorer call them with) with numba's ``pycc``, by default next
+to each ``kernels.py`` (a build artifact, not in git) or all into ``$CARSLAM_AOT_DIR``.
+:func:`carslam.jit.kernel` then takes the kernels from that module when its stamp matches
+(kernels source hash, signatures, numba/numpy versions, CPU model), so that neither numba nor
+LLVM is loaded (what that saves: docs/slam.md, **Memory**).
 ``python -m carslam.aot status`` says which backend the kernels would use and why.
 
 Same code as the JIT.  The helper kernels are compiled into the exported ones exactly as the
@@ -127,10 +129,27 @@ import numpy as np
 import {module} as k
 from carslam import jit
 info = jit.backend_info({module!r})
-w = np.array([0.25, 0.75])
-ok = list(k.low_variance_indices(w, 4, 0.5)) == [0, 1, 1, 1]
-print(json.dumps({{"info": info, "numba": "numba" in sys.modules, "ok": ok}}))
+{smoke}
+print(json.dumps({{"info": info, "numba": "numba" in sys.modules, "ok": bool(ok)}}))
 """
+#: per kernel module: code that calls one of its AOT kernels and sets ``ok`` (the build's check)
+_SMOKE = {
+    "carslam.mapping.kernels": "\n".join(
+        [
+            "w = np.array([0.25, 0.75])",
+            "ok = list(k.low_variance_indices(w, 4, 0.5)) == [0, 1, 1, 1]",
+        ]
+    ),
+    "carslam.explore.kernels": "\n".join(
+        [
+            "occ = np.zeros((2, 2), dtype=np.bool_)",
+            "occ[0, 0] = True",
+            "out = np.empty((2, 2))",
+            "k.obstacle_distance(occ, out)",
+            "ok = out.tolist() == [[0.0, 1.0], [1.0, 2.0 ** 0.5]]",
+        ]
+    ),
+}
 
 
 def verify(module_name: str, out_dir: Path) -> dict[str, Any]:
@@ -144,7 +163,8 @@ def verify(module_name: str, out_dir: Path) -> dict[str, Any]:
     env[ENV_AOT_DIR] = str(out_dir)
     env[ENV_BACKEND] = "aot"
     env.pop("NUMBA_DISABLE_JIT", None)
-    code = _VERIFY.format(module=module_name)
+    smoke = _SMOKE.get(module_name, "ok = True")
+    code = _VERIFY.format(module=module_name, smoke=smoke)
     # $CARSLAM_AOT_PYTHON: how to start this interpreter again where it cannot exec itself
     # (under qemu-arm without binfmt_misc: "qemu-arm-static /rootfs/usr/bin/python3.11")
     python = shlex.split(os.environ.get(ENV_AOT_PYTHON, "")) or [sys.executable]
@@ -288,26 +308,41 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--if-needed", action="store_true", help="do nothing if a fresh module is already found"
     )
     b.add_argument("--verbose", action="store_true", help="show the compiler's commands")
-    b.add_argument("--module", default=DEFAULT_MODULE, help=argparse.SUPPRESS)
+    b.add_argument(
+        "--module",
+        action="append",
+        choices=sorted(EXPORTS),
+        help="build only this kernel module (repeatable; default: all of them)",
+    )
     s = sub.add_parser("status", help="print the backend the kernels would use, and why")
-    s.add_argument("--module", default=DEFAULT_MODULE, help=argparse.SUPPRESS)
+    s.add_argument("--module", action="append", choices=sorted(EXPORTS), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    modules = args.module or list(EXPORTS)
     if args.command == "status":
-        print(json.dumps(status(args.module), indent=2))
+        infos = {name: status(name) for name in modules}
+        print(json.dumps(infos, indent=2))
         return 0
-    if args.if_needed and args.out is None:
-        current = _fresh(args.module)
-        if current.get("backend") == "aot":
-            print(f"carslam.aot: up to date: {current.get('path')}")
-            return 0
+    rc = 0
+    for name in modules:
+        if args.if_needed and args.out is None:
+            current = _fresh(name)
+            if current.get("backend") == "aot":
+                print(f"carslam.aot: up to date: {current.get('path')}")
+                continue
+        rc = max(rc, _build_one(name, args.out, args.verbose))
+    return rc
+
+
+def _build_one(module_name: str, out: Path | None, verbose: bool) -> int:
+    """Build one kernel module's AOT module; 0, or 1 (the message says why)."""
     t0 = time.monotonic()
     try:
-        path = build(args.module, args.out, verbose=args.verbose)
+        path = build(module_name, out, verbose=verbose)
     except BuildError as exc:
-        print(f"carslam.aot: build failed: {exc}", file=sys.stderr)
-        print("carslam.aot: the kernels will be JIT-compiled by numba instead", file=sys.stderr)
+        print(f"carslam.aot: build of {module_name} failed: {exc}", file=sys.stderr)
+        print("carslam.aot: its kernels will be JIT-compiled by numba instead", file=sys.stderr)
         return 1
-    n = len(EXPORTS[args.module].kernels)
+    n = len(EXPORTS[module_name].kernels)
     print(f"carslam.aot: built {path} ({n} kernels, {time.monotonic() - t0:.0f} s)")
     return 0
 

@@ -6,7 +6,8 @@ numpy error model.  ``parallel=True`` is never used: numba does not support it o
 car's i.MX6.  Kernels must stay compatible with numba 0.56 / numpy 1.24 (Debian bookworm).
 
 Backends. A kernel module listed in :data:`carslam.mapping.signatures.EXPORTS` (the SLAM core,
-``carslam.mapping.kernels``) can also run from an extension module compiled ahead of time by
+``carslam.mapping.kernels``, and the explorer's, ``carslam.explore.kernels``) can also run
+from an extension module compiled ahead of time by
 ``python -m carslam.aot build`` (numba's ``pycc``, with the same flags, the GIL released). Such
 a module needs neither numba nor LLVM at run time, which is what keeps ``carslam map`` and the
 daemon small: importing numba and linking cached kernels costs far more memory than the AOT
@@ -505,15 +506,22 @@ def jit_options(inline: bool = False) -> dict[str, Any]:
 
 
 @overload
-def kernel(func: F, *, inline: bool = False) -> F: ...
+def kernel(func: F, *, inline: bool = False, name: str | None = None) -> F: ...
 
 
 @overload
-def kernel(*, inline: bool = False) -> Callable[[F], F]: ...
+def kernel(*, inline: bool = False, name: str | None = None) -> Callable[[F], F]: ...
 
 
-def kernel(func: F | None = None, *, inline: bool = False) -> F | Callable[[F], F]:
+def kernel(
+    func: F | None = None, *, inline: bool = False, name: str | None = None
+) -> F | Callable[[F], F]:
     """Compile ``func`` with carslam's numba flags (or take it from the module's AOT build).
+
+    ``name``: the kernel's name when it differs from the function's, as in
+    ``geodesic = kernel(geodesic_py, name="geodesic")`` (a pure-Python twin that *is* the
+    kernel's code): the kernel is compiled from a copy of the function under that name, which
+    is the name the AOT build exports and looks up.
 
     ``@kernel(inline=True)`` declares a helper kernel that numba inlines into the kernels
     calling it, at the level of its IR (``inline="always"``, also in the AOT build), before
@@ -525,10 +533,19 @@ def kernel(func: F | None = None, *, inline: bool = False) -> F | Callable[[F], 
     test with early returns (measured in docs/slam.md, "Helper kernels in the hot loops").
     """
     if func is None:
-        return functools.partial(kernel, inline=inline)
+        return functools.partial(kernel, inline=inline, name=name)
     state = _module_state(func.__module__)
     if not isinstance(func, FunctionType):
         raise TypeError(f"kernel: {func!r} is not a plain function")
+    if name is not None and name != func.__name__:
+        renamed = FunctionType(
+            func.__code__, func.__globals__, name, func.__defaults__, func.__closure__
+        )
+        renamed.__qualname__ = name
+        renamed.__module__ = func.__module__
+        renamed.__doc__ = func.__doc__
+        renamed.__annotations__ = dict(func.__annotations__)
+        func = renamed  # type: ignore[assignment]
     state.functions[func.__name__] = func
     if inline:
         state.inline.add(func.__name__)

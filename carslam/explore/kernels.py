@@ -120,8 +120,8 @@ def geodesic_py(
     return sweeps
 
 
-obstacle_distance = kernel(obstacle_distance_py)
-geodesic = kernel(geodesic_py)
+obstacle_distance = kernel(obstacle_distance_py, name="obstacle_distance")
+geodesic = kernel(geodesic_py, name="geodesic")
 
 
 def hybrid_astar_py(
@@ -309,7 +309,7 @@ def hybrid_astar_py(
     return found
 
 
-hybrid_astar = kernel(hybrid_astar_py)
+hybrid_astar = kernel(hybrid_astar_py, name="hybrid_astar")
 
 
 def warm_up() -> None:

@@ -1,4 +1,5 @@
-"""The SLAM kernels' exported signatures: declared once, beside the kernels (a leaf module).
+"""The exported signatures of the kernels compiled ahead of time (the SLAM core's and the
+explorer's): declared once, beside the SLAM kernels (a leaf module).
 
 :mod:`carslam.jit` (the runtime: which backend, the AOT module's stamp, checking a call's
 arguments) and :mod:`carslam.aot` (the build tool) both read :data:`EXPORTS`; this module
@@ -24,6 +25,9 @@ F64_2D = "float64[:, ::1]"
 F64_3D = "float64[:, :, ::1]"
 I64 = "int64"
 F64 = "float64"
+B_2D = "bool_[:, ::1]"
+F32_3D = "float32[:, :, ::1]"
+U8_3D = "uint8[:, :, ::1]"
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,24 @@ EXPORTS: dict[str, AotModule] = {
                 (
                     *(TILES, TABLE, I64, I64, I64, F64_1D, F64_2D, F64_2D, F64_1D),
                     *(F64, F64, F64, F64, F64_1D),
+                ),
+            ),
+        },
+    ),
+    # the explorer's kernels (costmap, frontier distances, the planner's search): a daemon
+    # with [explore] enabled imports no numba either
+    "carslam.explore.kernels": AotModule(
+        "_explore_kernels_aot",
+        {
+            "obstacle_distance": KernelExport("none", (B_2D, F64_2D)),
+            "geodesic": KernelExport(I64, (B_2D, I64, I64, I64, F64_2D)),
+            "hybrid_astar": KernelExport(
+                I64,
+                (
+                    *(F64_2D, F64, F64, F64, F64_2D, F64_3D, F64_1D, F64_1D, F64_1D),
+                    *(F64, F64, F64, F64, F64, F64, F64, F64, F64, F64),
+                    *(I64, F64, F64, F64, I64),
+                    *(F64_2D, F32_3D, U8_3D, F64_1D, I64_1D, I64_1D),
                 ),
             ),
         },

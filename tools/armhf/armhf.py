@@ -103,7 +103,13 @@ PIP_PLATFORM = (
     "--only-binary=:all:",
 )
 #: kernel tests (written beside the kernels' owners' code), picked up by glob
-KERNEL_TEST_GLOBS = ("tests/mapping/test_kernels*.py", "tests/sim/test_kernels*.py")
+KERNEL_TEST_GLOBS = (
+    "tests/mapping/test_kernels*.py",
+    "tests/sim/test_kernels*.py",
+    "tests/explore/test_kernels*.py",
+)
+#: the kernel tests of the modules compiled ahead of time (run again on the AOT build)
+AOT_TEST_DIRS = ("tests/mapping", "tests/explore")
 SMOKE = REPO / "tools" / "bookworm" / "smoke.py"
 STAMP = "carslam-armhf.json"
 #: the host's cross compiler the emulated AOT build calls (no armhf code runs a compiler)
@@ -439,8 +445,9 @@ def test(json_out: Path | None = None) -> int:
     rc_aot = int(steps.run("AOT build", python, build_args, env=build_env))
     rc_aot_tests = rc_aot_smoke = -1
     if rc_aot == 0:
-        # only the SLAM core's kernels are compiled ahead of time (the simulator's stay JIT)
-        aot_files = [p for p in files if p.is_relative_to(REPO / "tests" / "mapping")]
+        # the SLAM core's and the explorer's kernels are compiled ahead of time (the
+        # simulator's stay JIT)
+        aot_files = [p for p in files if any(p.is_relative_to(REPO / d) for d in AOT_TEST_DIRS)]
         if aot_files:
             args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
             run = [*args, *map(str, aot_files)]
