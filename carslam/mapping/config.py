@@ -214,9 +214,10 @@ class SlamConfig:
         0.02,
         min=0.0,
         max=10.0,
-        doc="the k-th scan within this distance (and standing_rad) of where the car stopped"
-        " goes into the map with weight 1/k: what a standing car keeps seeing (a person"
-        " waiting in front of it) does not outweigh the looks from elsewhere (0 = off)",
+        doc="a car within this distance (and standing_rad) of where its current stay began is"
+        " standing: its k-th scan from there goes into the map with weight 1/k, so that what a"
+        " standing car keeps seeing (a person waiting in front of it) does not outweigh the"
+        " looks from elsewhere (0 = every scan weight 1)",
     )
     standing_rad: float = setting(
         0.02, min=0.0, max=10.0, doc="the turn within which a car counts as standing"
