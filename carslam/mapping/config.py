@@ -210,18 +210,6 @@ class SlamConfig:
     temporal_update_s: float = setting(
         -1.0, min=-1.0, max=3600.0, doc="process a scan after this long anyway (-1 = never)"
     )
-    standing_m: float = setting(
-        0.02,
-        min=0.0,
-        max=10.0,
-        doc="a car within this distance (and standing_rad) of where its current stay began is"
-        " standing: its k-th scan from there goes into the map with weight 1/k, so that what a"
-        " standing car keeps seeing (a person waiting in front of it) does not outweigh the"
-        " looks from elsewhere (0 = every scan weight 1)",
-    )
-    standing_rad: float = setting(
-        0.02, min=0.0, max=10.0, doc="the turn within which a car counts as standing"
-    )
     # -- particles, resampling, CPU budget ------------------------------------------------
     particles: int = setting(30, min=1, max=10000, doc="initial (and, without budget, fixed) count")
     particles_min: int = setting(5, min=1, max=10000, doc="fewest particles the budget may pick")

@@ -125,8 +125,6 @@ class SlamFilter:
         self._proc_t_s = 0.0
         self._travel_m = 0.0
         self._turn_rad = 0.0
-        self._stand_odom = np.zeros(3)  # odometry where the current stay began
-        self._stand_looks = 0  # processed scans since then (the first one included)
         self._since_search = 0  # processed scans since the last loop-closure search
         #: the corrections of the last consecutive searches that found a loop closure
         self._lc_candidates: list[FloatArray] = []
@@ -150,7 +148,6 @@ class SlamFilter:
         self._counters: dict[str, float] = {
             "scans": 0,
             "processed": 0,
-            "standing_looks": 0,  # processed scans weighted less: the car stood (1/k)
             "resamplings": 0,
             "match_failures": 0,
             "match_failures_few_beams": 0,
@@ -350,7 +347,6 @@ class SlamFilter:
             prepared.ends,
             prepared.is_hit,
             rows=np.zeros(1, np.int64),
-            weight=self._look_weight(odom_xyz),
         )
         self.maps.share_from(0)
         # one scan's tiles: what a particle's private copy of them will cost at the next step
@@ -359,26 +355,6 @@ class SlamFilter:
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, np.full(self.n_particles, -1), self.poses)
         return 0.0
-
-    def _look_weight(self, odom_xyz: FloatArray) -> float:
-        """The weight of this processed scan's map update: 1/k for the k-th scan from the place
-        where the car stopped (within ``standing_m`` / ``standing_rad`` of the odometry there),
-        1 for a scan from a new place."""
-        cfg = self.config
-        if cfg.standing_m <= 0.0 or cfg.standing_rad <= 0.0:
-            return 1.0
-        d = between(self._stand_odom, odom_xyz)
-        if (
-            self._stand_looks == 0
-            or math.hypot(float(d[0]), float(d[1])) >= cfg.standing_m
-            or abs(float(d[2])) >= cfg.standing_rad
-        ):
-            self._stand_odom = odom_xyz.copy()
-            self._stand_looks = 0
-        self._stand_looks += 1
-        if self._stand_looks > 1:
-            self._counters["standing_looks"] += 1
-        return 1.0 / self._stand_looks
 
     def _mark_processed(self, t_s: float, odom_xyz: FloatArray) -> None:
         self._proc_odom = odom_xyz
@@ -471,9 +447,7 @@ class SlamFilter:
             resampled = True
             self._neff = float(n_new)
         before = self.maps.tiles_in_use
-        integrated = self._integrate(
-            prepared, parents if resampled else None, self._look_weight(odom_xyz)
-        )
+        integrated = self._integrate(prepared, parents if resampled else None)
         self._memory_account(before, integrated)
         self._mark_processed(scan.t_s, odom_xyz)
         self.tree.add(scan.source_index, parents, self.poses)
@@ -832,16 +806,12 @@ class SlamFilter:
             log_eta[p] = self.matcher.loglik(self.maps, grid, starts[p], prepared) / gain
         return poses, log_eta
 
-    def _integrate(
-        self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None, weight: float
-    ) -> int:
-        """Map update with the look's ``weight``.  After resampling, the copies of one ancestor
-        share grid and pose: the first copy is integrated and the others take its table (its
-        new tiles are shared).  Returns how many grids were integrated."""
+    def _integrate(self, prepared: PreparedScan, parents: npt.NDArray[np.int64] | None) -> int:
+        """Map update.  After resampling, the copies of one ancestor share grid and pose: the
+        first copy is integrated and the others take its table (its new tiles are shared).
+        Returns how many grids were integrated."""
         if parents is None:
-            self.maps.integrate(
-                self.poses, prepared.origin, prepared.ends, prepared.is_hit, weight=weight
-            )
+            self.maps.integrate(self.poses, prepared.origin, prepared.ends, prepared.is_hit)
             return self.n_particles
         leader_of: dict[int, int] = {}
         for k, a in enumerate(parents.tolist()):
@@ -853,7 +823,6 @@ class SlamFilter:
             prepared.ends,
             prepared.is_hit,
             rows=leaders,
-            weight=weight,
         )
         follow = np.array([leader_of[a] for a in parents.tolist()], dtype=np.int64)
         self.maps.tables = np.ascontiguousarray(self.maps.tables[follow])

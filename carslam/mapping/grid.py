@@ -300,10 +300,8 @@ class TileMaps:
         ends: FloatArray,
         is_hit: npt.NDArray[np.uint8],
         rows: npt.NDArray[np.int64] | None = None,
-        weight: float = 1.0,
     ) -> None:
-        """Ray-trace one scan into the grids ``rows`` (default: all) at ``poses``, copy-on-write;
-        its counts are added with ``weight``."""
+        """Ray-trace one scan into the grids ``rows`` (default: all) at ``poses``, copy-on-write."""
         tables = self.tables if rows is None else np.ascontiguousarray(self.tables[rows])
         if tables.shape[0] != poses.shape[0]:
             raise ValueError(f"{poses.shape[0]} poses for {tables.shape[0]} grids")
@@ -325,7 +323,6 @@ class TileMaps:
                 ends,
                 is_hit,
                 p,
-                float(weight),
             )
             if p < n:
                 self.grow_pool(self._bbox_tiles(poses[p], origin, ends) + n)

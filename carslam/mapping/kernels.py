@@ -650,7 +650,6 @@ def integrate_scans(
     ends: FloatArray,
     is_hit: npt.NDArray[np.uint8],
     p_start: int,
-    weight: float,
 ) -> int:
     """Ray-trace the scan into the grid of every particle from ``p_start`` on.
 
@@ -664,9 +663,7 @@ def integrate_scans(
     private (copy-on-write) as they are first written.  Before a particle is started the kernel
     checks that the free stack holds as many tiles as the bounding box of its scan; if not it
     returns that particle's index (the caller grows the pool and calls again); else it returns
-    ``poses.shape[0]``.  Every count (visits, hits and the endpoint sums) is added with
-    ``weight`` (1 for a look from a new place; the filter gives the repeated looks of a
-    standing car less).
+    ``poses.shape[0]``.
     """
     T = 1 << shift
     mask = T - 1
@@ -702,7 +699,7 @@ def integrate_scans(
             code = is_hit[k]
             hit = code == BEAM_HIT
             weak = code == BEAM_NO_RETURN
-            visit = (NO_RETURN_VISIT if weak else 1.0) * weight
+            visit = NO_RETURN_VISIT if weak else 1.0
             # Bresenham from (x0c, y0c) to (x1, y1)
             x = x0c
             y = y0c
@@ -729,9 +726,9 @@ def integrate_scans(
                         last_j = j
                     tiles[tile, VISITS, r, q] += visit
                     if at_end and hit:
-                        tiles[tile, HITS, r, q] += weight
-                        tiles[tile, SUM_DX, r, q] += (ex - x * res) * weight
-                        tiles[tile, SUM_DY, r, q] += (ey - y * res) * weight
+                        tiles[tile, HITS, r, q] += 1.0
+                        tiles[tile, SUM_DX, r, q] += ex - x * res
+                        tiles[tile, SUM_DY, r, q] += ey - y * res
                 if at_end:
                     break
                 e2 = 2 * err
@@ -1065,7 +1062,6 @@ def integrate_dense_py(
     origin: np.ndarray,
     ends: np.ndarray,
     is_hit: np.ndarray,
-    weight: float = 1.0,
 ) -> None:
     """Twin of :func:`integrate_scans` for one particle on a dense grid ``dense[y, x, ch]``
     whose cell (0, 0) is global cell (cx0, cy0)."""
@@ -1098,11 +1094,11 @@ def integrate_dense_py(
                 continue
             if weak and wall(x, y):
                 break
-            dense[i, j, VISITS] += (NO_RETURN_VISIT if weak else 1.0) * weight
+            dense[i, j, VISITS] += NO_RETURN_VISIT if weak else 1.0
             if hit and (x, y) == (x1, y1):
-                dense[i, j, HITS] += weight
-                dense[i, j, SUM_DX] += (e[0] - x * res) * weight
-                dense[i, j, SUM_DY] += (e[1] - y * res) * weight
+                dense[i, j, HITS] += 1
+                dense[i, j, SUM_DX] += e[0] - x * res
+                dense[i, j, SUM_DY] += e[1] - y * res
 
 
 def low_variance_indices_py(weights: np.ndarray, n_out: int, u0: float) -> np.ndarray:

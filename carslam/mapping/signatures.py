@@ -69,7 +69,7 @@ EXPORTS: dict[str, AotModule] = {
                 "int64",
                 (
                     *(TILES, I32_1D, I32_1D, I64_1D, TABLES, I64, I64, I64, F64),
-                    *(F64_2D, F64_1D, F64_2D, U8_1D, I64, F64),
+                    *(F64_2D, F64_1D, F64_2D, U8_1D, I64),
                 ),
             ),
             "low_variance_indices": KernelExport(I64_1D, (F64_1D, I64, F64)),

@@ -264,7 +264,7 @@ def test_aot_equals_jit_on_random_inputs(aot_module: ModuleType, seed: int) -> N
         p = 0
         while p < 3:
             p = fn(m.tiles, m.refcount, m.free_stack, m.free_top, m.tables, m.tx0, m.ty0,
-                   m.shift, m.res, poses, prep.origin, prep.ends, prep.is_hit, p, 0.5)  # fmt: skip
+                   m.shift, m.res, poses, prep.origin, prep.ends, prep.is_hit, p)  # fmt: skip
             if p < 3:
                 m.grow_pool(64)
         grids.append(m)

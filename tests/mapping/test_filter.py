@@ -235,15 +235,12 @@ def test_loop_closure_search_recovers_a_drift_beyond_capture(search: bool) -> No
     """The robot stands still while its odometry slips 0.85 m (as drift accumulated over a
     long loop looks when the robot is back in known space), with the matcher's capture stage
     off so that Gauss-Newton alone cannot reach it: the loop-closure search finds the mapped
-    walls again (a candidate, confirmed by the next search); without it the pose stays off.
-    (The standing is only how the test makes a map; its looks count fully, as those of a
-    robot driving the loop would: ``standing_m`` 0.)"""
+    walls again (a candidate, confirmed by the next search); without it the pose stays off."""
     cfg = SlamConfig(
         particles=4,
         loop_search_every=1 if search else 0,
         match_coarse_iterations=0,
         loop_closure_spread_scans=0,
-        standing_m=0.0,
     )
     f = SlamFilter(cfg, seed=2)
     segs = synth.room_segments()
@@ -323,31 +320,3 @@ def test_map_memory_limit_cuts_particles_and_lets_them_grow_back() -> None:
     # the default limit is far above what this room needs: the count is untouched
     d, _, _ = _run(dataclasses.replace(CFG, particles=12))
     assert d.stats()["memory_cuts"] == 0 and d.n_particles == 12
-
-
-def test_a_standing_cars_repeated_looks_weigh_less() -> None:
-    """The k-th scan from the place where the car stopped goes into the map with weight 1/k:
-    four looks from one place count 1 + 1/2 + 1/3 + 1/4; the next look from elsewhere 1 again.
-    With ``standing_m`` 0 every look counts 1."""
-    from carslam.mapping import kernels
-
-    truth = synth.drive(2, turn_rad=0.1)
-    moved = truth[1]
-    assert math.hypot(*(moved[:2] - truth[0][:2])) > 0.05
-    totals = {}
-    for standing_m in (0.02, 0.0):
-        f = SlamFilter(SlamConfig(particles=1, standing_m=standing_m), seed=1)
-        segs = synth.room_segments()
-        for k in range(4):
-            scan = synth.make_scan(segs, truth[0], n_bins=180, source_index=k, t_s=0.2 * k)
-            f.process(scan, synth.odom(truth[0], 0.2 * k))
-        dense, _, _ = f.maps.dense(0)
-        totals[standing_m] = (float(dense[..., kernels.VISITS].max()), f.stats()["standing_looks"])
-        scan = synth.make_scan(segs, moved, n_bins=180, source_index=4, t_s=0.8)
-        f.process(scan, synth.odom(moved, 0.8))
-        assert f.stats()["standing_looks"] == totals[standing_m][1]  # a new place: weight 1
-    # the cell under the laser is visited by every beam of every look
-    per_look = totals[0.0][0] / 4
-    assert totals[0.0][1] == 0
-    assert totals[0.02][1] == 3
-    assert totals[0.02][0] == pytest.approx(per_look * (1 + 1 / 2 + 1 / 3 + 1 / 4), rel=1e-5)

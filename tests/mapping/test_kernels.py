@@ -42,17 +42,16 @@ def test_integrate_matches_dense_twin() -> None:
     maps.ensure_covers(-5, -4, 5, 4, 0.0)
     segs = synth.room_segments()
     dense = [np.zeros((maps.tables.shape[1] * 8, maps.tables.shape[2] * 8, 4)) for _ in range(2)]
-    for k in range(4):
-        weight = 0.5**k  # the weighted looks of a standing car (exact in float32)
+    for _ in range(4):
         pose = np.array([rng.uniform(-2, 2), rng.uniform(-1.5, 1.5), rng.uniform(-3, 3)])
         scan = synth.make_scan(segs, pose, n_bins=90, max_range=5.0)  # some NO_RETURN bins
         prep = prepare_scan(scan, cfg)
         poses = np.vstack([pose, pose + np.array([0.03, -0.02, 0.01])])
-        maps.integrate(poses, prep.origin, prep.ends, prep.is_hit, weight=weight)
+        maps.integrate(poses, prep.origin, prep.ends, prep.is_hit)
         for p in range(2):
             kernels.integrate_dense_py(
                 dense[p], maps.tx0 * 8, maps.ty0 * 8, cfg.resolution_m, poses[p],
-                prep.origin, prep.ends, prep.is_hit, weight,
+                prep.origin, prep.ends, prep.is_hit,
             )  # fmt: skip
     for p in range(2):
         got, cx0, cy0 = maps.dense(p)
