@@ -84,9 +84,9 @@ def test_two_people_walking_through_the_office(people_run: ExploreRun) -> None:
 @pytest.mark.xfail(
     reason="the grid's hit/visit counts (GMapping's ratio) keep a cell where a person stood "
     "for seconds in front of the stopped car occupied until it has been seen free ~3x as "
-    "often: 5 ghost cells in this run (seeds 1 / 2: 5 / 7); bounding the counts clears them "
-    "but costs Intel and ACES their accuracy targets (docs/explore.md, Dynamic objects; "
-    "docs/slam.md)",
+    "often: 5 ghost cells in this run (seeds 1 / 2: 5 / 7); bounding the counts, or weighting "
+    "a standing car's k-th look by 1/k, clears them but costs ACES (and with the bound Intel) "
+    "its accuracy (docs/explore.md, Dynamic objects; docs/slam.md)",
     strict=False,
 )
 def test_no_ghost_walls_after_the_people_left(people_run: ExploreRun) -> None:
