@@ -72,6 +72,8 @@ KERNEL_TEST_GLOBS = (
     "tests/mapping/test_kernels*.py",
     "tests/mapping/test_aot*.py",
     "tests/sim/test_kernels*.py",
+    "tests/explore/test_kernels*.py",
+    "tests/explore/test_explore_aot*.py",
 )
 STAMP = "carslam-bookworm.json"
 
@@ -154,7 +156,14 @@ def install_project(venv: Path) -> None:
     constraints = venv / "debian-constraints.txt"
     pip = [str(py), "-m", "pip", "--disable-pip-version-check", "install", "-q", "--no-deps"]
     skip = shutil.ignore_patterns(
-        "__pycache__", "*.pyc", "*.egg-info", "*.nbi", "*.nbc", "_kernels_aot*", ".aot-*"
+        "__pycache__",
+        "*.pyc",
+        "*.egg-info",
+        "*.nbi",
+        "*.nbc",
+        "_kernels_aot*",
+        "_explore_kernels_aot*",
+        ".aot-*",
     )
     with tempfile.TemporaryDirectory(prefix="carslam-src.") as src:
         for name in PROJECT_FILES:
