@@ -212,9 +212,9 @@ class SlamConfig:
         " particles' maps are not changed)",
     )
     pose_graph: bool = setting(
-        False,
+        True,
         doc="carslam map relaxes the best trajectory with a pose graph"
-        " and branch-and-bound loop closures, and rebuild the map from it (docs/slam.md)",
+        " and branch-and-bound loop closures, and rebuilds the map from it (docs/slam.md)",
     )
     # -- update thresholds ---------------------------------------------------------------
     linear_update_m: float = setting(

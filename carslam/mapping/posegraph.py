@@ -102,6 +102,11 @@ class PoseGraphOptions:
     )
     confirm_xy_m: float = setting(0.2, min=0.0, doc="... that puts the keyframes this close")
     confirm_yaw_rad: float = setting(0.03, min=0.0, doc="... and this close in heading")
+    skip_after_closure_m: float = setting(
+        2.0,
+        min=0.0,
+        doc="after a keyframe found a closure, the next this much path is not searched",
+    )
     max_closures: int = setting(400, min=1, doc="at most this many closures (best scores)")
     dcs_phi: float = setting(10.0, min=1e-6, doc="dynamic covariance scaling's Phi")
     iterations: int = setting(20, min=1, doc="Gauss-Newton iterations at most")
@@ -614,14 +619,18 @@ def relax_trajectory(
             1.0 / opt.loop_sigma_yaw_rad**2,
         ]
     )
-    searches = 0
+    searches = skipped = 0
     rejected = {"low_score": 0, "ambiguous": 0, "few_points": 0, "unconfirmed": 0}
     closures: list[Closure] = []
     est = kf
     opt_info: dict[str, Any] = {}
     for rnd in range(opt.rounds):
         found: list[Closure] = []
+        skip_until_m = -1.0
         for b in range(rnd % opt.search_every, nk, opt.search_every):
+            if kpath[b] < skip_until_m:
+                skipped += 1
+                continue
             old = np.flatnonzero(kpath <= kpath[b] - opt.min_loop_path_m)
             if old.size == 0:
                 continue
@@ -654,6 +663,7 @@ def relax_trajectory(
                     rejected["ambiguous"] += 1
                     continue
                 found.append(Closure(a, b, res.pose, res.score, res.second))
+                skip_until_m = kpath[b] + opt.skip_after_closure_m
         found, unconfirmed = confirm_closures(found, est, kpath, opt)
         rejected["unconfirmed"] += unconfirmed
         closures.extend(found)
@@ -678,6 +688,7 @@ def relax_trajectory(
     stats: dict[str, Any] = {
         "keyframes": int(nk),
         "searches": searches,
+        "keyframes_skipped": skipped,
         "closures_accepted": len(closures),
         "closures_rejected": rejected,
         "closures_down_weighted": down,

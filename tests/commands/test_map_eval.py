@@ -336,7 +336,7 @@ def test_map_without_pose_graph_has_none(tmp_path: Path, log_setup: dict[str, An
     run_map(
         open_input(log_setup["log"]),
         out,
-        SlamConfig(),
+        SlamConfig(pose_graph=False),
         filter_factory=lambda config, seed: StandInFilter(config, seed),
     )
     assert json.loads((out / "stats.json").read_text())["pose_graph"] is None

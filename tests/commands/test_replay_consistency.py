@@ -22,7 +22,10 @@ def test_replay_and_map_report_the_same_consistency(tmp_path: Path) -> None:
     drive.mkdir()
     make_recording(drive, 40.0, seed=2)  # long enough to travel past the exclusion
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[slam]\nparticles = 8\nparticles_min = 2\nparticles_max = 16\n")
+    # replay gives what the daemon did (no pose graph): compared with the filter's own poses
+    cfg.write_text(
+        "[slam]\nparticles = 8\nparticles_min = 2\nparticles_max = 16\npose_graph = false\n"
+    )
     a, b = tmp_path / "map", tmp_path / "replay"
     assert main(["map", str(drive), "--out", str(a), "--config", str(cfg), "--no-progress"]) == 0
     assert main(["replay", str(drive), "--out", str(b), "--config", str(cfg), "--no-progress"]) == 0

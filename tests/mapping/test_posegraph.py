@@ -239,8 +239,33 @@ def test_relax_trajectory_closes_a_drifted_loop_in_the_room() -> None:
         "correction_deg",
         "closures",
         "cpu_s",
+        "keyframes_skipped",
     ):
         assert key in stats
+
+
+@pytest.mark.slow
+def test_a_closure_skips_the_next_searches_and_the_loop_still_closes() -> None:
+    """``skip_after_closure_m``: after a keyframe found a closure the next metres of path are
+    not searched (fewer searches, counted), and the drifted loop is closed all the same."""
+    cfg = SlamConfig()
+    laps = synth.drive(400, turn_rad=0.04)
+    scans = _loop_scans(laps)
+    est = _drifted(laps, 0.0006)
+    before = np.hypot(est[:, 0] - laps[:, 0], est[:, 1] - laps[:, 1])
+    runs = {}
+    for skip_m in (0.0, 2.0):
+        opt = PoseGraphOptions(
+            min_loop_path_m=10.0, candidate_radius_m=3.0, skip_after_closure_m=skip_m
+        )
+        runs[skip_m] = relax_trajectory(scans, est, cfg, opt)
+    (_, every), (relaxed, skipping) = runs[0.0], runs[2.0]
+    assert every["keyframes_skipped"] == 0
+    assert skipping["keyframes_skipped"] > 0
+    assert skipping["searches"] < every["searches"]
+    assert skipping["closures_accepted"] > 0
+    after = np.hypot(relaxed[:, 0] - laps[:, 0], relaxed[:, 1] - laps[:, 1])
+    assert after.max() < 0.5 * before.max()
 
 
 def test_rebuild_map_draws_the_walls_at_the_given_poses() -> None:
