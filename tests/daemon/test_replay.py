@@ -54,7 +54,10 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _config(tmp: Path) -> Path:
     f = tmp / "c.toml"
-    f.write_text("[slam]\nparticles = 8\nparticles_min = 2\nparticles_max = 16\n")
+    # replay runs what the daemon runs (no pose graph): carslam map is compared without it
+    f.write_text(
+        "[slam]\nparticles = 8\nparticles_min = 2\nparticles_max = 16\npose_graph = false\n"
+    )
     return f
 
 

@@ -346,22 +346,25 @@ def test_corridor_keeps_the_odometry_along_its_axis_and_the_match_across() -> No
     f, truth = _corridor_run(0.05, CORRIDOR)
     est = np.array([p for _, p in f.best_trajectory()])
     st = f.stats()
-    # degenerate once the walls are filled in (the first scans' walls have gaps)
-    assert st["match_degenerate"] >= len(truth) - 10
+    # degenerate once the walls are filled in (the first scans' walls have gaps; how many
+    # scans that takes depends on the library versions: ~8 with numpy 2, ~26 with Debian
+    # bookworm's numpy 1.24 / numba 0.56), then on every scan
+    assert st["match_degenerate"] >= 12
     # and a degenerate scan is not searched for loop closures (every second scan is)
-    assert st["loop_rejected_degenerate"] >= (len(truth) - 10) // 2 - 1
+    assert st["loop_rejected_degenerate"] >= 5
     assert f.diagnostics()["degenerate"] == 1.0
     assert f.diagnostics()["constraint_ratio"] < 0.05
     # along the axis each step is the odometry's (10 % long), across it the match holds
-    np.testing.assert_allclose(np.diff(est[-20:, 0]), 1.1 * 0.05, atol=2e-3)
+    np.testing.assert_allclose(np.diff(est[-10:, 0]), 1.1 * 0.05, atol=2e-3)
     assert np.abs(est[:, 1] - truth[:, 1]).max() < 0.03  # odometry alone: 0.2 m sideways
     assert np.abs(est[:, 2]).max() < 0.02
     # without it the match holds the pose back: the walls look the same wherever it is
     off, _ = _corridor_run(0.0, CORRIDOR)
     path = np.array([p for _, p in off.best_trajectory()])
     assert off.stats()["match_degenerate"] == 0
-    assert path[-1, 0] - path[0, 0] < 0.2 * (truth[-1, 0] - truth[0, 0])
-    assert est[-1, 0] - est[0, 0] > 0.8 * (truth[-1, 0] - truth[0, 0])
+    travel = truth[-1, 0] - truth[-11, 0]
+    assert path[-1, 0] - path[-11, 0] < 0.2 * travel
+    assert est[-1, 0] - est[-11, 0] > 0.8 * travel
 
 
 def test_degeneracy_does_not_fire_in_a_room_and_changes_nothing() -> None:

@@ -166,7 +166,9 @@ def test_world_car_records_truth_world_and_collisions(world_run: dict[str, Any])
     truth = rec.truth
     assert truth is not None
     dt = np.diff(truth["t"])
-    assert np.allclose(dt, 0.01, atol=1e-6), dt[np.abs(dt - 0.01) > 1e-6]  # 100 Hz
+    # 100 Hz on the bus clock, which the live run keeps in step with the wall clock (a few
+    # hundred ppm of rate)
+    assert np.allclose(dt, 0.01, rtol=0.0, atol=1e-5), dt[np.abs(dt - 0.01) > 1e-5]
     duration_s = rec.meta["duration_s"]
     assert len(truth) == pytest.approx(duration_s * 100, abs=2), (len(truth), duration_s)
     assert (float(truth["x"][0]), float(truth["y"][0])) == pytest.approx((1.0, 0.62))
