@@ -66,6 +66,9 @@ NO_RETURN_STOP = 0.1
 #: the window (cells each side) in which :func:`match_information` takes an endpoint's local
 #: wall: wider than the matcher's 3x3, so a wall seen at a grazing angle is a line, not a point
 STRUCTURE_RADIUS = 2
+#: a "cell one step back towards the sensor" for :func:`_wall_points` that lies outside every
+#: map, so the free-cell test is skipped (:func:`match_information` wants the wall's shape)
+NO_FREE_CELL_TEST = -(1 << 40)
 
 #: indices into the matcher's parameter vector (a float64 array keeps the signature stable)
 P_RES = 0
@@ -570,9 +573,6 @@ def match_information(
     fullness = params[P_FULLNESS]
     line_spread2 = (0.25 * res) ** 2
     walls = np.empty(((2 * STRUCTURE_RADIUS + 1) ** 2, 2))
-    mask = (1 << shift) - 1
-    nty = table.shape[0]
-    ntx = table.shape[1]
     c = math.cos(pose[2])
     s = math.sin(pose[2])
     for i in range(3):
@@ -586,26 +586,12 @@ def match_information(
         ey = pose[1] + ry
         cx = math.floor(ex / res)
         cy = math.floor(ey / res)
-        # the occupied cells of the window (no free-cell test: the wall's shape, not its side)
-        n_walls = 0
-        for dy in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
-            for dx in range(-STRUCTURE_RADIUS, STRUCTURE_RADIUS + 1):
-                x = cx + dx
-                y = cy + dy
-                ti = (y >> shift) - ty0
-                tj = (x >> shift) - tx0
-                if ti < 0 or tj < 0 or ti >= nty or tj >= ntx:
-                    continue
-                tile = table[ti, tj]
-                if tile < 0:
-                    continue
-                hits = tiles[tile, HITS, y & mask, x & mask]
-                visits = tiles[tile, VISITS, y & mask, x & mask]
-                if hits <= 0.0 or visits <= 0.0 or hits <= fullness * visits:
-                    continue
-                walls[n_walls, 0] = x * res + tiles[tile, SUM_DX, y & mask, x & mask] / hits
-                walls[n_walls, 1] = y * res + tiles[tile, SUM_DY, y & mask, x & mask] / hits
-                n_walls += 1
+        # the occupied cells of the window, without GMapping's free-cell test (the wall's
+        # shape, not its side): a "cell one step back" outside every map skips that test
+        n_walls = _wall_points(
+            tiles, table, tx0, ty0, shift, res, fullness, cx, cy,
+            NO_FREE_CELL_TEST, NO_FREE_CELL_TEST, STRUCTURE_RADIUS, walls,
+        )  # fmt: skip
         if n_walls == 0:
             continue
         used += 1
