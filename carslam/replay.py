@@ -238,6 +238,8 @@ async def replay_drive(
         # the per-scan diagnostics (scans.csv) are `carslam map`'s: the daemon keeps no
         # per-scan filter figures
         "diagnostics": None,
+        # the pose graph is `carslam map`'s offline step: the daemon does not run it
+        "pose_graph": None,
         "slam_config": jsonable(cfg.slam, nonfinite_as_none=True),
         "kernel_backend": jit.backend(KERNELS_MODULE),
         "replay": {"speed": speed, "served": serve},
@@ -248,6 +250,8 @@ async def replay_drive(
     # the relation-free map check (as `carslam map` does): the drive decoded again, each scan
     # at its final pose; off the event loop (the daemon has stopped, but the loop is ours)
     doc["consistency"] = await asyncio.to_thread(_consistency, path, cfg, snap.t_s, snap.trajectory)
+    # the daemon's phases are not separated: the whole replay is one
+    doc["peak_rss_mb_by_phase"] = {"replay": peak_rss_mb()}
     (out / "stats.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return doc
 
