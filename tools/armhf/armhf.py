@@ -45,6 +45,7 @@ References: debootstrap(8) ``--foreign``; qemu-user documentation (``QEMU_LD_PRE
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import os
 import re
@@ -422,40 +423,53 @@ def versions() -> dict[str, object]:
 
 
 def test(json_out: Path | None = None) -> int:
-    """Kernel tests and the SLAM smoke run, emulated; returns non-zero on any failure."""
+    """Kernel tests and the SLAM smoke run, emulated; returns non-zero on any failure.
+
+    The JIT chain (kernel tests, SLAM smoke) and the AOT chain (build, its kernel tests and
+    smoke run) are independent emulated processes: they run at the same time, one per core."""
     steps = Steps()
     info = steps.run("versions", versions)
     print(json.dumps(info), flush=True)
     files = kernel_tests()
-    rc_tests = 0
-    if files:
-        args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
-        rc_tests = int(steps.run("kernel tests", python, [*args, *map(str, files)]))
-        if rc_tests == 5:  # collected nothing: the files exist but hold no test yet
-            rc_tests = 0
-    else:
-        print(f"armhf: no kernel tests match {', '.join(KERNEL_TEST_GLOBS)}", file=sys.stderr)
-    rc_smoke = int(steps.run("SLAM smoke", python, [str(SMOKE)]))
-    # the AOT kernels, built by Debian's numba 0.56 for the Cortex-A9, then the same kernel
-    # tests and smoke run on them (CARSLAM_KERNELS=aot: a missing or stale module fails)
-    aot = {**aot_env(rootfs_dir(), cache_dir() / "aot"), "CARSLAM_KERNELS": "aot"}
-    build_env = {k: v for k, v in aot.items() if k != "CARSLAM_KERNELS"}
-    out_dir = ["--out", aot["CARSLAM_AOT_DIR"]]
-    build_args = ["-m", "carslam.aot", "build", *out_dir]
-    rc_aot = int(steps.run("AOT build", python, build_args, env=build_env))
-    rc_aot_tests = rc_aot_smoke = -1
-    if rc_aot == 0:
+    pytest_args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
+
+    def jit_chain() -> tuple[int, int]:
+        rc_tests = 0
+        if files:
+            rc_tests = int(steps.run("kernel tests", python, [*pytest_args, *map(str, files)]))
+            if rc_tests == 5:  # collected nothing: the files exist but hold no test yet
+                rc_tests = 0
+        else:
+            print(f"armhf: no kernel tests match {', '.join(KERNEL_TEST_GLOBS)}", file=sys.stderr)
+        return rc_tests, int(steps.run("SLAM smoke", python, [str(SMOKE)]))
+
+    def aot_chain() -> tuple[int, int, int]:
+        # the AOT kernels, built by Debian's numba 0.56 for the Cortex-A9, then the same
+        # kernel tests and smoke run on them (CARSLAM_KERNELS=aot: a missing or stale module
+        # fails)
+        aot = {**aot_env(rootfs_dir(), cache_dir() / "aot"), "CARSLAM_KERNELS": "aot"}
+        build_env = {k: v for k, v in aot.items() if k != "CARSLAM_KERNELS"}
+        out_dir = ["--out", aot["CARSLAM_AOT_DIR"]]
+        build_args = ["-m", "carslam.aot", "build", *out_dir]
+        rc_aot = int(steps.run("AOT build", python, build_args, env=build_env))
+        if rc_aot != 0:
+            return rc_aot, -1, -1
         # the SLAM core's and the explorer's kernels are compiled ahead of time (the
         # simulator's stay JIT)
         aot_files = [p for p in files if any(p.is_relative_to(REPO / d) for d in AOT_TEST_DIRS)]
+        rc_aot_tests = 0
         if aot_files:
-            args = ["-m", "pytest", "-q", "-p", "no:cacheprovider", f"--rootdir={REPO}"]
-            run = [*args, *map(str, aot_files)]
+            run = [*pytest_args, *map(str, aot_files)]
             rc_aot_tests = int(steps.run("kernel tests (AOT)", python, run, env=aot))
             rc_aot_tests = 0 if rc_aot_tests == 5 else rc_aot_tests
-        else:
-            rc_aot_tests = 0
         rc_aot_smoke = int(steps.run("SLAM smoke (AOT)", python, [str(SMOKE)], env=aot))
+        return rc_aot, rc_aot_tests, rc_aot_smoke
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        jit_run = pool.submit(jit_chain)
+        aot_run = pool.submit(aot_chain)
+        rc_tests, rc_smoke = jit_run.result()
+        rc_aot, rc_aot_tests, rc_aot_smoke = aot_run.result()
     result = {
         "versions": info,
         "kernel_test_files": [str(p.relative_to(REPO)) for p in files],
