@@ -245,6 +245,7 @@ def run_map(
     out.mkdir(parents=True, exist_ok=True)
     return_freed_blocks()  # the per-step temporaries must not grow the heap (peak memory)
     factory = filter_factory or default_filter_factory
+    relax = isinstance(slam_config, _slam_config_type()) and bool(slam_config.pose_graph)
     wall0 = time.perf_counter()
     slam = factory(slam_config, seed)
     total = source.count()
@@ -289,7 +290,9 @@ def run_map(
         # only the int8 map is written: a filter that can export it without the float32
         # grid does so; else the float32 grid goes before the files are made
         export_int8 = getattr(slam, "best_occupancy_int8", None)
-        if callable(export_int8):
+        if relax:
+            pass  # the map is rebuilt from the relaxed poses: the filter's is not exported
+        elif callable(export_int8):
             # the run is over: each tile's pages go back as soon as it is converted
             occ, origin_xy, resolution = export_int8(release_tiles=True)
             del export_int8
@@ -298,8 +301,9 @@ def run_map(
             occ = grid.to_occupancy_int8()
             origin_xy, resolution = grid.origin_xy_m, grid.resolution_m
             del grid
-        resolution_m = float(resolution)
-        origin = tuple(float(v) for v in origin_xy)
+        if not relax:
+            resolution_m = float(resolution)
+            origin = tuple(float(v) for v in origin_xy)
         # the peak so far at the end of each phase (ru_maxrss only grows: a phase that raised
         # the peak is one whose figure is above the previous one's)
         peak_by_phase = {"filter": peak_rss_mb()}
@@ -322,9 +326,8 @@ def run_map(
     trajectory, is_processed = fill_trajectory(odom_arr, best, n)
     del best
     pose_graph = None
-    if isinstance(slam_config, _slam_config_type()) and slam_config.pose_graph:
+    if relax:
         write_trajectory_csv(out / "filter.csv", t_s, trajectory)
-        del occ  # the filter's map goes before the back end builds the relaxed one
         trajectory, occ, resolution_m, origin, pose_graph = relax_and_rebuild(
             source, n, trajectory, slam_config
         )
